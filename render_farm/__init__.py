@@ -1,0 +1,1 @@
+"""render_farm: planning, executors, ledger and service for large synth jobs (to come)."""

@@ -1,0 +1,89 @@
+"""Loading models into flat arrays every renderer can upload, plus derived model data."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from synth.errors import SynthError
+
+
+@dataclass(frozen=True)
+class MeshData:
+    """Triangle soup ready for rasterisation; object frame, metres."""
+
+    vertices: np.ndarray     # (N, 3) float32
+    normals: np.ndarray      # (N, 3) float32
+    uv: np.ndarray           # (N, 2) float32 (zeros when untextured)
+    faces: np.ndarray        # (M, 3) uint32
+    texture: np.ndarray | None  # (H, W, 3) uint8, row 0 = top of the image (v = 1)
+    colour: tuple[float, float, float] = (0.7, 0.7, 0.7)  # when no texture
+
+
+def load_mesh(path: str | Path, scale: float = 1.0) -> MeshData:
+    import trimesh
+    path = Path(path)
+    if not path.is_file():
+        raise SynthError(f"{path}: model file not found")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for broken files
+        raise SynthError(f"{path}: cannot read model ({type(exc).__name__}: {exc})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise SynthError(f"{path}: model has no faces")
+    V = np.asarray(mesh.vertices, np.float64) * scale
+    F = np.asarray(mesh.faces, np.uint32)
+    texture, uv, colour = None, np.zeros((len(V), 2), np.float32), (0.7, 0.7, 0.7)
+    vis = mesh.visual
+    if isinstance(vis, trimesh.visual.TextureVisuals) and vis.uv is not None and len(vis.uv) == len(V):
+        uv = np.asarray(vis.uv, np.float32)
+        img = getattr(vis.material, "image", None) or getattr(vis.material, "baseColorTexture", None)
+        if img is not None:
+            texture = np.asarray(img.convert("RGB"))
+        else:
+            c = getattr(vis.material, "diffuse", None)
+            if c is None:
+                c = getattr(vis.material, "baseColorFactor", None)
+            if c is not None:
+                colour = tuple(float(x) / 255.0 for x in np.asarray(c)[:3])
+    elif hasattr(vis, "vertex_colors") and vis.kind == "vertex":
+        # per-vertex colours: bake into a 1-pixel-per-vertex strip texture
+        vc = np.asarray(vis.vertex_colors)[:, :3]
+        n = len(vc)
+        side = int(np.ceil(np.sqrt(n)))
+        tex = np.zeros((side, side, 3), np.uint8)
+        tex.reshape(-1, 3)[:n] = vc
+        idx = np.arange(n)
+        uv = np.stack([(idx % side + 0.5) / side, 1 - (idx // side + 0.5) / side], -1).astype(np.float32)
+        texture = tex
+    normals = np.asarray(mesh.vertex_normals, np.float32)
+    return MeshData(V.astype(np.float32), normals, uv, F, texture, colour)
+
+
+def sample_surface(mesh: MeshData, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Uniform area-weighted surface samples (n, 3)."""
+    tri = mesh.vertices.astype(np.float64)[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    idx = rng.choice(len(tri), n, p=area / area.sum())
+    s, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], -1)
+    return np.einsum("nk,nkd->nd", w, tri[idx])
+
+
+def compute_model_info(mesh: MeshData) -> dict:
+    import trimesh
+    V = mesh.vertices.astype(np.float64)
+    tm = trimesh.Trimesh(V, mesh.faces, process=True)
+    hull = tm.convex_hull.vertices
+    diam = float(np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max())
+    info = {"diameter": diam, "extents": (V.max(0) - V.min(0)).tolist(),
+            "min": V.min(0).tolist(), "max": V.max(0).tolist(), "faces": int(len(mesh.faces))}
+    try:
+        poses, probs = trimesh.poses.compute_stable_poses(tm, n_samples=1, threshold=0.0)
+        info["stable_poses"] = [{"T": p.tolist(), "probability": float(q)}
+                                for p, q in zip(poses, probs) if q > 0.02][:8]
+    except Exception:
+        info["stable_poses"] = []
+    return info

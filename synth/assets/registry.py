@@ -1,0 +1,140 @@
+"""The asset registry: resolves object names and ids (``classes.txt`` order) to models.
+
+A *library* is a folder in the unified layout - ``classes.txt`` plus ``objects/<name>/``
+holding ``<name>.obj`` (or .glb/.ply), ``points.xyz`` and ``model_info.json``. The bundled
+library is ``assets/`` in the repository. Any user folder of OBJ/GLB/PLY models (loose files
+or one sub-folder per model) can be added on top; such models get ids after the library's,
+and their surface samples and model info are computed on load.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from synth.errors import SynthError
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+BUNDLED = REPO_ROOT / "assets"
+MODEL_SUFFIXES = (".obj", ".glb", ".gltf", ".ply")
+
+
+@dataclass(frozen=True)
+class Asset:
+    id: int
+    name: str
+    mesh_path: Path
+    points_path: Path | None
+    info: dict = field(hash=False, compare=False)
+    scale: float = 1.0
+
+    @property
+    def diameter(self) -> float:
+        return float(self.info["diameter"]) * self.scale
+
+    @property
+    def extents(self) -> np.ndarray:
+        return np.asarray(self.info["extents"], float) * self.scale
+
+    def points(self) -> np.ndarray:
+        if self.points_path is not None and self.points_path.is_file():
+            return np.loadtxt(self.points_path, dtype=np.float64).reshape(-1, 3) * self.scale
+        from synth.assets.mesh import load_mesh, sample_surface
+        return sample_surface(load_mesh(self.mesh_path, self.scale), 50000, np.random.default_rng(0))
+
+    def stable_poses(self) -> list[tuple[np.ndarray, float]]:
+        """Resting poses (T_support_obj with the support plane at z=0) and their probabilities."""
+        out = []
+        for p in self.info.get("stable_poses", []):
+            T = np.asarray(p["T"], float)
+            T[:3, 3] *= self.scale
+            out.append((T, float(p["probability"])))
+        return out
+
+
+def _find_model(folder: Path, name: str) -> Path | None:
+    for suf in MODEL_SUFFIXES:
+        p = folder / f"{name}{suf}"
+        if p.is_file():
+            return p
+    models = sorted(p for p in folder.iterdir() if p.suffix.lower() in MODEL_SUFFIXES)
+    return models[0] if models else None
+
+
+class AssetLibrary:
+    """Assets by id and by name."""
+
+    def __init__(self, assets: list[Asset], root: Path | None = None):
+        self.root = root
+        self._by_id = {a.id: a for a in assets}
+        self._by_name = {a.name: a for a in assets}
+
+    @classmethod
+    def load(cls, root: str | Path | None = None) -> "AssetLibrary":
+        root = Path(root) if root is not None else BUNDLED
+        classes = root / "classes.txt"
+        if not classes.is_file():
+            raise SynthError(f"{classes}: asset library has no classes.txt")
+        assets = []
+        for i, line in enumerate(classes.read_text().splitlines(), start=1):
+            name = line.strip()
+            if not name:
+                continue
+            folder = root / "objects" / name
+            if not folder.is_dir():
+                raise SynthError(f"{classes}: line {i}: object '{name}' has no folder {folder}")
+            mesh = _find_model(folder, name)
+            if mesh is None:
+                raise SynthError(f"{folder}: no model file ({', '.join(MODEL_SUFFIXES)})")
+            info_path = folder / "model_info.json"
+            info = json.loads(info_path.read_text()) if info_path.is_file() else None
+            if info is None:
+                from synth.assets.mesh import compute_model_info, load_mesh
+                info = compute_model_info(load_mesh(mesh))
+            pts = folder / "points.xyz"
+            assets.append(Asset(i, name, mesh, pts if pts.is_file() else None, info))
+        return cls(assets, root)
+
+    def add_folder(self, folder: str | Path) -> "AssetLibrary":
+        """A new library with every model under ``folder`` appended (ids continue)."""
+        from synth.assets.mesh import compute_model_info, load_mesh
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise SynthError(f"{folder}: asset folder not found")
+        files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in MODEL_SUFFIXES)
+        if not files:
+            raise SynthError(f"{folder}: no OBJ/GLB/PLY models in asset folder")
+        assets = list(self._by_id.values())
+        next_id = max(self._by_id, default=0) + 1
+        for f in files:
+            name = f.stem if f.parent == folder else f.parent.name
+            if name in self._by_name or any(a.name == name for a in assets):
+                raise SynthError(f"{f}: asset name '{name}' is already in the library")
+            info = compute_model_info(load_mesh(f))
+            pts = f.parent / "points.xyz"
+            assets.append(Asset(next_id, name, f, pts if pts.is_file() else None, info))
+            next_id += 1
+        return AssetLibrary(assets, self.root)
+
+    def with_scale(self, asset: Asset, scale: float) -> Asset:
+        return Asset(asset.id, asset.name, asset.mesh_path, asset.points_path, asset.info, scale)
+
+    def resolve(self, ref: str | int, where: str) -> Asset:
+        a = self._by_id.get(ref) if isinstance(ref, int) else self._by_name.get(ref)
+        if a is None:
+            known = ", ".join(self._by_name)
+            raise SynthError(f"{where}: unknown asset {ref!r} (known: {known})")
+        return a
+
+    def __iter__(self):
+        return iter(sorted(self._by_id.values(), key=lambda a: a.id))
+
+    def __len__(self):
+        return len(self._by_id)
+
+    @property
+    def names(self) -> list[str]:
+        return [a.name for a in self]

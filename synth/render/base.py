@@ -1,0 +1,106 @@
+"""The backend interface every renderer implements.
+
+A backend renders one :class:`~synth.scene.FrameScene` through a *pinhole* camera (the
+pipeline asks for ``scene.camera.render_camera()`` and applies lens distortion afterwards, the
+same way for every backend) and returns a :class:`RenderOutput`. Backends hold their GPU/GL or
+Blender state for the life of the worker process; only poses, lights and materials change from
+frame to frame. Adding a backend means adding a module and a line to :data:`BACKENDS` - spec,
+sampling and writer code stay untouched.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from synth.errors import SynthError
+from synth.scene import FrameScene
+from synth.sensors.camera import CameraModel
+
+# Passes a caller may ask for. rgb, depth and ids always come; the rest on request.
+PASSES = ("rgb", "depth", "ids", "amodal", "normals", "ir")
+
+
+@dataclass
+class RenderOutput:
+    rgb: np.ndarray                  # (H, W, 3) uint8, sRGB
+    depth: np.ndarray                # (H, W) float32, camera Z in metres, 0 = nothing
+    ids: np.ndarray                  # (H, W) uint16, ObjectInstance.instance_id, 0 = background
+    amodal: dict[int, np.ndarray] = field(default_factory=dict)   # instance id -> (H, W) uint8 0/1
+    normals: np.ndarray | None = None  # (H, W, 3) float32 camera-frame unit normals (0 where empty)
+    ir: np.ndarray | None = None       # (H, W) float32 reflectivity at 850 nm (0 where empty)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class Renderer(Protocol):
+    name: str
+
+    def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
+               passes: frozenset[str] = frozenset()) -> RenderOutput:
+        """Render ``scene`` through the pinhole ``camera`` (default pose: ``scene.T_world_cam``)."""
+
+    def close(self) -> None:
+        ...
+
+
+BACKENDS = {
+    "raster": "synth.render.raster:RasterRenderer",
+    "pyrender": "synth.render.pyrender_backend:PyrenderRenderer",
+    "blender": "synth.render.blender:BlenderRenderer",
+}
+
+
+def create_renderer(name: str, **options) -> Renderer:
+    if name not in BACKENDS:
+        raise SynthError(f"backend: unknown renderer {name!r} (choose from {', '.join(BACKENDS)})")
+    module, cls = BACKENDS[name].split(":")
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise SynthError(f"backend: {name!r} is not available in this installation ({exc})") from None
+    return getattr(mod, cls)(**options)
+
+
+def opengl_projection(cam: CameraModel, znear: float, zfar: float) -> np.ndarray:
+    """Clip matrix for OpenCV camera coordinates, with image row v on framebuffer row v.
+
+    Pixel (u, v) of the image - centre at integer coordinates - lands on window coordinate
+    (u + 0.5, v + 0.5), so a buffer read from row 0 up is the image from the top down.
+    """
+    W, H = cam.width, cam.height
+    return np.array([
+        [2 * cam.fx / W, 0, 2 * (cam.cx + 0.5) / W - 1, 0],
+        [0, 2 * cam.fy / H, 2 * (cam.cy + 0.5) / H - 1, 0],
+        [0, 0, (zfar + znear) / (zfar - znear), -2 * zfar * znear / (zfar - znear)],
+        [0, 0, 1, 0],
+    ])
+
+
+def hue_matrix(turns: float) -> np.ndarray:
+    """Rotation of RGB about the grey axis by ``turns`` of the colour wheel."""
+    a = 2 * np.pi * turns
+    c, s = np.cos(a), np.sin(a)
+    k = 1 / 3
+    sq = np.sqrt(k)
+    return np.array([
+        [c + (1 - c) * k, k * (1 - c) - sq * s, k * (1 - c) + sq * s],
+        [k * (1 - c) + sq * s, c + k * (1 - c), k * (1 - c) - sq * s],
+        [k * (1 - c) - sq * s, k * (1 - c) + sq * s, c + k * (1 - c)],
+    ])
+
+
+def object_bbox_pixels(corners_cam: np.ndarray, cam: CameraModel, pad: int = 2) -> tuple[int, int, int, int] | None:
+    """Pixel rectangle (x, y, w, h) covering projected box corners; None if entirely off-screen."""
+    if np.any(corners_cam[:, 2] <= 1e-3):
+        return (0, 0, cam.width, cam.height)
+    uv = corners_cam[:, :2] / corners_cam[:, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+    x0, y0 = np.floor(uv.min(0)).astype(int) - pad
+    x1, y1 = np.ceil(uv.max(0)).astype(int) + pad
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, cam.width), min(y1, cam.height)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return (int(x0), int(y0), int(x1 - x0), int(y1 - y0))

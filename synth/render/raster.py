@@ -1,0 +1,332 @@
+"""The fast path: a lean single-pass rasteriser (moderngl over EGL).
+
+One draw pass writes three render targets at once - textured, lit colour (Lambert plus a
+Blinn-Phong highlight, linear-light shading, sRGB out), camera Z in metres (float32) and the
+instance id (uint16) - so ids and depth come from the same rasterisation as the colour, never
+from a threshold. An environment pass then fills only the empty pixels with the equirect map.
+Amodal masks, when asked for, are one coverage-only draw per object, scissored to the object's
+projected box. On a machine without a GPU this runs on Mesa's llvmpipe; with an NVIDIA GPU
+and its EGL driver the same code runs on the GPU.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from synth.assets.images import environment_ldr, load_texture
+from synth.assets.mesh import MeshData, load_mesh
+from synth.geometry import invert
+from synth.render.base import RenderOutput, hue_matrix, object_bbox_pixels, opengl_projection
+from synth.scene import FrameScene
+from synth.sensors.camera import CameraModel
+
+MAX_LIGHTS = 4
+
+VERT = """
+#version 330
+uniform mat4 M;          // object -> camera (OpenCV)
+uniform mat4 P;
+uniform vec2 uv_scale;
+in vec3 in_pos; in vec3 in_nrm; in vec2 in_uv;
+out vec3 v_pos; out vec3 v_nrm; out vec2 v_uv;
+void main() {
+    vec4 pc = M * vec4(in_pos, 1.0);
+    v_pos = pc.xyz;
+    v_nrm = mat3(M) * in_nrm;
+    v_uv = vec2(in_uv.x, 1.0 - in_uv.y) * uv_scale;
+    gl_Position = P * pc;
+}
+"""
+
+FRAG = """
+#version 330
+uniform sampler2D tex;
+uniform bool use_tex;
+uniform vec3 base_colour;
+uniform uint obj_id;
+uniform int n_lights;
+uniform vec3 light_dir[%d];     // camera frame, from light towards the scene
+uniform vec3 light_col[%d];     // colour x intensity
+uniform vec3 ambient;
+uniform float spec_strength;
+uniform float shininess;
+uniform float value_scale;
+uniform mat3 hue;
+uniform float exposure;
+uniform float ir_reflectivity;
+in vec3 v_pos; in vec3 v_nrm; in vec2 v_uv;
+layout(location = 0) out vec4 f_col;
+layout(location = 1) out float f_depth;
+layout(location = 2) out uint f_id;
+layout(location = 3) out vec4 f_aux;    // normal (xyz) and IR reflectivity (w), when bound
+void main() {
+    vec3 albedo = use_tex ? texture(tex, v_uv).rgb : base_colour;
+    albedo = clamp(hue * albedo * value_scale, 0.0, 1.0);
+    albedo = albedo * albedo;                      // sRGB -> linear (gamma 2)
+    vec3 n = normalize(v_nrm);
+    vec3 v = normalize(-v_pos);
+    if (dot(n, v) < 0.0) n = -n;
+    vec3 c = ambient * albedo;
+    for (int i = 0; i < n_lights; ++i) {
+        vec3 l = -light_dir[i];
+        float ndl = max(dot(n, l), 0.0);
+        vec3 h = normalize(l + v);
+        c += light_col[i] * ndl * (albedo + spec_strength * pow(max(dot(n, h), 0.0), shininess));
+    }
+    f_col = vec4(sqrt(clamp(c * exposure, 0.0, 1.0)), 1.0);   // linear -> sRGB (gamma 2)
+    f_depth = v_pos.z;
+    f_id = obj_id;
+    float refl = ir_reflectivity >= 0.0 ? ir_reflectivity : dot(albedo, vec3(0.3333));
+    f_aux = vec4(n, refl);
+}
+""" % (MAX_LIGHTS, MAX_LIGHTS)
+
+ENV_VERT = """
+#version 330
+in vec2 in_xy;
+void main() { gl_Position = vec4(in_xy, 1.0, 1.0); }
+"""
+
+ENV_FRAG = """
+#version 330
+uniform sampler2D env;
+uniform bool use_env;
+uniform vec3 flat_colour;
+uniform mat3 R_wc;
+uniform vec4 intr;        // fx, fy, cx, cy
+uniform float rot;
+uniform float strength;
+out vec4 f_col;
+void main() {
+    if (!use_env) { f_col = vec4(flat_colour, 1.0); return; }
+    vec2 uv = gl_FragCoord.xy - 0.5;
+    vec3 d = R_wc * vec3((uv.x - intr.z) / intr.x, (uv.y - intr.w) / intr.y, 1.0);
+    d = normalize(d);
+    float lon = atan(d.y, d.x) - rot;
+    float lat = asin(clamp(d.z, -1.0, 1.0));
+    vec2 t = vec2(fract(0.5 - lon / 6.28318530718), 0.5 - lat / 3.14159265359);
+    f_col = vec4(clamp(texture(env, t).rgb * strength, 0.0, 1.0), 1.0);
+}
+"""
+
+MASK_FRAG = """
+#version 330
+out uint f_mask;
+void main() { f_mask = 1u; }
+"""
+
+
+def _egl_context(device: str):
+    import moderngl
+    if device == "cpu":
+        os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+    return moderngl.create_context(standalone=True, backend="egl")
+
+
+class RasterRenderer:
+    """Single-pass MRT rasteriser. One instance per worker process."""
+
+    name = "raster"
+
+    def __init__(self, device: str = "auto", znear: float = 0.05, zfar: float = 20.0):
+        self.ctx = _egl_context(device)
+        self.device = self.ctx.info.get("GL_RENDERER", "unknown")
+        self.znear, self.zfar = znear, zfar
+        ctx = self.ctx
+        self.prog = ctx.program(vertex_shader=VERT, fragment_shader=FRAG)
+        self.env_prog = ctx.program(vertex_shader=ENV_VERT, fragment_shader=ENV_FRAG)
+        self.mask_prog = ctx.program(vertex_shader=VERT, fragment_shader=MASK_FRAG)
+        tri = np.array([-1, -1, 3, -1, -1, 3], np.float32)
+        self.env_vao = ctx.vertex_array(self.env_prog, [(ctx.buffer(tri.tobytes()), "2f", "in_xy")])
+        quad = MeshData(
+            vertices=np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0]], np.float32),
+            normals=np.tile(np.array([0, 0, 1], np.float32), (4, 1)),
+            uv=np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32),
+            faces=np.array([[0, 1, 2], [0, 2, 3]], np.uint32), texture=None)
+        self._quad = self._upload(quad)
+        self._meshes: dict[Path, tuple] = {}
+        self._textures: dict[Path, object] = {}
+        self._envs: dict[Path, tuple] = {}
+        self._fb_size = None
+
+    # --- resources -----------------------------------------------------------------------
+    def _upload(self, m: MeshData):
+        ctx = self.ctx
+        data = np.hstack([m.vertices, m.normals, m.uv]).astype(np.float32)
+        vbo = ctx.buffer(data.tobytes())
+        ibo = ctx.buffer(m.faces.astype(np.uint32).tobytes())
+        fmt = [(vbo, "3f 3f 2f", "in_pos", "in_nrm", "in_uv")]
+        vao = ctx.vertex_array(self.prog, fmt, index_buffer=ibo, index_element_size=4)
+        mvao = ctx.vertex_array(self.mask_prog, [(vbo, "3f 20x", "in_pos")], index_buffer=ibo,
+                                index_element_size=4)
+        tex = self._texture_from(m.texture) if m.texture is not None else None
+        lo, hi = m.vertices.min(0), m.vertices.max(0)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return vao, mvao, tex, m.colour, corners
+
+    def _texture_from(self, img: np.ndarray, repeat: bool = False):
+        import moderngl
+        t = self.ctx.texture((img.shape[1], img.shape[0]), 3, np.ascontiguousarray(img).tobytes())
+        t.build_mipmaps()
+        t.filter = (moderngl.LINEAR_MIPMAP_NEAREST, moderngl.LINEAR)
+        t.repeat_x = t.repeat_y = repeat
+        return t
+
+    def _mesh(self, path: Path):
+        if path not in self._meshes:
+            self._meshes[path] = self._upload(load_mesh(path))
+        return self._meshes[path]
+
+    def _surface_texture(self, path: Path):
+        if path not in self._textures:
+            self._textures[path] = self._texture_from(load_texture(path), repeat=True)
+        return self._textures[path]
+
+    def _env(self, path: Path):
+        if path not in self._envs:
+            ldr, mean = environment_ldr(path)
+            t = self._texture_from(ldr, repeat=True)
+            self._envs[path] = (t, mean)
+        return self._envs[path]
+
+    def _framebuffers(self, w: int, h: int, aux: bool):
+        key = (w, h, aux)
+        if self._fb_size != key:
+            ctx = self.ctx
+            self.col = ctx.renderbuffer((w, h), 4)
+            self.dep = ctx.texture((w, h), 1, dtype="f4")
+            self.ids = ctx.texture((w, h), 1, dtype="u2")
+            self.zbuf = ctx.depth_renderbuffer((w, h))
+            targets = [self.col, self.dep, self.ids]
+            if aux:
+                self.aux = ctx.texture((w, h), 4, dtype="f4")
+                targets.append(self.aux)
+            self.fbo = ctx.framebuffer(color_attachments=targets, depth_attachment=self.zbuf)
+            self.env_fbo = ctx.framebuffer(color_attachments=[self.col], depth_attachment=self.zbuf)
+            self.mask = ctx.renderbuffer((w, h), 1, dtype="u1")
+            self.mask_fbo = ctx.framebuffer(color_attachments=[self.mask])
+            self._fb_size = key
+
+    # --- rendering -----------------------------------------------------------------------
+    def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
+               passes: frozenset[str] = frozenset()) -> RenderOutput:
+        import moderngl
+        t0 = time.perf_counter()
+        ctx = self.ctx
+        W, H = camera.width, camera.height
+        aux = "normals" in passes or "ir" in passes
+        self._framebuffers(W, H, aux)
+        T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
+        T_cw = invert(T_wc)
+        P = opengl_projection(camera, self.znear, self.zfar)
+        prog = self.prog
+        prog["P"].write(P.T.astype("f4").tobytes())
+        self.mask_prog["P"].write(P.T.astype("f4").tobytes())
+        env_tex, env_mean = self._env(scene.environment.image) if scene.environment.image else (None, np.ones(3))
+        # lights in the camera frame
+        n = min(len(scene.lights), MAX_LIGHTS)
+        dirs = np.zeros((MAX_LIGHTS, 3), np.float32)
+        cols = np.zeros((MAX_LIGHTS, 3), np.float32)
+        for i, L in enumerate(scene.lights[:n]):
+            dirs[i] = T_cw[:3, :3] @ np.asarray(L.direction)
+            cols[i] = np.asarray(L.colour) * L.intensity
+        prog["n_lights"].value = n
+        prog["light_dir"].write(dirs.tobytes())
+        prog["light_col"].write(cols.tobytes())
+        prog["ambient"].value = tuple((env_mean * scene.environment.ambient).tolist())
+        prog["exposure"].value = scene.exposure
+
+        self.fbo.use()
+        ctx.viewport = (0, 0, W, H)
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.depth_func = "<"
+
+        for s in scene.surfaces:
+            vao = self._quad[0]
+            S = np.diag([s.size[0], s.size[1], 1.0, 1.0])
+            self._draw(vao, T_cw @ s.T_world_surface @ S, self._surface_texture(s.texture) if s.texture else None,
+                       (0.6, 0.6, 0.6), 0, s.material, uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m))
+        for o in scene.objects:
+            vao, _, tex, colour, _ = self._mesh(o.mesh_path)
+            self._draw(vao, T_cw @ o.T_world_obj, tex, colour, o.instance_id, o.material)
+
+        # environment behind everything: only where the depth buffer is still empty
+        self.env_fbo.use()
+        ctx.depth_func = "<="
+        ep = self.env_prog
+        ep["use_env"].value = env_tex is not None
+        ep["flat_colour"].value = (0.0, 0.0, 0.0)
+        if env_tex is not None:
+            env_tex.use(1)
+            ep["env"].value = 1
+            ep["R_wc"].write(T_wc[:3, :3].T.astype("f4").tobytes())
+            ep["intr"].value = (camera.fx, camera.fy, camera.cx, camera.cy)
+            ep["rot"].value = scene.environment.rotation
+            ep["strength"].value = scene.environment.strength * scene.exposure
+        ctx.depth_mask = False
+        self.env_vao.render(moderngl.TRIANGLES)
+        ctx.depth_mask = True
+        t1 = time.perf_counter()
+
+        rgb = np.frombuffer(self.env_fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3)
+        depth = np.frombuffer(self.dep.read(), np.float32).reshape(H, W).copy()
+        ids = np.frombuffer(self.ids.read(), np.uint16).reshape(H, W)
+        out = RenderOutput(rgb, depth, ids)
+        if aux:
+            a = np.frombuffer(self.aux.read(), np.float32).reshape(H, W, 4)
+            out.normals, out.ir = a[..., :3].copy(), a[..., 3].copy()
+        if "amodal" in passes:
+            out.amodal = self._amodal(scene, camera, T_cw)
+        out.timings = {"draw": t1 - t0, "readback": time.perf_counter() - t1}
+        return out
+
+    def _draw(self, vao, M, tex, colour, obj_id, material, uv_scale=(1.0, 1.0)):
+        p = self.prog
+        p["M"].write(M.T.astype("f4").tobytes())
+        p["uv_scale"].value = uv_scale
+        p["use_tex"].value = tex is not None
+        if tex is not None:
+            tex.use(0)
+            p["tex"].value = 0
+        p["base_colour"].value = tuple(colour)
+        p["obj_id"].value = obj_id
+        p["spec_strength"].value = material.specular
+        p["shininess"].value = 2.0 / max(material.roughness ** 4, 1e-3) - 2.0 + 1.0
+        p["value_scale"].value = material.value_scale
+        p["hue"].write(hue_matrix(material.hue_shift).T.astype("f4").tobytes())
+        p["ir_reflectivity"].value = -1.0 if material.reflectivity_ir is None else material.reflectivity_ir
+        vao.render()
+
+    def _amodal(self, scene, camera, T_cw) -> dict[int, np.ndarray]:
+        import moderngl
+        ctx = self.ctx
+        W, H = camera.width, camera.height
+        out = {}
+        self.mask_fbo.use()
+        ctx.disable(moderngl.DEPTH_TEST)
+        for o in scene.objects:
+            _, mvao, _, _, corners = self._mesh(o.mesh_path)
+            M = T_cw @ o.T_world_obj
+            box = object_bbox_pixels(corners @ M[:3, :3].T + M[:3, 3], camera)
+            mask = np.zeros((H, W), np.uint8)
+            if box is not None:
+                x, y, w, h = box
+                ctx.scissor = box
+                self.mask_fbo.clear(0, 0, 0, 0)
+                self.mask_prog["M"].write(M.T.astype("f4").tobytes())
+                mvao.render()
+                mask[y:y + h, x:x + w] = np.frombuffer(
+                    self.mask_fbo.read(viewport=box, components=1, dtype="u1"), np.uint8).reshape(h, w)
+                ctx.scissor = None
+            out[o.instance_id] = mask
+        ctx.enable(moderngl.DEPTH_TEST)
+        return out
+
+    def close(self) -> None:
+        self.ctx.release()

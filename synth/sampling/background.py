@@ -1,0 +1,86 @@
+"""Background geometry with real depth - a textured table, a floor and room walls at sampled
+distances - and a distant environment image."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from synth.assets.registry import BUNDLED
+from synth.errors import SynthError
+from synth.geometry import axis_angle, make_transform
+from synth.sampling.rng import uniform
+from synth.scene import Environment, Material, Surface
+from synth.spec.schema import Background
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def texture_pools(bg: Background, name: str) -> dict[str, list[Path]]:
+    """Texture candidates per surface kind: the bundled ones, or the user's folders for all."""
+    if bg.textures:
+        files: list[Path] = []
+        for i, folder in enumerate(bg.textures):
+            f = Path(folder)
+            if not f.is_dir():
+                raise SynthError(f"{name}: background.textures[{i}]: folder not found: {folder}")
+            files += sorted(p for p in f.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise SynthError(f"{name}: background.textures: no PNG/JPEG images in {bg.textures}")
+        return {k: files for k in ("table", "wall", "floor")}
+    tex = BUNDLED / "textures"
+    return {
+        "table": sorted(tex.glob("wood_*.png")) + [tex / "table_cloth.png"],
+        "wall": sorted(tex.glob("wall_*.png")),
+        "floor": sorted(tex.glob("floor_*.png")),
+    }
+
+
+def environment_maps(bg: Background, name: str) -> list[Path]:
+    if bg.environment == "none":
+        return []
+    folder = BUNDLED / "environments"
+    found = {p.stem: p for p in sorted(folder.glob("*.exr"))}
+    if bg.environment == "all":
+        return list(found.values())
+    out = []
+    for i, n in enumerate(bg.environment):
+        if n not in found:
+            raise SynthError(f"{name}: background.environment[{i}]: unknown map {n!r} "
+                             f"(known: {', '.join(found) or 'none installed'})")
+        out.append(found[n])
+    return out
+
+
+def _pick(rng, pool):
+    return pool[int(rng.integers(len(pool)))] if pool else None
+
+
+def sample_background(bg: Background, pools, envs, table: bool, floor_z: float, centre_xy,
+                      rng: np.random.Generator) -> tuple[tuple[Surface, ...], Environment, tuple[float, float]]:
+    """Surfaces and environment for one scene. Returns (surfaces, environment, table size)."""
+    surfaces = []
+    table_xy = (0.0, 0.0)
+    cx, cy = centre_xy
+    if table and bg.table is not None:
+        table_xy = (uniform(rng, bg.table.size_x), uniform(rng, bg.table.size_y))
+        surfaces.append(Surface("table", make_transform(t=[0.0, 0.0, 0.0]), table_xy, _pick(rng, pools["table"]),
+                                tile_m=uniform(rng, (0.4, 0.8)), material=Material(roughness=0.7, specular=0.2)))
+    hx, hy = uniform(rng, bg.room.half_size), uniform(rng, bg.room.half_size)
+    if bg.floor:
+        surfaces.append(Surface("floor", make_transform(t=[cx, cy, floor_z]), (2 * hx, 2 * hy),
+                                _pick(rng, pools["floor"]), tile_m=uniform(rng, (0.5, 1.2))))
+    if rng.random() < bg.walls_probability:
+        wall_tex = _pick(rng, pools["wall"])
+        h = bg.room.height
+        zc = floor_z + h / 2
+        # four walls facing the room's centre; local +z is the wall normal
+        for k, (pos, half_w) in enumerate((((cx, cy + hy), hx), ((cx - hx, cy), hy), ((cx, cy - hy), hx),
+                                           ((cx + hx, cy), hy))):
+            R = axis_angle((0, 0, 1), np.pi / 2 * k) @ axis_angle((1, 0, 0), np.pi / 2)
+            surfaces.append(Surface(f"wall_{k}", make_transform(R, [pos[0], pos[1], zc]), (2 * half_w, h),
+                                    wall_tex, tile_m=uniform(rng, (0.8, 1.6))))
+    env_path = _pick(rng, envs)
+    env = Environment(env_path, rotation=float(rng.uniform(0, 2 * np.pi)), strength=1.0)
+    return tuple(surfaces), env, table_xy

@@ -1,0 +1,133 @@
+"""From a validated spec to concrete frames: :class:`FrameSampler` ``(scene, frame) -> FrameScene``.
+
+What is drawn per scene (from the scene's generators): the background, the lights, the
+object materials, the tabletop assortment, the orbit. What is drawn per frame (from the
+frame's generators): the camera view and, in ``free`` mode, the objects and their poses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from synth.assets import AssetLibrary
+from synth.geometry import look_at, transform_points
+from synth.sampling.background import environment_maps, sample_background, texture_pools
+from synth.sampling.lights import sample_lights
+from synth.sampling.placement import Placed, choose_assets, place_free, place_tabletop, resolve_groups
+from synth.sampling.rng import frame_rng, scene_rng, uniform
+from synth.sampling.views import orbit_view, random_view
+from synth.scene import Environment, FrameScene, Light, Material, ObjectInstance, Surface
+from synth.sensors.camera import CAMERA_PRESETS, CameraModel
+from synth.spec.schema import Camera, Spec
+
+FREE_CAMERA_HEIGHT = 1.2   # the free-mode reference camera stands this high above the floor
+FREE_KINDS = ("single", "apart", "cluttered")
+
+
+def camera_from_spec(c: Camera) -> CameraModel:
+    if c.preset == "custom":
+        w, h = c.resolution
+        return CameraModel(w, h, c.fx, c.fy, c.cx, c.cy, tuple(c.distortion or ()))
+    cam = CameraModel(**CAMERA_PRESETS[c.preset])
+    if c.resolution is not None and tuple(c.resolution) != (cam.width, cam.height):
+        cam = cam.resized(*c.resolution)
+    over = {k: getattr(c, k) for k in ("fx", "fy", "cx", "cy") if getattr(c, k) is not None}
+    if over or c.distortion is not None:
+        d = cam.__dict__ | over
+        if c.distortion is not None:
+            d["distortion"] = tuple(c.distortion)
+        cam = CameraModel(**d)
+    return cam
+
+
+@dataclass(frozen=True)
+class SceneSetup:
+    surfaces: tuple[Surface, ...]
+    environment: Environment
+    lights: tuple[Light, ...]
+    preset: str
+    materials: dict[int, Material]
+    placed: tuple[Placed, ...]          # tabletop: the static assortment; free: empty
+    target: np.ndarray                  # what the cameras look at (world)
+    T_world_ref: np.ndarray             # free mode's reference (fixed) camera
+
+
+class FrameSampler:
+    """Deterministic ``(scene, frame) -> FrameScene`` for one spec."""
+
+    def __init__(self, spec: Spec, library: AssetLibrary, name: str = "spec"):
+        self.spec = spec
+        self.name = name
+        self.library = library
+        self.camera = camera_from_spec(spec.camera)
+        self.groups = resolve_groups(spec, library, name)
+        self.pools = texture_pools(spec.background, name)
+        self.envs = environment_maps(spec.background, name)
+        self._cache: tuple[int, SceneSetup] | None = None
+
+    @property
+    def seed(self) -> int:
+        return self.spec.dataset.seed
+
+    def scene(self, s: int) -> SceneSetup:
+        if self._cache is not None and self._cache[0] == s:
+            return self._cache[1]
+        spec = self.spec
+        r_render = scene_rng(self.seed, s, "render")
+        preset, lights, ambient = sample_lights(spec.lighting, r_render)
+        tabletop = spec.placement.mode == "tabletop"
+        floor_z = -(spec.background.table.height if spec.background.table else 0.75) if tabletop \
+            else -FREE_CAMERA_HEIGHT
+        T_ref = look_at(np.zeros(3), np.array([0.0, 1.0, 0.0]))
+        centre = np.zeros(3) if tabletop else transform_points(T_ref, np.asarray(spec.placement.volume.center)[None])[0]
+        surfaces, env, table_xy = sample_background(spec.background, self.pools, self.envs, tabletop, floor_z,
+                                                    centre[:2], r_render)
+        env = Environment(env.image, env.rotation, env.strength, ambient)
+        m = spec.materials
+        materials = {}
+        for a in self.library:
+            materials[a.id] = Material(roughness=uniform(r_render, m.roughness), specular=uniform(r_render, m.specular),
+                                       hue_shift=float(r_render.uniform(-m.hue_jitter, m.hue_jitter)),
+                                       value_scale=uniform(r_render, m.value))
+        placed: tuple[Placed, ...] = ()
+        target = centre
+        if tabletop:
+            r_place = scene_rng(self.seed, s, "placement")
+            assets = choose_assets(self.groups, r_place)
+            if table_xy == (0.0, 0.0):
+                table_xy = (2.0, 2.0)
+            placed = tuple(place_tabletop(assets, spec.placement, table_xy, r_place))
+            if placed:
+                target = np.mean([p.T_world_obj[:3, 3] for p in placed], axis=0)
+        setup = SceneSetup(surfaces, env, lights, preset, materials, placed, target, T_ref)
+        self._cache = (s, setup)
+        return setup
+
+    def frame(self, s: int, f: int) -> FrameScene:
+        spec = self.spec
+        setup = self.scene(s)
+        placed = setup.placed
+        if spec.placement.mode == "free":
+            r = frame_rng(self.seed, s, f, "placement")
+            p = spec.placement.mix
+            w = np.array([p.single, p.apart, p.cluttered])
+            kind = FREE_KINDS[int(r.choice(3, p=w / w.sum()))]
+            assets = choose_assets(self.groups, r)
+            placed = tuple(place_free(assets, spec.placement, setup.T_world_ref, kind, r))
+        motion = spec.camera_motion
+        if motion.mode == "fixed":
+            T_wc = setup.T_world_ref if spec.placement.mode == "free" else \
+                random_view(motion, setup.target, scene_rng(self.seed, s, "camera"))
+        elif motion.mode == "random_views":
+            T_wc = random_view(motion, setup.target, frame_rng(self.seed, s, f, "camera"))
+        else:
+            T_wc = orbit_view(motion, setup.target, f, spec.dataset.frames_per_scene,
+                              scene_rng(self.seed, s, "camera"))
+        objects = tuple(
+            ObjectInstance(i + 1, p.asset.id, p.asset.name, p.asset.mesh_path, p.T_world_obj,
+                           setup.materials[p.asset.id])
+            for i, p in enumerate(placed))
+        return FrameScene(s, f, self.seed, self.camera, T_wc, objects, setup.surfaces, setup.lights,
+                          setup.environment, setup.preset)

@@ -1,0 +1,96 @@
+"""The renderer-agnostic description of one concrete frame.
+
+Sampling (``synth.sampling``) turns a validated spec plus a random generator into a
+:class:`FrameScene`; every backend in ``synth.render`` renders exactly this and nothing else.
+All poses are ``T_world_x`` (world Z up, metres); the camera pose is an OpenCV camera.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from synth.sensors.camera import CameraModel
+
+
+@dataclass(frozen=True)
+class Material:
+    """Surface appearance shared by all backends (domain randomisation lands here)."""
+
+    roughness: float = 0.6
+    specular: float = 0.3
+    hue_shift: float = 0.0        # turns of the colour wheel, applied to the texture
+    value_scale: float = 1.0      # brightness multiplier of the texture
+    reflectivity_ir: float | None = None  # 850 nm reflectivity override (sensor model)
+
+
+@dataclass(frozen=True)
+class ObjectInstance:
+    """One object of the frame. ``instance_id`` is 1-based within the frame."""
+
+    instance_id: int
+    class_id: int                 # id in the dataset's classes.txt
+    name: str
+    mesh_path: Path
+    T_world_obj: np.ndarray
+    scale: float = 1.0
+    material: Material = field(default_factory=Material)
+
+
+@dataclass(frozen=True)
+class Surface:
+    """A textured rectangle of background geometry (table top, wall, floor).
+
+    The rectangle spans ``±size/2`` along its local x and y axes, normal +z, placed by
+    ``T_world_surface``. ``texture`` is an image path; ``tile_m`` metres per texture repeat.
+    """
+
+    name: str
+    T_world_surface: np.ndarray
+    size: tuple[float, float]
+    texture: Path | None
+    tile_m: float = 0.5
+    material: Material = field(default_factory=Material)
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light; ``direction`` points from the light towards the scene (world)."""
+
+    direction: tuple[float, float, float]
+    colour: tuple[float, float, float]     # linear RGB, max channel 1
+    intensity: float                       # irradiance multiplier (1 = a bright room)
+    kelvin: float = 5500.0
+
+
+@dataclass(frozen=True)
+class Environment:
+    """Distant surroundings: an equirectangular image (world Z up) and an ambient level."""
+
+    image: Path | None
+    rotation: float = 0.0        # radians about world Z
+    strength: float = 1.0        # multiplier of the image seen directly
+    ambient: float = 0.25        # ambient irradiance it contributes to surfaces
+
+
+@dataclass(frozen=True)
+class FrameScene:
+    """Everything needed to render one frame, identically on every backend."""
+
+    scene_index: int
+    frame_index: int
+    seed: int                       # the entropy this frame's generator was derived from
+    camera: CameraModel
+    T_world_cam: np.ndarray
+    objects: tuple[ObjectInstance, ...]
+    surfaces: tuple[Surface, ...]
+    lights: tuple[Light, ...]
+    environment: Environment
+    lighting_preset: str = "normal"
+    exposure: float = 1.0
+
+    def T_cam_obj(self, obj: ObjectInstance) -> np.ndarray:
+        from synth.geometry import invert
+        return invert(self.T_world_cam) @ obj.T_world_obj

@@ -1,0 +1,94 @@
+"""Loading a YAML spec into a validated :class:`~synth.spec.schema.Spec`.
+
+Every problem becomes one :class:`~synth.errors.SynthError` line that names the file and the
+field path, e.g. ``demo.yaml: objects[2].count: must be >= 1``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import yaml
+from pydantic import ValidationError
+
+from synth.errors import SynthError
+from synth.spec.schema import Spec
+
+_MESSAGES = {
+    "extra_forbidden": "unknown field",
+    "missing": "required field missing",
+}
+
+
+def field_path(loc) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("tuple[float, float]", "tuple[int, int]") or "[" in str(part) or part.startswith("function-"):
+            continue  # union branch names pydantic adds to locations
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "<root>"
+
+
+def format_validation_error(name: str, exc: ValidationError) -> str:
+    err = exc.errors(include_url=False)[0]
+    msg = _MESSAGES.get(err["type"], err["msg"])
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    msg = msg[0].lower() + msg[1:] if msg else msg
+    more = len(exc.errors()) - 1
+    tail = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
+    return f"{name}: {field_path(err['loc'])}: {msg}{tail}"
+
+
+def parse_spec(data, name: str) -> Spec:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise SynthError(f"{name}: <root>: a spec must be a mapping of fields, not {type(data).__name__}")
+    try:
+        return Spec.model_validate(data)
+    except ValidationError as exc:
+        raise SynthError(format_validation_error(name, exc)) from None
+
+
+def load_spec(path: str | Path) -> Spec:
+    path = Path(path)
+    name = path.name
+    if not path.is_file():
+        raise SynthError(f"{path}: spec file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = getattr(exc, "problem", None) or "invalid YAML"
+        raise SynthError(f"{name}: {where}{problem}") from None
+    except UnicodeDecodeError:
+        raise SynthError(f"{name}: not a text file") from None
+    return parse_spec(data, name)
+
+
+def with_overrides(spec: Spec, name: str, **fields) -> Spec:
+    """Apply command-line overrides (``scenes``, ``seed``, ``backend``, ``sensor``), re-validated."""
+    data = spec.model_dump(mode="json")
+    if fields.get("scenes") is not None:
+        data["dataset"]["scenes"] = fields["scenes"]
+    if fields.get("seed") is not None:
+        data["dataset"]["seed"] = fields["seed"]
+    for key in ("backend", "sensor"):
+        if fields.get(key) is not None:
+            data[key] = fields[key]
+    return parse_spec(data, name)
+
+
+def content_fingerprint(spec: Spec) -> str:
+    """Hash of everything that decides frame content (the scene count only extends a dataset)."""
+    data = spec.model_dump(mode="json")
+    data["dataset"].pop("scenes")
+    blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]

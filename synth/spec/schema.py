@@ -1,0 +1,217 @@
+"""The scene-spec schema: every field a YAML spec may hold, with its default and bounds.
+
+Unknown keys are errors. Ranges are written either as one number or as ``[low, high]``;
+a draw from a range is uniform. ``synth schema`` exports this as JSON Schema.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _as_range(v):
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return (v, v)
+    return v
+
+
+def _check_range(v):
+    if v[0] > v[1]:
+        raise ValueError(f"low must be <= high, got [{v[0]}, {v[1]}]")
+    return v
+
+
+class _RangeMixin:
+    pass
+
+
+FloatRange = Annotated[tuple[float, float], Field(description="a number or [low, high]")]
+IntRange = Annotated[tuple[int, int], Field(description="an integer or [low, high]")]
+
+
+def ranges(*names):
+    """Validators that accept a scalar or a pair for the named fields, and check low <= high."""
+    return {
+        "_pre": field_validator(*names, mode="before")(lambda cls, v: _as_range(v)),
+        "_post": field_validator(*names)(lambda cls, v: _check_range(v)),
+    }
+
+
+class Dataset(Strict):
+    name: str = Field("synth", pattern=r"^[A-Za-z0-9_.-]+$", description="dataset and scene-name prefix")
+    scenes: int = Field(1, ge=1, description="number of scenes")
+    frames_per_scene: int = Field(1, ge=1, le=99999)
+    seed: int = Field(0, ge=0, lt=2**63)
+    test_fraction: float = Field(0.1, ge=0.0, le=1.0, description="share of scenes in the test list")
+
+
+class Camera(Strict):
+    preset: Literal["azure_kinect_720p", "custom"] = "azure_kinect_720p"
+    resolution: tuple[int, int] | None = Field(None, description="[width, height]; scales the preset")
+    fx: float | None = Field(None, gt=0)
+    fy: float | None = Field(None, gt=0)
+    cx: float | None = None
+    cy: float | None = None
+    distortion: list[float] | None = Field(None, description="[] (pinhole), 5 or 8 OpenCV coefficients")
+    znear: float = Field(0.05, gt=0)
+    zfar: float = Field(20.0, gt=0)
+
+    @field_validator("resolution")
+    @classmethod
+    def _res(cls, v):
+        if v is not None and (v[0] < 16 or v[1] < 16 or v[0] > 8192 or v[1] > 8192):
+            raise ValueError("width and height must lie in 16..8192")
+        return v
+
+    @field_validator("distortion")
+    @classmethod
+    def _dist(cls, v):
+        if v is not None and len(v) not in (0, 4, 5, 8):
+            raise ValueError("needs 0, 4, 5 or 8 coefficients (OpenCV order)")
+        return v
+
+    @model_validator(mode="after")
+    def _custom(self):
+        if self.preset == "custom":
+            missing = [k for k in ("resolution", "fx", "fy", "cx", "cy") if getattr(self, k) is None]
+            if missing:
+                raise ValueError(f"preset 'custom' needs {', '.join(missing)}")
+        return self
+
+
+class ObjectGroup(Strict):
+    """Draw ``count`` distinct assets from ``assets`` per scene."""
+
+    assets: Union[Literal["all"], list[Union[str, int]]] = Field("all", description="'all' or names/ids")
+    count: IntRange = (1, 1)
+    scale: float = Field(1.0, gt=0, description="model scale applied at load (e.g. 0.001 for mm models)")
+    locals().update(ranges("count"))
+
+    @field_validator("count")
+    @classmethod
+    def _count(cls, v):
+        if v[0] < 1:
+            raise ValueError("must be >= 1")
+        return v
+
+
+class FreeVolume(Strict):
+    center: tuple[float, float, float] = (0.0, 0.0, 0.9)
+    extent: tuple[float, float, float] = Field((0.3, 0.2, 0.3), description="half sizes, camera frame")
+
+
+class Mix(Strict):
+    single: float = Field(0.2, ge=0)
+    apart: float = Field(0.5, ge=0)
+    cluttered: float = Field(0.3, ge=0)
+
+    @model_validator(mode="after")
+    def _sum(self):
+        if self.single + self.apart + self.cluttered <= 0:
+            raise ValueError("at least one of single, apart, cluttered must be > 0")
+        return self
+
+
+class AxesRotation(Strict):
+    axes: list[Literal["x", "y", "z"]] = Field(min_length=1)
+
+
+class Placement(Strict):
+    mode: Literal["free", "tabletop"] = "tabletop"
+    # free: DTTD's synthesizer behaviour, collision-free
+    volume: FreeVolume = FreeVolume()
+    rotation: Union[Literal["uniform"], AxesRotation] = "uniform"
+    mix: Mix = Mix()
+    apart_gap: float = Field(0.05, ge=0, description="min gap between objects in 'apart' frames (m)")
+    # tabletop: stable resting poses on the support surface
+    spread: float = Field(0.3, gt=0, description="radius of the assortment on the table (m)")
+    min_gap: float = Field(0.005, ge=0, description="min gap between objects (m)")
+    max_tries: int = Field(200, ge=1)
+
+
+class CameraMotion(Strict):
+    mode: Literal["fixed", "random_views", "orbit"] = "random_views"
+    distance: FloatRange = (0.7, 1.5)
+    elevation_deg: FloatRange = (15.0, 60.0)
+    roll_deg: FloatRange = (-10.0, 10.0)
+    look_jitter: float = Field(0.03, ge=0, description="look-at point jitter (m)")
+    # orbit: a half circle around the assortment per scene, like DTTD's cart captures
+    sweep_deg: float = Field(180.0, gt=0, le=360)
+    height: FloatRange = (0.3, 0.6)
+    locals().update(ranges("distance", "elevation_deg", "roll_deg", "height"))
+
+
+class Room(Strict):
+    half_size: FloatRange = (1.8, 3.0)
+    height: float = Field(2.6, gt=0)
+    locals().update(ranges("half_size"))
+
+
+class Table(Strict):
+    size_x: FloatRange = (0.9, 1.4)
+    size_y: FloatRange = (0.6, 1.0)
+    height: float = Field(0.75, gt=0)
+    locals().update(ranges("size_x", "size_y"))
+
+
+class Background(Strict):
+    table: Table | None = Table()
+    walls_probability: float = Field(0.85, ge=0, le=1)
+    room: Room = Room()
+    floor: bool = True
+    textures: list[str] = Field(default_factory=list,
+                                description="user image folders for table/wall/floor textures")
+    environment: Union[Literal["all", "none"], list[str]] = Field(
+        "all", description="CC0 environment maps by name (city, courtyard, forest, interior, ...)")
+
+
+class Lighting(Strict):
+    preset: Union[Literal["normal", "dim", "dark"], list[Literal["normal", "dim", "dark"]]] = "normal"
+    count: IntRange | None = None
+    intensity: FloatRange | None = None
+    ambient: FloatRange | None = None
+    kelvin: FloatRange = (3000.0, 6500.0)
+    elevation_deg: FloatRange = (25.0, 85.0)
+    azimuth_deg: FloatRange = (0.0, 360.0)
+    locals().update(ranges("count", "intensity", "ambient", "kelvin", "elevation_deg", "azimuth_deg"))
+
+
+class Materials(Strict):
+    roughness: FloatRange = (0.5, 0.8)
+    specular: FloatRange = (0.2, 0.4)
+    hue_jitter: float = Field(0.0, ge=0, le=0.5, description="max hue shift (turns)")
+    value: FloatRange = (1.0, 1.0)
+    locals().update(ranges("roughness", "specular", "value"))
+
+
+class Outputs(Strict):
+    jpeg_quality: int = Field(90, ge=1, le=100)
+    visibility: bool = Field(True, description="per-object visible fraction (needs amodal passes)")
+    amodal_masks: bool = Field(False, description="write NNNNN_amodal_<id>.png per object")
+    extra_meta: bool = Field(True, description="camera pose, boxes, seed and lights in meta.json")
+
+
+class Spec(Strict):
+    """A synth scene spec."""
+
+    version: Literal[1] = 1
+    dataset: Dataset = Dataset()
+    camera: Camera = Camera()
+    sensor: str = "ideal"
+    backend: str = "raster"
+    asset_library: str | None = Field(None, description="folder with classes.txt + objects/ (default: bundled)")
+    asset_folders: list[str] = Field(default_factory=list, description="extra folders of OBJ/GLB/PLY models")
+    objects: list[ObjectGroup] = Field(default_factory=lambda: [ObjectGroup(assets="all", count=(3, 5))],
+                                       min_length=1)
+    placement: Placement = Placement()
+    camera_motion: CameraMotion = CameraMotion()
+    background: Background = Background()
+    lighting: Lighting = Lighting()
+    materials: Materials = Materials()
+    outputs: Outputs = Outputs()
