@@ -17,6 +17,7 @@ from synth.errors import SynthError
 COMMAND_MODULES = (
     "synth.commands",          # validate, schema, generate, preview, info
     "synth.meshfix.cli",       # repair, add-object
+    "synth.sensors.cli",       # sensor-report
 )
 
 

@@ -80,9 +80,10 @@ def with_overrides(spec: Spec, name: str, **fields) -> Spec:
         data["dataset"]["scenes"] = fields["scenes"]
     if fields.get("seed") is not None:
         data["dataset"]["seed"] = fields["seed"]
-    for key in ("backend", "sensor"):
-        if fields.get(key) is not None:
-            data[key] = fields[key]
+    if fields.get("backend") is not None:
+        data["backend"] = fields["backend"]
+    if fields.get("sensor") is not None and fields["sensor"] != data["sensor"]["name"]:
+        data["sensor"] = {"name": fields["sensor"]}
     return parse_spec(data, name)
 
 

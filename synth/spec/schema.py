@@ -6,7 +6,7 @@ a draw from a range is uniform. ``synth schema`` exports this as JSON Schema.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -22,13 +22,9 @@ def _as_range(v):
 
 
 def _check_range(v):
-    if v[0] > v[1]:
+    if v is not None and v[0] > v[1]:
         raise ValueError(f"low must be <= high, got [{v[0]}, {v[1]}]")
     return v
-
-
-class _RangeMixin:
-    pass
 
 
 FloatRange = Annotated[tuple[float, float], Field(description="a number or [low, high]")]
@@ -197,13 +193,21 @@ class Outputs(Strict):
     extra_meta: bool = Field(True, description="camera pose, boxes, seed and lights in meta.json")
 
 
+class SensorSpec(Strict):
+    """A sensor model by name (see ``synth.sensors``) and its parameter overrides."""
+
+    name: str = "ideal"
+    params: dict[str, Any] = Field(default_factory=dict,
+                                   description="overrides of the model's documented parameters")
+
+
 class Spec(Strict):
     """A synth scene spec."""
 
     version: Literal[1] = 1
     dataset: Dataset = Dataset()
     camera: Camera = Camera()
-    sensor: str = "ideal"
+    sensor: SensorSpec = SensorSpec()
     backend: str = "raster"
     asset_library: str | None = Field(None, description="folder with classes.txt + objects/ (default: bundled)")
     asset_folders: list[str] = Field(default_factory=list, description="extra folders of OBJ/GLB/PLY models")
@@ -215,3 +219,8 @@ class Spec(Strict):
     lighting: Lighting = Lighting()
     materials: Materials = Materials()
     outputs: Outputs = Outputs()
+
+    @field_validator("sensor", mode="before")
+    @classmethod
+    def _sensor_name(cls, v):
+        return {"name": v} if isinstance(v, str) else v

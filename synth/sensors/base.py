@@ -1,0 +1,70 @@
+"""Sensor models: what turns clean renders into what a real camera delivers.
+
+A sensor receives the frame's clean images *in the final colour camera* (already distorted:
+``rgb`` uint8, ``depth`` float32 metres Z, ``ids`` uint16) plus the renderer itself, so a
+model that needs its own viewpoint (a depth camera with its own pose, intrinsics and passes)
+can render it. It returns the delivered colour image and uint16 millimetre depth aligned to the
+colour image (0 = no depth). Randomness arrives as explicit generators (one for depth, one for
+colour), derived from the frame's seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from synth.errors import SynthError
+from synth.scene import FrameScene
+
+
+@dataclass
+class CleanFrame:
+    rgb: np.ndarray       # (H, W, 3) uint8
+    depth: np.ndarray     # (H, W) float32 metres, 0 = nothing
+    ids: np.ndarray       # (H, W) uint16 instance ids
+
+
+@dataclass
+class SensorOutput:
+    rgb: np.ndarray       # (H, W, 3) uint8
+    depth_mm: np.ndarray  # (H, W) uint16
+    extra: dict[str, Any] = field(default_factory=dict)   # goes into meta.json under "sensor"
+
+
+class Sensor(Protocol):
+    name: str
+
+    def simulate(self, scene: FrameScene, clean: CleanFrame, renderer, rng_depth: np.random.Generator,
+                 rng_rgb: np.random.Generator) -> SensorOutput:
+        ...
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Metres -> uint16 millimetres, rounded; 0 stays 0, beyond 65.535 m becomes 0."""
+    mm = np.rint(depth_m * 1000.0)
+    mm[(mm > 65535) | ~np.isfinite(mm)] = 0
+    return mm.astype(np.uint16)
+
+
+class IdealSensor:
+    """Clean depth (rounded to millimetres) and the rendered colour unchanged."""
+
+    name = "ideal"
+
+    def __init__(self, **params):
+        if params:
+            raise SynthError(f"sensor: 'ideal' takes no parameters (got {', '.join(params)})")
+
+    def simulate(self, scene, clean, renderer, rng_depth, rng_rgb) -> SensorOutput:
+        return SensorOutput(clean.rgb, depth_to_mm(clean.depth))
+
+
+SENSORS: dict[str, type] = {"ideal": IdealSensor}
+
+
+def create_sensor(name: str, **params) -> Sensor:
+    if name not in SENSORS:
+        raise SynthError(f"sensor: unknown sensor {name!r} (choose from {', '.join(SENSORS)})")
+    return SENSORS[name](**params)
