@@ -132,8 +132,8 @@ class RasterRenderer:
 
     name = "raster"
 
-    def __init__(self, device: str = "auto", znear: float = 0.05, zfar: float = 20.0):
-        self.ctx = _egl_context(device)
+    def __init__(self, settings=None, znear: float = 0.05, zfar: float = 20.0):
+        self.ctx = _egl_context(settings.device if settings is not None else "auto")
         self.device = self.ctx.info.get("GL_RENDERER", "unknown")
         self.znear, self.zfar = znear, zfar
         ctx = self.ctx

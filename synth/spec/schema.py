@@ -193,6 +193,21 @@ class Outputs(Strict):
     extra_meta: bool = Field(True, description="camera pose, boxes, seed and lights in meta.json")
 
 
+class BlenderOptions(Strict):
+    """Cycles quality preset (the Blender backend)."""
+
+    samples: int = Field(8, ge=1, le=4096)
+    denoise: bool = True
+    denoiser_quality: Literal["fast", "balanced", "high"] = "fast"
+    adaptive_threshold: float = Field(0.05, ge=0, le=1, description="0 disables adaptive sampling")
+    max_bounces: int = Field(4, ge=0, le=64)
+
+
+class RenderSettings(Strict):
+    device: Literal["auto", "cpu", "gpu"] = Field("auto", description="auto: a GPU when one is present")
+    blender: BlenderOptions = BlenderOptions()
+
+
 class SensorSpec(Strict):
     """A sensor model by name (see ``synth.sensors``) and its parameter overrides."""
 
@@ -209,6 +224,7 @@ class Spec(Strict):
     camera: Camera = Camera()
     sensor: SensorSpec = SensorSpec()
     backend: str = "raster"
+    render: RenderSettings = RenderSettings()
     asset_library: str | None = Field(None, description="folder with classes.txt + objects/ (default: bundled)")
     asset_folders: list[str] = Field(default_factory=list, description="extra folders of OBJ/GLB/PLY models")
     objects: list[ObjectGroup] = Field(default_factory=lambda: [ObjectGroup(assets="all", count=(3, 5))],

@@ -1,0 +1,429 @@
+"""Reading scan files (OBJ+MTL, GLB/glTF, PLY) into a :class:`ScanMesh`, and writing
+the repaired OBJ.
+
+Every user-facing problem raises :class:`synth.errors.SynthError` with one line that
+names the file (and the field), e.g. ``scan.mtl: map_Kd: texture 'a.png' not found``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import struct
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from synth.errors import SynthError
+from synth.meshfix.mesh import ScanMesh
+
+#: Files with more faces than this are refused before they are loaded.
+DEFAULT_MAX_FACES = 2_000_000
+SUPPORTED = (".obj", ".glb", ".gltf", ".ply")
+
+Image.MAX_IMAGE_PIXELS = 16384 * 16384
+
+
+def quick_face_count(path: Path) -> int | None:
+    """Face count read from the header (PLY, glTF) or a byte scan (OBJ), without parsing.
+
+    Returns None where the format gives no cheap count.
+    """
+    suffix = path.suffix.lower()
+    if suffix == ".ply":
+        with open(path, "rb") as fh:
+            head = fh.read(65536)
+        end = head.find(b"end_header")
+        if not head.startswith(b"ply") or end < 0:
+            raise SynthError(f"{path.name}: header: not a PLY file (no 'ply' ... 'end_header')")
+        m = re.search(rb"element\s+face\s+(\d+)", head[:end])
+        return int(m.group(1)) if m else 0
+    if suffix == ".obj":
+        data = path.read_bytes()
+        return data.count(b"\nf ") + (1 if data.startswith(b"f ") else 0)
+    if suffix in (".glb", ".gltf"):
+        doc = _gltf_json(path)
+        total = 0
+        for mesh in doc.get("meshes", []):
+            for prim in mesh.get("primitives", []):
+                acc = prim.get("indices")
+                if acc is not None:
+                    total += int(doc["accessors"][acc]["count"]) // 3
+                else:
+                    pos = prim.get("attributes", {}).get("POSITION")
+                    if pos is not None:
+                        total += int(doc["accessors"][pos]["count"]) // 3
+        return total
+    return None
+
+
+def _gltf_json(path: Path) -> dict:
+    raw = path.read_bytes()
+    try:
+        if path.suffix.lower() == ".glb":
+            magic, _, _ = struct.unpack_from("<4sII", raw, 0)
+            if magic != b"glTF":
+                raise ValueError("bad magic")
+            length, kind = struct.unpack_from("<II", raw, 12)
+            if kind != 0x4E4F534A:
+                raise ValueError("first chunk is not JSON")
+            return json.loads(raw[20 : 20 + length])
+        return json.loads(raw)
+    except (ValueError, struct.error, UnicodeDecodeError) as exc:
+        raise SynthError(f"{path.name}: header: not a glTF file ({exc})") from None
+
+
+def check_input(path: Path, max_faces: int = DEFAULT_MAX_FACES) -> int | None:
+    """Cheap checks before loading: exists, supported, non-empty, not too many faces."""
+    if not path.exists():
+        raise SynthError(f"{path}: no such file")
+    if path.is_dir():
+        raise SynthError(f"{path}: is a directory, expected a mesh file")
+    if path.suffix.lower() not in SUPPORTED:
+        raise SynthError(
+            f"{path.name}: format: unsupported extension '{path.suffix}' "
+            f"(expected one of {', '.join(SUPPORTED)})"
+        )
+    if path.stat().st_size == 0:
+        raise SynthError(f"{path.name}: empty file")
+    count = quick_face_count(path)
+    if count is not None and count > max_faces:
+        raise SynthError(
+            f"{path.name}: faces: {count:,} faces is more than the limit of {max_faces:,}; "
+            "decimate the scan first or raise --max-faces"
+        )
+    return count
+
+
+def load_scan(path: Path, max_faces: int = DEFAULT_MAX_FACES) -> tuple[ScanMesh, str]:
+    """Load a scan. Returns the mesh and the source convention: 'obj', 'ply' or 'gltf'.
+
+    glTF content is returned as stored (Y-up); axis conversion is the caller's job.
+    """
+    path = Path(path)
+    check_input(path, max_faces)
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        mesh, kind = load_obj(path), "obj"
+    elif suffix in (".glb", ".gltf"):
+        mesh, kind = _load_trimesh(path), "gltf"
+    else:
+        mesh, kind = _load_trimesh(path), "ply"
+    if mesh.n_faces == 0:
+        raise SynthError(f"{path.name}: faces: the file contains no faces")
+    if mesh.n_faces > max_faces:
+        raise SynthError(f"{path.name}: faces: {mesh.n_faces:,} faces is more than the limit of {max_faces:,}")
+    if not np.isfinite(mesh.vertices).all():
+        raise SynthError(f"{path.name}: vertices: non-finite coordinates (NaN or inf)")
+    return mesh, kind
+
+
+# --------------------------------------------------------------------------- OBJ
+
+
+def _resolve_texture(ref: str, mtl_path: Path, key: str) -> Path:
+    """Find a texture named in an MTL: as written, relative to the MTL, or by basename
+    next to it (scanner exports often carry absolute paths from the scanning machine)."""
+    ref = ref.strip().strip('"')
+    candidates = [Path(ref), mtl_path.parent / ref]
+    base = re.split(r"[\\/]", ref)[-1]
+    candidates.append(mtl_path.parent / base)
+    for cand in candidates:
+        try:
+            if cand.is_file():
+                return cand
+        except OSError:
+            continue
+    lower = base.lower()
+    for cand in mtl_path.parent.iterdir():
+        if cand.name.lower() == lower and cand.is_file():
+            return cand
+    raise SynthError(
+        f"{mtl_path.name}: {key}: texture '{ref}' not found (also looked for '{base}' "
+        f"in {mtl_path.parent})"
+    )
+
+
+def _parse_mtl(mtl_path: Path, obj_name: str) -> dict[str, dict]:
+    """Materials of an MTL file: name -> {'map_Kd': Path | None, 'Kd': (r,g,b)}."""
+    if not mtl_path.is_file():
+        raise SynthError(f"{obj_name}: mtllib: material file '{mtl_path.name}' not found")
+    materials: dict[str, dict] = {}
+    current: dict | None = None
+    for line in mtl_path.read_text(errors="replace").splitlines():
+        parts = line.strip().split(maxsplit=1)
+        if not parts or parts[0].startswith("#"):
+            continue
+        key = parts[0]
+        value = parts[1] if len(parts) > 1 else ""
+        if key == "newmtl":
+            current = materials.setdefault(value.strip(), {"map_Kd": None, "Kd": None, "ignored": []})
+        elif current is None:
+            continue
+        elif key == "Kd":
+            try:
+                current["Kd"] = tuple(float(x) for x in value.split()[:3])
+            except ValueError:
+                raise SynthError(f"{mtl_path.name}: Kd: not three numbers: '{value}'") from None
+        elif key.lower() == "map_kd":
+            # drop options such as "-s 1 1 1" / "-bm 0.5"; the file name is what remains
+            tokens = value.split()
+            while tokens and tokens[0].startswith("-") and len(tokens) > 1:
+                tokens = tokens[2:] if tokens[0] not in ("-s", "-o", "-t") else tokens[4:]
+            ref = " ".join(tokens) if tokens else value
+            current["map_Kd"] = _resolve_texture(ref, mtl_path, "map_Kd")
+        elif key.lower().startswith("map_") or key.lower() in ("bump", "norm", "disp", "refl"):
+            current["ignored"].append(key)
+    return materials
+
+
+def load_obj(path: Path) -> ScanMesh:
+    """A small, fast OBJ reader: v, vt, f (polygons fan-triangulated), mtllib, usemtl."""
+    try:
+        text = path.read_text(errors="strict")
+    except UnicodeDecodeError:
+        raise SynthError(f"{path.name}: not a text OBJ file (binary content)") from None
+    v_rows: list[str] = []
+    vt_rows: list[str] = []
+    face_tokens: list[list[str]] = []
+    face_mat: list[int] = []
+    mat_names: list[str] = []
+    mat_index: dict[str, int] = {}
+    mtllibs: list[str] = []
+    current = -1
+    for line in text.splitlines():
+        if line.startswith("v "):
+            v_rows.append(line[2:])
+        elif line.startswith("vt "):
+            vt_rows.append(line[3:])
+        elif line.startswith("f "):
+            face_tokens.append(line[2:].split())
+            face_mat.append(current)
+        elif line.startswith("usemtl"):
+            name = line[6:].strip()
+            if name not in mat_index:
+                mat_index[name] = len(mat_names)
+                mat_names.append(name)
+            current = mat_index[name]
+        elif line.startswith("mtllib"):
+            mtllibs.append(line[6:].strip())
+    if not v_rows:
+        raise SynthError(f"{path.name}: vertices: no 'v' lines, not an OBJ mesh")
+    if not face_tokens:
+        raise SynthError(f"{path.name}: faces: the file contains no faces")
+    try:
+        first = v_rows[0].split()
+        ncol = len(first)
+        flat = np.array(" ".join(v_rows).split(), dtype=np.float64)
+        if ncol in (3, 4, 6, 7) and flat.size == ncol * len(v_rows):
+            table = flat.reshape(len(v_rows), ncol)
+        else:
+            table = np.array([[float(x) for x in r.split()[:3]] for r in v_rows])
+            ncol = 3
+        vertices = table[:, :3].copy()
+        colors = None
+        if ncol >= 6:
+            c = table[:, 3:6] if ncol == 6 else table[:, 4:7]
+            colors = np.clip(np.round(c * (255.0 if c.max() <= 1.0 else 1.0)), 0, 255).astype(np.uint8)
+        uvs = (np.array([[float(x) for x in r.split()[:2]] for r in vt_rows]).reshape(-1, 2)
+               if vt_rows else np.zeros((0, 2)))
+    except ValueError as exc:
+        raise SynthError(f"{path.name}: v/vt: unreadable number ({exc})") from None
+
+    tri_v: list[tuple[int, int, int]] = []
+    tri_t: list[tuple[int, int, int]] = []
+    tri_m: list[int] = []
+    nv, nt = len(vertices), len(uvs)
+    has_uv = nt > 0
+    try:
+        for toks, mat in zip(face_tokens, face_mat):
+            if len(toks) < 3:
+                continue
+            vi = []
+            ti = []
+            for tok in toks:
+                parts = tok.split("/")
+                a = int(parts[0])
+                vi.append(a - 1 if a > 0 else nv + a)
+                if has_uv:
+                    if len(parts) > 1 and parts[1]:
+                        b = int(parts[1])
+                        ti.append(b - 1 if b > 0 else nt + b)
+                    else:
+                        ti.append(-1)
+            for k in range(1, len(vi) - 1):
+                tri_v.append((vi[0], vi[k], vi[k + 1]))
+                if has_uv:
+                    tri_t.append((ti[0], ti[k], ti[k + 1]))
+                tri_m.append(mat)
+    except ValueError as exc:
+        raise SynthError(f"{path.name}: f: unreadable face index ({exc})") from None
+    faces = np.array(tri_v, dtype=np.int64).reshape(-1, 3)
+    if faces.size and (faces.min() < 0 or faces.max() >= nv):
+        raise SynthError(f"{path.name}: f: face index out of range (file has {nv} vertices)")
+    mesh = ScanMesh(vertices=vertices, faces=faces, vertex_colors=colors)
+
+    materials: dict[str, dict] = {}
+    for lib in mtllibs:
+        materials.update(_parse_mtl(_resolve_mtl(lib, path), path.name))
+    for mat in materials.values():
+        if mat["ignored"]:
+            mesh.notes.append(f"ignored extra texture maps: {', '.join(sorted(set(mat['ignored'])))}")
+    mat_of_face = np.array(tri_m, dtype=np.int64)
+    textured = [n for n in mat_names if materials.get(n, {}).get("map_Kd")]
+    if has_uv and textured:
+        ti_arr = np.array(tri_t, dtype=np.int64).reshape(-1, 3)
+        missing = (ti_arr < 0) | (ti_arr >= nt)
+        wedge = uvs[np.clip(ti_arr, 0, max(nt - 1, 0))]
+        wedge[missing] = 0.0
+        images = []
+        for name in mat_names:
+            m = materials.get(name, {})
+            if m.get("map_Kd"):
+                images.append(_read_image(m["map_Kd"], f"{path.name}: map_Kd"))
+            else:
+                kd = m.get("Kd") or (0.5, 0.5, 0.5)
+                images.append(np.full((8, 8, 3), np.round(np.array(kd) * 255), dtype=np.uint8))
+        texture, wedge = _tile_textures(images, wedge, mat_of_face)
+        mesh.wedge_uv = wedge
+        mesh.texture = texture
+        mesh.notes.append("texture: " + ", ".join(str(materials[n]["map_Kd"]) for n in textured))
+    elif mat_names and materials and colors is None:
+        # colour-only materials: bake Kd into vertex colours
+        kd = np.array([materials.get(n, {}).get("Kd") or (0.5, 0.5, 0.5) for n in mat_names])
+        fc = np.round(kd[np.maximum(mat_of_face, 0)] * 255).astype(np.uint8)
+        vc = np.full((nv, 3), 128, dtype=np.uint8)
+        vc[faces.reshape(-1)] = fc.repeat(3, axis=0)
+        mesh.vertex_colors = vc
+    return mesh
+
+
+def _resolve_mtl(ref: str, obj_path: Path) -> Path:
+    base = re.split(r"[\\/]", ref.strip())[-1]
+    for cand in (Path(ref), obj_path.parent / ref, obj_path.parent / base):
+        if cand.is_file():
+            return cand
+    raise SynthError(f"{obj_path.name}: mtllib: material file '{ref}' not found next to the OBJ")
+
+
+def _read_image(path: Path, what: str) -> np.ndarray:
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB")).copy()
+    except (OSError, ValueError) as exc:
+        raise SynthError(f"{what}: cannot read texture '{path.name}' ({exc})") from None
+
+
+def _tile_textures(
+    images: list[np.ndarray], wedge: np.ndarray, mat_of_face: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """One texture for all materials: images side by side, UVs remapped into their tile."""
+    if len(images) == 1:
+        return images[0], wedge
+    height = max(im.shape[0] for im in images)
+    tiles = [np.asarray(Image.fromarray(im).resize((max(1, round(im.shape[1] * height / im.shape[0])), height)))
+             for im in images]
+    widths = np.array([t.shape[1] for t in tiles], dtype=np.float64)
+    offsets = np.concatenate([[0.0], np.cumsum(widths)[:-1]])
+    total = widths.sum()
+    out = wedge.copy()
+    mats = np.maximum(mat_of_face, 0)
+    frac = np.mod(wedge[..., 0], 1.0)
+    out[..., 0] = (offsets[mats][:, None] + frac * widths[mats][:, None]) / total
+    out[..., 1] = np.mod(wedge[..., 1], 1.0)
+    return np.concatenate(tiles, axis=1), out
+
+
+# ----------------------------------------------------------------- glTF and PLY
+
+
+def _load_trimesh(path: Path) -> ScanMesh:
+    import trimesh
+
+    try:
+        loaded = trimesh.load(str(path), process=False, maintain_order=True)
+    except Exception as exc:  # trimesh raises many kinds for malformed files
+        raise SynthError(f"{path.name}: cannot read mesh ({type(exc).__name__}: {exc})") from None
+    if isinstance(loaded, trimesh.Scene):
+        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
+    elif isinstance(loaded, trimesh.Trimesh):
+        geoms = [loaded]
+    else:
+        geoms = []
+    geoms = [g for g in geoms if len(g.faces)]
+    if not geoms:
+        raise SynthError(f"{path.name}: faces: the file contains no triangle faces")
+    parts: list[ScanMesh] = []
+    for g in geoms:
+        v = np.asarray(g.vertices, dtype=np.float64)
+        f = np.asarray(g.faces, dtype=np.int64)
+        part = ScanMesh(vertices=v, faces=f)
+        vis = g.visual
+        if getattr(vis, "kind", None) == "texture" and getattr(vis, "uv", None) is not None and len(vis.uv) == len(v):
+            img = None
+            mat = vis.material
+            for attr in ("baseColorTexture", "image"):
+                img = getattr(mat, attr, None)
+                if img is not None:
+                    break
+            if img is not None:
+                part.texture = np.asarray(img.convert("RGB")).copy()
+                part.wedge_uv = np.asarray(vis.uv, dtype=np.float64)[f]
+            else:
+                base = getattr(mat, "baseColorFactor", None)
+                if base is not None:
+                    part.vertex_colors = np.tile(np.asarray(base[:3], dtype=np.uint8), (len(v), 1))
+        elif getattr(vis, "kind", None) == "vertex":
+            part.vertex_colors = np.asarray(vis.vertex_colors)[:, :3].astype(np.uint8)
+        parts.append(part)
+    return _concatenate(parts)
+
+
+def _concatenate(parts: list[ScanMesh]) -> ScanMesh:
+    if len(parts) == 1:
+        return parts[0]
+    offsets = np.cumsum([0] + [p.n_vertices for p in parts[:-1]])
+    vertices = np.concatenate([p.vertices for p in parts])
+    faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets)])
+    out = ScanMesh(vertices=vertices, faces=faces)
+    if any(p.texture is not None for p in parts):
+        images, wedges, mats = [], [], []
+        for i, p in enumerate(parts):
+            if p.texture is not None:
+                images.append(p.texture)
+                wedges.append(p.wedge_uv)
+            else:
+                images.append(np.full((8, 8, 3), 128, dtype=np.uint8))
+                wedges.append(np.full((p.n_faces, 3, 2), 0.5))
+            mats.append(np.full(p.n_faces, i))
+        out.texture, out.wedge_uv = _tile_textures(images, np.concatenate(wedges), np.concatenate(mats))
+    elif any(p.vertex_colors is not None for p in parts):
+        out.vertex_colors = np.concatenate([
+            p.vertex_colors if p.vertex_colors is not None else np.full((p.n_vertices, 3), 128, np.uint8)
+            for p in parts])
+    return out
+
+
+# ----------------------------------------------------------------------- writing
+
+
+def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray,
+              uv_faces: np.ndarray, texture_name: str) -> None:
+    """Write ``path`` (.obj) and its .mtl; ``uv`` are per-UV-vertex, ``uv_faces`` index them."""
+    name = path.stem
+    mtl = path.with_suffix(".mtl")
+    mtl.write_text(
+        f"# synth repair\nnewmtl {name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\n"
+        f"map_Kd {texture_name}\n"
+    )
+    fv = faces + 1
+    ft = uv_faces + 1
+    f_block = np.stack([fv[:, 0], ft[:, 0], fv[:, 1], ft[:, 1], fv[:, 2], ft[:, 2]], axis=1)
+    with open(path, "w") as fh:
+        fh.write(f"# synth repair: {len(vertices)} vertices, {len(faces)} faces, metres, Z up\n")
+        fh.write(f"mtllib {mtl.name}\n")
+        np.savetxt(fh, vertices, fmt="v %.7f %.7f %.7f")
+        np.savetxt(fh, uv, fmt="vt %.6f %.6f")
+        fh.write(f"usemtl {name}\n")
+        np.savetxt(fh, f_block, fmt="f %d/%d %d/%d %d/%d")
