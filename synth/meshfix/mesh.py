@@ -144,10 +144,11 @@ def edge_stats(faces: np.ndarray) -> dict[str, int | bool]:
     """
     if len(faces) == 0:
         return {"boundary_edges": 0, "non_manifold_edges": 0, "consistently_oriented": True}
-    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
     undirected = np.sort(directed, axis=1)
-    _, counts = np.unique(undirected, axis=0, return_counts=True)
-    _, dcounts = np.unique(directed, axis=0, return_counts=True)
+    n = int(faces.max()) + 1
+    _, counts = np.unique(undirected[:, 0] * n + undirected[:, 1], return_counts=True)
+    _, dcounts = np.unique(directed[:, 0] * n + directed[:, 1], return_counts=True)
     return {
         "boundary_edges": int((counts == 1).sum()),
         "non_manifold_edges": int((counts > 2).sum()),

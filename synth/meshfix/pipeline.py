@@ -266,7 +266,8 @@ def _repair_into(input_path: Path, out: Path, work: Path, name: str, opts: Repai
         state = MeshState(obj.vertices, obj.faces,
                           None if obj.wedge_uv is None else obj.wedge_uv.reshape(-1, 2))
         clean_steps: list[tuple[str, dict[str, Any]]] = [
-            ("clean_duplicates", {}), ("remove_needles", {}), ("repair_non_manifold", {}),
+            ("clean_duplicates", {}), ("remove_needles", {}), ("remove_flaps", {}),
+            ("repair_non_manifold", {}), ("remove_flaps", {}),
             ("remove_self_intersections", {}), ("keep_large_components", {"min_fraction": 0.1}),
             ("orient", {}),
         ]
@@ -342,7 +343,7 @@ def _repair_into(input_path: Path, out: Path, work: Path, name: str, opts: Repai
 
         # -- measure: deviation, texture error
         t0 = time.perf_counter()
-        diag_ref = input_metrics.diagonal
+        diag_ref = obj_out.diagonal()  # the object's size, without support and fragments
         p_in, _, _ = sample_surface(obj_out.vertices, obj_out.faces, opts.deviation_samples, rng)
         p_out, f_out, b_out = sample_surface(verts, faces, opts.deviation_samples, rng)
         d_in_out = runner.call(worker.point_distances, p_in, MeshState(verts, faces))
@@ -407,58 +408,53 @@ def _problems(m: MeshMetrics) -> str:
     return ", ".join(bits) or "unknown"
 
 
+def _fix_loop(runner: ChildRunner, timer: _Timer, state: MeshState, target: int, rounds: int,
+              tag: str) -> tuple[MeshState, float, MeshMetrics]:
+    """Alternate repairs (self-intersections, holes) and size fixes until clean and on target."""
+    extra_area = 0.0
+    m = mesh_metrics(runner, state)
+    for attempt in range(rounds):
+        if is_clean(m) and abs(m.faces - target) <= 0.03 * target:
+            break
+        if is_clean(m):
+            steps = ([("decimate", {"target": target})] if m.faces > target else
+                     [("subdivide", {"target": target}), ("decimate", {"target": target})])
+        else:
+            steps = [("remove_self_intersections", {}), ("repair_non_manifold", {}), ("remove_flaps", {}),
+                     ("keep_large_components", {"min_fraction": 1.0}), ("orient", {}), ("close_holes", {})]
+        state, records = runner.run_steps(state, steps)
+        _add_records(timer, [_rename(r, f"{r.name}#{tag}{attempt + 1}") for r in records])
+        extra_area += sum(r.info.get("new_area", 0.0) for r in records if r.name.startswith("close_holes") and r.ok)
+        m = mesh_metrics(runner, state)
+    return state, extra_area, m
+
+
 def _finish_topology(runner: ChildRunner, timer: _Timer, state: MeshState, target: int,
                      method: str) -> tuple[MeshState, str, float]:
     """Make the closed mesh clean and at the target size, falling back to an alpha wrap."""
-    extra_area = 0.0
     closed_state = state
-    for attempt in range(3):
-        m = _quick_metrics(runner, state)
-        if is_clean(m) and abs(m.faces - target) <= 0.03 * target:
-            return state, method, extra_area
-        steps: list[tuple[str, dict[str, Any]]] = []
-        if is_clean(m):
-            if m.faces > target:
-                steps = [("decimate", {"target": target})]
-            else:
-                steps = [("subdivide", {"target": target}), ("decimate", {"target": target})]
-        else:
-            steps = [("remove_self_intersections", {}), ("repair_non_manifold", {}),
-                     ("keep_large_components", {"min_fraction": 1.0}), ("orient", {}),
-                     ("close_holes", {})]
-        state, records = runner.run_steps(state, steps)
-        _add_records(timer, [_rename(r, f"{r.name}#{attempt + 2}") for r in records])
-        extra_area += sum(r.info.get("new_area", 0.0) for r in records if r.name == "close_holes" and r.ok)
-    m = _quick_metrics(runner, state)
+    fixed, extra_area, m = _fix_loop(runner, timer, state, target, 3, "fix")
     if is_clean(m) and abs(m.faces - target) <= 0.05 * target:
-        return state, method, extra_area
+        return fixed, method, extra_area
 
-    # fallback: alpha wrap of the hole-closed surface, then decimate to the target
-    method = "alpha wrap fallback"
-    src = closed_state
+    # fallback: alpha wrap of the hole-closed surface (closed, two-manifold, no
+    # self-intersections by construction), then decimate to the target
     for alpha, offset in ((0.6, 0.05), (1.0, 0.08), (2.0, 0.15)):
-        wrapped, records = runner.run_steps(src, [
+        wrapped, records = runner.run_steps(closed_state, [
             ("alpha_wrap", {"alpha_pct": alpha, "offset_pct": offset}), ("decimate", {"target": target}),
             ("orient", {})])
         _add_records(timer, records)
-        if all(r.ok for r in records):
-            m = _quick_metrics(runner, wrapped)
-            if is_clean(m):
-                if abs(m.faces - target) > 0.05 * target:
-                    wrapped, records = runner.run_steps(wrapped, [("subdivide", {"target": target}),
-                                                                  ("decimate", {"target": target})])
-                    _add_records(timer, records)
-                return wrapped, method, extra_area
-    return state, method, extra_area
+        if not all(r.ok for r in records):
+            continue
+        wrapped, _, m = _fix_loop(runner, timer, wrapped, target, 2, f"wrap{alpha}-")
+        if is_clean(m) and abs(m.faces - target) <= 0.05 * target:
+            return wrapped, f"alpha wrap fallback (alpha {alpha}% of diagonal, offset {offset}%)", extra_area
+    return fixed, method, extra_area
 
 
 def _rename(r: worker.StepRecord, name: str) -> worker.StepRecord:
     r.name = name
     return r
-
-
-def _quick_metrics(runner: ChildRunner, state: MeshState) -> MeshMetrics:
-    return mesh_metrics(runner, state)
 
 
 # ------------------------------------------------------------------ texture

@@ -45,10 +45,12 @@ def find_support(mesh: ScanMesh, rng: np.random.Generator, hypotheses: int = 96
     tol = max(0.004 * diag, 2e-4)
     cos_max = np.cos(np.radians(20))
     picks = rng.choice(len(f), size=min(hypotheses, len(f)), replace=False, p=area / total)
+    # score hypotheses on an area-weighted subsample of faces (fast on big scans)
+    sub = rng.choice(len(f), size=min(20_000, len(f)), replace=True, p=area / total)
     scored = []
     for i in picks:
-        inl = _inliers(c, n, c[i], n[i], tol, cos_max)
-        scored.append((area[inl].sum(), i))
+        inl = _inliers(c[sub], n[sub], c[i], n[i], tol, cos_max)
+        scored.append((total * inl.mean(), i))
     scored.sort(reverse=True)
     tried: list[tuple[np.ndarray, np.ndarray]] = []
     for score, i in scored:
@@ -93,7 +95,8 @@ def find_support(mesh: ScanMesh, rng: np.random.Generator, hypotheses: int = 96
         outside_fraction = float(area[inl][~inside].sum() / area[inl].sum())
         if outside_fraction < 0.25:
             continue  # coplanar faces within the footprint: the object's own face
-        remove = inl | (d < 1.5 * tol)
+        # the plane, anything under it, and the flat-ish fillet where object meets table
+        remove = inl | (d < -tol) | ((d < tol) & (np.abs(n @ normal) > np.cos(np.radians(45))))
         return point, normal, outside_fraction, remove
     return None
 

@@ -78,7 +78,9 @@ def _write_textured_obj(path: Path, state: MeshState, texture_png: str) -> None:
     """An OBJ MeshLab reads with valid wedge texture indices (arrays alone do not set them)."""
     from synth.meshfix.io import write_obj
 
-    uv, inverse = np.unique(state.wedge_uv.reshape(-1, 2), axis=0, return_inverse=True)
+    flat = np.ascontiguousarray(state.wedge_uv.reshape(-1, 2), dtype=np.float64)
+    keys, inverse = np.unique(flat.view(np.complex128).reshape(-1), return_inverse=True)
+    uv = np.stack([keys.real, keys.imag], axis=1)
     write_obj(path, state.vertices, state.faces, uv, inverse.reshape(-1, 3), texture_png)
 
 
@@ -124,6 +126,31 @@ def step_remove_needles(ms, ratio: float = 1e-6, **_: Any) -> dict[str, Any]:
         _replace(ms, MeshState(st.vertices, st.faces[keep], uv))
         ms.meshing_remove_unreferenced_vertices()
     return {"faces_removed": int(bad.sum())}
+
+
+def step_remove_flaps(ms, rounds: int = 3, **_: Any) -> dict[str, Any]:
+    """Drop faces hanging on by one edge (two or three boundary edges): fins on a
+    non-manifold edge, bow-tie wings, stray triangles.  MeshLab's non-manifold-edge
+    repair may otherwise delete the surface face and keep the fin."""
+    removed = 0
+    for _ in range(rounds):
+        st = _state(ms)
+        f = st.faces
+        if len(f) == 0:
+            break
+        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1).astype(np.int64)
+        _, inv, counts = np.unique(e[:, 0] * (int(f.max()) + 1) + e[:, 1], return_inverse=True,
+                                   return_counts=True)
+        boundary = (counts[inv.reshape(-1)] == 1).reshape(3, -1).sum(0)
+        bad = boundary >= 2
+        if not bad.any():
+            break
+        keep = ~bad
+        uv = None if st.wedge_uv is None else st.wedge_uv.reshape(-1, 3, 2)[keep].reshape(-1, 2)
+        _replace(ms, MeshState(st.vertices, f[keep], uv))
+        ms.meshing_remove_unreferenced_vertices()
+        removed += int(bad.sum())
+    return {"faces_removed": removed}
 
 
 def step_repair_non_manifold(ms, **_: Any) -> dict[str, Any]:

@@ -1,0 +1,92 @@
+#!/usr/bin/env python
+"""Benchmark ``synth repair`` on a ~100k-face textured phone-scan-like input.
+
+Generates a Polycam-like can scan (UV seams, baked-in table, fragments, holes,
+duplicate and non-manifold faces, mm units, absolute texture paths; see
+``synth.meshfix.synthetic``) or uses ``--input``, runs the real CLI several times in
+fresh processes and prints the median wall time and the median per-step timings from
+``report.json``.
+
+    .venv/bin/python scripts/bench_meshfix.py --runs 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def cpu_model() -> str:
+    try:
+        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--input", type=Path, help="scan to repair (default: generate a ~100k-face one)")
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--target-faces", type=int, default=25_000)
+    ap.add_argument("--texture-size", type=int, default=2048)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    with tempfile.TemporaryDirectory(prefix="bench-meshfix-") as tmp:
+        tmp_path = Path(tmp)
+        if args.input is None:
+            from synth.meshfix.synthetic import make_can_scan
+
+            scan = make_can_scan(tmp_path, np.random.default_rng(args.seed), name="scan100k",
+                                 n_theta=560, n_z=80, texture_size=2048)
+            src = scan.path
+            print(f"generated {src.name}: {scan.faces} faces, 2048x2048 texture")
+        else:
+            src = args.input
+        walls: list[float] = []
+        steps: dict[str, list[float]] = {}
+        for i in range(args.runs):
+            out = tmp_path / f"out{i}"
+            t0 = time.perf_counter()
+            proc = subprocess.run(
+                [sys.executable, "-m", "synth.cli", "repair", str(src), "--out", str(out),
+                 "--target-faces", str(args.target_faces), "--texture-size", str(args.texture_size)],
+                cwd=ROOT, capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if proc.returncode != 0:
+                print(proc.stderr, file=sys.stderr)
+                return proc.returncode
+            report = json.loads((out / "report.json").read_text())
+            walls.append(wall)
+            for s in report["steps"]:
+                steps.setdefault(s["name"], []).append(s["seconds"])
+            print(f"run {i + 1}: {wall:.2f} s wall, {report['total_seconds']:.2f} s pipeline, "
+                  f"{report['output']['faces']} faces, mean dev "
+                  f"{report['deviation_input_to_output']['mean'] * 1000:.3f} mm, "
+                  f"PSNR {report['texture']['psnr_db']:.1f} dB")
+        print(f"\nmachine: {cpu_model()}, {subprocess.run(['nproc'], capture_output=True, text=True).stdout.strip()} cores")
+        print(f"median wall time over {args.runs} runs: {statistics.median(walls):.2f} s "
+              f"(min {min(walls):.2f}, max {max(walls):.2f})")
+        print("median per-step seconds:")
+        for name, vals in sorted(steps.items(), key=lambda kv: -statistics.median(kv[1])):
+            print(f"  {name:28s} {statistics.median(vals):7.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
