@@ -9,10 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from synth.sensors.camera import CameraModel
+if TYPE_CHECKING:  # the camera module's package imports this one
+    from synth.sensors.camera import CameraModel
 
 
 @dataclass(frozen=True)
@@ -35,7 +37,7 @@ class ObjectInstance:
     name: str
     mesh_path: Path
     T_world_obj: np.ndarray
-    scale: float = 1.0
+    scale: float = 1.0            # uniform model scale; poses stay rigid (T_world_obj has no scale)
     material: Material = field(default_factory=Material)
 
 
@@ -82,7 +84,7 @@ class FrameScene:
     scene_index: int
     frame_index: int
     seed: int                       # the entropy this frame's generator was derived from
-    camera: CameraModel
+    camera: "CameraModel"
     T_world_cam: np.ndarray
     objects: tuple[ObjectInstance, ...]
     surfaces: tuple[Surface, ...]

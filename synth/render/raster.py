@@ -254,7 +254,8 @@ class RasterRenderer:
                        (0.6, 0.6, 0.6), 0, s.material, uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m))
         for o in scene.objects:
             vao, _, tex, colour, _ = self._mesh(o.mesh_path)
-            self._draw(vao, T_cw @ o.T_world_obj, tex, colour, o.instance_id, o.material)
+            self._draw(vao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), tex, colour,
+                       o.instance_id, o.material)
 
         # environment behind everything: only where the depth buffer is still empty
         self.env_fbo.use()
@@ -312,7 +313,7 @@ class RasterRenderer:
         ctx.disable(moderngl.DEPTH_TEST)
         for o in scene.objects:
             _, mvao, _, _, corners = self._mesh(o.mesh_path)
-            M = T_cw @ o.T_world_obj
+            M = T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
             box = object_bbox_pixels(corners @ M[:3, :3].T + M[:3, 3], camera)
             mask = np.zeros((H, W), np.uint8)
             if box is not None:

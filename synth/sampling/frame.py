@@ -127,7 +127,7 @@ class FrameSampler:
                               scene_rng(self.seed, s, "camera"))
         objects = tuple(
             ObjectInstance(i + 1, p.asset.id, p.asset.name, p.asset.mesh_path, p.T_world_obj,
-                           setup.materials[p.asset.id])
+                           scale=p.asset.scale, material=setup.materials[p.asset.id])
             for i, p in enumerate(placed))
         return FrameScene(s, f, self.seed, self.camera, T_wc, objects, setup.surfaces, setup.lights,
                           setup.environment, setup.preset)

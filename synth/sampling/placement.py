@@ -30,6 +30,10 @@ def _box(asset: Asset, T: np.ndarray):
     return T[:3, :3] @ ((lo + hi) / 2) + T[:3, 3], T[:3, :3], (hi - lo) / 2
 
 
+def asset_scales(groups) -> dict[int, float]:
+    return {a.id: a.scale for pool, _ in groups for a in pool}
+
+
 def collides(a: Asset, Ta: np.ndarray, b: Asset, Tb: np.ndarray, gap: float) -> bool:
     return obb_overlap(*_box(a, Ta), *_box(b, Tb), margin=gap)
 
@@ -37,12 +41,17 @@ def collides(a: Asset, Ta: np.ndarray, b: Asset, Tb: np.ndarray, gap: float) -> 
 def resolve_groups(spec: Spec, lib: AssetLibrary, name: str) -> list[tuple[list[Asset], tuple[int, int]]]:
     """Each object group's candidate assets (scaled) and count range, checked against the library."""
     groups = []
+    scales: dict[int, float] = {}
     for gi, g in enumerate(spec.objects):
         if g.assets == "all":
             pool = list(lib)
         else:
             pool = [lib.resolve(ref, f"{name}: objects[{gi}].assets[{j}]") for j, ref in enumerate(g.assets)]
         pool = [lib.with_scale(a, g.scale) for a in pool]
+        for a in pool:
+            if scales.setdefault(a.id, g.scale) != g.scale:
+                raise SynthError(f"{name}: objects[{gi}].scale: asset '{a.name}' already has scale "
+                                 f"{scales[a.id]} in another group (one model per object id)")
         if g.count[1] > len(pool):
             raise SynthError(f"{name}: objects[{gi}].count: at most {len(pool)} distinct assets are available "
                              f"(the DTTD layout keys poses by object id, so an object appears once per frame)")

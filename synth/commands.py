@@ -1,0 +1,126 @@
+"""Sub-commands for the main job: validate, schema, generate, preview, info."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from synth.errors import SynthError
+
+
+def _load(args, **overrides):
+    from synth.spec import load_spec, with_overrides
+    spec = load_spec(args.spec)
+    if overrides:
+        spec = with_overrides(spec, Path(args.spec).name, **overrides)
+    return spec
+
+
+def cmd_validate(args) -> int:
+    from synth.pipeline import load_library
+    from synth.sampling.frame import FrameSampler
+    spec = _load(args)
+    name = Path(args.spec).name
+    lib = load_library(spec, name)
+    sampler = FrameSampler(spec, lib, name)   # resolves assets, textures, environment maps
+    from synth.render.base import BACKENDS
+    from synth.sensors import SENSORS
+    if spec.backend not in BACKENDS:
+        raise SynthError(f"{name}: backend: unknown renderer {spec.backend!r} (choose from {', '.join(BACKENDS)})")
+    if spec.sensor.name not in SENSORS:
+        raise SynthError(f"{name}: sensor.name: unknown sensor {spec.sensor.name!r} (choose from {', '.join(SENSORS)})")
+    d = spec.dataset
+    cam = sampler.camera
+    print(f"{name}: ok - {d.scenes} scenes x {d.frames_per_scene} frames = {d.scenes * d.frames_per_scene} frames, "
+          f"{cam.width}x{cam.height} {'pinhole' if cam.is_pinhole else 'distorted'}, "
+          f"{len(lib)} assets, placement {spec.placement.mode}, camera {spec.camera_motion.mode}, "
+          f"backend {spec.backend}, sensor {spec.sensor.name}")
+    return 0
+
+
+def cmd_schema(args) -> int:
+    from synth.spec.schema import Spec
+    text = json.dumps(Spec.model_json_schema(), indent=1)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+def cmd_generate(args) -> int:
+    from synth.pipeline import generate
+    spec = _load(args, scenes=args.scenes, seed=args.seed, backend=args.backend, sensor=args.sensor)
+    name = Path(args.spec).name
+    if args.frames is not None and args.frames < 1:
+        raise SynthError("--frames: must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        raise SynthError("--workers: must be >= 1")
+    s = generate(spec, name, args.out, frames=args.frames, workers=args.workers, progress=not args.quiet)
+    fps = s.written / s.seconds if s.seconds > 0 and s.written else 0.0
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items())
+    print(f"synth: wrote {s.written} frames ({s.skipped} already complete) to {s.out} in {s.seconds:.1f} s"
+          f" = {fps:.2f} frames/s" + (f"; per frame ms: {stages}" if stages else ""))
+    return 0
+
+
+def cmd_preview(args) -> int:
+    from synth.preview import contact_sheet
+    spec = _load(args, seed=args.seed, backend=args.backend, sensor=args.sensor)
+    contact_sheet(spec, Path(args.spec).name, Path(args.out), n=args.frames)
+    print(f"synth: preview of {args.frames} frames -> {args.out}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from synth.dataset.checks import dataset_info
+    info = dataset_info(Path(args.dir))
+    if args.json:
+        print(json.dumps(info, indent=1))
+        return 0
+    print(f"{args.dir}: {info['frames']} frames in {info['scenes']} scenes "
+          f"(train {info['train']}, test {info['test']}), {info['bytes'] / 1e6:.1f} MB")
+    print(f"  image {info['resolution'][0]}x{info['resolution'][1]}, camera {info['camera']}, "
+          f"distortion {'none' if not info['distortion'] else str(len(info['distortion'])) + ' coefficients'}")
+    print("  objects (id name: frames present):")
+    for row in info["objects"]:
+        print(f"    {row['id']:3d} {row['name']:20s} {row['frames']}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("validate", help="check a spec without rendering")
+    p.add_argument("spec")
+    p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("schema", help="print the spec schema as JSON Schema")
+    p.add_argument("--out", help="write to this file instead of stdout")
+    p.set_defaults(func=cmd_schema)
+
+    p = sub.add_parser("generate", help="render a spec into a dataset (unified DTTD layout)")
+    p.add_argument("spec")
+    p.add_argument("--out", required=True, help="output dataset folder (resumes if it holds this spec's output)")
+    p.add_argument("--frames", type=int, help="render only the first N frames of the set (in scene order)")
+    p.add_argument("--scenes", type=int, help="override dataset.scenes")
+    p.add_argument("--seed", type=int, help="override dataset.seed")
+    p.add_argument("--workers", type=int, help="worker processes (default: all cores)")
+    p.add_argument("--backend", help="raster (default, fast), pyrender, blender")
+    p.add_argument("--sensor", help="sensor model name (e.g. ideal, azure_kinect_nfov_unbinned)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("preview", help="contact sheet of a few frames with labels and pose axes")
+    p.add_argument("spec")
+    p.add_argument("--out", required=True, help="PNG file")
+    p.add_argument("--frames", type=int, default=6)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--backend")
+    p.add_argument("--sensor")
+    p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("info", help="counts, objects and sizes of a dataset folder")
+    p.add_argument("dir")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_info)

@@ -1,0 +1,114 @@
+"""Checks that a dataset in the unified layout is geometrically right, the way a DTTD loader
+sees it: project each object's ``points.xyz`` with the written pose, intrinsic and distortion
+(it must cover the object's label pixels), and back-project depth at label pixels with
+``cv2.undistortPoints`` (it must land on the model surface)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from synth.dataset.layout import DTTDReader
+
+
+def project_points(pts_obj: np.ndarray, T_cam_obj, K, distortion) -> np.ndarray:
+    T = np.asarray(T_cam_obj, float)
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    uv, _ = cv2.projectPoints(pts_obj.astype(np.float64), rvec, T[:3, 3], np.asarray(K, float),
+                              np.asarray(distortion, float) if len(distortion) else None)
+    return uv.reshape(-1, 2)
+
+
+def coverage(label: np.ndarray, obj_id: int, uv: np.ndarray, radius: int = 1) -> float:
+    """Share of the object's label pixels within ``radius`` px of a projected model point."""
+    H, W = label.shape
+    hit = np.zeros((H, W), np.uint8)
+    px = np.rint(uv).astype(int)
+    ok = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+    hit[px[ok, 1], px[ok, 0]] = 1
+    if radius:
+        hit = cv2.dilate(hit, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+    m = label == obj_id
+    return float(hit[m].mean()) if m.any() else 1.0
+
+
+def backproject(depth: np.ndarray, mask: np.ndarray, K, distortion, cam_scale: float) -> np.ndarray:
+    """Camera-frame points of the masked pixels, exactly as DTTD's loader computes them."""
+    v, u = np.nonzero(mask & (depth > 0))
+    pts = np.stack([u, v], -1).astype(np.float64).reshape(-1, 1, 2)
+    K = np.asarray(K, float)
+    if len(distortion):
+        pts = cv2.undistortPoints(pts, K, np.asarray(distortion, float), P=K)
+    pts = pts.reshape(-1, 2)
+    z = depth[v, u].astype(np.float64) * cam_scale
+    return np.stack([(pts[:, 0] - K[0, 2]) / K[0, 0] * z, (pts[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1)
+
+
+def surface_errors(points_cam: np.ndarray, model, T_cam_obj) -> np.ndarray:
+    """Distance (m) of back-projected points to the model: its exact surface when ``model`` is a
+    trimesh, else the nearest of its surface samples (biased upwards by the sample spacing)."""
+    T = np.asarray(T_cam_obj, float)
+    p_obj = (points_cam - T[:3, 3]) @ T[:3, :3]
+    if hasattr(model, "nearest"):
+        _, d, _ = model.nearest.on_surface(p_obj)
+        return np.asarray(d)
+    d, _ = cKDTree(model).query(p_obj)
+    return d
+
+
+def load_model_mesh(root: Path, name: str):
+    import trimesh
+    d = Path(root) / "objects" / name
+    for suf in (".obj", ".glb", ".ply"):
+        if (d / f"{name}{suf}").is_file():
+            return trimesh.load(d / f"{name}{suf}", force="mesh", process=False)
+    return None
+
+
+def check_frame(reader: DTTDReader, scene: str, frame: int, models: dict | None = None,
+                exact_surface: bool = True) -> dict:
+    """Per-object coverage and back-projection error (median, mm) for one frame."""
+    fr = reader.read(scene, frame)
+    meta, label, depth = fr["meta"], fr["label"], fr["depth"]
+    cam_scale = fr["scene_meta"]["cam_scale"]
+    out = {}
+    for oid in meta["objects"]:
+        name = reader.classes[oid - 1]
+        pts = models[name] if models and name in models else reader.points(name)
+        T = meta["object_poses"][str(oid)]
+        uv = project_points(pts, T, meta["intrinsic"], meta["distortion"])
+        X = backproject(depth, label == oid, meta["intrinsic"], meta["distortion"], cam_scale)
+        mesh = load_model_mesh(reader.root, name) if exact_surface else None
+        err = surface_errors(X, mesh if mesh is not None else pts, T) if len(X) else np.array([np.nan])
+        out[oid] = {"coverage": coverage(label, oid, uv), "median_mm": float(np.median(err) * 1000),
+                    "pixels": int((label == oid).sum())}
+    return out
+
+
+def dataset_info(root: Path) -> dict:
+    r = DTTDReader(root)
+    scenes = r.scenes()
+    frames = 0
+    present: dict[int, int] = {}
+    res, camera, dist = (0, 0), None, []
+    for sc in scenes:
+        fs = r.frames(sc)
+        frames += len(fs)
+        camera = r.scene_meta(sc).get("camera")
+        for f in fs:
+            import json
+            meta = json.loads((root / "data" / sc / "data" / f"{f:05d}_meta.json").read_text())
+            for i in meta["objects"]:
+                present[i] = present.get(i, 0) + 1
+            dist = meta["distortion"]
+        if fs and res == (0, 0):
+            img = cv2.imread(str(root / "data" / sc / "data" / f"{fs[0]:05d}_label.png"), cv2.IMREAD_UNCHANGED)
+            res = (int(img.shape[1]), int(img.shape[0]))
+    size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
+    return {"scenes": len(scenes), "frames": frames, "train": len(r.list_file("train")),
+            "test": len(r.list_file("test")), "bytes": size, "resolution": res, "camera": camera,
+            "distortion": dist,
+            "objects": [{"id": i + 1, "name": n, "frames": present.get(i + 1, 0)} for i, n in enumerate(r.classes)]}

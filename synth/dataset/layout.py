@@ -1,0 +1,268 @@
+"""The unified layout (DTTD's), owned by this one module: writer and reader.
+
+```
+ROOT/
+  classes.txt                      one object name per line; id = line number
+  train_data_list.txt, test_data_list.txt   "<scene>/data/<NNNNN>"
+  objects/<name>/<name>.obj (+ .mtl, texture), points.xyz, model_info.json
+  cameras/<camera>/intrinsic.txt, distortion.txt
+  data/<scene>/scene_meta.yaml     cam_scale 0.001, camera, num_frames, objects
+  data/<scene>/data/NNNNN_color.jpg | _depth.png | _label.png | _meta.json
+  synth_run.json                   what produced the folder (refuses foreign reruns)
+```
+``NNNNN_meta.json`` holds DTTD's four keys with their exact meaning - ``objects`` (ids present
+in the label image), ``object_poses`` (``{"<id>": T_cam_obj}``, OpenCV axes, metres),
+``intrinsic`` (3x3) and ``distortion`` (OpenCV coefficients, ``[]`` for pinhole) - plus extra
+ground truth under other keys. A frame is complete once its meta file exists: it is written last.
+The writer takes a :class:`FrameRecord`, whoever produced it: a renderer or a real capture.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+
+from synth.dataset.io import atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir
+from synth.errors import SynthError
+
+CAM_SCALE = 0.001
+DTTD_KEYS = ("objects", "object_poses", "intrinsic", "distortion")
+
+
+@dataclass
+class FrameRecord:
+    """One frame in the unified layout, independent of its source."""
+
+    scene: str
+    frame: int
+    color: np.ndarray                 # (H, W, 3) uint8 RGB
+    depth_mm: np.ndarray              # (H, W) uint16, 0 = no depth
+    label: np.ndarray                 # (H, W) uint16 class ids, 0 = background
+    poses: dict[int, np.ndarray]      # class id -> T_cam_obj (4x4, metres, OpenCV)
+    intrinsic: np.ndarray             # 3x3
+    distortion: list[float]           # OpenCV order, [] = pinhole
+    extra: dict[str, Any] = field(default_factory=dict)
+    amodal: dict[int, np.ndarray] = field(default_factory=dict)   # class id -> uint8 0/1 mask
+    jpeg_quality: int = 90
+
+    def objects(self) -> list[int]:
+        """Ids present in the label image (fully hidden objects are dropped, as in DTTD)."""
+        present = np.flatnonzero(np.bincount(self.label.ravel(), minlength=1))
+        return [int(i) for i in present if i != 0 and int(i) in self.poses]
+
+    def meta(self) -> dict:
+        objs = self.objects()
+        meta = {
+            "objects": objs,
+            "object_poses": {str(i): np.asarray(self.poses[i], float).tolist() for i in objs},
+            "intrinsic": np.asarray(self.intrinsic, float).tolist(),
+            "distortion": [float(d) for d in self.distortion],
+        }
+        meta.update(self.extra)
+        return meta
+
+
+def frame_stem(frame: int) -> str:
+    return f"{frame:05d}"
+
+
+def encode_png16(img: np.ndarray, sparse: bool = False) -> bytes:
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    if sparse:
+        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    ok, buf = cv2.imencode(".png", img, params)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def _scaled_model(path: Path, scale: float) -> bytes:
+    """The model file with its vertex positions scaled (poses in the layout stay rigid)."""
+    if path.suffix.lower() == ".obj":
+        out = []
+        for line in path.read_text(errors="replace").splitlines():
+            if line.startswith("v "):
+                xyz = [float(v) * scale for v in line.split()[1:4]]
+                line = "v " + " ".join(f"{v:.7g}" for v in xyz)
+            out.append(line)
+        return ("\n".join(out) + "\n").encode()
+    import trimesh
+    mesh = trimesh.load(path, force="mesh", process=False)
+    mesh.apply_scale(scale)
+    return mesh.export(file_type=path.suffix.lower().lstrip("."))
+
+
+class DTTDWriter:
+    """Writes the unified layout under ``root``. Safe to use from several processes at once:
+    every file is written atomically, and each frame's files are written by one process."""
+
+    RUN_FILE = "synth_run.json"
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    # --- dataset level ----------------------------------------------------------------------
+    def claim(self, fingerprint: dict) -> bool:
+        """Take ownership of ``root`` for a run; True if resuming an earlier run of the same content.
+
+        A folder holding another spec's output (or anything else) is refused, never mixed.
+        """
+        run = self.root / self.RUN_FILE
+        if self.root.exists() and not self.root.is_dir():
+            raise SynthError(f"{self.root}: output path exists and is not a folder")
+        if run.is_file():
+            try:
+                old = json.loads(run.read_text())
+            except json.JSONDecodeError:
+                raise SynthError(f"{run}: unreadable run record; remove the folder or choose another --out") from None
+            if old.get("content") != fingerprint.get("content"):
+                raise SynthError(f"{self.root}: holds the output of a different spec "
+                                 f"({old.get('spec', '?')}, content {old.get('content')}); choose another --out")
+            return True
+        if self.root.is_dir() and any(p for p in self.root.iterdir() if not p.name.startswith(".")):
+            raise SynthError(f"{self.root}: folder is not empty and was not written by synth; choose another --out")
+        ensure_dir(self.root)
+        atomic_write_text(run, json.dumps(fingerprint, indent=1, sort_keys=True) + "\n")
+        return False
+
+    def write_classes(self, names: list[str]) -> None:
+        atomic_write_text(self.root / "classes.txt", "".join(n + "\n" for n in names))
+
+    def write_object(self, name: str, mesh_path: Path, points_path: Path | None, info: dict | None,
+                     scale: float = 1.0) -> None:
+        """Copy a model (with its .mtl and textures) into objects/<name>/, plus points and info.
+
+        Without a points file, 50,000 surface samples are drawn (seeded) from the model.
+        """
+        d = self.root / "objects" / name
+        ensure_dir(d)
+        src = Path(mesh_path)
+        files = [src]
+        if src.suffix.lower() == ".obj":
+            mtl = src.with_suffix(".mtl")
+            if mtl.is_file():
+                files.append(mtl)
+                for line in mtl.read_text(errors="replace").splitlines():
+                    parts = line.split()
+                    if parts and parts[0].lower().startswith("map_") and (src.parent / parts[-1]).is_file():
+                        files.append(src.parent / parts[-1])
+        for f in files:
+            dst = d / (f"{name}{f.suffix}" if f == src else f.name)   # the .obj names its .mtl
+            if dst.exists():
+                continue
+            if f == src and scale != 1.0:
+                atomic_write_bytes(dst, _scaled_model(src, scale))
+            else:
+                atomic_copy(f, dst)
+        if not (d / "points.xyz").exists():
+            if points_path is not None and scale == 1.0:
+                atomic_copy(Path(points_path), d / "points.xyz")
+            else:
+                from synth.assets.mesh import load_mesh, sample_surface
+                pts = (np.loadtxt(points_path).reshape(-1, 3) * scale if points_path is not None else
+                       sample_surface(load_mesh(src, scale), 50000, np.random.default_rng(0)))
+                atomic_write_text(d / "points.xyz", "\n".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in pts) + "\n")
+        if info is not None and scale != 1.0:
+            info = dict(info, scale_applied=scale, **{k: [v * scale for v in info[k]] for k in ("extents", "min", "max")
+                                                     if k in info})
+            info["diameter"] = info.get("diameter", 0.0) * scale
+        if info is not None and not (d / "model_info.json").exists():
+            atomic_write_text(d / "model_info.json", json.dumps(info, indent=1) + "\n")
+
+    def write_camera(self, name: str, K: np.ndarray, distortion: list[float]) -> None:
+        d = self.root / "cameras" / name
+        ensure_dir(d)
+        atomic_write_text(d / "intrinsic.txt", "\n".join(" ".join(f"{v:.8f}" for v in row) for row in K) + "\n")
+        atomic_write_text(d / "distortion.txt", " ".join(f"{v:.8f}" for v in distortion) + "\n")
+
+    def write_scene_meta(self, scene: str, camera: str, num_frames: int, objects: list[int]) -> None:
+        d = self.root / "data" / scene
+        ensure_dir(d)
+        meta = {"cam_scale": CAM_SCALE, "camera": camera, "num_frames": int(num_frames),
+                "objects": sorted(int(i) for i in objects)}
+        atomic_write_text(d / "scene_meta.yaml", yaml.safe_dump(meta, sort_keys=False))
+
+    def write_lists(self, train: list[str], test: list[str]) -> None:
+        atomic_write_text(self.root / "train_data_list.txt", "".join(x + "\n" for x in train))
+        atomic_write_text(self.root / "test_data_list.txt", "".join(x + "\n" for x in test))
+
+    # --- frame level ------------------------------------------------------------------------
+    def frame_dir(self, scene: str) -> Path:
+        return self.root / "data" / scene / "data"
+
+    def is_complete(self, scene: str, frame: int) -> bool:
+        return (self.frame_dir(scene) / f"{frame_stem(frame)}_meta.json").is_file()
+
+    def encode(self, rec: FrameRecord) -> list[tuple[str, bytes]]:
+        """The frame's files in write order; meta last (its presence marks the frame complete)."""
+        stem = frame_stem(rec.frame)
+        files = [
+            (f"{stem}_color.jpg", encode_jpeg(rec.color, rec.jpeg_quality)),
+            (f"{stem}_depth.png", encode_png16(rec.depth_mm)),
+            (f"{stem}_label.png", encode_png16(rec.label, sparse=True)),
+        ]
+        for cid, mask in sorted(rec.amodal.items()):
+            files.append((f"{stem}_amodal_{cid}.png", encode_png16((mask > 0).astype(np.uint8) * 255, sparse=True)))
+        files.append((f"{stem}_meta.json", (json.dumps(rec.meta(), indent=1) + "\n").encode()))
+        return files
+
+    def write_frame(self, rec: FrameRecord, encoded: list[tuple[str, bytes]] | None = None) -> None:
+        d = self.frame_dir(rec.scene)
+        ensure_dir(d)
+        for name, data in encoded if encoded is not None else self.encode(rec):
+            atomic_write_bytes(d / name, data)
+
+
+class DTTDReader:
+    """Reads the unified layout the way DTTD's loaders do."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not (self.root / "classes.txt").is_file():
+            raise SynthError(f"{self.root}: not a dataset in the unified layout (no classes.txt)")
+        self.classes = [n.strip() for n in (self.root / "classes.txt").read_text().splitlines() if n.strip()]
+
+    def scenes(self) -> list[str]:
+        d = self.root / "data"
+        return sorted(p.name for p in d.iterdir() if (p / "scene_meta.yaml").is_file()) if d.is_dir() else []
+
+    def scene_meta(self, scene: str) -> dict:
+        return yaml.safe_load((self.root / "data" / scene / "scene_meta.yaml").read_text())
+
+    def frames(self, scene: str) -> list[int]:
+        d = self.root / "data" / scene / "data"
+        return sorted(int(p.name[:5]) for p in d.glob("*_meta.json"))
+
+    def list_file(self, split: str) -> list[str]:
+        p = self.root / f"{split}_data_list.txt"
+        return [x.strip() for x in p.read_text().splitlines() if x.strip()] if p.is_file() else []
+
+    def read(self, scene: str, frame: int) -> dict:
+        d = self.root / "data" / scene / "data"
+        stem = frame_stem(frame)
+        color = cv2.imread(str(d / f"{stem}_color.jpg"), cv2.IMREAD_COLOR)
+        depth = cv2.imread(str(d / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
+        label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
+        meta = json.loads((d / f"{stem}_meta.json").read_text())
+        return {"color": color[:, :, ::-1] if color is not None else None, "depth": depth, "label": label,
+                "meta": meta, "scene_meta": self.scene_meta(scene)}
+
+    def points(self, name: str) -> np.ndarray:
+        return np.loadtxt(self.root / "objects" / name / "points.xyz").reshape(-1, 3)
+
+    def remove(self) -> None:  # pragma: no cover - convenience for tools
+        shutil.rmtree(self.root)

@@ -1,0 +1,69 @@
+"""``synth preview``: a contact sheet of a few frames with label overlay and projected pose axes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from synth.dataset.checks import project_points
+from synth.dataset.io import atomic_write_bytes
+from synth.spec import Spec
+
+PALETTE = np.array([[0, 0, 0]] + [[int(c) for c in cv2.cvtColor(np.uint8([[[h, 220, 255]]]), cv2.COLOR_HSV2RGB)[0, 0]]
+                                  for h in range(0, 180, 13)], np.uint8)
+
+
+def annotate(rgb: np.ndarray, label: np.ndarray, meta: dict, axis_len: float = 0.05) -> np.ndarray:
+    img = rgb.copy()
+    lab = label.astype(int)
+    colours = PALETTE[np.where(lab > 0, 1 + (lab - 1) % (len(PALETTE) - 1), 0)]
+    m = lab > 0
+    img[m] = (0.55 * img[m] + 0.45 * colours[m]).astype(np.uint8)
+    edges = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    img[edges] = 255
+    for oid in meta["objects"]:
+        T = np.asarray(meta["object_poses"][str(oid)])
+        pts = np.array([[0, 0, 0], [axis_len, 0, 0], [0, axis_len, 0], [0, 0, axis_len]], float)
+        uv = project_points(pts, T, meta["intrinsic"], meta["distortion"]).astype(int)
+        for k, col in zip(range(1, 4), ((255, 0, 0), (0, 255, 0), (0, 80, 255))):
+            cv2.line(img, tuple(uv[0]), tuple(uv[k]), col, 2, cv2.LINE_AA)
+        name = meta.get("object_names", {}).get(str(oid), str(oid))
+        cv2.putText(img, name, tuple(uv[0] + [4, -4]), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+    return img
+
+
+def contact_sheet(spec: Spec, name: str, out: Path, n: int = 6, cols: int = 3, tile_w: int = 640) -> None:
+    from synth.pipeline import FrameProducer, plan_frames
+    prod = FrameProducer(spec, name)
+    tasks = plan_frames(spec, None)
+    idx = np.linspace(0, len(tasks) - 1, min(n, len(tasks))).round().astype(int)
+    tiles = []
+    for i in idx:
+        s, f = tasks[i]
+        rec = prod.produce(s, f)
+        img = annotate(rec.color, rec.label, rec.meta())
+        depth = rec.depth_mm.astype(np.float32)
+        dv = np.zeros_like(img)
+        valid = depth > 0
+        if valid.any():
+            lo, hi = np.percentile(depth[valid], [1, 99])
+            norm = np.clip((depth - lo) / max(hi - lo, 1), 0, 1)
+            dv = cv2.applyColorMap((255 - norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1]
+            dv[~valid] = 0
+        h = int(img.shape[0] * tile_w / img.shape[1])
+        tile = cv2.resize(img, (tile_w, h), interpolation=cv2.INTER_AREA)
+        iw, ih = tile_w // 3, h // 3           # depth inset, bottom right
+        tile[h - ih:, tile_w - iw:] = cv2.resize(dv, (iw, ih), interpolation=cv2.INTER_NEAREST)
+        cv2.putText(tile, f"scene {s} frame {f}", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
+        tiles.append(tile)
+    prod.close()
+    while len(tiles) % cols:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.hstack(tiles[i:i + cols]) for i in range(0, len(tiles), cols)]
+    sheet = np.vstack(rows)
+    ok, buf = cv2.imencode(".png", sheet[:, :, ::-1])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, buf.tobytes())
