@@ -28,6 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="units of an OBJ/PLY (default: detect from the size)")
     p.add_argument("--max-faces", type=int, default=2_000_000, help="refuse larger inputs")
     p.add_argument("--seed", type=int, default=0, help="seed for surface sampling")
+    p.add_argument("--close-method", choices=("auto", "wrap"), default="auto",
+                   help="auto: fill holes, alpha wrap where that fails; wrap: always alpha wrap")
     p.add_argument("--register", type=Path, metavar="LIBRARY", help="also add the result to this library")
     p.set_defaults(func=run_repair)
 
@@ -44,7 +46,7 @@ def run_repair(args: argparse.Namespace) -> int:
 
     opts = RepairOptions(target_faces=args.target_faces, texture_size=args.texture_size,
                          points=args.points, keep_support=args.keep_support, units=args.units,
-                         max_faces=args.max_faces, seed=args.seed)
+                         max_faces=args.max_faces, seed=args.seed, close_method=args.close_method)
     if args.register is not None:
         from synth.meshfix.library import read_classes
 

@@ -207,22 +207,26 @@ def surface_colors(mesh: ScanMesh, face_idx: np.ndarray, bary: np.ndarray) -> np
 
 
 def closest_points(
-    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, k: int = 16
+    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, k: int = 24,
+    rng: np.random.Generator | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Approximate closest points on a triangle mesh.
+    """Closest points on a triangle mesh (exact distance to the candidate triangles).
 
-    Candidates are the ``k`` triangles with the nearest centroids; the exact
-    point-triangle distance is evaluated for each (vectorised).  Accurate for dense
-    scan meshes, whose triangles are small compared to the query spread.
+    Candidates are the faces of the ``k`` nearest surface samples (every face's
+    centroid plus area-uniform samples, so large triangles are found too); the exact
+    point-triangle distance is evaluated for each, vectorised.
     Returns (distance (n,), face index (n,), barycentrics (n, 3)).
     """
     from scipy.spatial import cKDTree
 
+    rng = rng or np.random.default_rng(0)
     tri = vertices[faces]
-    tree = cKDTree(tri.mean(axis=1))
-    k = min(k, len(faces))
+    extra, extra_f, _ = sample_surface(vertices, faces, max(4 * len(faces), 60_000), rng)
+    tree = cKDTree(np.vstack([tri.mean(axis=1), extra]))
+    owner = np.concatenate([np.arange(len(faces)), extra_f])
+    k = min(k, len(owner))
     _, cand = tree.query(points, k=k)
-    cand = cand.reshape(len(points), k)
+    cand = owner[cand.reshape(len(points), k)]
     best_d = np.full(len(points), np.inf)
     best_f = np.zeros(len(points), dtype=np.int64)
     best_b = np.zeros((len(points), 3))

@@ -53,6 +53,8 @@ class RepairOptions:
     seed: int = 0
     deviation_samples: int = 30_000
     render: bool = True
+    #: "auto": fill holes, alpha wrap only where that fails; "wrap": always alpha wrap
+    close_method: str = "auto"
 
 
 @dataclass
@@ -286,7 +288,8 @@ def _repair_into(input_path: Path, out: Path, work: Path, name: str, opts: Repai
         new_area = sum(r.info.get("new_area", 0.0) for r in records if r.name == "close_holes" and r.ok)
         method = "clean + decimate + close holes"
 
-        state, method, extra_area = _finish_topology(runner, timer, state, target, method)
+        state, method, extra_area = _finish_topology(runner, timer, state, target, method,
+                                                     force_wrap=opts.close_method == "wrap")
         new_area += extra_area
         result_metrics = mesh_metrics(runner, state)
         if not is_clean(result_metrics):
@@ -420,7 +423,8 @@ def _fix_loop(runner: ChildRunner, timer: _Timer, state: MeshState, target: int,
             steps = ([("decimate", {"target": target})] if m.faces > target else
                      [("subdivide", {"target": target}), ("decimate", {"target": target})])
         else:
-            steps = [("remove_self_intersections", {}), ("repair_non_manifold", {}), ("remove_flaps", {}),
+            steps = [("remove_self_intersections", {"dilate": attempt}), ("repair_non_manifold", {}),
+                     ("remove_flaps", {}),
                      ("keep_large_components", {"min_fraction": 1.0}), ("orient", {}), ("close_holes", {})]
         state, records = runner.run_steps(state, steps)
         _add_records(timer, [_rename(r, f"{r.name}#{tag}{attempt + 1}") for r in records])
@@ -430,23 +434,26 @@ def _fix_loop(runner: ChildRunner, timer: _Timer, state: MeshState, target: int,
 
 
 def _finish_topology(runner: ChildRunner, timer: _Timer, state: MeshState, target: int,
-                     method: str) -> tuple[MeshState, str, float]:
+                     method: str, force_wrap: bool = False) -> tuple[MeshState, str, float]:
     """Make the closed mesh clean and at the target size, falling back to an alpha wrap."""
     closed_state = state
-    fixed, extra_area, m = _fix_loop(runner, timer, state, target, 3, "fix")
-    if is_clean(m) and abs(m.faces - target) <= 0.05 * target:
-        return fixed, method, extra_area
+    extra_area = 0.0
+    fixed = state
+    if not force_wrap:
+        fixed, extra_area, m = _fix_loop(runner, timer, state, target, 3, "fix")
+        if is_clean(m) and abs(m.faces - target) <= 0.05 * target:
+            return fixed, method, extra_area
 
     # fallback: alpha wrap of the hole-closed surface (closed, two-manifold, no
     # self-intersections by construction), then decimate to the target
-    for alpha, offset in ((0.6, 0.05), (1.0, 0.08), (2.0, 0.15)):
+    for alpha, offset in ((1.0, 0.08), (2.0, 0.15), (0.6, 0.05)):
         wrapped, records = runner.run_steps(closed_state, [
             ("alpha_wrap", {"alpha_pct": alpha, "offset_pct": offset}), ("decimate", {"target": target}),
             ("orient", {})])
         _add_records(timer, records)
         if not all(r.ok for r in records):
             continue
-        wrapped, _, m = _fix_loop(runner, timer, wrapped, target, 2, f"wrap{alpha}-")
+        wrapped, _, m = _fix_loop(runner, timer, wrapped, target, 3, f"wrap{alpha}-")
         if is_clean(m) and abs(m.faces - target) <= 0.05 * target:
             return wrapped, f"alpha wrap fallback (alpha {alpha}% of diagonal, offset {offset}%)", extra_area
     return fixed, method, extra_area

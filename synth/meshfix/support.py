@@ -85,13 +85,15 @@ def find_support(mesh: ScanMesh, rng: np.random.Generator, hypotheses: int = 96
         pts = v[np.unique(f[obj])] @ basis
         if len(pts) < 4:
             continue
-        from scipy.spatial import Delaunay, QhullError
+        from scipy.spatial import ConvexHull, QhullError
 
         try:
-            hull = Delaunay(pts)
+            hull = ConvexHull(pts)
         except QhullError:
             continue
-        inside = hull.find_simplex(c[inl] @ basis) >= 0
+        q = c[inl] @ basis
+        # inside the footprint's convex hull (half-plane test), with a tolerance
+        inside = (q @ hull.equations[:, :2].T + hull.equations[:, 2] <= tol).all(axis=1)
         outside_fraction = float(area[inl][~inside].sum() / area[inl].sum())
         if outside_fraction < 0.25:
             continue  # coplanar faces within the footprint: the object's own face

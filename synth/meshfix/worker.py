@@ -169,7 +169,9 @@ def step_repair_non_manifold(ms, **_: Any) -> dict[str, Any]:
             "non_manifold_vertices_left": int(topo["non_two_manifold_vertices"])}
 
 
-def step_remove_self_intersections(ms, rounds: int = 3, **_: Any) -> dict[str, Any]:
+def step_remove_self_intersections(ms, rounds: int = 3, dilate: int = 0, **_: Any) -> dict[str, Any]:
+    """Delete self-intersecting faces (and ``dilate`` rings around them, so that the hole
+    left behind is re-triangulated differently when it is closed again)."""
     removed = 0
     found = 0
     for _ in range(rounds):
@@ -178,6 +180,9 @@ def step_remove_self_intersections(ms, rounds: int = 3, **_: Any) -> dict[str, A
         found = found or n
         if n == 0:
             break
+        for _ in range(dilate):
+            ms.apply_selection_dilatation()
+        n = int(ms.current_mesh().selected_face_number())
         ms.meshing_remove_selected_faces()
         ms.meshing_remove_unreferenced_vertices()
         removed += n
@@ -232,7 +237,7 @@ def step_decimate(ms, target: int, preserve_topology: bool = True, **_: Any) -> 
     if before > target:
         ms.meshing_decimation_quadric_edge_collapse(
             targetfacenum=int(target), qualitythr=0.3, preserveboundary=True, boundaryweight=1.0,
-            preservetopology=bool(preserve_topology), optimalplacement=True, planarquadric=True,
+            preservetopology=bool(preserve_topology), optimalplacement=True, planarquadric=False,
             autoclean=True)
         ms.meshing_remove_unreferenced_vertices()
     return {"faces_before": int(before), "faces": int(ms.current_mesh().face_number())}

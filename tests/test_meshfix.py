@@ -1,0 +1,425 @@
+"""Tests of `synth repair` / `synth add-object` (synth.meshfix) on real and generated scans.
+
+Every repair runs through the real command line (`python -m synth.cli`) in a fresh
+process; assertions are on measured numbers: the written OBJ is re-read and checked
+independently of the report (manifoldness, winding, components, UVs, volume), distances
+and texture PSNR come from the report and are cross-checked where cheap.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from synth.meshfix.io import load_obj
+from synth.meshfix.mesh import (
+    ScanMesh, connected_components, edge_stats, sample_surface, signed_volume, weld,
+)
+from synth.meshfix.synthetic import Defects, box_mesh, can_mesh, make_box_scan, make_can_scan
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
+
+
+def sample_meshes() -> Path:
+    """PyMeshLab's bundled real scans, found without importing pymeshlab here."""
+    out = subprocess.run([PY, "-c", "import pymeshlab, os; print(os.path.dirname(pymeshlab.__file__))"],
+                         capture_output=True, text=True, check=True)
+    return Path(out.stdout.strip()) / "tests" / "sample_meshes"
+
+
+def synth_cli(*args: str | Path) -> subprocess.CompletedProcess:
+    return subprocess.run([PY, "-m", "synth.cli", *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
+
+
+def repair(src: Path, out: Path, *extra: str) -> dict:
+    proc = synth_cli("repair", src, "--out", out, *extra)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads((out / "report.json").read_text())
+
+
+def check_output_mesh(out: Path, name: str) -> ScanMesh:
+    """Re-read the written OBJ and check the closed-manifold contract independently."""
+    for f in (f"{name}.obj", f"{name}.mtl", f"{name}.png", "points.xyz", "model_info.json",
+              "report.json", "before_after.png"):
+        assert (out / f).is_file(), f
+    mesh = load_obj(out / f"{name}.obj")
+    assert mesh.texture is not None and mesh.wedge_uv is not None  # every face has UVs
+    assert mesh.wedge_uv.shape == (mesh.n_faces, 3, 2)
+    assert np.isfinite(mesh.wedge_uv).all() and mesh.wedge_uv.min() >= 0 and mesh.wedge_uv.max() <= 1
+    welded, _ = weld(mesh)
+    es = edge_stats(welded.faces)
+    assert es["boundary_edges"] == 0 and es["non_manifold_edges"] == 0
+    assert es["consistently_oriented"]
+    n_comp, _ = connected_components(welded.faces, welded.n_vertices)
+    assert n_comp == 1
+    assert signed_volume(welded.vertices, welded.faces) > 0
+    return welded
+
+
+def check_report_topology(rep: dict) -> None:
+    o = rep["output"]
+    assert o["watertight"] and o["two_manifold"] and o["consistently_oriented"]
+    assert o["components"] == 1 and o["boundary_edges"] == 0 and o["holes"] == 0
+    assert o["non_manifold_edges"] == 0 and o["non_manifold_vertices"] == 0
+    assert o["self_intersecting_faces"] == 0
+    assert o["volume"] > 0
+    assert all(rep["acceptance"].values()), rep["acceptance"]
+
+
+def exact_distances(points: np.ndarray, mesh: ScanMesh) -> np.ndarray:
+    """Exact point-to-surface distances (trimesh + rtree), independent of synth's code."""
+    import trimesh
+
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    _, d, _ = trimesh.proximity.closest_point(tm, points)
+    return d
+
+
+def bbox_rel_error(rep: dict) -> np.ndarray:
+    """Per-axis bbox error of output vs input (mapped by input_to_output), / input diagonal."""
+    i, o = rep["input"], rep["output"]
+    diag = i["diagonal"]
+    lo = np.abs(np.subtract(o["bbox_min"], i["bbox_min"]))
+    hi = np.abs(np.subtract(o["bbox_max"], i["bbox_max"]))
+    return np.maximum(lo, hi) / diag
+
+
+# --------------------------------------------------------------- generated scans
+
+
+@pytest.fixture(scope="module")
+def can_scan(tmp_path_factory):
+    """Polycam-like can: mm, absolute texture paths, table, fragments, all defects."""
+    folder = tmp_path_factory.mktemp("can")
+    scan = make_can_scan(folder, np.random.default_rng(7), units="mm")
+    out = folder / "out"
+    rep = repair(scan.path, out, "--target-faces", "4000", "--texture-size", "512", "--points", "5000")
+    return scan, out, rep
+
+
+def test_can_scan_is_closed_manifold_and_textured(can_scan):
+    scan, out, rep = can_scan
+    # the input really had every defect
+    i = rep["input"]
+    assert i["components"] > 1 and i["boundary_edges"] > 100
+    assert i["non_manifold_edges"] > 0 and i["non_manifold_vertices"] > 0
+    assert i["self_intersecting_faces"] > 0 and not i["consistently_oriented"]
+    steps = {s["name"]: s for s in rep["steps"]}
+    assert steps["weld_uv_seams"]["info"]["vertices_merged"] > 100
+    assert steps["clean_duplicates"]["info"]["faces_removed"] >= 25
+    check_report_topology(rep)
+    welded = check_output_mesh(out, "can")
+    assert abs(welded.n_faces - 4000) <= 0.05 * 4000
+    assert rep["texture"]["psnr_db"] >= 28
+    assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
+    assert rep["new_surface_area"] > 0.8 * np.pi * 0.04**2  # the big hole underneath was capped
+
+
+def test_can_scan_units_support_and_frame(can_scan):
+    scan, out, rep = can_scan
+    assert rep["units"]["scale_to_metres"] == 0.001 and "mm" in rep["units"]["input_units"]
+    assert rep["support_removed"]["found"]
+    assert abs(abs(rep["support_removed"]["normal"][2]) - 1) < 1e-3
+    assert rep["fragments_removed"]["removed_components"] == 3
+    # object, not table: true can is 80 x 80 x 120 mm
+    ext = np.array(rep["output"]["extents"])
+    np.testing.assert_allclose(ext, [0.08, 0.08, 0.12], rtol=0.005)
+    # input_to_output: mm -> m, recentred at the bbox centre (can spans z 0..120 mm)
+    t = np.array(rep["input_to_output"])
+    np.testing.assert_allclose(t[:3, :3], 0.001 * np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(t[:3, 3], [0, 0, -0.06], atol=5e-4)
+    info = json.loads((out / "model_info.json").read_text())
+    assert info["suggested_symmetry"] == "cylinder"
+    assert info["symmetries_continuous"][0]["axis"] == [0.0, 0.0, 1.0]
+    assert info["faces"] == rep["output"]["faces"]
+    assert abs(info["diameter"] - np.hypot(0.08, 0.12)) < 0.002
+    np.testing.assert_allclose(info["centre"], 0, atol=1e-9)
+
+
+def test_can_points_lie_on_output_surface(can_scan):
+    _, out, rep = can_scan
+    pts = np.loadtxt(out / "points.xyz")
+    assert pts.shape == (5000, 3)
+    mesh = load_obj(out / "can.obj")
+    d = exact_distances(pts, mesh)
+    assert d.max() < 1e-5  # points.xyz is written with 1 um precision
+    # and the output lies on the true can (r = 40 mm, z in [-60, 60] mm after recentring)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    on_side = np.abs(pts[:, 2]) < 0.055
+    assert np.abs(r[on_side] - 0.04).mean() < 2e-4
+
+
+def test_can_deviation_cross_check(can_scan, tmp_path):
+    """Independent check of the reported input->output mean distance."""
+    scan, out, rep = can_scan
+    result = load_obj(out / "can.obj")
+    v, _, f, info = can_mesh(support=False, bottom=True)
+    truth, _ = weld(ScanMesh(v - [0, 0, 0.06], f))
+    pts, _, _ = sample_surface(truth.vertices, truth.faces, 20000, np.random.default_rng(0))
+    d = exact_distances(pts, result)
+    diag = np.linalg.norm([0.08, 0.08, 0.12])
+    assert d.mean() <= 0.002 * diag
+    assert np.percentile(d, 95) <= 0.01 * diag
+
+
+@pytest.fixture(scope="module")
+def box_glb(tmp_path_factory):
+    """Y-up GLB box, closed but for small holes; seams, duplicates, fins, bow-ties, fragments."""
+    folder = tmp_path_factory.mktemp("box")
+    scan = make_box_scan(folder, np.random.default_rng(3), fmt="glb")
+    out = folder / "out"
+    rep = repair(scan.path, out, "--target-faces", "3000", "--texture-size", "512", "--points", "2000")
+    return scan, out, rep
+
+
+def test_box_glb_y_up_to_z_up(box_glb):
+    scan, out, rep = box_glb
+    check_report_topology(rep)
+    welded = check_output_mesh(out, "box")
+    assert abs(welded.n_faces - 3000) <= 150
+    assert "Y-up" in rep["units"]["axes"]
+    np.testing.assert_allclose(rep["output"]["extents"], [0.10, 0.07, 0.05], rtol=0.005)
+    t = np.array(rep["input_to_output"])
+    np.testing.assert_allclose(t[:3, :3], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+    assert not rep["support_removed"]["found"]  # a box bottom is not a table
+    # the input's bbox includes fragments and fins; the object's true bbox is kept:
+    lo = np.array(rep["output"]["bbox_min"]) - t[:3, :3] @ [0, 0, 0] - t[:3, 3]
+    np.testing.assert_allclose(lo, [-0.05, -0.035, 0.0], atol=0.005 * np.linalg.norm([0.1, 0.07, 0.05]))
+    # closed but for small holes: no invented surface
+    assert rep["deviation_output_to_input"]["p95_rel_diag"] <= 0.01
+    assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
+    assert rep["texture"]["psnr_db"] >= 28
+    assert rep["new_surface_area"] < 0.01 * rep["output"]["area"]
+    info = json.loads((out / "model_info.json").read_text())
+    assert info["suggested_symmetry"] == "box" and len(info["symmetries_discrete"]) == 3
+
+
+def test_ply_vertex_colours_and_keep_support(tmp_path):
+    """PLY with vertex colours, a can on a table kept with --keep-support (cm units)."""
+    import trimesh
+
+    v, uv, f, _ = can_mesh(n_theta=64, n_z=24, n_r=6, support=False, bottom=False)
+    mesh, _ = weld(ScanMesh(v * 100.0, f))  # cm
+    colors = np.clip(np.stack([128 + 100 * np.cos(np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0])),
+                               128 + 8 * mesh.vertices[:, 2] - 40, np.full(mesh.n_vertices, 90.0)], 1), 0, 255)
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=colors.astype(np.uint8), process=False)
+    src = tmp_path / "colored_can.ply"
+    tm.export(str(src))
+    rep = repair(src, tmp_path / "out", "--target-faces", "2000", "--texture-size", "256", "--keep-support")
+    check_report_topology(rep)
+    check_output_mesh(tmp_path / "out", "colored_can")
+    assert rep["units"]["scale_to_metres"] == 0.01
+    assert rep["support_removed"] == {"found": False, "skipped": True}
+    assert rep["texture"]["psnr_db"] >= 28
+    assert (bbox_rel_error(rep) <= 0.005).all()
+
+
+# ------------------------------------------------------------------ real scans
+
+
+def test_bunny10k_textured_real_scan(tmp_path):
+    """PyMeshLab's textured bunny (10k faces, 5 holes, cm): default texture size."""
+    src = sample_meshes() / "bunny10k_textured.obj"
+    rep = repair(src, tmp_path / "bunny", "--target-faces", "8000", "--name", "bunny")
+    check_report_topology(rep)
+    welded = check_output_mesh(tmp_path / "bunny", "bunny")
+    assert abs(welded.n_faces - 8000) <= 400
+    assert rep["input"]["holes"] == 5 and rep["input"]["boundary_edges"] == 109
+    assert rep["units"]["scale_to_metres"] == 0.01
+    assert (bbox_rel_error(rep) <= 0.005).all()
+    assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
+    assert rep["deviation_output_to_input"]["p95_rel_diag"] <= 0.01
+    assert rep["texture"]["psnr_db"] >= 28
+    assert 0 < rep["new_surface_area"] < 0.05 * rep["output"]["area"]
+    from PIL import Image
+
+    assert Image.open(tmp_path / "bunny" / "bunny.png").size == (2048, 2048)
+    names = [s["name"] for s in rep["steps"]]
+    assert names.index("decimate_texture") < names.index("close_holes") < names.index("parametrize_xatlas")
+
+
+def test_face000_range_scan(tmp_path):
+    """A real range scan: 166k faces, 22 components, non-manifold vertices, open surface."""
+    src = sample_meshes() / "rangemaps" / "face000.ply"
+    rep = repair(src, tmp_path / "face", "--target-faces", "5000", "--texture-size", "256")
+    assert rep["input"]["faces"] == 166259 and rep["input"]["non_manifold_vertices"] > 0
+    check_report_topology(rep)
+    welded = check_output_mesh(tmp_path / "face", "face000")
+    assert abs(welded.n_faces - 5000) <= 250
+    assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
+    assert rep["texture"]["psnr_db"] is None  # no colour in the input: constant texture
+    assert rep["unsupported_surface_area"] > 0  # closing an open surface invents area; reported
+
+
+# ------------------------------------------------------------------ bad input
+
+
+def _ply_header_claiming(path: Path, faces: int) -> None:
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+              f"property float y\nproperty float z\nelement face {faces}\n"
+              "property list uchar int vertex_indices\nend_header\n").encode()
+    body = struct.pack("<9f", 0, 0, 0, 1, 0, 0, 0, 1, 0) + struct.pack("<B3i", 3, 0, 1, 2)
+    path.write_bytes(header + body)
+
+
+def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
+    cases: dict[str, tuple[Path, str]] = {}
+    cases["missing"] = (tmp / "nope.obj", "no such file")
+    (tmp / "empty.obj").write_text("")
+    cases["empty"] = (tmp / "empty.obj", "empty file")
+    (tmp / "notmesh.obj").write_text("hello, this is not a mesh\n")
+    cases["not_a_mesh"] = (tmp / "notmesh.obj", "no 'v' lines")
+    (tmp / "nofaces.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    cases["no_faces"] = (tmp / "nofaces.obj", "no faces")
+    (tmp / "notex.mtl").write_text("newmtl m\nmap_Kd /Volumes/scan/missing_texture.jpg\n")
+    (tmp / "notex.obj").write_text("mtllib notex.mtl\nv 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
+                                   "usemtl m\nf 1/1 2/2 3/3\n")
+    cases["missing_texture"] = (tmp / "notex.mtl", "map_Kd: texture '/Volumes/scan/missing_texture.jpg' not found")
+    _ply_header_claiming(tmp / "huge.ply", 5_000_000)
+    cases["five_million_faces"] = (tmp / "huge.ply", "5,000,000 faces")
+    (tmp / "giant.obj").write_text("v 0 0 0\nv 1e6 0 0\nv 0 1e6 0\nf 1 2 3\n")
+    cases["implausible_size"] = (tmp / "giant.obj", "implausible")
+    (tmp / "mesh.stl").write_text("solid x\nendsolid x\n")
+    cases["unsupported"] = (tmp / "mesh.stl", "unsupported extension")
+    (tmp / "garbage.glb").write_bytes(b"\x00\x01binary junk" * 10)
+    cases["bad_glb"] = (tmp / "garbage.glb", "not a glTF")
+    return cases
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "not_a_mesh", "no_faces", "missing_texture",
+                                  "five_million_faces", "implausible_size", "unsupported", "bad_glb"])
+def test_bad_input_one_line_exit_2_nothing_written(tmp_path, case):
+    named, expect = _bad_inputs(tmp_path)[case]
+    src = tmp_path / "notex.obj" if case == "missing_texture" else named  # the error names the MTL
+    out = tmp_path / "result"
+    before = set(os.listdir(tmp_path))
+    proc = synth_cli("repair", src, "--out", out)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith("synth: error: ")
+    assert named.name in lines[0] and expect in lines[0], lines[0]
+    assert not out.exists()
+    assert set(os.listdir(tmp_path)) == before  # no temp dir left beside DIR
+
+
+def test_five_million_face_file_refused_before_loading(tmp_path):
+    """A real (numpy-written) 5M-face binary PLY is refused from its header, quickly."""
+    import time
+
+    n = 5_000_000
+    path = tmp_path / "big.ply"
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+              f"property float y\nproperty float z\nelement face {n}\n"
+              "property list uchar int vertex_indices\nend_header\n").encode()
+    faces = np.zeros(n, dtype=[("n", "u1"), ("i", "<i4", 3)])
+    faces["n"] = 3
+    faces["i"] = [0, 1, 2]
+    with open(path, "wb") as fh:
+        fh.write(header)
+        fh.write(np.array([0, 0, 0, 0.1, 0, 0, 0, 0.1, 0], "<f4").tobytes())
+        fh.write(faces.tobytes())
+    t0 = time.perf_counter()
+    proc = synth_cli("repair", path, "--out", tmp_path / "o")
+    assert proc.returncode == 2 and "5,000,000 faces" in proc.stderr
+    assert time.perf_counter() - t0 < 10
+
+
+# --------------------------------------------------------------------- library
+
+
+def test_add_object_and_register(tmp_path, box_glb):
+    _, out, _ = box_glb
+    lib = tmp_path / "library"
+    proc = synth_cli("add-object", out, "--library", lib)
+    assert proc.returncode == 0, proc.stderr
+    assert (lib / "classes.txt").read_text().splitlines() == ["box"]
+    obj_dir = lib / "objects" / "box"
+    for f in ("box.obj", "box.mtl", "box.png", "points.xyz", "model_info.json"):
+        assert (obj_dir / f).is_file()
+    # duplicate refused, library unchanged
+    proc = synth_cli("add-object", out, "--library", lib)
+    assert proc.returncode == 2 and "already in the library" in proc.stderr
+    assert (lib / "classes.txt").read_text().splitlines() == ["box"]
+    # a second name: id 2, files renamed and the OBJ/MTL references follow
+    proc = synth_cli("add-object", out, "--library", lib, "--name", "box_b")
+    assert proc.returncode == 0 and "id 2" in proc.stdout
+    assert (lib / "classes.txt").read_text().splitlines() == ["box", "box_b"]
+    b = lib / "objects" / "box_b"
+    assert "mtllib box_b.mtl" in (b / "box_b.obj").read_text()
+    assert "map_Kd box_b.png" in (b / "box_b.mtl").read_text()
+    assert json.loads((b / "model_info.json").read_text())["name"] == "box_b"
+    mesh = load_obj(b / "box_b.obj")
+    assert mesh.texture is not None and mesh.n_faces > 2000
+    assert not [p for p in (lib / "objects").iterdir() if p.name.startswith(".tmp")]
+
+
+def test_repair_register_flag(tmp_path):
+    rng = np.random.default_rng(11)
+    scan = make_box_scan(tmp_path, rng, name="crate", fmt="obj",
+                         defects=Defects(support=False, bottom_hole=False, small_holes=2, fragments=0,
+                                         duplicate_faces=5, fins=0, bowties=0, needles=2, crossing_face=False))
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    (lib / "classes.txt").write_text("mug\n")
+    (lib / "objects" / "mug").mkdir(parents=True)
+    proc = synth_cli("repair", scan.path, "--out", tmp_path / "crate_out", "--target-faces", "2000",
+                     "--texture-size", "256", "--register", lib)
+    assert proc.returncode == 0, proc.stderr
+    assert "id 2" in proc.stdout
+    rep = json.loads((tmp_path / "crate_out" / "report.json").read_text())
+    check_report_topology(rep)
+    assert (bbox_rel_error(rep) <= 0.005).all()  # closed but for small holes: bbox kept
+    assert rep["deviation_output_to_input"]["p95_rel_diag"] <= 0.01
+    assert (lib / "classes.txt").read_text().splitlines() == ["mug", "crate"]
+    assert (lib / "objects" / "crate" / "crate.obj").is_file()
+
+
+# ---------------------------------------------------------------- unit-level
+
+
+def test_weld_closes_uv_seams():
+    v, uv, f, _ = box_mesh(n=8)
+    raw = ScanMesh(v, f)
+    assert edge_stats(f)["boundary_edges"] > 0
+    welded, merged = weld(raw)
+    assert merged > 0
+    assert edge_stats(welded.faces)["boundary_edges"] == 0
+    assert connected_components(welded.faces, welded.n_vertices)[0] == 1
+
+
+def test_choose_units():
+    from synth.errors import SynthError
+    from synth.meshfix.pipeline import choose_units
+
+    assert choose_units(0.3, "obj", "auto", "a.obj")[0] == 1.0
+    assert choose_units(25.0, "obj", "auto", "a.obj")[0] == 0.01  # bunny: cm
+    assert choose_units(150.0, "obj", "auto", "a.obj")[0] == 0.001  # 15 cm in mm
+    with pytest.raises(SynthError, match="glTF is metric"):
+        choose_units(150.0, "gltf", "auto", "a.glb")
+    with pytest.raises(SynthError, match="implausible"):
+        choose_units(0.0001, "obj", "auto", "a.obj")
+
+
+def test_support_detection_keeps_closed_box_and_finds_table():
+    from synth.meshfix.support import find_support
+
+    rng = np.random.default_rng(0)
+    v, uv, f, _ = box_mesh(n=10)
+    box, _ = weld(ScanMesh(v, f))
+    assert find_support(box, rng) is None
+    v, uv, f, _ = can_mesh(n_theta=48, n_z=12, n_r=4, support=True)
+    can, _ = weld(ScanMesh(v, f))
+    found = find_support(can, rng)
+    assert found is not None
+    point, normal, outside, remove = found
+    assert abs(normal[2]) > 0.999 and abs(point[2]) < 1e-6 and outside > 0.5
