@@ -68,3 +68,9 @@ def create_sensor(name: str, **params) -> Sensor:
     if name not in SENSORS:
         raise SynthError(f"sensor: unknown sensor {name!r} (choose from {', '.join(SENSORS)})")
     return SENSORS[name](**params)
+
+
+# The physical sensor models register themselves here (Azure Kinect modes, iPhone LiDAR).
+from synth.sensors import azure_kinect as _models  # noqa: E402
+
+_models.register(SENSORS)

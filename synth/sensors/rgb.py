@@ -1,0 +1,82 @@
+"""Colour sensor effects: exposure and white-balance variation, motion blur, shot + read noise.
+
+Applied to the rendered (sRGB, gamma 2 like the raster backend) colour image, in linear light.
+The noise follows the lighting: a dimmer scene makes the camera's auto exposure raise its
+analogue gain, so the same photo-electron noise is amplified (``gain = clip(light_ref /
+scene_light, 1, max_gain)`` times a per-preset factor). JPEG compression itself is the writer's
+job (``outputs.jpeg_quality``); ``jpeg_quality`` here adds an extra pre-compression pass.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from synth.scene import FrameScene
+
+
+@dataclass
+class RGBParams:
+    enabled: bool = True
+    full_well_e: float = 6000.0        # photo-electrons at white (gain 1)
+    read_noise_e: float = 3.0          # read noise, electrons rms
+    light_ref: float = 1.25            # scene light giving gain 1 (one light of intensity 1 + ambient 0.25)
+    max_gain: float = 8.0
+    preset_gain: dict | None = None    # extra gain per lighting preset
+    exposure_jitter: float = 0.05      # std of log exposure
+    wb_jitter: float = 0.03            # std of log red/blue gains (green fixed)
+    motion_blur_px: float = 0.0        # blur length in pixels (0 = off)
+    motion_blur_angle_deg: float | None = None   # None: random per frame
+    jpeg_quality: int = 0              # 0 = off; else an extra JPEG round trip at this quality
+
+
+DEFAULT_PRESET_GAIN = {"normal": 1.0, "dim": 1.5, "dark": 2.5}
+
+
+def scene_light(scene: FrameScene) -> float:
+    lights = sum(float(L.intensity) * max(L.colour) for L in scene.lights)
+    return lights + float(scene.environment.ambient)
+
+
+def analogue_gain(scene: FrameScene, p: RGBParams) -> float:
+    g = np.clip(p.light_ref / max(scene_light(scene), 1e-6), 1.0, p.max_gain)
+    presets = DEFAULT_PRESET_GAIN | (p.preset_gain or {})
+    return float(g * presets.get(scene.lighting_preset, 1.0))
+
+
+def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    if not p.enabled:
+        return rgb, {}
+    gain = analogue_gain(scene, p)
+    expo = float(np.exp(rng.normal(0.0, p.exposure_jitter))) if p.exposure_jitter else 1.0
+    wb = np.exp(rng.normal(0.0, p.wb_jitter, 3)) if p.wb_jitter else np.ones(3)
+    wb[1] = 1.0
+    lin = (rgb.astype(np.float32) * (1.0 / 255.0)) ** 2
+    lin *= (expo * wb).astype(np.float32)
+    extra = {"analogue_gain": round(gain, 4), "exposure": round(expo, 4), "white_balance": [round(float(x), 4) for x in wb]}
+    if p.motion_blur_px and p.motion_blur_px > 0:
+        ang = p.motion_blur_angle_deg if p.motion_blur_angle_deg is not None else float(rng.uniform(0, 180))
+        n = int(np.ceil(p.motion_blur_px)) | 1
+        k = np.zeros((n, n), np.float32)
+        c = n // 2
+        t = np.linspace(-p.motion_blur_px / 2, p.motion_blur_px / 2, 4 * n)
+        a = np.radians(ang)
+        xs = np.clip(np.rint(c + t * np.cos(a)).astype(int), 0, n - 1)
+        ys = np.clip(np.rint(c + t * np.sin(a)).astype(int), 0, n - 1)
+        np.add.at(k, (ys, xs), 1.0)
+        k /= k.sum()
+        lin = cv2.filter2D(lin, -1, k, borderType=cv2.BORDER_REFLECT)
+        extra["motion_blur"] = {"length_px": p.motion_blur_px, "angle_deg": round(ang, 2)}
+    # shot + read noise in electrons, amplified by the gain
+    fw = p.full_well_e / gain
+    e = np.clip(lin, 0, 1) * fw
+    sigma = np.sqrt(e + p.read_noise_e ** 2)
+    e += sigma * rng.standard_normal(e.shape, dtype=np.float32)
+    out = np.sqrt(np.clip(e / fw, 0, 1)) * 255.0
+    out = np.rint(out).astype(np.uint8)
+    if p.jpeg_quality:
+        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(p.jpeg_quality)])
+        out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    return out, extra

@@ -1,0 +1,244 @@
+"""Amplitude-modulated continuous-wave time-of-flight (850 nm) noise, in the depth camera frame.
+
+Everything is driven by the returned signal of each pixel (in units of the depth engine's
+validity threshold, so S = 1 is "just enough"):
+
+    S = G_mode * reflectivity * cos(incidence) / distance^2 * cos(ray angle)^vignetting
+
+``G_mode`` follows from the published operating range: a 15 % target at the far end of the range
+is exactly at threshold (``G = range_max^2 / 0.15``). With shot noise dominating, the radial
+noise is ``sigma = k * sqrt(S + B) / S`` (B: ambient IR plus read noise, same units) - roughly
+proportional to distance and to 1 / sqrt(reflectivity * cos(incidence)). ``k`` is set by one
+anchor: ``sigma_1m_mm`` at 1 m, 50 % reflectivity, head-on, in NFOV unbinned. The measured
+amplitude carries its own noise; a pixel is invalid when it falls below 1 (too little signal)
+or above ``saturation`` (IR saturated). See ``synth/sensors/README.md`` for every constant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from synth.sensors.camera import CameraModel
+
+REFERENCE_REFLECTIVITY = 0.15     # the published ranges hold for 15-95 % reflectivity
+
+
+@dataclass
+class DepthGeometry:
+    """Per-pixel constants of one depth camera mode: rays, FoV mask, render setup."""
+
+    camera: CameraModel
+    rays: np.ndarray          # (H, W, 3) float32, (x, y, 1) undistorted
+    ray_norm: np.ndarray      # (H, W) float32, |(x, y, 1)|: radial distance = Z * ray_norm
+    unit: np.ndarray          # (H, W, 3) float32 unit rays
+    cos_ray: np.ndarray       # (H, W) float32, cos of the angle to the optical axis
+    mask: np.ndarray          # (H, W) bool: illuminated and inside the lens model's validity
+    render_camera: CameraModel
+    map_x: np.ndarray         # nearest-neighbour remap from the pinhole render
+    map_y: np.ndarray
+
+
+def hexagon_mask(w: int, h: int, top_fraction: float) -> np.ndarray:
+    """NFOV's illuminated hexagon: points at mid-height of the left/right image borders, flat
+    top and bottom edges along the image's top/bottom rows of width ``top_fraction * w``."""
+    a = (1.0 - top_fraction) / 2.0
+    pts = np.array([[0, 0.5], [a, 0], [1 - a, 0], [1, 0.5], [1 - a, 1], [a, 1]], np.float64)
+    pts = pts * [w, h] - 0.5
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    inside = np.ones((h, w), bool)
+    for i in range(6):
+        p, q = pts[i], pts[(i + 1) % 6]
+        cross = (q[0] - p[0]) * (v - p[1]) - (q[1] - p[1]) * (u - p[0])
+        inside &= cross >= -1e-9
+    return inside
+
+
+def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float, top_fraction: float,
+                   metric_radius: float, render_scale: float = 1.0, max_render: int = 1600) -> DepthGeometry:
+    W, H = camera.width, camera.height
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    xd, yd = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
+    inside_model = np.hypot(xd, yd) <= metric_radius
+    # The rational model is only fitted inside the metric radius: undistort there only.
+    x = np.zeros_like(xd)
+    y = np.zeros_like(yd)
+    with np.errstate(all="ignore"):
+        xi, yi = camera.undistort_normalized(xd[inside_model], yd[inside_model])
+    bad = ~(np.isfinite(xi) & np.isfinite(yi))
+    xi[bad], yi[bad] = 0.0, 0.0
+    x[inside_model], y[inside_model] = xi, yi
+    inside_model[inside_model] = ~bad
+    rn = np.sqrt(x * x + y * y + 1.0)
+    ang = np.degrees(np.arccos(1.0 / rn))
+    if mask_kind == "hexagon":
+        mask = hexagon_mask(W, H, top_fraction)
+    else:
+        mask = ang <= half_angle_deg
+    mask &= inside_model
+    # A pinhole camera covering every masked pixel; nearest-neighbour maps into it.
+    f = render_scale * min(camera.fx, camera.fy)
+    xs, ys = x[mask], y[mask]
+    x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
+    f = min(f, (max_render - 4) / max(x1 - x0, y1 - y0))
+    rw = int(np.ceil((x1 - x0) * f)) + 4
+    rh = int(np.ceil((y1 - y0) * f)) + 4
+    rcx, rcy = -x0 * f + 2, -y0 * f + 2
+    pin = CameraModel(rw, rh, f, f, rcx, rcy, ())
+    mx = np.where(mask, x * f + rcx, -10).astype(np.float32)
+    my = np.where(mask, y * f + rcy, -10).astype(np.float32)
+    rays = np.dstack([x, y, np.ones_like(x)]).astype(np.float32)
+    unit = (rays / rn[..., None]).astype(np.float32)
+    return DepthGeometry(camera, rays, rn.astype(np.float32), unit, (1.0 / rn).astype(np.float32), mask, pin,
+                         np.round(mx), np.round(my))
+
+
+def crop(geom: DepthGeometry, r0: int, r1: int, c0: int, c1: int) -> DepthGeometry:
+    """The same camera restricted to rows r0:r1, columns c0:c1 (for fast region-of-interest work)."""
+    cam = geom.camera
+    sub = CameraModel(c1 - c0, r1 - r0, cam.fx, cam.fy, cam.cx - c0, cam.cy - r0, cam.distortion)
+    s = (slice(r0, r1), slice(c0, c1))
+    return DepthGeometry(sub, geom.rays[s], geom.ray_norm[s], geom.unit[s], geom.cos_ray[s], geom.mask[s],
+                         geom.render_camera, geom.map_x[s], geom.map_y[s])
+
+
+def resample(geom: DepthGeometry, img: np.ndarray) -> np.ndarray:
+    """Pinhole render -> the depth camera's (distorted) image, nearest neighbour, 0 outside."""
+    return cv2.remap(img, geom.map_x, geom.map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+@dataclass
+class ToFParams:
+    gain: float                  # G_mode (signal at 1 m, reflectivity 1, head-on, on axis)
+    k_mm: float                  # sigma = k * sqrt(S + B) / S
+    ambient: float               # B
+    amplitude_noise: float       # sigma_S = amplitude_noise * sqrt(S + B)
+    saturation: float            # S above this: saturated
+    vignetting: float            # exponent of cos(ray angle)
+    min_range_m: float
+    max_range_m: float | None
+    bias_mm: float
+    wiggle_mm: float
+    wiggle_period_m: float
+    edge_rel_threshold: float    # |second difference of 1/Z| / (1/Z) above this: a depth discontinuity
+    edge_gap_m: float            # gap that invalidates a mixed pixel with prob. 1 - 1/e, at 1 m
+    edge_distance_exponent: float
+    edge_gap_power: float
+    multipath_window: int        # px
+    multipath_bias_mm: float
+    multipath_invalid: float     # concavity strength above which the pixel is invalid
+    temporal_noise: bool = True
+    edge_filter: bool = True
+    multipath: bool = True
+
+
+@dataclass
+class ToFResult:
+    depth_m: np.ndarray          # (H, W) float32 Z in the depth camera, quantised to mm, 0 = invalid
+    reasons: dict[str, int]      # pixel counts per invalidation reason
+
+
+def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: np.ndarray, p: ToFParams,
+                 rng: np.random.Generator) -> ToFResult:
+    """Clean depth-camera Z (m), normals, 850 nm reflectivity -> noisy quantised Z (m)."""
+    H, W = Z.shape
+    Z = Z.astype(np.float32, copy=False)
+    present = (Z > 0) & geom.mask
+    d = Z * geom.ray_norm                                   # radial distance
+    un = geom.unit
+    cosi = np.abs(normals[..., 0] * un[..., 0] + normals[..., 1] * un[..., 1] + normals[..., 2] * un[..., 2])
+    inv_d2 = np.divide(1.0, d * d, out=np.zeros_like(d), where=present)
+    S = (p.gain * np.clip(refl, 0.0, None)) * cosi * inv_d2
+    if p.vignetting:
+        S *= geom.cos_ray ** p.vignetting
+
+    # --- mixed pixels at depth discontinuities (1/Z is affine on planes: its 2nd difference flags edges)
+    edge_invalid = np.zeros((H, W), bool)
+    d_out = d.copy()
+    n_edge = 0
+    if p.edge_filter:
+        iz = np.divide(1.0, Z, out=np.zeros_like(Z), where=present)
+        h2 = np.zeros_like(iz)
+        v2 = np.zeros_like(iz)
+        h2[:, 1:-1] = np.abs(iz[:, :-2] + iz[:, 2:] - 2 * iz[:, 1:-1])
+        v2[1:-1] = np.abs(iz[:-2] + iz[2:] - 2 * iz[1:-1])
+        edge = (np.maximum(h2, v2) > p.edge_rel_threshold * iz) & present
+        e = np.flatnonzero(edge)
+        n_edge = len(e)
+        if n_edge:
+            r, c = np.divmod(e, W)
+            zf = Z.ravel()
+            z0 = zf[e]
+            best = np.zeros(n_edge, np.float32)     # signed gap to the most different 4/8-neighbour
+            for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)):
+                rr = np.clip(r + dr, 0, H - 1)
+                cc = np.clip(c + dc, 0, W - 1)
+                zn = zf[rr * W + cc]
+                gap = np.where(zn > 0, zn - z0, np.inf)      # nothing behind: infinitely far, no return
+                take = np.abs(gap) > np.abs(best)
+                best = np.where(take, gap, best)
+            other_empty = ~np.isfinite(best)
+            de = d.ravel()[e]
+            Se = S.ravel()[e]
+            d_other = np.where(other_empty, de, de * (z0 + np.where(other_empty, 0, best)) / z0)
+            A_o = np.where(other_empty, 0.0, Se * (de / d_other) ** 2)
+            f = rng.uniform(0.5, 1.0, n_edge).astype(np.float32)      # footprint share of the pixel's own surface
+            w = (1 - f) * A_o / (f * Se + (1 - f) * A_o + 1e-12)
+            d_out.ravel()[e] = de + w * (d_other - de)
+            S.ravel()[e] = f * Se + (1 - f) * A_o
+            gapm = np.where(other_empty, 0.0, np.abs(best))
+            dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
+            p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
+            edge_invalid.ravel()[e] = rng.random(n_edge) < p_inv
+
+    # --- multipath in concave corners: converging normals (negative divergence), box-filtered
+    mp_invalid = None
+    bias = np.full((H, W), p.bias_mm, np.float32)
+    if p.wiggle_mm:
+        bias += p.wiggle_mm * np.sin((2 * np.pi / p.wiggle_period_m) * d)
+    if p.multipath and p.multipath_window > 1:
+        nx = np.where(present, normals[..., 0], 0).astype(np.float32)
+        ny = np.where(present, normals[..., 1], 0).astype(np.float32)
+        div = np.zeros((H, W), np.float32)
+        div[:, 1:-1] = (nx[:, 2:] - nx[:, :-2]) * 0.5
+        div[1:-1] += (ny[2:] - ny[:-2]) * 0.5
+        ok = present.copy()
+        ok[:, 1:-1] &= present[:, 2:] & present[:, :-2]
+        ok[1:-1] &= present[2:] & present[:-2]
+        if p.edge_filter:
+            ok &= ~cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        div[~ok] = 0
+        k = int(p.multipath_window)
+        conc = np.clip(-cv2.boxFilter(div, -1, (k, k), normalize=True) * (k / np.sqrt(2.0)), 0.0, 1.0)
+        bias += p.multipath_bias_mm * conc
+        mp_invalid = conc > p.multipath_invalid
+
+    # --- temporal noise and the measured amplitude
+    noise = rng.standard_normal((2, H, W), dtype=np.float32)
+    SB = np.sqrt(S + p.ambient)
+    Sm = S + (p.amplitude_noise * SB) * noise[1]
+    if p.temporal_noise:
+        sigma_mm = p.k_mm * SB / np.maximum(S, 1e-6)
+        d_out = d_out + (bias + sigma_mm * noise[0]) * 1e-3
+    else:
+        d_out = d_out + bias * 1e-3
+    Zn = d_out / geom.ray_norm
+
+    low = Sm < 1.0
+    sat = Sm > p.saturation
+    rng_bad = d < p.min_range_m - 1e-4
+    if p.max_range_m:
+        rng_bad |= d > p.max_range_m
+    bad = ~present | low | sat | rng_bad | edge_invalid
+    if mp_invalid is not None:
+        bad |= mp_invalid
+    out = np.rint(Zn * 1000.0)
+    out[bad] = 0
+    out = np.clip(out, 0, 65535) * 1e-3
+    reasons = {"outside_mask_or_empty": int((~present).sum()), "low_signal": int((low & present).sum()),
+               "saturated": int((sat & present).sum()), "range": int((rng_bad & present).sum()),
+               "mixed_pixel": int(edge_invalid.sum()), "edge_pixels": int(n_edge),
+               "multipath": int(mp_invalid.sum()) if mp_invalid is not None else 0}
+    return ToFResult(out.astype(np.float32), reasons)

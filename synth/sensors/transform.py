@@ -1,0 +1,177 @@
+"""Depth image -> colour camera, the way the Azure Kinect SDK computes "transformed depth".
+
+Every depth pixel is unprojected with the depth camera's model (precomputed undistorted rays),
+moved into the colour camera with the depth -> colour extrinsics and projected with the colour
+camera's model *including its lens distortion*. Each 2x2 block of depth pixels becomes a quad
+of two triangles rasterised into the colour image with barycentric (screen-space linear)
+interpolation of colour-camera Z and a z-buffer keeping the nearest surface. Quads with two or
+more invalid corners are dropped; a quad with exactly one invalid corner keeps the triangle of
+its three valid corners. There is no discontinuity test, so across valid edges triangles
+stretch, exactly like the SDK.
+
+The rasterisation is one OpenGL draw (moderngl; the raster backend's context when there is
+one, else a private headless context). The triangle list is built per frame from the validity
+mask with four precomputed index tables; the distortion is applied through a cached
+pinhole -> distorted lookup table sampled bilinearly (cv2.remap), which matches the exact
+model to well below 0.01 px.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+from synth.sensors.camera import CameraModel
+
+VERT = """
+#version 330
+uniform vec2 size;
+uniform float zfar;
+in vec3 in_v;            // colour pixel u, v (distorted), colour-camera Z (m)
+out float v_z;
+void main() {
+    v_z = in_v.z;
+    gl_Position = vec4((in_v.x + 0.5) / size.x * 2.0 - 1.0, (in_v.y + 0.5) / size.y * 2.0 - 1.0,
+                       in_v.z / zfar * 2.0 - 1.0, 1.0);
+}
+"""
+
+FRAG = """
+#version 330
+in float v_z;
+out float f_z;
+void main() { f_z = v_z; }
+"""
+
+LUT_MARGIN = 24   # pinhole pixels beyond the colour image's cover where the lookup table still holds
+
+
+class _DistortLUT:
+    """Pinhole pixel coordinates (of ``cam.render_camera()`` extended) -> distorted pixel coordinates."""
+
+    def __init__(self, cam: CameraModel):
+        pin = cam.render_camera()
+        m = LUT_MARGIN
+        self.fx, self.fy = pin.fx, pin.fy
+        self.cx, self.cy = pin.cx + m, pin.cy + m
+        w, h = pin.width + 2 * m, pin.height + 2 * m
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        xd, yd = cam.distort_normalized((u - self.cx) / self.fx, (v - self.cy) / self.fy)
+        self.map = np.dstack([cam.fx * xd + cam.cx, cam.fy * yd + cam.cy]).astype(np.float32)
+        self.size = (w, h)
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Normalised pinhole coordinates (2-D arrays) -> (H, W, 2) distorted pixels, NaN outside."""
+        mx = (x * self.fx + self.cx).astype(np.float32)
+        my = (y * self.fy + self.cy).astype(np.float32)
+        return cv2.remap(self.map, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=(np.nan, np.nan, np.nan, np.nan))
+
+
+_LUTS: dict[CameraModel, _DistortLUT] = {}
+
+
+def _own_context():
+    import moderngl
+    os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+    return moderngl.create_context(standalone=True, backend="egl")
+
+
+class DepthToColour:
+    """Transforms depth images of one depth camera into one colour camera (both fixed)."""
+
+    def __init__(self, rays: np.ndarray, R_colour_depth: np.ndarray, t_colour_depth: np.ndarray,
+                 colour: CameraModel, ctx=None, zfar: float = 30.0):
+        """``rays``: (H, W, 3) float32 depth-camera rays (x, y, 1) with Z = 1 (undistorted)."""
+        self.h, self.w = rays.shape[:2]
+        self.colour = colour
+        self.zfar = zfar
+        R = np.asarray(R_colour_depth, np.float64)
+        self.t = np.asarray(t_colour_depth, np.float64).astype(np.float32)
+        rr = rays.reshape(-1, 3).astype(np.float64) @ R.T
+        self.rr = [np.ascontiguousarray(rr[:, i].reshape(self.h, self.w), np.float32) for i in range(3)]
+        if colour.is_pinhole:
+            self.lut = None
+        else:
+            if colour not in _LUTS:
+                _LUTS[colour] = _DistortLUT(colour)
+            self.lut = _LUTS[colour]
+        # Index tables of the four triangle kinds per quad (a b / c d): abc, bdc, adc, abd.
+        W = self.w
+        a = (np.arange(self.h - 1)[:, None] * W + np.arange(W - 1)[None, :]).astype(np.uint32)
+        b, c, d = a + 1, a + W, a + W + 1
+        self.tri = [np.stack(k, -1) for k in ((a, b, c), (b, d, c), (a, d, c), (a, b, d))]
+        self._own = ctx is None
+        self.ctx = ctx if ctx is not None else _own_context()
+        self._gl_setup()
+
+    def _gl_setup(self):
+        ctx = self.ctx
+        W, H = self.colour.width, self.colour.height
+        self.prog = ctx.program(vertex_shader=VERT, fragment_shader=FRAG)
+        self.prog["size"].value = (float(W), float(H))
+        self.prog["zfar"].value = self.zfar
+        n = self.h * self.w
+        self.vbo = ctx.buffer(reserve=n * 12)
+        self.ibo = ctx.buffer(reserve=(self.h - 1) * (self.w - 1) * 2 * 12)
+        self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f", "in_v")], index_buffer=self.ibo,
+                                    index_element_size=4)
+        self.tex = ctx.texture((W, H), 1, dtype="f4")
+        self.zb = ctx.depth_renderbuffer((W, H))
+        self.fbo = ctx.framebuffer(color_attachments=[self.tex], depth_attachment=self.zb)
+
+    def vertices(self, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H*W, 3) float32 colour (u, v, Z) per depth pixel and its validity (H, W)."""
+        z = depth_m.astype(np.float32, copy=False)
+        X = z * self.rr[0] + self.t[0]
+        Y = z * self.rr[1] + self.t[1]
+        Z = z * self.rr[2] + self.t[2]
+        valid = (z > 0) & (Z > 1e-3)
+        iz = np.where(valid, 1.0 / np.where(valid, Z, 1.0), 0.0).astype(np.float32)
+        x, y = X * iz, Y * iz
+        out = np.empty((self.h, self.w, 3), np.float32)
+        if self.lut is None:
+            c = self.colour
+            out[..., 0] = c.fx * x + c.cx
+            out[..., 1] = c.fy * y + c.cy
+        else:
+            out[..., :2] = self.lut(x, y)
+            valid &= ~np.isnan(out[..., 0])
+        out[..., 2] = Z
+        return out.reshape(-1, 3), valid
+
+    def triangles(self, valid: np.ndarray) -> np.ndarray:
+        a, b = valid[:-1, :-1], valid[:-1, 1:]
+        c, d = valid[1:, :-1], valid[1:, 1:]
+        ab = a & b
+        dc = d & c
+        masks = (ab & c, b & dc, a & dc & ~b, ab & d & ~c)
+        return np.concatenate([t[m] for t, m in zip(self.tri, masks)])
+
+    def __call__(self, depth_m: np.ndarray) -> np.ndarray:
+        """Depth-camera Z (metres, 0 = invalid) -> colour-camera Z (metres, 0 = no depth)."""
+        import moderngl
+        verts, valid = self.vertices(depth_m)
+        tris = self.triangles(valid)
+        ctx = self.ctx
+        self.vbo.write(np.nan_to_num(verts, nan=-1e4).tobytes())
+        if len(tris):
+            self.ibo.write(tris.tobytes())
+        self.fbo.use()
+        W, H = self.colour.width, self.colour.height
+        ctx.viewport = (0, 0, W, H)
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.depth_func = "<"
+        if len(tris):
+            self.vao.render(moderngl.TRIANGLES, vertices=len(tris) * 3)
+        return np.frombuffer(self.tex.read(), np.float32).reshape(H, W)
+
+    def release(self):
+        for o in (self.vao, self.vbo, self.ibo, self.fbo, self.tex, self.zb, self.prog):
+            o.release()
+        if self._own:
+            self.ctx.release()
