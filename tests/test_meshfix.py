@@ -203,6 +203,21 @@ def test_box_glb_y_up_to_z_up(box_glb):
     assert info["suggested_symmetry"] == "box" and len(info["symmetries_discrete"]) == 3
 
 
+def test_forced_alpha_wrap_fallback(box_glb, tmp_path):
+    """The fallback path on its own: alpha wrap, decimate, re-bake; same contract."""
+    scan, _, _ = box_glb
+    rep = repair(scan.path, tmp_path / "w", "--target-faces", "3000", "--texture-size", "512",
+                 "--close-method", "wrap", "--name", "boxw")
+    assert rep["repair_method"].startswith("alpha wrap")
+    check_report_topology(rep)
+    welded = check_output_mesh(tmp_path / "w", "boxw")
+    assert abs(welded.n_faces - 3000) <= 150
+    assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
+    assert rep["deviation_output_to_input"]["p95_rel_diag"] <= 0.01
+    assert rep["texture"]["psnr_db"] >= 28
+    np.testing.assert_allclose(rep["output"]["extents"], [0.10, 0.07, 0.05], atol=0.003)
+
+
 def test_ply_vertex_colours_and_keep_support(tmp_path):
     """PLY with vertex colours, a can on a table kept with --keep-support (cm units)."""
     import trimesh

@@ -30,7 +30,7 @@ from synth.meshfix.child import ChildError, ChildRunner
 from synth.meshfix.io import DEFAULT_MAX_FACES, load_scan, write_obj
 from synth.meshfix.mesh import (
     ScanMesh, closest_points, connected_components, edge_stats, sample_surface,
-    sample_texture, signed_volume, surface_colors, weld,
+    sample_texture, signed_volume, surface_colors, vertex_normals, weld,
 )
 from synth.meshfix.report import Deviation, MeshMetrics, RepairReport, Step, TextureError
 from synth.meshfix.support import remove_fragments, remove_support
@@ -309,8 +309,17 @@ def _repair_into(input_path: Path, out: Path, work: Path, name: str, opts: Repai
         faces = pos_faces
         tex_path = out / f"{name}.png"
         t0 = time.perf_counter()
+        # Bake from vertices snapped onto the original surface: MeshLab's transfer picks
+        # wrong colours for a target lying just outside the source (an alpha wrap's offset).
+        d_snap, f_snap, b_snap = closest_points(verts, obj.vertices, obj.faces, rng=rng)
+        bake_verts = verts.copy()
+        snap = d_snap < 0.01 * obj.diagonal()
+        bake_verts[snap] = np.einsum("ij,ijk->ik", b_snap[snap], obj.vertices[obj.faces[f_snap[snap]]])
+        # ... and on a surface point exactly: a hair inside (measured: on or just outside a
+        # flat source region the transfer returns wrong texels, just inside it is right)
+        bake_verts -= vertex_normals(bake_verts, faces) * (2e-4 * obj.diagonal())
         uv_vertices = np.zeros((len(uv), 3))
-        uv_vertices[uv_faces] = verts[faces]
+        uv_vertices[uv_faces] = bake_verts[faces]
         try:
             bake_info = runner.call(
                 worker.bake_texture,

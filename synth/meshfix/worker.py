@@ -212,6 +212,39 @@ def step_orient(ms, **_: Any) -> dict[str, Any]:
     return {}
 
 
+#: Quadric-collapse settings tried in turn until one leaves no self-intersections; which
+#: one works depends on the mesh (measured: planar quadrics help on wrapped boxes and
+#: hurt on cylinders).
+DECIMATION_VARIANTS: tuple[dict[str, Any], ...] = (
+    {"planarquadric": False},
+    {"planarquadric": True},
+    {"planarquadric": False, "optimalplacement": False},
+    {"planarquadric": False, "preservenormal": True},
+)
+
+
+def _decimate_best(ms, collapse: Callable[..., None], base: dict[str, Any]) -> dict[str, Any]:
+    """Run ``collapse`` with each variant on a copy until the result has no
+    self-intersections; keep the best result."""
+    pml = _pml()
+    source = ms.current_mesh()
+    best: tuple[int, int, Any] | None = None
+    for k, variant in enumerate(DECIMATION_VARIANTS):
+        trial = pml.MeshSet()
+        trial.add_mesh(source)
+        collapse(trial, **{**base, **variant})
+        trial.meshing_remove_unreferenced_vertices()
+        n_self = _self_intersections(trial)
+        if best is None or n_self < best[0]:
+            best = (n_self, k, trial.current_mesh())
+        if n_self == 0:
+            break
+    assert best is not None
+    ms.clear()
+    ms.add_mesh(best[2])
+    return {"variant": DECIMATION_VARIANTS[best[1]], "self_intersecting_faces": best[0]}
+
+
 def step_decimate_texture(ms, target: int, texture_png: str, workdir: str, **_: Any) -> dict[str, Any]:
     """Quadric edge collapse that keeps UV seams; needs a mesh MeshLab loaded from OBJ."""
     st = _state(ms)
@@ -224,23 +257,23 @@ def step_decimate_texture(ms, target: int, texture_png: str, workdir: str, **_: 
     _write_textured_obj(path, st, texture_png)
     ms.clear()
     ms.load_new_mesh(str(path))
-    ms.meshing_decimation_quadric_edge_collapse_with_texture(
-        targetfacenum=int(target), qualitythr=0.3, extratcoordw=1.0, preserveboundary=True,
-        boundaryweight=1.0, optimalplacement=True, planarquadric=True)
-    ms.meshing_remove_unreferenced_vertices()
-    return {"faces_before": before, "faces": int(ms.current_mesh().face_number())}
+    info = _decimate_best(
+        ms, lambda m, **kw: m.meshing_decimation_quadric_edge_collapse_with_texture(**kw),
+        dict(targetfacenum=int(target), qualitythr=0.3, extratcoordw=1.0, preserveboundary=True,
+             boundaryweight=1.0, optimalplacement=True))
+    return {"faces_before": before, "faces": int(ms.current_mesh().face_number()), **info}
 
 
 def step_decimate(ms, target: int, preserve_topology: bool = True, **_: Any) -> dict[str, Any]:
     """Quadric edge collapse without texture constraints (UVs are re-made later)."""
     before = ms.current_mesh().face_number()
+    info: dict[str, Any] = {}
     if before > target:
-        ms.meshing_decimation_quadric_edge_collapse(
-            targetfacenum=int(target), qualitythr=0.3, preserveboundary=True, boundaryweight=1.0,
-            preservetopology=bool(preserve_topology), optimalplacement=True, planarquadric=False,
-            autoclean=True)
-        ms.meshing_remove_unreferenced_vertices()
-    return {"faces_before": int(before), "faces": int(ms.current_mesh().face_number())}
+        info = _decimate_best(
+            ms, lambda m, **kw: m.meshing_decimation_quadric_edge_collapse(**kw),
+            dict(targetfacenum=int(target), qualitythr=0.3, preserveboundary=True, boundaryweight=1.0,
+                 preservetopology=bool(preserve_topology), optimalplacement=True, autoclean=True))
+    return {"faces_before": int(before), "faces": int(ms.current_mesh().face_number()), **info}
 
 
 def step_subdivide(ms, target: int, **_: Any) -> dict[str, Any]:
