@@ -229,6 +229,16 @@ class BlenderRenderer:
         me.update()
         self._quad = me
 
+        # truth renders shade nothing: an emission override skips all light sampling
+        m = bpy.data.materials.new("synth_truth")
+        m.use_nodes = True
+        m.node_tree.nodes.clear()
+        em = m.node_tree.nodes.new("ShaderNodeEmission")
+        mo = m.node_tree.nodes.new("ShaderNodeOutputMaterial")
+        m.node_tree.links.new(em.outputs["Emission"], mo.inputs["Surface"])
+        self._truth_material = m
+        self._view_layer = vl
+
         # compositor: one multilayer EXR for the beauty image, one for the truth passes
         sc.use_nodes = True
         ct = sc.node_tree
@@ -592,14 +602,20 @@ class BlenderRenderer:
         self._environment(scene.environment, scene.exposure)
         self._camera(camera, T_wc)
 
-    def _set_mode(self, mode: str):
+    def _set_mode(self, mode: str, shaded: bool = False):
+        """'beauty', or 'truth' (one centred sample; ``shaded`` keeps the real materials for the
+        IR AOV, otherwise an emission override makes it nearly free)."""
         cy, o = self.scene.cycles, self.opts
+        override = None if (mode == "beauty" or shaded) else self._truth_material
+        if self._view_layer.material_override != override:
+            self._view_layer.material_override = override
         if mode == "beauty":
             cy.samples = o.samples
             cy.filter_width = o.filter_width
             cy.use_denoising = o.denoise
             cy.use_adaptive_sampling = o.adaptive_threshold > 0
             cy.max_bounces = o.max_bounces
+            cy.use_light_tree = o.light_tree
             self._out_rgb.mute, self._out_gt.mute = False, True
         else:
             cy.samples = 1
@@ -607,6 +623,7 @@ class BlenderRenderer:
             cy.use_denoising = False
             cy.use_adaptive_sampling = False
             cy.max_bounces = 0
+            cy.use_light_tree = False
             self._out_rgb.mute, self._out_gt.mute = True, False
 
     def _render_file(self, node, seed: int) -> dict[str, np.ndarray]:
@@ -626,7 +643,7 @@ class BlenderRenderer:
 
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
                passes: frozenset[str] = frozenset()) -> RenderOutput:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         T_wc = np.asarray(scene.T_world_cam if T_world_cam is None else T_world_cam, float)
         W, H = camera.width, camera.height
         self._sync(scene, camera, T_wc)
@@ -641,7 +658,7 @@ class BlenderRenderer:
         lin = _channels(beauty, "rgb", "RGB", (H, W))
         rgb = (_srgb_encode(lin * scene.exposure) * 255.0 + 0.5).astype(np.uint8)
 
-        self._set_mode("truth")
+        self._set_mode("truth", shaded="ir" in passes)
         gt = self._render_file(self._out_gt, seed)
         t3 = time.perf_counter()
         depth = _channel(gt, "depth", (H, W))
@@ -663,9 +680,12 @@ class BlenderRenderer:
             out.normals = np.where(valid[..., None], n, 0.0).astype(np.float32)
             out.ir = np.where(valid, _channel(gt, "ir", (H, W)), 0.0).astype(np.float32)
         if "amodal" in passes:
+            self._set_mode("truth")
             out.amodal = self._amodal(scene, camera, T_wc, seed)
         t4 = time.perf_counter()
-        out.timings = {"sync": t1 - t0, "beauty": t2 - t1, "truth": t3 - t2, "amodal": t4 - t3}
+        # wall seconds per stage, plus the process CPU seconds (all Cycles threads) of the frame
+        out.timings = {"sync": t1 - t0, "beauty": t2 - t1, "truth": t3 - t2, "amodal": t4 - t3,
+                       "cpu": time.process_time() - c0}
         return out
 
     def _amodal(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray, seed: int) -> dict[int, np.ndarray]:
@@ -703,7 +723,7 @@ class BlenderRenderer:
                     # the cropped image covers whole pixels of the border; place it on the box
                     bh, bw = idx.shape
                     x0 = int(round(sc.render.border_min_x * W))
-                    y0 = H - int(round(sc.render.border_max_y * H))
+                    y0 = H - (int(round(sc.render.border_min_y * H)) + bh)   # rows count from the bottom
                     sub = (np.rint(idx) == o.instance_id).astype(np.uint8)
                     mask[y0:y0 + bh, x0:x0 + bw] = sub[: H - y0, : W - x0]
                 out[o.instance_id] = mask

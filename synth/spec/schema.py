@@ -196,16 +196,17 @@ class Outputs(Strict):
 class BlenderOptions(Strict):
     """Cycles quality preset (the Blender backend)."""
 
-    samples: int = Field(8, ge=1, le=4096)
+    samples: int = Field(4, ge=1, le=4096, description="paths per pixel of the beauty render")
     denoise: bool = True
     denoiser_quality: Literal["fast", "balanced", "high"] = "fast"
     denoiser_prefilter: Literal["none", "fast", "accurate"] = Field(
         "fast", description="OIDN guide-pass prefilter; 'none' denoises from colour + albedo only")
-    adaptive_threshold: float = Field(0.05, ge=0, le=1, description="0 disables adaptive sampling")
+    adaptive_threshold: float = Field(0.0, ge=0, le=1, description="noise threshold; 0 disables adaptive "
+                                      "sampling (it only pays off from ~16 samples)")
     adaptive_min_samples: int = Field(0, ge=0, le=4096, description="0: Cycles' automatic minimum")
-    max_bounces: int = Field(4, ge=0, le=64)
-    diffuse_bounces: int = Field(2, ge=0, le=64, description="capped by max_bounces")
-    glossy_bounces: int = Field(2, ge=0, le=64, description="capped by max_bounces")
+    max_bounces: int = Field(2, ge=0, le=64)
+    diffuse_bounces: int = Field(1, ge=0, le=64, description="capped by max_bounces")
+    glossy_bounces: int = Field(1, ge=0, le=64, description="capped by max_bounces")
     clamp_indirect: float = Field(10.0, ge=0, description="indirect sample clamp against fireflies (0 = off)")
     light_tree: bool = Field(False, description="Cycles light tree (pays off with many lamps)")
     filter_width: float = Field(1.5, ge=0.01, le=10, description="beauty pixel filter width (px)")
