@@ -26,6 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="synth",
         description="Synthetic RGB-D scenes for 6-DoF object pose estimation and tracking.",
     )
+    from synth import __version__
+    parser.add_argument("--version", action="version", version=f"synth {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMAND_MODULES:

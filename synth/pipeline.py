@@ -81,40 +81,43 @@ class FrameProducer:
         t2 = time.perf_counter()
         d = self.distorter
         rgb, depth, ids = d.colour(out.rgb), d.nearest(out.depth), d.nearest(out.ids)
-        amodal = {i: d.nearest(m) for i, m in out.amodal.items()}
+        # visible fractions are taken where both masks were rendered (the pinhole image)
+        fractions = _visible_fractions(out.ids, out.amodal)
+        amodal = {i: d.nearest(m) for i, m in out.amodal.items()} if spec.outputs.amodal_masks else {}
         t3 = time.perf_counter()
         sensed = self.sensor.simulate(scene, CleanFrame(rgb, depth, ids), self.renderer,
                                       frame_rng(spec.dataset.seed, s, f, "sensor"),
                                       frame_rng(spec.dataset.seed, s, f, "rgb"))
         t4 = time.perf_counter()
-        rec = self._record(scene, sensed.rgb, sensed.depth_mm, ids, amodal, sensed.extra)
+        rec = self._record(scene, sensed.rgb, sensed.depth_mm, ids, amodal, fractions, sensed.extra)
         t.update(sampling=t1 - t0, render=t2 - t1, distortion=t3 - t2, sensor=t4 - t3)
         return rec
 
-    def _record(self, scene, rgb, depth_mm, ids, amodal, sensor_extra) -> FrameRecord:
+    def _record(self, scene, rgb, depth_mm, ids, amodal, fractions, sensor_extra) -> FrameRecord:
+        from scipy.ndimage import find_objects
         spec = self.spec
-        lut = np.zeros(len(scene.objects) + 1, np.uint16)
+        n_inst = len(scene.objects)
+        lut = np.zeros(n_inst + 1, np.uint16)
         for o in scene.objects:
             lut[o.instance_id] = o.class_id
-        label = lut[ids]
+        label = np.take(lut, ids)
         poses = {o.class_id: scene.T_cam_obj(o) for o in scene.objects}
+        counts = np.bincount(ids.ravel(), minlength=n_inst + 1)
+        present = [int(lut[i]) for i in range(1, n_inst + 1) if counts[i] > 0]
         extra: dict = {}
         if spec.outputs.extra_meta:
-            counts = np.bincount(ids.ravel(), minlength=len(scene.objects) + 1)
             vis, boxes, names = {}, {}, {}
+            slices = find_objects(ids, max_label=n_inst)
             for o in scene.objects:
                 n = int(counts[o.instance_id])
                 names[str(o.class_id)] = o.name
                 if n == 0:
                     continue
-                ys, xs = np.nonzero(ids == o.instance_id)
-                boxes[str(o.class_id)] = [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
-                                          int(ys.max() - ys.min() + 1)]
+                sy, sx = slices[o.instance_id - 1]
+                boxes[str(o.class_id)] = [sx.start, sy.start, sx.stop - sx.start, sy.stop - sy.start]
                 entry = {"visible_pixels": n}
-                if o.instance_id in amodal:
-                    full = int(amodal[o.instance_id].sum())
-                    entry["amodal_pixels"] = full
-                    entry["visible_fraction"] = round(n / full, 6) if full else 0.0
+                if o.instance_id in fractions:
+                    entry["visible_fraction"] = fractions[o.instance_id]
                 vis[str(o.class_id)] = entry
             extra = {
                 "camera_pose": scene.T_world_cam.tolist(),
@@ -133,10 +136,23 @@ class FrameProducer:
         amodal_cls = {lut[i]: m for i, m in amodal.items()} if spec.outputs.amodal_masks else {}
         cam = self.sampler.camera
         return FrameRecord(scene_name(spec, scene.scene_index), scene.frame_index, rgb, depth_mm, label, poses,
-                           cam.K, list(cam.distortion), extra, amodal_cls, spec.outputs.jpeg_quality)
+                           cam.K, list(cam.distortion), extra, amodal_cls, spec.outputs.jpeg_quality,
+                           present=sorted(present))
 
     def close(self):
         self.renderer.close()
+
+
+def _visible_fractions(ids: np.ndarray, amodal: dict[int, np.ndarray]) -> dict[int, float]:
+    """Visible / unoccluded pixel count per instance (BOP's visib_fract), from one image."""
+    if not amodal:
+        return {}
+    counts = np.bincount(ids.ravel(), minlength=max(amodal) + 1)
+    out = {}
+    for i, m in amodal.items():
+        full = int(np.count_nonzero(m))
+        out[i] = round(min(int(counts[i]) / full, 1.0), 6) if full else 0.0
+    return out
 
 
 # --- the job ---------------------------------------------------------------------------------

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,11 +53,14 @@ class FrameRecord:
     extra: dict[str, Any] = field(default_factory=dict)
     amodal: dict[int, np.ndarray] = field(default_factory=dict)   # class id -> uint8 0/1 mask
     jpeg_quality: int = 90
+    present: list[int] | None = None    # ids in the label image, when the producer already knows them
 
     def objects(self) -> list[int]:
         """Ids present in the label image (fully hidden objects are dropped, as in DTTD)."""
-        present = np.flatnonzero(np.bincount(self.label.ravel(), minlength=1))
-        return [int(i) for i in present if i != 0 and int(i) in self.poses]
+        if self.present is None:
+            ids = np.flatnonzero(np.bincount(self.label.ravel(), minlength=1))
+            self.present = [int(i) for i in ids if i != 0 and int(i) in self.poses]
+        return self.present
 
     def meta(self) -> dict:
         objs = self.objects()
@@ -73,14 +78,43 @@ def frame_stem(frame: int) -> str:
     return f"{frame:05d}"
 
 
-def encode_png16(img: np.ndarray, sparse: bool = False) -> bytes:
-    params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+
+def encode_png(img: np.ndarray, sparse: bool = False) -> bytes:
+    """A standard greyscale PNG (8- or 16-bit), encoded fast.
+
+    Depth is smooth, so every row gets PNG's "Up" filter; labels and masks are mostly runs of
+    one value, so they go unfiltered. The deflate stream comes from ISA-L (level 1) where it is
+    installed - several times faster than zlib for the same size - else from zlib level 1.
+    Any PNG reader (OpenCV, Pillow, DTTD's loaders) decodes it bit-exactly.
+    """
+    if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
+        raise TypeError("encode_png takes a 2-D uint8 or uint16 image")
+    h, w = img.shape
+    raw = (img.astype(">u2") if img.dtype == np.uint16 else img).view(np.uint8).reshape(h, -1)
+    rows = np.empty((h, raw.shape[1] + 1), np.uint8)
     if sparse:
-        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-    ok, buf = cv2.imencode(".png", img, params)
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
+        rows[:, 0] = 0
+        rows[:, 1:] = raw
+    else:
+        rows[:, 0] = 2
+        rows[0, 1:] = raw[0]
+        np.subtract(raw[1:], raw[:-1], out=rows[1:, 1:])
+    ihdr = struct.pack(">IIBBBBB", w, h, 16 if img.dtype == np.uint16 else 8, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", _deflate(rows.tobytes()))
+            + _png_chunk(b"IEND", b""))
+
+
+try:
+    from isal import isal_zlib as _fast_zlib
+
+    def _deflate(data: bytes) -> bytes:
+        return _fast_zlib.compress(data, 1)
+except ImportError:  # pragma: no cover - isal is a pinned dependency
+    def _deflate(data: bytes) -> bytes:
+        return zlib.compress(data, 1)
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -212,11 +246,11 @@ class DTTDWriter:
         stem = frame_stem(rec.frame)
         files = [
             (f"{stem}_color.jpg", encode_jpeg(rec.color, rec.jpeg_quality)),
-            (f"{stem}_depth.png", encode_png16(rec.depth_mm)),
-            (f"{stem}_label.png", encode_png16(rec.label, sparse=True)),
+            (f"{stem}_depth.png", encode_png(rec.depth_mm)),
+            (f"{stem}_label.png", encode_png(rec.label, sparse=True)),
         ]
         for cid, mask in sorted(rec.amodal.items()):
-            files.append((f"{stem}_amodal_{cid}.png", encode_png16((mask > 0).astype(np.uint8) * 255, sparse=True)))
+            files.append((f"{stem}_amodal_{cid}.png", encode_png((mask > 0).astype(np.uint8) * 255, sparse=True)))
         files.append((f"{stem}_meta.json", (json.dumps(rec.meta(), indent=1) + "\n").encode()))
         return files
 
