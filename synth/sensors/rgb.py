@@ -47,15 +47,22 @@ def analogue_gain(scene: FrameScene, p: RGBParams) -> float:
 
 
 def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """Exposure/white balance through per-channel lookup tables (in linear light), optional motion
+    blur, then shot + read noise whose per-value standard deviation is also tabulated: the
+    8-bit image needs one table lookup per step instead of full-precision arithmetic."""
     if not p.enabled:
         return rgb, {}
+    from synth.sensors.tof import normals_from
     gain = analogue_gain(scene, p)
     expo = float(np.exp(rng.normal(0.0, p.exposure_jitter))) if p.exposure_jitter else 1.0
     wb = np.exp(rng.normal(0.0, p.wb_jitter, 3)) if p.wb_jitter else np.ones(3)
     wb[1] = 1.0
-    lin = (rgb.astype(np.float32) * (1.0 / 255.0)) ** 2
-    lin *= (expo * wb).astype(np.float32)
-    extra = {"analogue_gain": round(gain, 4), "exposure": round(expo, 4), "white_balance": [round(float(x), 4) for x in wb]}
+    extra = {"analogue_gain": round(gain, 4), "exposure": round(expo, 4),
+             "white_balance": [round(float(x), 4) for x in wb]}
+    v = np.arange(256, dtype=np.float64) / 255.0
+    lin = v[:, None] ** 2 * (expo * wb)[None, :]                   # (256, 3) linear light per channel
+    lut = np.rint(np.sqrt(np.clip(lin, 0, 1)) * 255).astype(np.uint8).reshape(256, 1, 3)
+    img = cv2.LUT(np.ascontiguousarray(rgb), lut)
     if p.motion_blur_px and p.motion_blur_px > 0:
         ang = p.motion_blur_angle_deg if p.motion_blur_angle_deg is not None else float(rng.uniform(0, 180))
         n = int(np.ceil(p.motion_blur_px)) | 1
@@ -67,15 +74,21 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
         ys = np.clip(np.rint(c + t * np.sin(a)).astype(int), 0, n - 1)
         np.add.at(k, (ys, xs), 1.0)
         k /= k.sum()
-        lin = cv2.filter2D(lin, -1, k, borderType=cv2.BORDER_REFLECT)
+        img = cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
         extra["motion_blur"] = {"length_px": p.motion_blur_px, "angle_deg": round(ang, 2)}
-    # shot + read noise in electrons, amplified by the gain
+    # shot + read noise: electrons e = lin * full_well / gain; sigma_e = sqrt(e + read^2); in 8-bit sRGB
+    # the standard deviation at value x is sigma_lin * d(sRGB)/d(lin) = sigma_lin / (2 sqrt(lin)).
     fw = p.full_well_e / gain
-    e = np.clip(lin, 0, 1) * fw
-    sigma = np.sqrt(e + p.read_noise_e ** 2)
-    e += sigma * rng.standard_normal(e.shape, dtype=np.float32)
-    out = np.sqrt(np.clip(e / fw, 0, 1)) * 255.0
-    out = np.rint(out).astype(np.uint8)
+    l2 = v ** 2
+    sig_lin = np.sqrt(l2 * fw + p.read_noise_e ** 2) / fw
+    sig8 = np.minimum(sig_lin / (2 * np.maximum(v, 0.5 * np.sqrt(sig_lin))), 1.0) * 255.0
+    sig_lut = sig8.astype(np.float32).reshape(256, 1)
+    sd = cv2.LUT(img, sig_lut)
+    noise = normals_from(rng, img.shape)
+    out = img + sd * noise
+    out += 0.5
+    np.clip(out, 0, 255, out=out)
+    out = out.astype(np.uint8)
     if p.jpeg_quality:
         ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(p.jpeg_quality)])
         out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])

@@ -140,38 +140,68 @@ class ToFResult:
     reasons: dict[str, int]      # pixel counts per invalidation reason
 
 
+_POOL_SIZE = 1 << 23
+_POOL: np.ndarray | None = None
+
+
+def _normal_pool() -> np.ndarray:
+    """A fixed pool of standard normals (seeded constant): per frame the generator picks a random
+    offset and sign, which is several times cheaper than drawing fresh normals per pixel and gives
+    independent values per pixel and per repetition."""
+    global _POOL
+    if _POOL is None:
+        _POOL = np.random.default_rng(0x5EED).standard_normal(_POOL_SIZE, dtype=np.float32)
+    return _POOL
+
+
+def normals_from(rng: np.random.Generator, shape) -> np.ndarray:
+    n = int(np.prod(shape))
+    pool = _normal_pool()
+    if n > pool.size // 2:
+        return rng.standard_normal(shape, dtype=np.float32)
+    off = int(rng.integers(0, pool.size - n))
+    sign = np.float32(1.0 if rng.random() < 0.5 else -1.0)
+    return (pool[off:off + n] * sign).reshape(shape)
+
+
+_K2H = np.array([[1.0, -2.0, 1.0]], np.float32)
+_K2V = _K2H.T.copy()
+_KDX = np.array([[-0.5, 0.0, 0.5]], np.float32)
+_KDY = _KDX.T.copy()
+
+
 def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: np.ndarray, p: ToFParams,
                  rng: np.random.Generator) -> ToFResult:
     """Clean depth-camera Z (m), normals, 850 nm reflectivity -> noisy quantised Z (m)."""
     H, W = Z.shape
-    Z = Z.astype(np.float32, copy=False)
+    Z = np.ascontiguousarray(Z, np.float32)
     present = (Z > 0) & geom.mask
     d = Z * geom.ray_norm                                   # radial distance
+    nx, ny, nz = cv2.split(np.ascontiguousarray(normals, np.float32))
     un = geom.unit
-    cosi = np.abs(normals[..., 0] * un[..., 0] + normals[..., 1] * un[..., 1] + normals[..., 2] * un[..., 2])
-    inv_d2 = np.divide(1.0, d * d, out=np.zeros_like(d), where=present)
-    S = (p.gain * np.clip(refl, 0.0, None)) * cosi * inv_d2
-    if p.vignetting:
-        S *= geom.cos_ray ** p.vignetting
+    cosi = np.abs(nx * un[..., 0] + ny * un[..., 1] + nz * un[..., 2])
+    iz = np.divide(1.0, Z, out=np.zeros_like(Z), where=present)      # 1/Z, 0 where nothing
+    inv_d2 = iz * iz * geom.cos_ray * geom.cos_ray                   # 1 / d^2
+    S = np.maximum(refl, 0.0) * cosi
+    S *= inv_d2
+    S *= vignette(geom, p.vignetting) * np.float32(p.gain)
 
     # --- mixed pixels at depth discontinuities (1/Z is affine on planes: its 2nd difference flags edges)
-    edge_invalid = np.zeros((H, W), bool)
-    d_out = d.copy()
+    edge_invalid = None
+    d_out = d
     n_edge = 0
+    edge = None
     if p.edge_filter:
-        iz = np.divide(1.0, Z, out=np.zeros_like(Z), where=present)
-        h2 = np.zeros_like(iz)
-        v2 = np.zeros_like(iz)
-        h2[:, 1:-1] = np.abs(iz[:, :-2] + iz[:, 2:] - 2 * iz[:, 1:-1])
-        v2[1:-1] = np.abs(iz[:-2] + iz[2:] - 2 * iz[1:-1])
-        edge = (np.maximum(h2, v2) > p.edge_rel_threshold * iz) & present
+        h2 = np.abs(cv2.filter2D(iz, -1, _K2H, borderType=cv2.BORDER_REPLICATE))
+        v2 = np.abs(cv2.filter2D(iz, -1, _K2V, borderType=cv2.BORDER_REPLICATE))
+        edge = (np.maximum(h2, v2) > np.float32(p.edge_rel_threshold) * iz) & present
         e = np.flatnonzero(edge)
         n_edge = len(e)
         if n_edge:
             r, c = np.divmod(e, W)
             zf = Z.ravel()
             z0 = zf[e]
-            best = np.zeros(n_edge, np.float32)     # signed gap to the most different 4/8-neighbour
+            best = np.zeros(n_edge, np.float32)     # signed gap to the most different 8-neighbour
             for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)):
                 rr = np.clip(r + dr, 0, H - 1)
                 cc = np.clip(c + dc, 0, W - 1)
@@ -182,63 +212,80 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
             other_empty = ~np.isfinite(best)
             de = d.ravel()[e]
             Se = S.ravel()[e]
-            d_other = np.where(other_empty, de, de * (z0 + np.where(other_empty, 0, best)) / z0)
-            A_o = np.where(other_empty, 0.0, Se * (de / d_other) ** 2)
+            ratio = np.where(other_empty, 1.0, (z0 + np.where(other_empty, 0, best)) / z0)
+            d_other = de * ratio
+            A_o = np.where(other_empty, 0.0, Se / (ratio * ratio))
             f = rng.uniform(0.5, 1.0, n_edge).astype(np.float32)      # footprint share of the pixel's own surface
             w = (1 - f) * A_o / (f * Se + (1 - f) * A_o + 1e-12)
+            d_out = d.copy()
             d_out.ravel()[e] = de + w * (d_other - de)
             S.ravel()[e] = f * Se + (1 - f) * A_o
             gapm = np.where(other_empty, 0.0, np.abs(best))
             dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
             p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
-            edge_invalid.ravel()[e] = rng.random(n_edge) < p_inv
+            edge_invalid = e[rng.random(n_edge) < p_inv]
 
-    # --- multipath in concave corners: converging normals (negative divergence), box-filtered
-    mp_invalid = None
-    bias = np.full((H, W), p.bias_mm, np.float32)
+    # --- systematic error: offset + AMCW "wiggling" + multipath in concave corners
+    bias = np.float32(p.bias_mm)
     if p.wiggle_mm:
-        bias += p.wiggle_mm * np.sin((2 * np.pi / p.wiggle_period_m) * d)
+        bias = bias + np.float32(p.wiggle_mm) * np.sin(np.float32(2 * np.pi / p.wiggle_period_m) * d)
+    mp_invalid = None
     if p.multipath and p.multipath_window > 1:
-        nx = np.where(present, normals[..., 0], 0).astype(np.float32)
-        ny = np.where(present, normals[..., 1], 0).astype(np.float32)
-        div = np.zeros((H, W), np.float32)
-        div[:, 1:-1] = (nx[:, 2:] - nx[:, :-2]) * 0.5
-        div[1:-1] += (ny[2:] - ny[:-2]) * 0.5
-        ok = present.copy()
-        ok[:, 1:-1] &= present[:, 2:] & present[:, :-2]
-        ok[1:-1] &= present[2:] & present[:-2]
-        if p.edge_filter:
-            ok &= ~cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        div[~ok] = 0
+        # concave corners: converging normals (negative divergence), box-filtered over the window
+        div = cv2.filter2D(nx, -1, _KDX, borderType=cv2.BORDER_REPLICATE)
+        div += cv2.filter2D(ny, -1, _KDY, borderType=cv2.BORDER_REPLICATE)
+        ok = cv2.erode(present.view(np.uint8), np.ones((3, 3), np.uint8))
+        if edge is not None and n_edge:
+            ok &= ~cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)) & 1
+        div *= ok
         k = int(p.multipath_window)
-        conc = np.clip(-cv2.boxFilter(div, -1, (k, k), normalize=True) * (k / np.sqrt(2.0)), 0.0, 1.0)
-        bias += p.multipath_bias_mm * conc
+        conc = cv2.boxFilter(div, -1, (k, k), normalize=True, borderType=cv2.BORDER_REPLICATE)
+        conc *= np.float32(-k / np.sqrt(2.0))
+        np.clip(conc, 0.0, 1.0, out=conc)
+        bias = bias + np.float32(p.multipath_bias_mm) * conc
         mp_invalid = conc > p.multipath_invalid
 
     # --- temporal noise and the measured amplitude
-    noise = rng.standard_normal((2, H, W), dtype=np.float32)
-    SB = np.sqrt(S + p.ambient)
-    Sm = S + (p.amplitude_noise * SB) * noise[1]
+    noise = normals_from(rng, (2, H, W))
+    SB = np.sqrt(S + np.float32(p.ambient))
+    Sm = S + (np.float32(p.amplitude_noise) * SB) * noise[1]
     if p.temporal_noise:
-        sigma_mm = p.k_mm * SB / np.maximum(S, 1e-6)
-        d_out = d_out + (bias + sigma_mm * noise[0]) * 1e-3
+        sigma_mm = np.float32(p.k_mm) * SB / np.maximum(S, 1e-6)
+        err = bias + sigma_mm * noise[0]
     else:
-        d_out = d_out + bias * 1e-3
-    Zn = d_out / geom.ray_norm
+        err = bias + np.zeros_like(d)
+    Zn = (d_out + err * np.float32(1e-3)) * geom.cos_ray
 
     low = Sm < 1.0
     sat = Sm > p.saturation
+    bad = ~present | low | sat
     rng_bad = d < p.min_range_m - 1e-4
     if p.max_range_m:
         rng_bad |= d > p.max_range_m
-    bad = ~present | low | sat | rng_bad | edge_invalid
+    bad |= rng_bad
     if mp_invalid is not None:
         bad |= mp_invalid
-    out = np.rint(Zn * 1000.0)
+    out = np.rint(Zn * np.float32(1000.0))
+    np.clip(out, 0, 65535, out=out)
+    out *= np.float32(1e-3)
     out[bad] = 0
-    out = np.clip(out, 0, 65535) * 1e-3
-    reasons = {"outside_mask_or_empty": int((~present).sum()), "low_signal": int((low & present).sum()),
-               "saturated": int((sat & present).sum()), "range": int((rng_bad & present).sum()),
-               "mixed_pixel": int(edge_invalid.sum()), "edge_pixels": int(n_edge),
-               "multipath": int(mp_invalid.sum()) if mp_invalid is not None else 0}
-    return ToFResult(out.astype(np.float32), reasons)
+    if edge_invalid is not None:
+        out.ravel()[edge_invalid] = 0
+    reasons = {"outside_mask_or_empty": int(H * W - np.count_nonzero(present)),
+               "low_signal": int(np.count_nonzero(low & present)), "saturated": int(np.count_nonzero(sat & present)),
+               "range": int(np.count_nonzero(rng_bad & present)),
+               "mixed_pixel": int(len(edge_invalid)) if edge_invalid is not None else 0, "edge_pixels": int(n_edge),
+               "multipath": int(np.count_nonzero(mp_invalid & present)) if mp_invalid is not None else 0}
+    return ToFResult(out, reasons)
+
+
+_VIG: dict = {}
+
+
+def vignette(geom: DepthGeometry, power: float) -> np.ndarray:
+    key = (id(geom.cos_ray), power)
+    v = _VIG.get(key)
+    if v is None:
+        v = (geom.cos_ray ** power).astype(np.float32) if power else np.ones_like(geom.cos_ray)
+        _VIG[key] = v
+    return v
