@@ -438,3 +438,45 @@ def test_support_detection_keeps_closed_box_and_finds_table():
     assert found is not None
     point, normal, outside, remove = found
     assert abs(normal[2]) > 0.999 and abs(point[2]) < 1e-6 and outside > 0.5
+
+
+def test_multi_material_obj_rerun_and_refuse_foreign_dir(tmp_path):
+    """Two textured materials are tiled into one texture; rerunning into a previous
+    output replaces it; a non-empty foreign --out is refused."""
+    from PIL import Image
+
+    from synth.meshfix.synthetic import texture_image
+
+    v, uv, f, _ = box_mesh(n=12)
+    half = len(f) // 2
+    Image.fromarray(texture_image(128)).save(tmp_path / "a.png")
+    Image.fromarray(255 - texture_image(128)).save(tmp_path / "b.png")
+    (tmp_path / "two.mtl").write_text("newmtl A\nmap_Kd a.png\nnewmtl B\nmap_Kd -s 1 1 1 b.png\n")
+    ff = f + 1
+    rows = [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in ff]
+    (tmp_path / "two.obj").write_text(
+        "mtllib two.mtl\n" + "".join(f"v {x} {y} {z}\n" for x, y, z in v)
+        + "".join(f"vt {a} {b}\n" for a, b in uv) + "usemtl A\n" + "\n".join(rows[:half])
+        + "\nusemtl B\n" + "\n".join(rows[half:]) + "\n")
+    mesh = load_obj(tmp_path / "two.obj")
+    assert mesh.texture.shape == (128, 256, 3)
+    out = tmp_path / "out"
+    rep = repair(tmp_path / "two.obj", out, "--target-faces", "1200", "--texture-size", "256")
+    check_report_topology(rep)
+    assert rep["texture"]["psnr_db"] >= 28
+    rep2 = repair(tmp_path / "two.obj", out, "--target-faces", "1000", "--texture-size", "256")
+    assert abs(rep2["output"]["faces"] - 1000) <= 50
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "keep.txt").write_text("mine")
+    proc = synth_cli("repair", tmp_path / "two.obj", "--out", foreign)
+    assert proc.returncode == 2 and "not a previous repair output" in proc.stderr
+    assert (foreign / "keep.txt").read_text() == "mine"
+
+
+def test_parent_process_never_imports_pymeshlab():
+    code = ("import sys, synth.meshfix.cli, synth.meshfix.pipeline, synth.meshfix.worker, "
+            "synth.meshfix.child; assert 'pymeshlab' not in sys.modules, 'pymeshlab imported'")
+    proc = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr

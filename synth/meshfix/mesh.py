@@ -218,12 +218,13 @@ def surface_colors(mesh: ScanMesh, face_idx: np.ndarray, bary: np.ndarray) -> np
 
 def closest_points(
     points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, k: int = 24,
-    rng: np.random.Generator | None = None,
+    rng: np.random.Generator | None = None, oversample: int = 4,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest points on a triangle mesh (exact distance to the candidate triangles).
 
     Candidates are the faces of the ``k`` nearest surface samples (every face's
-    centroid plus area-uniform samples, so large triangles are found too); the exact
+    centroid plus ``oversample`` area-uniform samples per face, so large triangles are
+    found too; use 1 for dense meshes); the exact
     point-triangle distance is evaluated for each, vectorised.
     Returns (distance (n,), face index (n,), barycentrics (n, 3)).
     """
@@ -231,7 +232,7 @@ def closest_points(
 
     rng = rng or np.random.default_rng(0)
     tri = vertices[faces]
-    extra, extra_f, _ = sample_surface(vertices, faces, max(4 * len(faces), 60_000), rng)
+    extra, extra_f, _ = sample_surface(vertices, faces, max(oversample * len(faces), 60_000), rng)
     tree = cKDTree(np.vstack([tri.mean(axis=1), extra]))
     owner = np.concatenate([np.arange(len(faces)), extra_f])
     k = min(k, len(owner))

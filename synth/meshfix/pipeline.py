@@ -275,13 +275,15 @@ def _repair_into(input_path: Path, out: Path, work: Path, name: str, opts: Repai
         ]
         target = opts.target_faces
         fallbacks: dict[str, tuple[str, dict[str, Any]]] = {}
+        # a few self-intersections after the first decimation are left to the repair loop
+        accept = max(2, target // 1000)
         if obj.n_faces > target:
             if state.wedge_uv is not None and texture_png is not None:
                 clean_steps.append(("decimate_texture", {"target": target, "texture_png": texture_png,
-                                                         "workdir": str(work)}))
-                fallbacks["decimate_texture"] = ("decimate", {"target": target})
+                                                         "workdir": str(work), "accept": accept}))
+                fallbacks["decimate_texture"] = ("decimate", {"target": target, "accept": accept})
             else:
-                clean_steps.append(("decimate", {"target": target}))
+                clean_steps.append(("decimate", {"target": target, "accept": accept}))
         clean_steps += [("drop_uv", {}), ("close_holes", {})]
         state, records = runner.run_steps(state, clean_steps, fallbacks)
         _add_records(timer, records)
@@ -311,7 +313,7 @@ def _repair_into(input_path: Path, out: Path, work: Path, name: str, opts: Repai
         t0 = time.perf_counter()
         # Bake from vertices snapped onto the original surface: MeshLab's transfer picks
         # wrong colours for a target lying just outside the source (an alpha wrap's offset).
-        d_snap, f_snap, b_snap = closest_points(verts, obj.vertices, obj.faces, rng=rng)
+        d_snap, f_snap, b_snap = closest_points(verts, obj.vertices, obj.faces, rng=rng, oversample=1)
         bake_verts = verts.copy()
         snap = d_snap < 0.01 * obj.diagonal()
         bake_verts[snap] = np.einsum("ij,ijk->ik", b_snap[snap], obj.vertices[obj.faces[f_snap[snap]]])
@@ -503,7 +505,7 @@ def texture_error(reference: ScanMesh, result: ScanMesh, points: np.ndarray, fac
     if reference.texture is None and reference.vertex_colors is None:
         return TextureError(None, None, 0, "input has no colour; a constant grey texture was written")
     got = sample_texture(result.texture, np.einsum("ij,ijk->ik", bary, result.wedge_uv[faces_idx]))
-    d, rf, rb = closest_points(points, reference.vertices, reference.faces)
+    d, rf, rb = closest_points(points, reference.vertices, reference.faces, oversample=1)
     ok = d <= max_dist
     if ok.sum() == 0:
         return TextureError(None, None, 0, "no result point lies on the input surface")

@@ -223,9 +223,10 @@ DECIMATION_VARIANTS: tuple[dict[str, Any], ...] = (
 )
 
 
-def _decimate_best(ms, collapse: Callable[..., None], base: dict[str, Any]) -> dict[str, Any]:
-    """Run ``collapse`` with each variant on a copy until the result has no
-    self-intersections; keep the best result."""
+def _decimate_best(ms, collapse: Callable[..., None], base: dict[str, Any],
+                   accept: int = 0) -> dict[str, Any]:
+    """Run ``collapse`` with each variant on a copy until the result has at most
+    ``accept`` self-intersecting faces; keep the best result."""
     pml = _pml()
     source = ms.current_mesh()
     best: tuple[int, int, Any] | None = None
@@ -237,7 +238,7 @@ def _decimate_best(ms, collapse: Callable[..., None], base: dict[str, Any]) -> d
         n_self = _self_intersections(trial)
         if best is None or n_self < best[0]:
             best = (n_self, k, trial.current_mesh())
-        if n_self == 0:
+        if n_self <= accept:
             break
     assert best is not None
     ms.clear()
@@ -245,7 +246,8 @@ def _decimate_best(ms, collapse: Callable[..., None], base: dict[str, Any]) -> d
     return {"variant": DECIMATION_VARIANTS[best[1]], "self_intersecting_faces": best[0]}
 
 
-def step_decimate_texture(ms, target: int, texture_png: str, workdir: str, **_: Any) -> dict[str, Any]:
+def step_decimate_texture(ms, target: int, texture_png: str, workdir: str, accept: int = 0,
+                          **_: Any) -> dict[str, Any]:
     """Quadric edge collapse that keeps UV seams; needs a mesh MeshLab loaded from OBJ."""
     st = _state(ms)
     before = len(st.faces)
@@ -260,11 +262,12 @@ def step_decimate_texture(ms, target: int, texture_png: str, workdir: str, **_: 
     info = _decimate_best(
         ms, lambda m, **kw: m.meshing_decimation_quadric_edge_collapse_with_texture(**kw),
         dict(targetfacenum=int(target), qualitythr=0.3, extratcoordw=1.0, preserveboundary=True,
-             boundaryweight=1.0, optimalplacement=True))
+             boundaryweight=1.0, optimalplacement=True), accept)
     return {"faces_before": before, "faces": int(ms.current_mesh().face_number()), **info}
 
 
-def step_decimate(ms, target: int, preserve_topology: bool = True, **_: Any) -> dict[str, Any]:
+def step_decimate(ms, target: int, preserve_topology: bool = True, accept: int = 0,
+                  **_: Any) -> dict[str, Any]:
     """Quadric edge collapse without texture constraints (UVs are re-made later)."""
     before = ms.current_mesh().face_number()
     info: dict[str, Any] = {}
@@ -272,7 +275,8 @@ def step_decimate(ms, target: int, preserve_topology: bool = True, **_: Any) -> 
         info = _decimate_best(
             ms, lambda m, **kw: m.meshing_decimation_quadric_edge_collapse(**kw),
             dict(targetfacenum=int(target), qualitythr=0.3, preserveboundary=True, boundaryweight=1.0,
-                 preservetopology=bool(preserve_topology), optimalplacement=True, autoclean=True))
+                 preservetopology=bool(preserve_topology), optimalplacement=True, autoclean=True),
+            accept)
     return {"faces_before": int(before), "faces": int(ms.current_mesh().face_number()), **info}
 
 
