@@ -19,18 +19,10 @@ def _load(args, **overrides):
 
 
 def cmd_validate(args) -> int:
-    from synth.pipeline import load_library
-    from synth.sampling.frame import FrameSampler
+    from synth.pipeline import check_spec
     spec = _load(args)
     name = Path(args.spec).name
-    lib = load_library(spec, name)
-    sampler = FrameSampler(spec, lib, name)   # resolves assets, textures, environment maps
-    from synth.render.base import BACKENDS
-    from synth.sensors import SENSORS
-    if spec.backend not in BACKENDS:
-        raise SynthError(f"{name}: backend: unknown renderer {spec.backend!r} (choose from {', '.join(BACKENDS)})")
-    if spec.sensor.name not in SENSORS:
-        raise SynthError(f"{name}: sensor.name: unknown sensor {spec.sensor.name!r} (choose from {', '.join(SENSORS)})")
+    lib, sampler = check_spec(spec, name)
     d = spec.dataset
     cam = sampler.camera
     print(f"{name}: ok - {d.scenes} scenes x {d.frames_per_scene} frames = {d.scenes * d.frames_per_scene} frames, "

@@ -178,12 +178,21 @@ _WORKER: dict = {}
 
 def _init_worker(spec_json: str, name: str, out: str, threads: int):
     os.environ["LP_NUM_THREADS"] = str(threads)   # llvmpipe: one thread per worker process
-    spec = parse_spec(json.loads(spec_json), name)
-    _WORKER["producer"] = FrameProducer(spec, name)
-    _WORKER["writer"] = DTTDWriter(out)
+    try:
+        import cv2
+        cv2.setNumThreads(threads)
+        spec = parse_spec(json.loads(spec_json), name)
+        _WORKER["producer"] = FrameProducer(spec, name)
+        _WORKER["writer"] = DTTDWriter(out)
+    except Exception as exc:  # reported on the first task, as one line
+        _WORKER["error"] = exc if isinstance(exc, SynthError) else SynthError(
+            f"{name}: backend {json.loads(spec_json)['backend']!r} failed to start in a worker: "
+            f"{type(exc).__name__}: {exc}")
 
 
 def _render_one(task: tuple[int, int]):
+    if "error" in _WORKER:
+        raise _WORKER["error"]
     return _produce_and_write(_WORKER["producer"], _WORKER["writer"], *task)
 
 
@@ -198,11 +207,28 @@ def _produce_and_write(producer: FrameProducer, writer: DTTDWriter, s: int, f: i
     return s, f, rec.objects(), t
 
 
+def check_spec(spec: Spec, name: str) -> tuple[AssetLibrary, FrameSampler]:
+    """Everything that can be checked without rendering: assets, textures, maps, backend, sensor."""
+    from synth.render.base import BACKENDS
+    from synth.sensors import SENSORS
+    library = load_library(spec, name)
+    sampler = FrameSampler(spec, library, name)
+    if spec.backend not in BACKENDS:
+        raise SynthError(f"{name}: backend: unknown renderer {spec.backend!r} (choose from {', '.join(BACKENDS)})")
+    if spec.sensor.name not in SENSORS:
+        raise SynthError(f"{name}: sensor.name: unknown sensor {spec.sensor.name!r} "
+                         f"(choose from {', '.join(SENSORS)})")
+    try:
+        create_sensor(spec.sensor.name, **spec.sensor.params)
+    except SynthError as exc:
+        raise SynthError(f"{name}: {exc}") from None
+    return library, sampler
+
+
 def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
              progress: bool = True) -> RunSummary:
     out = Path(out)
-    library = load_library(spec, name)
-    sampler = FrameSampler(spec, library, name)   # validates assets, textures, maps before any write
+    library, sampler = check_spec(spec, name)    # before anything is written
     writer = DTTDWriter(out)
     fingerprint = {"content": content_fingerprint(spec), "spec": name, "synth": __version__,
                    "spec_json": spec.model_dump(mode="json")}

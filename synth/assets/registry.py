@@ -50,6 +50,8 @@ class Asset:
         out = []
         for p in self.info.get("stable_poses", []):
             T = np.asarray(p["T"], float)
+            U, _, Vt = np.linalg.svd(T[:3, :3])     # stored rounded: make it a rotation again
+            T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
             T[:3, 3] *= self.scale
             out.append((T, float(p["probability"])))
         return out

@@ -115,8 +115,14 @@ void main() {
 
 MASK_FRAG = """
 #version 330
-out uint f_mask;
-void main() { f_mask = 1u; }
+uniform int slot;          // 0..7: which channel of the two targets this object owns
+layout(location = 0) out vec4 f_a;
+layout(location = 1) out vec4 f_b;
+void main() {
+    vec4 one = vec4(equal(ivec4(0, 1, 2, 3), ivec4(slot % 4)));
+    f_a = slot < 4 ? one : vec4(0.0);
+    f_b = slot < 4 ? vec4(0.0) : one;
+}
 """
 
 
@@ -207,8 +213,8 @@ class RasterRenderer:
                 targets.append(self.aux)
             self.fbo = ctx.framebuffer(color_attachments=targets, depth_attachment=self.zbuf)
             self.env_fbo = ctx.framebuffer(color_attachments=[self.col], depth_attachment=self.zbuf)
-            self.mask = ctx.renderbuffer((w, h), 1, dtype="u1")
-            self.mask_fbo = ctx.framebuffer(color_attachments=[self.mask])
+            self.masks = [ctx.renderbuffer((w, h), 4) for _ in range(2)]
+            self.mask_fbo = ctx.framebuffer(color_attachments=self.masks)
             self._fb_size = key
 
     # --- rendering -----------------------------------------------------------------------
@@ -305,28 +311,57 @@ class RasterRenderer:
         vao.render()
 
     def _amodal(self, scene, camera, T_cw) -> dict[int, np.ndarray]:
+        """Coverage masks of every object, ignoring occlusion: one pass per 8 objects.
+
+        Each object writes 255 into its own channel of two RGBA8 targets with MAX blending (a
+        union, whatever the object's own overdraw), clipped to the union of the objects'
+        projected boxes; one read-back per pass.
+        """
         import moderngl
         ctx = self.ctx
         W, H = camera.width, camera.height
-        out = {}
-        self.mask_fbo.use()
-        ctx.disable(moderngl.DEPTH_TEST)
+        out: dict[int, np.ndarray] = {}
+        items = []
         for o in scene.objects:
             _, mvao, _, _, corners = self._mesh(o.mesh_path)
             M = T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
             box = object_bbox_pixels(corners @ M[:3, :3].T + M[:3, 3], camera)
-            mask = np.zeros((H, W), np.uint8)
-            if box is not None:
-                x, y, w, h = box
-                ctx.scissor = box
-                self.mask_fbo.clear(0, 0, 0, 0)
-                self.mask_prog["M"].write(M.T.astype("f4").tobytes())
-                mvao.render()
-                mask[y:y + h, x:x + w] = np.frombuffer(
-                    self.mask_fbo.read(viewport=box, components=1, dtype="u1"), np.uint8).reshape(h, w)
-                ctx.scissor = None
-            out[o.instance_id] = mask
-        ctx.enable(moderngl.DEPTH_TEST)
+            if box is None:
+                out[o.instance_id] = np.zeros((H, W), np.uint8)
+            else:
+                items.append((o.instance_id, mvao, M, box))
+        if not items:
+            return out
+        self.mask_fbo.use()
+        ctx.disable(moderngl.DEPTH_TEST)
+        ctx.enable(moderngl.BLEND)
+        ctx.blend_equation = moderngl.MAX
+        ctx.blend_func = moderngl.ONE, moderngl.ONE
+        try:
+            for k in range(0, len(items), 8):
+                group = items[k:k + 8]
+                x0 = min(b[0] for *_, b in group)
+                y0 = min(b[1] for *_, b in group)
+                x1 = max(b[0] + b[2] for *_, b in group)
+                y1 = max(b[1] + b[3] for *_, b in group)
+                view = (x0, y0, x1 - x0, y1 - y0)
+                ctx.scissor = view
+                self.mask_fbo.clear(0.0, 0.0, 0.0, 0.0)
+                for slot, (_, mvao, M, _) in enumerate(group):
+                    self.mask_prog["M"].write(M.T.astype("f4").tobytes())
+                    self.mask_prog["slot"].value = slot
+                    mvao.render()
+                planes = [np.frombuffer(self.mask_fbo.read(viewport=view, components=4, attachment=a), np.uint8)
+                          .reshape(view[3], view[2], 4) for a in (0, 1)]
+                for slot, (iid, *_rest) in enumerate(group):
+                    mask = np.zeros((H, W), np.uint8)
+                    mask[y0:y1, x0:x1] = planes[slot // 4][..., slot % 4] > 0
+                    out[iid] = mask
+        finally:
+            ctx.scissor = None
+            ctx.disable(moderngl.BLEND)
+            ctx.blend_equation = moderngl.FUNC_ADD
+            ctx.enable(moderngl.DEPTH_TEST)
         return out
 
     def close(self) -> None:

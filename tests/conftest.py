@@ -1,0 +1,58 @@
+"""Shared helpers: run the real CLI in a subprocess, write small specs."""
+
+from __future__ import annotations
+
+import copy
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+
+# A small, fast spec: 320x180 with DTTD's real lens distortion, 2 tabletop scenes x 3 frames.
+SMALL = {
+    "version": 1,
+    "dataset": {"name": "t", "scenes": 2, "frames_per_scene": 3, "seed": 11, "test_fraction": 0.5},
+    "camera": {"preset": "azure_kinect_720p", "resolution": [320, 180]},
+    "sensor": "ideal",
+    "backend": "raster",
+    "objects": [{"assets": "all", "count": [3, 4]}],
+    "placement": {"mode": "tabletop", "spread": 0.2},
+    "camera_motion": {"mode": "random_views", "distance": [0.6, 0.9], "elevation_deg": [30, 60]},
+    "outputs": {"visibility": True, "amodal_masks": False},
+}
+
+
+def merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def write_spec(path: Path, over: dict | None = None, base: dict = SMALL) -> Path:
+    path.write_text(yaml.safe_dump(merge(base, over or {}), sort_keys=False))
+    return path
+
+
+def synth(*args, check: bool = True, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
+    """Run the real `synth` console entry point."""
+    e = dict(os.environ)
+    e.update(env or {})
+    proc = subprocess.run([sys.executable, "-m", "synth.cli", *map(str, args)], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout, env=e)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"synth {' '.join(map(str, args))} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+@pytest.fixture
+def small_spec(tmp_path) -> Path:
+    return write_spec(tmp_path / "small.yaml")
