@@ -689,44 +689,62 @@ class BlenderRenderer:
         return out
 
     def _amodal(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray, seed: int) -> dict[int, np.ndarray]:
-        """Per object: a truth render of its projected box with everything else hidden from the camera."""
+        """Full silhouettes: truth renders with the surfaces and all other objects hidden from camera
+        rays, cropped to the projected boxes (render border). Objects whose boxes are disjoint cannot
+        cover each other, so they share one render."""
         sc = self.scene
         W, H = camera.width, camera.height
         T_cw = invert(T_wc)
         live = [ob for ob in self._meshes.values() if not ob.hide_render]
         surfaces = [ob for ob in self._surfaces.values() if not ob.hide_render]
+        out = {o.instance_id: np.zeros((H, W), np.uint8) for o in scene.objects}
+        items = []
+        for o in scene.objects:
+            me = next(ob for ob in live if ob.get("synth_id") == o.instance_id)
+            corners = np.asarray(me["synth_corners"], float).reshape(-1, 3)
+            M = T_cw @ _object_matrix(o)
+            box = object_bbox_pixels(corners @ M[:3, :3].T + M[:3, 3], camera)
+            if box is not None:
+                items.append((o.instance_id, me, box))
+        groups: list[list] = []
+        for it in items:
+            for g in groups:
+                if not any(_overlap(it[2], other[2]) for other in g):
+                    g.append(it)
+                    break
+            else:
+                groups.append([it])
+        if not groups:
+            return out
         for ob in surfaces:
             ob.visible_camera = False
-        out = {}
         try:
-            for o in scene.objects:
-                me = next(ob for ob in live if ob.get("synth_id") == o.instance_id)
-                corners = np.asarray(me["synth_corners"], float).reshape(-1, 3)
-                M = T_cw @ _object_matrix(o)
-                box = object_bbox_pixels(corners @ M[:3, :3].T + M[:3, 3], camera)
-                mask = np.zeros((H, W), np.uint8)
-                if box is not None:
-                    x, y, w, h = box
-                    for ob in live:
-                        ob.visible_camera = ob is me
-                    sc.render.use_border = True
-                    sc.render.use_crop_to_border = True
-                    sc.render.border_min_x, sc.render.border_max_x = x / W, (x + w) / W
-                    sc.render.border_min_y, sc.render.border_max_y = 1 - (y + h) / H, 1 - y / H
-                    data = self._render_file(self._out_gt, seed)
-                    idx = None
-                    for ch in data:
-                        if ch.split(".")[-1] in ("V", "X") and "index" in ch:
-                            idx = data[ch]
-                    if idx is None:
-                        raise SynthError("blender: amodal render has no index pass")
-                    # the cropped image covers whole pixels of the border; place it on the box
-                    bh, bw = idx.shape
-                    x0 = int(round(sc.render.border_min_x * W))
-                    y0 = H - (int(round(sc.render.border_min_y * H)) + bh)   # rows count from the bottom
-                    sub = (np.rint(idx) == o.instance_id).astype(np.uint8)
-                    mask[y0:y0 + bh, x0:x0 + bw] = sub[: H - y0, : W - x0]
-                out[o.instance_id] = mask
+            for g in groups:
+                members = {id(it[1]) for it in g}
+                for ob in live:
+                    ob.visible_camera = id(ob) in members
+                x0 = min(it[2][0] for it in g)
+                y0 = min(it[2][1] for it in g)
+                x1 = max(it[2][0] + it[2][2] for it in g)
+                y1 = max(it[2][1] + it[2][3] for it in g)
+                r = sc.render
+                r.use_border = r.use_crop_to_border = True
+                r.border_min_x, r.border_max_x = x0 / W, x1 / W
+                r.border_min_y, r.border_max_y = 1 - y1 / H, 1 - y0 / H
+                idx = _channel(self._render_file(self._out_gt, seed), "index", None)
+                # the crop covers whole pixels of the border; rows count from the bottom
+                bh, bw = idx.shape
+                bx = int(round(r.border_min_x * W))
+                by = H - (int(round(r.border_min_y * H)) + bh)
+                ids = np.rint(idx).astype(np.int64)
+                for iid, _, (x, y, w, h) in g:
+                    sub = (ids == iid).astype(np.uint8)
+                    m = out[iid]
+                    m[by:by + bh, bx:bx + bw] = sub[: H - by, : W - bx]
+                    m[:y] = 0                       # keep strictly to the object's own box
+                    m[y + h:] = 0
+                    m[:, :x] = 0
+                    m[:, x + w:] = 0
         finally:
             sc.render.use_border = False
             sc.render.use_crop_to_border = False
@@ -769,11 +787,15 @@ def _matrix(T: np.ndarray):
     return Matrix(np.asarray(T, float).tolist())
 
 
+def _overlap(a, b) -> bool:
+    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
+
+
 def _channel(data: dict, layer: str, shape) -> np.ndarray:
     for name, arr in data.items():
         if name == layer or name.startswith(layer + ".") or name.endswith("." + layer) or f".{layer}." in name:
             if name.split(".")[-1] in ("V", "X", "R", "Z", layer) or name == layer:
-                return arr.reshape(shape)
+                return arr if shape is None else arr.reshape(shape)
     raise SynthError(f"blender: pass {layer!r} missing from the EXR (has {sorted(data)})")
 
 
