@@ -16,7 +16,7 @@ or above ``saturation`` (IR saturated). See ``synth/sensors/README.md`` for ever
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -39,6 +39,7 @@ class DepthGeometry:
     render_camera: CameraModel
     map_x: np.ndarray         # nearest-neighbour remap from the pinhole render
     map_y: np.ndarray
+    cache: dict = field(default_factory=dict, repr=False)   # derived per-pixel constants
 
 
 def hexagon_mask(w: int, h: int, top_fraction: float) -> np.ndarray:
@@ -279,13 +280,10 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
     return ToFResult(out, reasons)
 
 
-_VIG: dict = {}
-
-
 def vignette(geom: DepthGeometry, power: float) -> np.ndarray:
-    key = (id(geom.cos_ray), power)
-    v = _VIG.get(key)
+    key = ("vignette", power)
+    v = geom.cache.get(key)
     if v is None:
         v = (geom.cos_ray ** power).astype(np.float32) if power else np.ones_like(geom.cos_ray)
-        _VIG[key] = v
+        geom.cache[key] = v
     return v
