@@ -104,3 +104,22 @@ def object_bbox_pixels(corners_cam: np.ndarray, cam: CameraModel, pad: int = 2) 
     if x1 <= x0 or y1 <= y0:
         return None
     return (int(x0), int(y0), int(x1 - x0), int(y1 - y0))
+
+
+def environment_background(camera: CameraModel, T_world_cam: np.ndarray, ldr: np.ndarray, rotation: float,
+                           strength: float = 1.0) -> np.ndarray:
+    """What the distant environment (equirect ``ldr``, world Z up) looks like through ``camera``:
+    the same lookup as the raster backend's environment pass, in numpy (for backends without
+    an environment map of their own)."""
+    import cv2
+    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float32), np.arange(camera.height, dtype=np.float32))
+    d = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1)
+    d = d @ T_world_cam[:3, :3].T.astype(np.float32)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    lon = np.arctan2(d[..., 1], d[..., 0]) - rotation
+    lat = np.arcsin(np.clip(d[..., 2], -1, 1))
+    H, W = ldr.shape[:2]
+    mx = (np.mod(0.5 - lon / (2 * np.pi), 1.0) * W - 0.5).astype(np.float32)
+    my = ((0.5 - lat / np.pi) * H - 0.5).astype(np.float32)
+    img = cv2.remap(ldr, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return np.clip(img.astype(np.float32) * strength, 0, 255).astype(np.uint8)

@@ -17,7 +17,7 @@ import numpy as np
 
 from synth.assets.images import environment_ldr, load_texture
 from synth.assets.mesh import load_mesh
-from synth.render.base import RenderOutput, hue_matrix
+from synth.render.base import RenderOutput, environment_background, hue_matrix
 from synth.scene import FrameScene
 from synth.sensors.camera import CameraModel
 
@@ -130,7 +130,14 @@ class PyrenderRenderer:
         seg_map = {n: _id_colour(i) for n, i in seg.items()}
         ids_rgb, _ = r.render(s, flags=pr.RenderFlags.SEG, seg_node_map=seg_map)
         ids = (ids_rgb[..., 0].astype(np.uint16) | (ids_rgb[..., 1].astype(np.uint16) << 8))
-        out = RenderOutput(np.ascontiguousarray(rgb[..., :3]), depth.astype(np.float32), ids)
+        rgb = np.array(rgb[..., :3])
+        if scene.environment.image is not None:   # the environment where nothing was drawn
+            empty = depth == 0
+            if empty.any():
+                bg_img = environment_background(camera, T_wc, ldr, scene.environment.rotation,
+                                                scene.environment.strength * scene.exposure)
+                rgb[empty] = bg_img[empty]
+        out = RenderOutput(rgb, depth.astype(np.float32), ids)
         if "amodal" in passes:
             for o in scene.objects:
                 s1 = pr.Scene(bg_color=[0, 0, 0, 1])

@@ -37,7 +37,7 @@ void main() {
     vec4 pc = M * vec4(in_pos, 1.0);
     v_pos = pc.xyz;
     v_nrm = mat3(M) * in_nrm;
-    v_uv = vec2(in_uv.x, 1.0 - in_uv.y) * uv_scale;
+    v_uv = vec2(in_uv.x * uv_scale.x, 1.0 - in_uv.y * uv_scale.y);   // image row 0 = top (v = 1)
     gl_Position = P * pc;
 }
 """
@@ -75,7 +75,9 @@ void main() {
         vec3 l = -light_dir[i];
         float ndl = max(dot(n, l), 0.0);
         vec3 h = normalize(l + v);
-        c += light_col[i] * ndl * (albedo + spec_strength * pow(max(dot(n, h), 0.0), shininess));
+        // energy-normalised Blinn-Phong; F0 = 0.08 x specular (Blender's convention: 0.5 -> 0.04)
+        float spec = 0.08 * spec_strength * (shininess + 8.0) / 8.0 * pow(max(dot(n, h), 0.0), shininess);
+        c += light_col[i] * ndl * (albedo + spec);
     }
     f_col = vec4(sqrt(clamp(c * exposure, 0.0, 1.0)), 1.0);   // linear -> sRGB (gamma 2)
     f_depth = v_pos.z;
