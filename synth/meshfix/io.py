@@ -423,7 +423,14 @@ def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarra
     with open(path, "w") as fh:
         fh.write(f"# synth repair: {len(vertices)} vertices, {len(faces)} faces, metres, Z up\n")
         fh.write(f"mtllib {mtl.name}\n")
-        np.savetxt(fh, vertices, fmt="v %.7f %.7f %.7f")
-        np.savetxt(fh, uv, fmt="vt %.6f %.6f")
+        fh.write(_rows("v %.7f %.7f %.7f\n", vertices))
+        fh.write(_rows("vt %.6f %.6f\n", uv))
         fh.write(f"usemtl {name}\n")
-        np.savetxt(fh, f_block, fmt="f %d/%d %d/%d %d/%d")
+        fh.write(_rows("f %d/%d %d/%d %d/%d\n", f_block))
+
+
+def _rows(fmt: str, table: np.ndarray) -> str:
+    """Format every row of ``table`` with ``fmt`` in one C-level % operation."""
+    values = table.tolist()
+    flat = [x for row in values for x in row]
+    return (fmt * len(values)) % tuple(flat)
