@@ -1,0 +1,63 @@
+"""The preview contact sheet, user assets through a whole run, and reproducible bundled assets."""
+
+from __future__ import annotations
+
+import filecmp
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import trimesh
+
+from conftest import REPO, synth, write_spec
+
+
+def test_preview_contact_sheet(tmp_path, small_spec):
+    out = tmp_path / "sheet.png"
+    p = synth("preview", small_spec, "--out", out, "--frames", "6")
+    assert "preview of 6 frames" in p.stdout
+    img = cv2.imread(str(out))
+    assert img.shape == (2 * 360, 3 * 640, 3)
+    assert img.std() > 20                         # not blank: frames, overlays and depth insets
+
+
+def test_user_models_render_end_to_end(tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    box = trimesh.creation.box((0.06, 0.09, 0.15))
+    box.visual.vertex_colors = np.tile([200, 40, 40, 255], (len(box.vertices), 1))
+    box.export(models / "red_box.ply")
+    spec = write_spec(tmp_path / "u.yaml", {"asset_folders": [str(models)],
+                                            "objects": [{"assets": ["red_box"], "count": 1},
+                                                        {"assets": ["mustard"], "count": 1}],
+                                            "dataset": {"scenes": 1, "frames_per_scene": 2}})
+    synth("generate", spec, "--out", tmp_path / "out", "--quiet")
+    classes = (tmp_path / "out" / "classes.txt").read_text().split()
+    assert classes[-1] == "red_box" and len(classes) == 11
+    from synth.dataset import DTTDReader
+    from synth.dataset.checks import check_frame
+    r = DTTDReader(tmp_path / "out")
+    res = check_frame(r, r.scenes()[0], 0)
+    assert 11 in res and res[11]["coverage"] >= 0.99 and res[11]["median_mm"] <= 1.0
+    fr = r.read(r.scenes()[0], 0)
+    red = fr["color"][fr["label"] == 11].astype(float).mean(0)
+    assert red[0] > red[1] + 20 and red[0] > red[2] + 20       # its vertex colours were rendered
+    assert np.loadtxt(tmp_path / "out" / "objects" / "red_box" / "points.xyz").shape == (50000, 3)
+
+
+def test_bundled_assets_are_reproducible(tmp_path):
+    subprocess.run([sys.executable, str(REPO / "scripts" / "make_assets.py"), "--out", str(tmp_path)], check=True,
+                   capture_output=True, cwd=REPO)
+    for name in ("cereal_box", "pink_expo_marker", "mustard"):
+        for f in (f"{name}.obj", f"{name}.png", "points.xyz", "model_info.json"):
+            assert filecmp.cmp(tmp_path / "objects" / name / f, REPO / "assets" / "objects" / name / f,
+                               shallow=False), f
+    assert (tmp_path / "classes.txt").read_text() == (REPO / "assets" / "classes.txt").read_text()
+    # the two markers share geometry and differ in texture, as in DTTD
+    a = REPO / "assets" / "objects"
+    assert (a / "black_expo_marker" / "black_expo_marker.obj").read_text().split("o ")[1].split("\n", 1)[1] == \
+        (a / "pink_expo_marker" / "pink_expo_marker.obj").read_text().split("o ")[1].split("\n", 1)[1].replace(
+            "pink_expo_marker", "black_expo_marker")
+    assert not filecmp.cmp(a / "black_expo_marker" / "black_expo_marker.png",
+                           a / "pink_expo_marker" / "pink_expo_marker.png", shallow=False)
