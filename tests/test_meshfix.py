@@ -480,3 +480,38 @@ def test_parent_process_never_imports_pymeshlab():
             "synth.meshfix.child; assert 'pymeshlab' not in sys.modules, 'pymeshlab imported'")
     proc = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_failed_step_continues_in_fresh_child_with_fallback():
+    """A failing step ends its child; the fallback runs in a new one from the last state."""
+    from synth.meshfix.child import ChildRunner
+    from synth.meshfix.worker import MeshState
+
+    v, _, f, _ = can_mesh(n_theta=48, n_z=16, n_r=4, support=False, bottom=True)
+    mesh, _ = weld(ScanMesh(v, f))
+    dup = np.vstack([mesh.faces, mesh.faces[:10]])
+    state = MeshState(mesh.vertices, dup)  # no UVs: decimate_texture must fail
+    with ChildRunner() as runner:
+        out, records = runner.run_steps(
+            state,
+            [("clean_duplicates", {}), ("decimate_texture", {"target": 800, "texture_png": "x.png",
+                                                             "workdir": "/tmp"}), ("orient", {})],
+            fallbacks={"decimate_texture": ("decimate", {"target": 800})})
+        assert runner.restarts == 1
+    assert [r.name for r in records] == ["clean_duplicates", "decimate_texture", "decimate", "orient"]
+    assert [r.ok for r in records] == [True, False, True, True]
+    assert "no texture coordinates" in records[1].error
+    assert records[0].info["faces_removed"] == 10
+    assert abs(len(out.faces) - 800) <= 40
+
+
+def test_before_after_image_shows_both(can_scan):
+    from PIL import Image
+
+    _, out, _ = can_scan
+    img = np.asarray(Image.open(out / "before_after.png").convert("RGB")).astype(int)
+    assert img.shape == (512, 1024, 3)
+    top, bottom = img[:256], img[256:]
+    ink = lambda a: (a.sum(-1) < 700).mean()  # noqa: E731 - non-white fraction
+    assert ink(top) > 0.05 and ink(bottom) > 0.02
+    assert ink(top) > ink(bottom)  # the table is gone in the repaired row

@@ -166,6 +166,27 @@ def edge_stats(faces: np.ndarray) -> dict[str, int | bool]:
     }
 
 
+def boundary_loops(faces: np.ndarray) -> int:
+    """Number of holes: connected components of the boundary-edge graph (edges used by
+    one face).  Works on non-manifold meshes too (touching loops count as one)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components as cc
+
+    if len(faces) == 0:
+        return 0
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1).astype(np.int64)
+    n = int(faces.max()) + 1
+    keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+    b = keys[counts == 1]
+    if len(b) == 0:
+        return 0
+    a, c = b // n, b % n
+    used, inv = np.unique(np.concatenate([a, c]), return_inverse=True)
+    m = len(used)
+    graph = coo_matrix((np.ones(len(b)), (inv[: len(b)], inv[len(b):])), shape=(m, m))
+    return int(cc(graph, directed=False)[0])
+
+
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     tri = vertices[faces]
     return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)

@@ -29,7 +29,7 @@ from synth.meshfix import worker
 from synth.meshfix.child import ChildError, ChildRunner
 from synth.meshfix.io import DEFAULT_MAX_FACES, load_scan, write_obj
 from synth.meshfix.mesh import (
-    ScanMesh, closest_points, connected_components, edge_stats, sample_surface,
+    ScanMesh, boundary_loops, closest_points, connected_components, edge_stats, sample_surface,
     sample_texture, signed_volume, surface_colors, vertex_normals, weld,
 )
 from synth.meshfix.report import Deviation, MeshMetrics, RepairReport, Step, TextureError
@@ -137,7 +137,7 @@ def mesh_metrics(runner: ChildRunner, mesh: ScanMesh | MeshState) -> MeshMetrics
     lo, hi = used.min(0), used.max(0)
     two_manifold = bool(topo["is_mesh_two_manifold"])
     watertight = two_manifold and es["boundary_edges"] == 0 and es["non_manifold_edges"] == 0
-    holes = int(topo["number_holes"]) if topo.get("number_holes", -1) >= 0 else -1
+    holes = boundary_loops(f)
     return MeshMetrics(
         faces=int(len(f)), vertices=int(len(np.unique(f))), components=int(n_comp),
         boundary_edges=int(es["boundary_edges"]), holes=holes,
@@ -394,6 +394,7 @@ def _repair_into(input_path: Path, out: Path, work: Path, name: str, opts: Repai
         deviation_input_to_output=dev_io, deviation_output_to_input=dev_oi,
         deviation_reference=("input surface without the removed support and fragments, mapped by "
                              "input_to_output; relative values divide by the input bounding-box diagonal"),
+        reference_bbox={"min": obj_out.bbox()[0].tolist(), "max": obj_out.bbox()[1].tolist()},
         texture=tex_err, new_surface_area=float(new_area), unsupported_surface_area=unsupported,
         support_removed=support_info, fragments_removed=frag_info, repair_method=method,
         acceptance=acceptance, steps=timer.steps,

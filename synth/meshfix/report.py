@@ -74,6 +74,8 @@ class RepairReport:
     deviation_input_to_output: Deviation
     deviation_output_to_input: Deviation
     deviation_reference: str
+    #: bbox of that reference (input minus removed support and fragments), output frame
+    reference_bbox: dict[str, list[float]]
     texture: TextureError
     new_surface_area: float
     unsupported_surface_area: float
