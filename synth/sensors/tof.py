@@ -177,15 +177,19 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
     H, W = Z.shape
     Z = np.ascontiguousarray(Z, np.float32)
     present = (Z > 0) & geom.mask
+    ux, uy, uz, sgeom = _constants(geom, p)
     d = Z * geom.ray_norm                                   # radial distance
     nx, ny, nz = cv2.split(np.ascontiguousarray(normals, np.float32))
-    un = geom.unit
-    cosi = np.abs(nx * un[..., 0] + ny * un[..., 1] + nz * un[..., 2])
-    iz = np.divide(1.0, Z, out=np.zeros_like(Z), where=present)      # 1/Z, 0 where nothing
-    inv_d2 = iz * iz * geom.cos_ray * geom.cos_ray                   # 1 / d^2
-    S = np.maximum(refl, 0.0) * cosi
-    S *= inv_d2
-    S *= vignette(geom, p.vignetting) * np.float32(p.gain)
+    cosi = nx * ux
+    cosi += ny * uy
+    cosi += nz * uz
+    np.abs(cosi, out=cosi)
+    iz = 1.0 / np.maximum(Z, np.float32(1e-6))
+    iz *= present                                            # 1/Z, 0 where nothing
+    S = refl * cosi                                          # reflectivity x cos(incidence) / d^2 x G x vignetting
+    S *= iz
+    S *= iz
+    S *= sgeom
 
     # --- mixed pixels at depth discontinuities (1/Z is affine on planes: its 2nd difference flags edges)
     edge_invalid = None
@@ -278,6 +282,18 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
                "mixed_pixel": int(len(edge_invalid)) if edge_invalid is not None else 0, "edge_pixels": int(n_edge),
                "multipath": int(np.count_nonzero(mp_invalid & present)) if mp_invalid is not None else 0}
     return ToFResult(out, reasons)
+
+
+def _constants(geom: DepthGeometry, p: ToFParams):
+    """Per-pixel constants: contiguous unit-ray components and gain x cos^2(ray) x vignetting
+    (1 / d^2 = cos^2(ray) / Z^2)."""
+    key = ("tof", p.gain, p.vignetting)
+    c = geom.cache.get(key)
+    if c is None:
+        ux, uy, uz = (np.ascontiguousarray(geom.unit[..., i]) for i in range(3))
+        sgeom = (np.float32(p.gain) * geom.cos_ray * geom.cos_ray * vignette(geom, p.vignetting)).astype(np.float32)
+        c = geom.cache[key] = (ux, uy, uz, sgeom)
+    return c
 
 
 def vignette(geom: DepthGeometry, power: float) -> np.ndarray:

@@ -140,6 +140,11 @@ class DepthToColour:
             out[..., :2] = self.lut(x, y)
             valid &= ~np.isnan(out[..., 0])
         out[..., 2] = Z
+        # cull vertices well outside the colour image (a quad is ~1.5 px: 3 px keeps every quad
+        # that can cover an image pixel; stretched triangles reaching in from far outside are lost)
+        m = 3.0
+        W, H = self.colour.width, self.colour.height
+        valid &= (out[..., 0] > -m) & (out[..., 0] < W - 1 + m) & (out[..., 1] > -m) & (out[..., 1] < H - 1 + m)
         return out.reshape(-1, 3), valid
 
     def triangles(self, valid: np.ndarray) -> np.ndarray:
