@@ -196,7 +196,7 @@ class Outputs(Strict):
 class BlenderOptions(Strict):
     """Cycles quality preset (the Blender backend)."""
 
-    samples: int = Field(4, ge=1, le=4096, description="paths per pixel of the beauty render")
+    samples: int = Field(3, ge=1, le=4096, description="paths per pixel of the beauty render")
     denoise: bool = True
     denoiser_quality: Literal["fast", "balanced", "high"] = "fast"
     denoiser_prefilter: Literal["none", "fast", "accurate"] = Field(
