@@ -253,6 +253,10 @@ def test_registry_and_parameter_errors():
         create_sensor("azure_kinect_nfov_unbinned", calibration_file="/nonexistent.json")
     with pytest.raises(SynthError, match=r"^sensor\.params\.upsample"):
         create_sensor("iphone_lidar", upsample="cubic")
+    with pytest.raises(SynthError, match=r"^sensor\.params\.depth_camera\.fx: expected a positive number"):
+        create_sensor("azure_kinect_nfov_unbinned", depth_camera={"fx": -1})
+    s = create_sensor("azure_kinect_nfov_unbinned", depth_camera={"fx": 500.0, "distortion": []})
+    assert s.depth_camera.fx == 500.0 and s.depth_camera.is_pinhole and s.geometry.mask.any()
     with pytest.raises(SynthError) as e:
         create_sensor("azure_kinect_nfov_unbinned", jpeg_quality=101)
     assert "\n" not in str(e.value)

@@ -72,7 +72,7 @@ class AzureKinect:
         m = MODES[self.mode]
         unbinned = self.mode.endswith("unbinned")
         defaults = {
-            "calibration_file": None, "R_colour_depth": None, "t_colour_depth": None,
+            "calibration_file": None, "depth_camera": None, "R_colour_depth": None, "t_colour_depth": None,
             "sigma_1m_mm": 1.5, "ambient_ir": 0.2, "amplitude_noise": 0.08, "saturation": 1500.0,
             "vignetting": 2.0, "reference_reflectivity": REFERENCE_REFLECTIVITY,
             "min_range_m": m["min_range_m"], "range_max_m": m["range_max_m"], "max_range_m": None,
@@ -82,7 +82,7 @@ class AzureKinect:
             "hexagon_top_fraction": 0.5, "fov_half_angle_deg": 60.0,
             "temporal_noise": True, "edge_filter": True, "multipath": True, "render_scale": 1.0,
         } | RGB_DEFAULTS
-        kinds = {"calibration_file": str, "R_colour_depth": "mat3", "t_colour_depth": "vec3", "max_range_m": float,
+        kinds = {"calibration_file": str, "depth_camera": "dict", "R_colour_depth": "mat3", "t_colour_depth": "vec3", "max_range_m": float,
                  "multipath_window": int} | RGB_KINDS
         p = resolve(defaults, kinds, params,
                     positive=("sigma_1m_mm", "saturation", "range_max_m", "reference_reflectivity", "wiggle_period_m",
@@ -91,6 +91,8 @@ class AzureKinect:
         self.params = p
         cal = load_calibration(p["calibration_file"]) if p["calibration_file"] else default_calibration()
         self.depth_camera: CameraModel = cal.depth_camera(self.mode)
+        if p["depth_camera"]:
+            self.depth_camera = _override_camera(self.depth_camera, p["depth_camera"])
         self.metric_radius = cal.metric_radius
         self.R = np.array(p["R_colour_depth"], float).reshape(3, 3) if p["R_colour_depth"] else cal.R_colour_depth
         self.t = np.array(p["t_colour_depth"], float) if p["t_colour_depth"] else cal.t_colour_depth
@@ -178,6 +180,27 @@ class AzureKinect:
                  rng_rgb: np.random.Generator) -> SensorOutput:
         view = self.render_view(scene, renderer)
         return self.process(scene, clean, view, renderer, rng_depth, rng_rgb)
+
+
+def _override_camera(cam: CameraModel, over: dict) -> CameraModel:
+    d = dict(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+             distortion=cam.distortion)
+    for k, v in over.items():
+        where = f"sensor.params.depth_camera.{k}"
+        if k in ("fx", "fy", "cx", "cy"):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (k in ("fx", "fy") and v <= 0):
+                raise SynthError(f"{where}: expected a positive number, got {v!r}" if k in ("fx", "fy")
+                                 else f"{where}: expected a number, got {v!r}")
+            d[k] = float(v)
+        elif k == "distortion":
+            if not (isinstance(v, (list, tuple)) and len(v) in (0, 4, 5, 8)
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                raise SynthError(f"{where}: expected 0, 4, 5 or 8 OpenCV coefficients, got {v!r}")
+            d[k] = tuple(float(x) for x in v)
+        else:
+            raise SynthError(f"{where}: unknown key (choose from fx, fy, cx, cy, distortion; the resolution "
+                             f"is the mode's)")
+    return CameraModel(**d)
 
 
 class AzureKinectNFOVUnbinned(AzureKinect):
