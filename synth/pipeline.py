@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from synth import __version__
@@ -102,12 +103,12 @@ class FrameProducer:
             lut[o.instance_id] = o.class_id
         label = np.take(lut, ids)
         poses = {o.class_id: scene.T_cam_obj(o) for o in scene.objects}
-        counts = np.bincount(ids.ravel(), minlength=n_inst + 1)
+        counts = count_ids(ids, n_inst)
         present = [int(lut[i]) for i in range(1, n_inst + 1) if counts[i] > 0]
         extra: dict = {}
         if spec.outputs.extra_meta:
             vis, boxes, names = {}, {}, {}
-            slices = find_objects(ids, max_label=n_inst)
+            slices = find_objects(ids.astype(np.uint8) if n_inst < 255 else ids, max_label=n_inst)
             for o in scene.objects:
                 n = int(counts[o.instance_id])
                 names[str(o.class_id)] = o.name
@@ -143,11 +144,19 @@ class FrameProducer:
         self.renderer.close()
 
 
+def count_ids(ids: np.ndarray, n: int) -> np.ndarray:
+    """Pixel count of each id 0..n in a uint16 id image (a histogram, fast for few ids)."""
+    if n < 255:
+        hist = cv2.calcHist([ids.astype(np.uint8)], [0], None, [256], [0, 256])
+        return hist[: n + 1, 0].astype(np.int64)
+    return np.bincount(ids.ravel(), minlength=n + 1)
+
+
 def _visible_fractions(ids: np.ndarray, amodal: dict[int, np.ndarray]) -> dict[int, float]:
     """Visible / unoccluded pixel count per instance (BOP's visib_fract), from one image."""
     if not amodal:
         return {}
-    counts = np.bincount(ids.ravel(), minlength=max(amodal) + 1)
+    counts = count_ids(ids, max(amodal))
     out = {}
     for i, m in amodal.items():
         full = int(np.count_nonzero(m))

@@ -255,15 +255,17 @@ class RasterRenderer:
         ctx.disable(moderngl.CULL_FACE)
         ctx.depth_func = "<"
 
+        # objects first, then the table, floor and walls: the depth test then rejects hidden
+        # background fragments before they are shaded (most of the frame is background)
+        for o in scene.objects:
+            vao, _, tex, colour, _ = self._mesh(o.mesh_path)
+            self._draw(vao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), tex, colour,
+                       o.instance_id, o.material)
         for s in scene.surfaces:
             vao = self._quad[0]
             S = np.diag([s.size[0], s.size[1], 1.0, 1.0])
             self._draw(vao, T_cw @ s.T_world_surface @ S, self._surface_texture(s.texture) if s.texture else None,
                        (0.6, 0.6, 0.6), 0, s.material, uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m))
-        for o in scene.objects:
-            vao, _, tex, colour, _ = self._mesh(o.mesh_path)
-            self._draw(vao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), tex, colour,
-                       o.instance_id, o.material)
 
         # environment behind everything: only where the depth buffer is still empty
         self.env_fbo.use()
