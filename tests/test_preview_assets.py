@@ -61,3 +61,23 @@ def test_bundled_assets_are_reproducible(tmp_path):
             "pink_expo_marker", "black_expo_marker")
     assert not filecmp.cmp(a / "black_expo_marker" / "black_expo_marker.png",
                            a / "pink_expo_marker" / "pink_expo_marker.png", shallow=False)
+
+
+def test_user_environment_image_shows_behind_the_scene(tmp_path):
+    env = tmp_path / "sky.png"
+    img = np.zeros((64, 128, 3), np.uint8)
+    img[:] = (40, 90, 200)                                   # BGR on disk: an orange-free blue sky
+    cv2.imwrite(str(env), img)
+    spec = write_spec(tmp_path / "e.yaml", {"background": {"environment": [str(env)], "walls_probability": 0.0,
+                                                           "floor": False},
+                                            "camera_motion": {"elevation_deg": [10, 15]},
+                                            "dataset": {"scenes": 1, "frames_per_scene": 1}})
+    synth("generate", spec, "--out", tmp_path / "out", "--quiet")
+    from synth.dataset import DTTDReader
+    r = DTTDReader(tmp_path / "out")
+    fr = r.read(r.scenes()[0], 0)
+    empty = fr["depth"] == 0
+    assert empty.mean() > 0.2                                # the sky shows where there is no geometry
+    seen = fr["color"][empty].astype(float).mean(0)          # RGB
+    assert np.abs(seen - [200, 90, 40]).max() < 12
+    assert (fr["label"][empty] == 0).all()

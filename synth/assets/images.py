@@ -39,7 +39,12 @@ def load_hdr(path: Path) -> np.ndarray:
 @lru_cache(maxsize=16)
 def environment_ldr(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """A display-referred (uint8 sRGB) version for raster backgrounds, and the map's mean colour
-    (linear, normalised to max 1) used to tint ambient light."""
+    (linear, normalised to max 1) used to tint ambient light. LDR images are used as they are."""
+    if path.suffix.lower() != ".exr":
+        ldr = load_texture(path)
+        lin = (ldr.astype(np.float32) / 255.0) ** 2.2
+        mean = lin.reshape(-1, 3).mean(0)
+        return ldr, (mean / max(mean.max(), 1e-6)).astype(np.float32)
     hdr = load_hdr(path)
     lum = hdr @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     key = float(np.exp(np.mean(np.log(lum + 1e-4))))

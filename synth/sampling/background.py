@@ -37,7 +37,12 @@ def texture_pools(bg: Background, name: str) -> dict[str, list[Path]]:
     }
 
 
+HDR_SUFFIXES = (".exr",)
+
+
 def environment_maps(bg: Background, name: str) -> list[Path]:
+    """Equirectangular maps: bundled CC0 HDRIs by name, or the user's image files or folders
+    (EXR, PNG or JPEG equirects)."""
     if bg.environment == "none":
         return []
     folder = BUNDLED / "environments"
@@ -46,10 +51,19 @@ def environment_maps(bg: Background, name: str) -> list[Path]:
         return list(found.values())
     out = []
     for i, n in enumerate(bg.environment):
-        if n not in found:
+        p = Path(n)
+        if n in found:
+            out.append(found[n])
+        elif p.is_file() and p.suffix.lower() in HDR_SUFFIXES + IMAGE_SUFFIXES:
+            out.append(p)
+        elif p.is_dir():
+            imgs = sorted(x for x in p.rglob("*") if x.suffix.lower() in HDR_SUFFIXES + IMAGE_SUFFIXES)
+            if not imgs:
+                raise SynthError(f"{name}: background.environment[{i}]: no EXR/PNG/JPEG images in {n}")
+            out += imgs
+        else:
             raise SynthError(f"{name}: background.environment[{i}]: unknown map {n!r} "
-                             f"(known: {', '.join(found) or 'none installed'})")
-        out.append(found[n])
+                             f"(known: {', '.join(found) or 'none installed'}; or a path to images)")
     return out
 
 

@@ -164,7 +164,8 @@ class Background(Strict):
     textures: list[str] = Field(default_factory=list,
                                 description="user image folders for table/wall/floor textures")
     environment: Union[Literal["all", "none"], list[str]] = Field(
-        "all", description="CC0 environment maps by name (city, courtyard, forest, interior, ...)")
+        "all", description="CC0 environment maps by name (city, courtyard, forest, interior, night, studio, "
+                           "sunrise, sunset), or paths to equirect EXR/PNG/JPEG files or folders")
 
 
 class Lighting(Strict):
