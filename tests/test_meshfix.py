@@ -376,6 +376,13 @@ def test_add_object_and_register(tmp_path, box_glb):
     mesh = load_obj(b / "box_b.obj")
     assert mesh.texture is not None and mesh.n_faces > 2000
     assert not [p for p in (lib / "objects").iterdir() if p.name.startswith(".tmp")]
+    # the shared library format: the asset registry resolves both objects by name and id
+    registry = pytest.importorskip("synth.assets.registry")
+    loaded = registry.AssetLibrary.load(lib)
+    asset = loaded.resolve("box_b", "test")
+    assert asset.id == 2 and asset.mesh_path == b / "box_b.obj"
+    assert abs(asset.diameter - np.linalg.norm([0.1, 0.07, 0.05])) < 0.002
+    assert asset.points().shape == (2000, 3)
 
 
 def test_repair_register_flag(tmp_path):

@@ -538,7 +538,23 @@ def model_info(mesh: ScanMesh, metrics: MeshMetrics, rng: np.random.Generator) -
         "area": metrics.area, "volume": metrics.volume,
     }
     info.update(suggest_symmetry(mesh, rng))
+    info["symmetry"] = info["suggested_symmetry"]  # the key the asset registry reads
+    info["stable_poses"] = stable_poses(mesh)
     return info
+
+
+def stable_poses(mesh: ScanMesh, min_probability: float = 0.02) -> list[dict[str, Any]]:
+    """Resting poses on a plane (T_support_obj, plane at z = 0) with probabilities, in
+    the asset registry's format."""
+    import trimesh
+
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    try:
+        poses, probs = trimesh.poses.compute_stable_poses(tm, n_samples=1, threshold=0.0)
+    except Exception:  # degenerate hulls: no poses rather than no model
+        return []
+    return [{"T": np.round(p, 6).tolist(), "probability": float(q)}
+            for p, q in zip(poses, probs) if q > min_probability][:8]
 
 
 def suggest_symmetry(mesh: ScanMesh, rng: np.random.Generator, samples: int = 6000,
