@@ -3,7 +3,7 @@
 Blender/Cycles, side by side, with the label map of each underneath.
 
     .venv/bin/python scripts/make_backend_comparison.py [--spec scene_specs/demo.yaml]
-        [--scene 0 --frame 2] [--samples 4] [--out assets/readme/backends.png]
+        [--scene 2 --frame 0] [--samples 4] [--out assets/readme/backends.png]
 
 Renders at the spec camera's aspect with a 1280x720 pinhole camera (the default Blender
 preset unless --samples is given), then scales each panel to --width pixels.
@@ -46,8 +46,8 @@ def main():
     import cv2
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--spec", default=str(ROOT / "scene_specs" / "demo.yaml"))
-    ap.add_argument("--scene", type=int, default=0)
-    ap.add_argument("--frame", type=int, default=2)
+    ap.add_argument("--scene", type=int, default=2)
+    ap.add_argument("--frame", type=int, default=0)
     ap.add_argument("--samples", type=int, default=None, help="Cycles samples (default: the spec's preset)")
     ap.add_argument("--width", type=int, default=640, help="width of each panel in the PNG")
     ap.add_argument("--out", default=str(ROOT / "assets" / "readme" / "backends.png"))
