@@ -308,8 +308,7 @@ def write_plots(report: dict, examples: dict, out: Path) -> None:
             v = img[img > 0]
             lo, hi = (np.percentile(v, 1), np.percentile(v, 99)) if len(v) else (0, 1)
             a.imshow(np.where(img > 0, img, np.nan), cmap="turbo", vmin=lo, vmax=max(hi, lo + 1))
-            a.set_title(f"{name} (black: 0)", fontsize=8)
-            a.set_facecolor("black")
+            a.set_title(f"{name} (white: no depth)", fontsize=8)
         fig.tight_layout()
         fig.savefig(out / "example_depth.png", dpi=100)
         plt.close(fig)
