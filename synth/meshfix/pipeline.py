@@ -192,7 +192,10 @@ def repair(input_path: Path, out_dir: Path, name: str | None = None,
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=parent))
     work = Path(tempfile.mkdtemp(prefix="synth-meshfix-"))
     try:
-        report = _repair_into(input_path, tmp, work, name, opts)
+        try:
+            report = _repair_into(input_path, tmp, work, name, opts)
+        except ChildError as exc:  # a crash inside PyMeshLab: still one line, exit 2
+            raise SynthError(f"{input_path.name}: repair: mesh processing failed ({exc})") from None
         _swap_into_place(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -468,6 +471,16 @@ def _finish_topology(runner: ChildRunner, timer: _Timer, state: MeshState, targe
         wrapped, _, m = _fix_loop(runner, timer, wrapped, target, 3, f"wrap{alpha}-")
         if is_clean(m) and abs(m.faces - target) <= 0.05 * target:
             return wrapped, f"alpha wrap fallback (alpha {alpha}% of diagonal, offset {offset}%)", extra_area
+
+    # last resort: screened Poisson reconstruction of the hole-closed surface
+    rebuilt, records = runner.run_steps(closed_state, [
+        ("poisson", {"depth": 8}), ("keep_large_components", {"min_fraction": 1.0}),
+        ("decimate", {"target": target}), ("orient", {})])
+    _add_records(timer, records)
+    if all(r.ok for r in records):
+        rebuilt, _, m = _fix_loop(runner, timer, rebuilt, target, 3, "poisson-")
+        if is_clean(m) and abs(m.faces - target) <= 0.05 * target:
+            return rebuilt, "screened Poisson fallback", extra_area
     return fixed, method, extra_area
 
 
