@@ -82,6 +82,7 @@ def speed(args):
         scene = sampler.frame(s, 0)
         t, c = time.perf_counter(), time.process_time()
         b = blender.render(scene, sampler.camera)
+        _ = b.rgb                                   # the beauty render runs on first access
         wall, cpu = time.perf_counter() - t, time.process_time() - c
         a = raster.render(scene, sampler.camera)
         rec = {"bench": "speed", "frame": s, "res": [w, h], "warmup": s == 0, "wall_s": round(wall, 3),
@@ -109,7 +110,7 @@ def memory(args):
     t0 = time.perf_counter()
     for i in range(args.frames):
         scene = sampler.frame(i // per_scene, i % per_scene)
-        blender.render(scene, sampler.camera, passes=passes)
+        _ = blender.render(scene, sampler.camera, passes=passes).rgb
         n = i + 1
         if n in (1, 10, 100) or n % args.every == 0 or n == args.frames:
             marks[n] = rss_mb()

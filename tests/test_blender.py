@@ -52,14 +52,16 @@ def _iou(a, b):
     return 1.0 if u == 0 else (a & b).sum() / u
 
 
-@pytest.mark.parametrize("s,f", [(0, 0), (1, 1)])
-def test_ground_truth_matches_raster(spec, renderers, s, f):
+@pytest.mark.parametrize("s,f,shaded", [(0, 0, True), (1, 1, False)])
+def test_ground_truth_matches_raster(spec, renderers, s, f, shaded):
+    """Labels, depth, amodal masks (and normals/IR) agree with the raster backend on one FrameScene.
+    ``shaded``: the truth render keeps the materials (IR AOV), else it runs under an override."""
     raster, blender = renderers
     sampler = FrameSampler(spec, AssetLibrary.load(), "bltest")
     scene = sampler.frame(s, f)
     cam = sampler.camera
-    passes = frozenset({"amodal", "normals", "ir"})
-    a = raster.render(scene, cam, passes=passes)
+    passes = frozenset({"amodal", "normals", "ir"} if shaded else {"amodal"})
+    a = raster.render(scene, cam, passes=frozenset({"amodal", "normals", "ir"}))
     b = blender.render(scene, cam, passes=passes)
     assert b.rgb.shape == (cam.height, cam.width, 3) and b.rgb.dtype == np.uint8
     assert b.depth.dtype == np.float32 and b.ids.dtype == np.uint16
@@ -75,9 +77,13 @@ def test_ground_truth_matches_raster(spec, renderers, s, f):
     assert both.sum() > 0.5 * both.size
     assert (np.abs(a.depth - b.depth)[both] < 1e-3).mean() >= 0.99
     assert ((a.depth > 0) != (b.depth > 0)).mean() < 0.01
-    dots = (a.normals * b.normals).sum(-1)[both]
-    assert np.median(dots) > 0.99
-    assert np.all(b.ir[b.depth == 0] == 0) and 0.0 < b.ir[both].mean() < 1.0
+    if shaded:
+        dots = (a.normals * b.normals).sum(-1)[both]
+        assert np.median(dots) > 0.99
+        assert np.all(b.ir[b.depth == 0] == 0) and 0.0 < b.ir[both].mean() < 1.0
+        assert np.median(np.abs(a.ir - b.ir)[both]) < 0.08     # gamma 2 (raster) vs 2.2 (here)
+    else:
+        assert b.normals is None and b.ir is None
     # roughly the raster look: mean brightness within 25 %
     assert abs(b.rgb.mean() - a.rgb.mean()) < 0.25 * a.rgb.mean()
 

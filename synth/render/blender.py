@@ -338,6 +338,13 @@ class BlenderRenderer:
         aov = N("ShaderNodeOutputAOV")
         aov.aov_name = "ir"
         nt.links.new(ir.outputs["Value"], aov.inputs["Value"])
+        # the truth render with the IR AOV switches to an unlit output: no light sampling at all
+        em = N("ShaderNodeEmission")       # (a zero emission would be optimised into "no surface")
+        truth = N("ShaderNodeOutputMaterial")
+        truth.name = "out_truth"
+        out.name = "out_beauty"
+        nt.links.new(em.outputs["Emission"], truth.inputs["Surface"])
+        out.is_active_output, truth.is_active_output = True, False
         mat["synth_key"] = ""
         return mat
 
@@ -609,6 +616,12 @@ class BlenderRenderer:
         override = None if (mode == "beauty" or shaded) else self._truth_material
         if self._view_layer.material_override != override:
             self._view_layer.material_override = override
+        unlit = mode != "beauty" and shaded
+        for mat in self.bpy.data.materials:
+            nodes = mat.node_tree.nodes if mat.node_tree else None
+            if nodes is not None and "out_truth" in nodes and nodes["out_truth"].is_active_output != unlit:
+                nodes["out_truth"].is_active_output = unlit
+                nodes["out_beauty"].is_active_output = not unlit
         if mode == "beauty":
             cy.samples = o.samples
             cy.filter_width = o.filter_width
@@ -652,12 +665,6 @@ class BlenderRenderer:
         seed = int(scene.seed + 7919 * scene.frame_index + 104729 * scene.scene_index) % (2**31 - 1)
         t1 = time.perf_counter()
 
-        self._set_mode("beauty")
-        beauty = self._render_file(self._out_rgb, seed)
-        t2 = time.perf_counter()
-        lin = _channels(beauty, "rgb", "RGB", (H, W))
-        rgb = (_srgb_encode(lin * scene.exposure) * 255.0 + 0.5).astype(np.uint8)
-
         self._set_mode("truth", shaded="ir" in passes)
         gt = self._render_file(self._out_gt, seed)
         t3 = time.perf_counter()
@@ -666,7 +673,8 @@ class BlenderRenderer:
         valid = (depth > 0) & (depth < BACKGROUND_DEPTH) & (depth <= self.zfar * 1.001)
         ids = np.where(valid, np.rint(index), 0).astype(np.uint16)
         depth = np.where(valid, depth, 0.0).astype(np.float32)
-        out = RenderOutput(rgb, depth, ids)
+        out = LazyRGBOutput(None, depth, ids)
+        out._beauty = (self, scene, camera, T_wc, seed)
         if "normals" in passes or "ir" in passes:
             nw = _channels(gt, "normal", "XYZ", (H, W))
             R_cw = invert(T_wc)[:3, :3]
@@ -684,9 +692,22 @@ class BlenderRenderer:
             out.amodal = self._amodal(scene, camera, T_wc, seed)
         t4 = time.perf_counter()
         # wall seconds per stage, plus the process CPU seconds (all Cycles threads) of the frame
-        out.timings = {"sync": t1 - t0, "beauty": t2 - t1, "truth": t3 - t2, "amodal": t4 - t3,
-                       "cpu": time.process_time() - c0}
+        out.timings = {"sync": t1 - t0, "truth": t3 - t1, "amodal": t4 - t3, "cpu": time.process_time() - c0}
         return out
+
+    def _render_beauty(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray, seed: int,
+                       timings: dict) -> np.ndarray:
+        """The RGB image (sRGB uint8) of a frame ``render`` has already set up."""
+        t0, c0 = time.perf_counter(), time.process_time()
+        self._sync(scene, camera, T_wc)            # another view may have been rendered meanwhile
+        self.scene.render.use_border = False
+        self._set_mode("beauty")
+        beauty = self._render_file(self._out_rgb, seed)
+        lin = _channels(beauty, "rgb", "RGB", (camera.height, camera.width))
+        rgb = (_srgb_encode(lin * scene.exposure) * 255.0 + 0.5).astype(np.uint8)
+        timings["beauty"] = time.perf_counter() - t0
+        timings["cpu"] = timings.get("cpu", 0.0) + time.process_time() - c0
+        return rgb
 
     def _amodal(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray, seed: int) -> dict[int, np.ndarray]:
         """Full silhouettes: truth renders with the surfaces and all other objects hidden from camera
@@ -760,6 +781,36 @@ class BlenderRenderer:
         except Exception:
             pass
         shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+class LazyRGBOutput(RenderOutput):
+    """A RenderOutput whose ``rgb`` (the expensive beauty render) is rendered on first access.
+
+    Ground truth is rendered eagerly in :meth:`BlenderRenderer.render`; callers that only need
+    depth, normals and IR - the depth-camera view of a sensor model - never pay for the path
+    tracing. The beauty render re-syncs the frame first, so other renders in between are fine;
+    it must happen before the renderer is closed (pickling renders it too).
+    """
+
+    _beauty = None
+
+    @property
+    def rgb(self) -> np.ndarray:
+        if self._rgb is None and self._beauty is not None:
+            renderer, scene, camera, T_wc, seed = self._beauty
+            self._rgb = renderer._render_beauty(scene, camera, T_wc, seed, self.timings)
+            self._beauty = None
+        return self._rgb
+
+    @rgb.setter
+    def rgb(self, value) -> None:
+        self._rgb = value
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_rgb"] = self.rgb
+        state.pop("_beauty", None)
+        return state
 
 
 class _quiet_stdout:
