@@ -438,9 +438,12 @@ def _fix_loop(runner: ChildRunner, timer: _Timer, state: MeshState, target: int,
             steps = ([("decimate", {"target": target})] if m.faces > target else
                      [("subdivide", {"target": target}), ("decimate", {"target": target})])
         else:
+            last = attempt == rounds - 1
             steps = [("remove_self_intersections", {"dilate": attempt}), ("repair_non_manifold", {}),
-                     ("remove_flaps", {}),
-                     ("keep_large_components", {"min_fraction": 1.0}), ("orient", {}), ("close_holes", {})]
+                     ("remove_flaps", {}), ("keep_large_components", {"min_fraction": 1.0}), ("orient", {}),
+                     ("close_holes", {}),
+                     # last round: close what the guarded filler left open, then re-check
+                     *([("close_holes", {"guard": False})] if last else [])]
         state, records = runner.run_steps(state, steps)
         _add_records(timer, [_rename(r, f"{r.name}#{tag}{attempt + 1}") for r in records])
         extra_area += sum(r.info.get("new_area", 0.0) for r in records if r.name.startswith("close_holes") and r.ok)
@@ -460,11 +463,25 @@ def _finish_topology(runner: ChildRunner, timer: _Timer, state: MeshState, targe
             return fixed, method, extra_area
 
     # fallback: alpha wrap of the hole-closed surface (closed, two-manifold, no
-    # self-intersections by construction), then decimate to the target
-    for alpha, offset in ((1.0, 0.08), (2.0, 0.15), (0.6, 0.05)):
-        wrapped, records = runner.run_steps(closed_state, [
-            ("alpha_wrap", {"alpha_pct": alpha, "offset_pct": offset}), ("decimate", {"target": target}),
-            ("orient", {})])
+    # self-intersections by construction), then decimate to the target.  Decimating a
+    # wrap by much more than ~3x creates self-intersections (measured), so a probe wrap
+    # at alpha 2 % sets a finer alpha whose wrap is about 3x the target.
+    probe_alpha, probe_offset = 2.0, 0.15
+    probe, records = runner.run_steps(closed_state, [
+        ("alpha_wrap", {"alpha_pct": probe_alpha, "offset_pct": probe_offset})])
+    _add_records(timer, records)
+    candidates: list[tuple[float, float, MeshState | None]] = []
+    if all(r.ok for r in records):
+        fine = float(np.clip(probe_alpha * np.sqrt(len(probe.faces) / (3.0 * target)), 0.5, probe_alpha))
+        if fine < 0.9 * probe_alpha:
+            candidates.append((round(fine, 2), round(0.08 * fine / 1.0, 3), None))
+        candidates.append((probe_alpha, probe_offset, probe))
+    for alpha, offset, wrapped in candidates:
+        steps: list[tuple[str, dict[str, Any]]] = [("decimate", {"target": target}), ("orient", {})]
+        if wrapped is None:
+            steps.insert(0, ("alpha_wrap", {"alpha_pct": alpha, "offset_pct": offset}))
+            wrapped = closed_state
+        wrapped, records = runner.run_steps(wrapped, steps)
         _add_records(timer, records)
         if not all(r.ok for r in records):
             continue

@@ -290,15 +290,18 @@ def step_subdivide(ms, target: int, **_: Any) -> dict[str, Any]:
     return {"faces_before": int(before), "faces": int(ms.current_mesh().face_number()), "rounds": rounds}
 
 
-def step_close_holes(ms, **_: Any) -> dict[str, Any]:
-    """Close every hole, also the large one where the object stood; report the new area."""
+def step_close_holes(ms, guard: bool = True, **_: Any) -> dict[str, Any]:
+    """Close every hole, also the large one where the object stood; report the new area.
+
+    ``guard``: MeshLab's "prevent self-intersections" check (holes it cannot close
+    cleanly are left open); the caller re-checks self-intersections either way."""
     topo = _topology(ms)
     boundary = int(topo["boundary_edges"])
     if boundary == 0:
         return {"holes": 0, "new_area": 0.0}
     area_before = float(ms.get_geometric_measures()["surface_area"])
     ms.set_selection_none()
-    ms.meshing_close_holes(maxholesize=boundary + 1, newfaceselected=True, selfintersection=True,
+    ms.meshing_close_holes(maxholesize=boundary + 1, newfaceselected=True, selfintersection=bool(guard),
                            refinehole=False)
     new_faces = int(ms.current_mesh().selected_face_number())
     ms.set_selection_none()
