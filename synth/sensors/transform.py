@@ -98,11 +98,6 @@ class DepthToColour:
             if colour not in _LUTS:
                 _LUTS[colour] = _DistortLUT(colour)
             self.lut = _LUTS[colour]
-        # Index tables of the four triangle kinds per quad (a b / c d): abc, bdc, adc, abd.
-        W = self.w
-        a = (np.arange(self.h - 1)[:, None] * W + np.arange(W - 1)[None, :]).astype(np.uint32)
-        b, c, d = a + 1, a + W, a + W + 1
-        self.tri = [np.stack(k, -1) for k in ((a, b, c), (b, d, c), (a, d, c), (a, b, d))]
         self._own = ctx is None
         self.ctx = ctx if ctx is not None else _own_context()
         self._gl_setup()
@@ -148,12 +143,31 @@ class DepthToColour:
         return out.reshape(-1, 3), valid
 
     def triangles(self, valid: np.ndarray) -> np.ndarray:
+        """(n, 3) uint32 vertex indices: per 2x2 block (a b / c d) abc + bdc when all four are
+        valid; with one invalid corner the triangle of the other three; else nothing."""
+        W = self.w
         a, b = valid[:-1, :-1], valid[:-1, 1:]
         c, d = valid[1:, :-1], valid[1:, 1:]
         ab = a & b
         dc = d & c
-        masks = (ab & c, b & dc, a & dc & ~b, ab & d & ~c)
-        return np.concatenate([t[m] for t, m in zip(self.tri, masks)])
+        all4 = ab & dc
+        three = ((ab & (c | d)) | (dc & (a | b))) & ~all4     # exactly one invalid corner
+        out = []
+        q = np.flatnonzero(all4).astype(np.uint32)
+        ia = q + q // np.uint32(W - 1)                        # block index -> index of corner a
+        t = np.empty((2 * len(q), 3), np.uint32)
+        t[0::2, 0], t[0::2, 1], t[0::2, 2] = ia, ia + 1, ia + W                 # abc
+        t[1::2, 0], t[1::2, 1], t[1::2, 2] = ia + 1, ia + W + 1, ia + W         # bdc
+        out.append(t)
+        if three.any():
+            q = np.flatnonzero(three).astype(np.uint32)
+            ia = q + q // np.uint32(W - 1)
+            A, B, C, D = (m.ravel()[q] for m in (a, b, c, d))
+            for m, tri in ((~D, (ia, ia + 1, ia + W)), (~A, (ia + 1, ia + W + 1, ia + W)),
+                           (~B, (ia, ia + W + 1, ia + W)), (~C, (ia, ia + 1, ia + W + 1))):
+                if m.any():
+                    out.append(np.stack([x[m] for x in tri], -1))
+        return np.concatenate(out) if len(out) > 1 else out[0]
 
     def __call__(self, depth_m: np.ndarray) -> np.ndarray:
         """Depth-camera Z (metres, 0 = invalid) -> colour-camera Z (metres, 0 = no depth)."""
@@ -161,7 +175,7 @@ class DepthToColour:
         verts, valid = self.vertices(depth_m)
         tris = self.triangles(valid)
         ctx = self.ctx
-        self.vbo.write(np.nan_to_num(verts, nan=-1e4).tobytes())
+        self.vbo.write(verts.tobytes())          # invalid (NaN) vertices are never referenced
         if len(tris):
             self.ibo.write(tris.tobytes())
         self.fbo.use()
