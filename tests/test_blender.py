@@ -121,6 +121,22 @@ def test_warm_worker_reuses_data(spec, renderers):
     assert counts[-1] == counts[1], counts
 
 
+def test_mesh_cache_evicts_with_its_images(spec, renderers, monkeypatch):
+    import bpy
+
+    import synth.render.blender as mod
+    _, blender = renderers
+    monkeypatch.setattr(mod, "MAX_MESHES", 1)
+    sampler = FrameSampler(spec, AssetLibrary.load(), "bltest")
+    for s in (0, 1, 0):
+        scene = sampler.frame(s, 0)
+        out = blender.render(scene, sampler.camera)
+        assert len(blender._meshes) == len(scene.objects)
+        textures = [im for im in bpy.data.images if im.name.startswith("tex_")]
+        assert len(textures) == len(blender._meshes)
+        assert {o.instance_id for o in scene.objects} == set(np.unique(out.ids)) - {0}
+
+
 def test_cli_generate_end_to_end(tmp_path):
     spec_path = tmp_path / "spec.json"
     spec_path.write_text(json.dumps(SPEC))
