@@ -260,3 +260,59 @@ def test_registry_and_parameter_errors():
     with pytest.raises(SynthError) as e:
         create_sensor("azure_kinect_nfov_unbinned", jpeg_quality=101)
     assert "\n" not in str(e.value)
+
+
+# --- the SDK's 2x2-block rule, on a tiny synthetic depth image -------------------------------
+def tiny_transform(t=(0.0, 0.0, 0.0)):
+    from synth.sensors.camera import CameraModel
+    from synth.sensors.transform import DepthToColour
+    h = w = 9                                   # depth pixels at x, y = (i - 4) / 10
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    rays = np.dstack([(xx - 4) / 10, (yy - 4) / 10, np.ones_like(xx)]).astype(np.float32)
+    colour = CameraModel(41, 41, 40.0, 40.0, 20.0, 20.0, ())   # 4 colour px per depth px
+    return DepthToColour(rays, np.eye(3), np.asarray(t, float), colour), colour
+
+
+def colour_px(i, j):
+    """Colour pixel of depth pixel (row i, col j) at any depth with t = 0."""
+    return 20 + 4 * (i - 4), 20 + 4 * (j - 4)
+
+
+def test_transform_blocks_one_invalid_corner_is_patched_two_dropped():
+    tr, _ = tiny_transform()
+    z = np.ones((9, 9), np.float32)
+    full = tr(z)
+    v0, u0 = colour_px(0, 0)
+    v1, u1 = colour_px(8, 8)
+    assert np.allclose(full[v0:v1, u0:u1], 1.0)   # (GL fill rule: the far hull edge is open)
+    assert (full[:v0] == 0).all() and (full[:, u1 + 1:] == 0).all()      # nothing outside the depth view
+    # one invalid corner at (4, 4): the four blocks around it keep their triangle away from it
+    z1 = z.copy()
+    z1[4, 4] = 0
+    out = tr(z1)
+    v, u = colour_px(4, 4)
+    assert out[v, u] == 0                                     # at the invalid vertex
+    assert abs(out[v - 3, u - 3] - 1.0) < 1e-6                # near the opposite corner (3, 3): kept
+    assert out[v - 1, u - 1] == 0                             # in the dropped half of block (3, 3)
+    assert (out > 0).sum() > (full > 0).sum() - 40
+    # two invalid corners in one block: that block (and its neighbours sharing both) is dropped
+    z2 = z.copy()
+    z2[4, 4] = z2[4, 5] = 0
+    out2 = tr(z2)
+    vb, ub = colour_px(3, 4)
+    assert (out2[vb + 1:vb + 4, ub + 1:ub + 4] == 0).all()   # inside block (3, 4) (corners c, d invalid)
+    tr.release()
+
+
+def test_transform_z_buffer_keeps_the_nearest_and_reports_colour_z():
+    tr, colour = tiny_transform(t=(0.1, 0.0, 0.0))
+    z = np.full((9, 9), 2.0, np.float32)
+    z[:, :5] = 0.5                                             # near half on the left
+    out = tr(z)
+    # the near half moves right by f * 0.1 / 0.5 = 8 px, the far half by 2 px: they overlap
+    covered_near = slice(20 + 4 * (0 - 4) + 8, 20 + 4 * (4 - 4) + 8)
+    rows = slice(colour_px(0, 0)[0], colour_px(8, 8)[0])
+    assert np.allclose(out[rows, covered_near], 0.5, atol=1e-5)
+    far = out[rows, 20 + 4 * 2 + 2 + 2:20 + 4 * 4 + 2]
+    assert np.allclose(far[far > 0], 2.0, atol=1e-5) and (far > 0).all()
+    tr.release()
