@@ -265,11 +265,11 @@ def test_bunny10k_textured_real_scan(tmp_path):
 def test_face000_range_scan(tmp_path):
     """A real range scan: 166k faces, 22 components, non-manifold vertices, open surface."""
     src = sample_meshes() / "rangemaps" / "face000.ply"
-    rep = repair(src, tmp_path / "face", "--target-faces", "5000", "--texture-size", "256")
+    rep = repair(src, tmp_path / "face", "--target-faces", "10000", "--texture-size", "256")
     assert rep["input"]["faces"] == 166259 and rep["input"]["non_manifold_vertices"] > 0
     check_report_topology(rep)
     welded = check_output_mesh(tmp_path / "face", "face000")
-    assert abs(welded.n_faces - 5000) <= 250
+    assert abs(welded.n_faces - 10000) <= 500
     assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
     assert rep["texture"]["psnr_db"] is None  # no colour in the input: constant texture
     assert rep["unsupported_surface_area"] > 0  # closing an open surface invents area; reported

@@ -466,7 +466,7 @@ def _finish_topology(runner: ChildRunner, timer: _Timer, state: MeshState, targe
     # self-intersections by construction), then decimate to the target.  Decimating a
     # wrap by much more than ~3x creates self-intersections (measured), so a probe wrap
     # at alpha 2 % sets a finer alpha whose wrap is about 3x the target.
-    probe_alpha, probe_offset = 2.0, 0.15
+    probe_alpha, probe_offset = 2.0, 0.1
     probe, records = runner.run_steps(closed_state, [
         ("alpha_wrap", {"alpha_pct": probe_alpha, "offset_pct": probe_offset})])
     _add_records(timer, records)
@@ -474,7 +474,7 @@ def _finish_topology(runner: ChildRunner, timer: _Timer, state: MeshState, targe
     if all(r.ok for r in records):
         fine = float(np.clip(probe_alpha * np.sqrt(len(probe.faces) / (3.0 * target)), 0.5, probe_alpha))
         if fine < 0.9 * probe_alpha:
-            candidates.append((round(fine, 2), round(0.08 * fine / 1.0, 3), None))
+            candidates.append((round(fine, 2), round(0.05 * fine, 3), None))
         candidates.append((probe_alpha, probe_offset, probe))
     for alpha, offset, wrapped in candidates:
         steps: list[tuple[str, dict[str, Any]]] = [("decimate", {"target": target}), ("orient", {})]
