@@ -204,19 +204,29 @@ class RasterRenderer:
     def _framebuffers(self, w: int, h: int, aux: bool):
         key = (w, h, aux)
         if self._fb_size != key:
-            ctx = self.ctx
-            self.col = ctx.renderbuffer((w, h), 4)
-            self.dep = ctx.texture((w, h), 1, dtype="f4")
-            self.ids = ctx.texture((w, h), 1, dtype="u2")
-            self.zbuf = ctx.depth_renderbuffer((w, h))
-            targets = [self.col, self.dep, self.ids]
-            if aux:
-                self.aux = ctx.texture((w, h), 4, dtype="f4")
-                targets.append(self.aux)
-            self.fbo = ctx.framebuffer(color_attachments=targets, depth_attachment=self.zbuf)
-            self.env_fbo = ctx.framebuffer(color_attachments=[self.col], depth_attachment=self.zbuf)
-            self.masks = [ctx.renderbuffer((w, h), 4) for _ in range(2)]
-            self.mask_fbo = ctx.framebuffer(color_attachments=self.masks)
+            # Kept per size: a sensor's depth camera view alternates with the colour view every
+            # frame, and re-creating (and leaking) the targets each time would cost both.
+            sets = self.__dict__.setdefault("_fb_sets", {})
+            if key not in sets:
+                ctx = self.ctx
+                fb = {"col": ctx.renderbuffer((w, h), 4), "dep": ctx.texture((w, h), 1, dtype="f4"),
+                      "ids": ctx.texture((w, h), 1, dtype="u2"), "zbuf": ctx.depth_renderbuffer((w, h))}
+                targets = [fb["col"], fb["dep"], fb["ids"]]
+                if aux:
+                    fb["aux"] = ctx.texture((w, h), 4, dtype="f4")
+                    targets.append(fb["aux"])
+                fb["fbo"] = ctx.framebuffer(color_attachments=targets, depth_attachment=fb["zbuf"])
+                fb["env_fbo"] = ctx.framebuffer(color_attachments=[fb["col"]], depth_attachment=fb["zbuf"])
+                fb["masks"] = [ctx.renderbuffer((w, h), 4) for _ in range(2)]
+                fb["mask_fbo"] = ctx.framebuffer(color_attachments=fb["masks"])
+                if len(sets) >= 4:                       # release the oldest other size
+                    old = sets.pop(next(k for k in sets if k != self._fb_size))
+                    for o in old.values():
+                        for x in (o if isinstance(o, list) else [o]):
+                            x.release()
+                sets[key] = fb
+            for name, obj in sets[key].items():
+                setattr(self, name, obj)
             self._fb_size = key
 
     # --- rendering -----------------------------------------------------------------------
