@@ -316,3 +316,21 @@ def test_transform_z_buffer_keeps_the_nearest_and_reports_colour_z():
     far = out[rows, 20 + 4 * 2 + 2 + 2:20 + 4 * 4 + 2]
     assert np.allclose(far[far > 0], 2.0, atol=1e-5) and (far > 0).all()
     tr.release()
+
+
+def test_backend_without_normals_or_ir_passes(renderer):
+    """A backend that ignores the normals/ir passes (and has no GL context of its own to share)
+    still works: normals come from the depth, reflectivity defaults to 0.5."""
+    class Bare:
+        def render(self, scene, camera, *, T_world_cam=None, passes=frozenset()):
+            out = renderer.render(scene, camera, T_world_cam=T_world_cam)
+            out.normals, out.ir = None, None
+            return out
+
+    cam = colour_camera(640)
+    s = create_sensor("azure_kinect_nfov_unbinned")
+    scene = wall_scene(cam, 1.0)
+    clean = clean_frame(scene, renderer)
+    out = s.simulate(scene, clean, Bare(), np.random.default_rng(0), np.random.default_rng(1))
+    d = out.depth_mm.astype(float)
+    assert (d > 0).mean() > 0.5 and abs(np.median(d[d > 0]) - 1000) <= 4

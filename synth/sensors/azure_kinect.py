@@ -142,7 +142,8 @@ class AzureKinect:
         T_wd = scene.T_world_cam @ self.T_colour_depth
         out = renderer.render(scene, g.render_camera, T_world_cam=T_wd, passes=frozenset({"normals", "ir"}))
         Zr = resample(g, out.depth)
-        N = resample(g, np.ascontiguousarray(out.normals, np.float32))
+        normals = out.normals if out.normals is not None else normals_from_depth(out.depth, g.render_camera)
+        N = resample(g, np.ascontiguousarray(normals, np.float32))
         ir = resample(g, np.ascontiguousarray(out.ir, np.float32)) if out.ir is not None else \
             np.where(Zr > 0, 0.5, 0).astype(np.float32)
         # Nearest resampling takes the depth of the render pixel nearest to each ray; move it onto the
@@ -180,6 +181,24 @@ class AzureKinect:
                  rng_rgb: np.random.Generator) -> SensorOutput:
         view = self.render_view(scene, renderer)
         return self.process(scene, clean, view, renderer, rng_depth, rng_rgb)
+
+
+def normals_from_depth(depth: np.ndarray, cam: CameraModel) -> np.ndarray:
+    """Camera-frame unit normals (towards the camera) of a pinhole Z image, for backends without
+    a normals pass: cross product of the back-projected neighbours' differences."""
+    H, W = depth.shape
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    P = np.dstack([(u - cam.cx) / cam.fx * depth, (v - cam.cy) / cam.fy * depth, depth]).astype(np.float32)
+    du = np.zeros_like(P)
+    dv = np.zeros_like(P)
+    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dv[1:-1] = P[2:] - P[:-2]
+    n = np.cross(dv, du)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    flip = np.sum(n * P, -1) > 0                      # face the camera
+    n[flip] *= -1
+    n[depth <= 0] = 0
+    return n.astype(np.float32)
 
 
 def _override_camera(cam: CameraModel, over: dict) -> CameraModel:
