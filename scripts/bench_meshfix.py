@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -59,29 +61,36 @@ def main() -> int:
         else:
             src = args.input
         walls: list[float] = []
+        cpus: list[float] = []
         steps: dict[str, list[float]] = {}
         for i in range(args.runs):
             out = tmp_path / f"out{i}"
             t0 = time.perf_counter()
+            ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             proc = subprocess.run(
                 [sys.executable, "-m", "synth.cli", "repair", str(src), "--out", str(out),
                  "--target-faces", str(args.target_faces), "--texture-size", str(args.texture_size)],
                 cwd=ROOT, capture_output=True, text=True)
             wall = time.perf_counter() - t0
+            ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
             if proc.returncode != 0:
                 print(proc.stderr, file=sys.stderr)
                 return proc.returncode
             report = json.loads((out / "report.json").read_text())
             walls.append(wall)
+            cpus.append(cpu)
             for s in report["steps"]:
                 steps.setdefault(s["name"], []).append(s["seconds"])
-            print(f"run {i + 1}: {wall:.2f} s wall, {report['total_seconds']:.2f} s pipeline, "
+            print(f"run {i + 1}: {wall:.2f} s wall, {cpu:.2f} s CPU, {report['total_seconds']:.2f} s pipeline, "
                   f"{report['output']['faces']} faces, mean dev "
                   f"{report['deviation_input_to_output']['mean'] * 1000:.3f} mm, "
                   f"PSNR {report['texture']['psnr_db']:.1f} dB")
-        print(f"\nmachine: {cpu_model()}, {subprocess.run(['nproc'], capture_output=True, text=True).stdout.strip()} cores")
+        print(f"\nmachine: {cpu_model()}, {os.cpu_count()} cores, load average "
+              f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
         print(f"median wall time over {args.runs} runs: {statistics.median(walls):.2f} s "
               f"(min {min(walls):.2f}, max {max(walls):.2f})")
+        print(f"median CPU time (user+sys, all processes of a run): {statistics.median(cpus):.2f} s")
         print("median per-step seconds:")
         for name, vals in sorted(steps.items(), key=lambda kv: -statistics.median(kv[1])):
             print(f"  {name:28s} {statistics.median(vals):7.3f}")
