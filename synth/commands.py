@@ -23,12 +23,17 @@ def cmd_validate(args) -> int:
     spec = _load(args)
     name = Path(args.spec).name
     lib, sampler = check_spec(spec, name)
+    from synth.spec.sweeps import expand
+    variants = expand(spec, name)
+    for _, _, v in variants:
+        check_spec(v, name)
     d = spec.dataset
     cam = sampler.camera
     print(f"{name}: ok - {d.scenes} scenes x {d.frames_per_scene} frames = {d.scenes * d.frames_per_scene} frames, "
           f"{cam.width}x{cam.height} {'pinhole' if cam.is_pinhole else 'distorted'}, "
           f"{len(lib)} assets, placement {spec.placement.mode}, camera {spec.camera_motion.mode}, "
-          f"backend {spec.backend}, sensor {spec.sensor.name}")
+          f"backend {spec.backend}, sensor {spec.sensor.name}"
+          + (f"; sweep of {len(variants)} variants" if variants else ""))
     return 0
 
 
@@ -43,19 +48,39 @@ def cmd_schema(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from synth.pipeline import generate
+    from synth.pipeline import check_spec, generate
+    from synth.spec.sweeps import expand
     spec = _load(args, scenes=args.scenes, seed=args.seed, backend=args.backend, sensor=args.sensor)
     name = Path(args.spec).name
     if args.frames is not None and args.frames < 1:
         raise SynthError("--frames: must be >= 1")
     if args.workers is not None and args.workers < 1:
         raise SynthError("--workers: must be >= 1")
-    s = generate(spec, name, args.out, frames=args.frames, workers=args.workers, progress=not args.quiet)
+    variants = expand(spec, name)
+    if not variants:
+        _report(generate(spec, name, args.out, frames=args.frames, workers=args.workers, progress=not args.quiet))
+        return 0
+    for _, _, v in variants:      # every variant is checked before anything is written
+        check_spec(v, name)
+    out = Path(args.out)
+    from synth.dataset.io import atomic_write_text, ensure_dir
+    if (out / "synth_run.json").exists() or (out.is_dir() and not (out / "sweep.json").exists()
+                                             and any(out.iterdir())):
+        raise SynthError(f"{out}: holds other output; a sweep needs an empty folder or its own earlier sweep")
+    ensure_dir(out)
+    index = [{"variant": label, "values": values, "folder": label} for label, values, _ in variants]
+    atomic_write_text(out / "sweep.json", json.dumps({"spec": name, "variants": index}, indent=1) + "\n")
+    for label, values, v in variants:
+        print(f"synth: sweep variant {label}: " + ", ".join(f"{k}={val!r}" for k, val in values.items()))
+        _report(generate(v, name, out / label, frames=args.frames, workers=args.workers, progress=not args.quiet))
+    return 0
+
+
+def _report(s) -> None:
     fps = s.written / s.seconds if s.seconds > 0 and s.written else 0.0
     stages = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items())
     print(f"synth: wrote {s.written} frames ({s.skipped} already complete) to {s.out} in {s.seconds:.1f} s"
           f" = {fps:.2f} frames/s" + (f"; per frame ms: {stages}" if stages else ""))
-    return 0
 
 
 def cmd_preview(args) -> int:
