@@ -125,6 +125,7 @@ class BlenderRenderer:
         self._envs: OrderedDict[Path, tuple] = OrderedDict()
         self._surfaces: dict[str, object] = {}
         self._suns: list = []
+        self._synced = None
         self._setup_scene()
 
     # --- one-time scene set-up ---------------------------------------------------------------
@@ -561,6 +562,7 @@ class BlenderRenderer:
 
     # --- rendering -----------------------------------------------------------------------------
     def _sync(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray):
+        self._synced = (scene, camera, T_wc)
         counts: dict[Path, int] = {}
         used = set()
         for o in scene.objects:
@@ -699,7 +701,9 @@ class BlenderRenderer:
                        timings: dict) -> np.ndarray:
         """The RGB image (sRGB uint8) of a frame ``render`` has already set up."""
         t0, c0 = time.perf_counter(), time.process_time()
-        self._sync(scene, camera, T_wc)            # another view may have been rendered meanwhile
+        last = self._synced
+        if last is None or any(a is not b for a, b in zip(last, (scene, camera, T_wc))):
+            self._sync(scene, camera, T_wc)        # another view was rendered meanwhile
         self.scene.render.use_border = False
         self._set_mode("beauty")
         beauty = self._render_file(self._out_rgb, seed)
