@@ -263,14 +263,14 @@ def test_registry_and_parameter_errors():
 
 
 # --- the SDK's 2x2-block rule, on a tiny synthetic depth image -------------------------------
-def tiny_transform(t=(0.0, 0.0, 0.0)):
+def tiny_transform(ctx, t=(0.0, 0.0, 0.0)):
     from synth.sensors.camera import CameraModel
     from synth.sensors.transform import DepthToColour
     h = w = 9                                   # depth pixels at x, y = (i - 4) / 10
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     rays = np.dstack([(xx - 4) / 10, (yy - 4) / 10, np.ones_like(xx)]).astype(np.float32)
     colour = CameraModel(41, 41, 40.0, 40.0, 20.0, 20.0, ())   # 4 colour px per depth px
-    return DepthToColour(rays, np.eye(3), np.asarray(t, float), colour), colour
+    return DepthToColour(rays, np.eye(3), np.asarray(t, float), colour, ctx=ctx), colour
 
 
 def colour_px(i, j):
@@ -278,8 +278,8 @@ def colour_px(i, j):
     return 20 + 4 * (i - 4), 20 + 4 * (j - 4)
 
 
-def test_transform_blocks_one_invalid_corner_is_patched_two_dropped():
-    tr, _ = tiny_transform()
+def test_transform_blocks_one_invalid_corner_is_patched_two_dropped(renderer):
+    tr, _ = tiny_transform(renderer.ctx)
     z = np.ones((9, 9), np.float32)
     full = tr(z)
     v0, u0 = colour_px(0, 0)
@@ -304,8 +304,8 @@ def test_transform_blocks_one_invalid_corner_is_patched_two_dropped():
     tr.release()
 
 
-def test_transform_z_buffer_keeps_the_nearest_and_reports_colour_z():
-    tr, colour = tiny_transform(t=(0.1, 0.0, 0.0))
+def test_transform_z_buffer_keeps_the_nearest_and_reports_colour_z(renderer):
+    tr, colour = tiny_transform(renderer.ctx, t=(0.1, 0.0, 0.0))
     z = np.full((9, 9), 2.0, np.float32)
     z[:, :5] = 0.5                                             # near half on the left
     out = tr(z)
@@ -319,9 +319,11 @@ def test_transform_z_buffer_keeps_the_nearest_and_reports_colour_z():
 
 
 def test_backend_without_normals_or_ir_passes(renderer):
-    """A backend that ignores the normals/ir passes (and has no GL context of its own to share)
-    still works: normals come from the depth, reflectivity defaults to 0.5."""
+    """A backend that ignores the normals/ir passes still works: normals come from the depth,
+    reflectivity defaults to 0.5."""
     class Bare:
+        ctx = renderer.ctx          # (the raster backend underneath never re-selects its context)
+
         def render(self, scene, camera, *, T_world_cam=None, passes=frozenset()):
             out = renderer.render(scene, camera, T_world_cam=T_world_cam)
             out.normals, out.ir = None, None
@@ -334,3 +336,18 @@ def test_backend_without_normals_or_ir_passes(renderer):
     out = s.simulate(scene, clean, Bare(), np.random.default_rng(0), np.random.default_rng(1))
     d = out.depth_mm.astype(float)
     assert (d > 0).mean() > 0.5 and abs(np.median(d[d > 0]) - 1000) <= 4
+
+
+def test_transform_with_a_private_context_in_a_fresh_process():
+    """Backends without a moderngl context (pyrender, Blender) get a private one."""
+    import subprocess
+    import sys
+    code = ("import sys; sys.path.insert(0, 'tests'); import numpy as np; "
+            "from test_sensor_geometry import tiny_transform; tr, _ = tiny_transform(None); "
+            "a = tr(np.ones((9, 9), np.float32)); b = tr(np.full((9, 9), 2.0, np.float32)); "
+            "print(int((a > 0).sum()), float(b.max())); tr.release()")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert p.returncode == 0, p.stderr[-2000:]
+    n, zmax = p.stdout.split()
+    assert int(n) == 32 * 32 and float(zmax) == pytest.approx(2.0)

@@ -74,6 +74,8 @@ _LUTS: dict[CameraModel, _DistortLUT] = {}
 
 
 def _own_context():
+    """A private headless context for backends without a moderngl one (pyrender makes its own
+    context current before each render; Blender has none)."""
     import moderngl
     os.environ.setdefault("EGL_PLATFORM", "surfaceless")
     return moderngl.create_context(standalone=True, backend="egl")
@@ -100,7 +102,14 @@ class DepthToColour:
             self.lut = _LUTS[colour]
         self._own = ctx is None
         self.ctx = ctx if ctx is not None else _own_context()
+        self._current()
         self._gl_setup()
+
+    def _current(self):
+        """A private context is made current before every use (moderngl issues calls to whatever
+        context is current); a shared one (the raster backend's) already is."""
+        if self._own:
+            self.ctx.__enter__()
 
     def _gl_setup(self):
         ctx = self.ctx
@@ -171,9 +180,13 @@ class DepthToColour:
 
     def __call__(self, depth_m: np.ndarray) -> np.ndarray:
         """Depth-camera Z (metres, 0 = invalid) -> colour-camera Z (metres, 0 = no depth)."""
-        import moderngl
         verts, valid = self.vertices(depth_m)
         tris = self.triangles(valid)
+        self._current()
+        return self._draw(verts, tris)
+
+    def _draw(self, verts, tris) -> np.ndarray:
+        import moderngl
         ctx = self.ctx
         self.vbo.write(verts.tobytes())          # invalid (NaN) vertices are never referenced
         if len(tris):
@@ -190,6 +203,7 @@ class DepthToColour:
         return np.frombuffer(self.tex.read(), np.float32).reshape(H, W)
 
     def release(self):
+        self._current()
         for o in (self.vao, self.vbo, self.ibo, self.fbo, self.tex, self.zb, self.prog):
             o.release()
         if self._own:
