@@ -14,7 +14,7 @@ dataset:
 camera:
   preset: azure_kinect_720p      # fx 614.8, fy 614.7, cx 638.1, cy 368.8 + 8 distortion coefficients
 
-sensor: ideal
+sensor: azure_kinect_nfov_unbinned
 backend: raster
 
 objects:
