@@ -84,6 +84,13 @@ def test_ground_truth_matches_raster(spec, renderers, s, f, shaded):
         assert np.median(np.abs(a.ir - b.ir)[both]) < 0.08     # gamma 2 (raster) vs 2.2 (here)
     else:
         assert b.normals is None and b.ir is None
+        # the raw object-index pass holds exact integers, also on silhouette edges
+        from synth.render.blender import _channel
+        blender._set_mode("truth")
+        raw = _channel(blender._render_file(blender._out_gt, 1), "index", None)
+        assert np.array_equal(raw, np.rint(raw))
+        edges = (np.abs(np.diff(b.ids.astype(int), axis=1)) > 0).sum()
+        assert edges > 0
     # roughly the raster look: mean brightness within 25 %
     assert abs(b.rgb.mean() - a.rgb.mean()) < 0.25 * a.rgb.mean()
 
