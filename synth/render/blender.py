@@ -440,20 +440,15 @@ class BlenderRenderer:
     def _surface(self, name: str):
         if name not in self._surfaces:
             bpy = self.bpy
+            if len(self._quad.materials) == 0:
+                self._quad.materials.append(None)     # one slot; each surface links its own material
             ob = bpy.data.objects.new(f"surf_{name}", self._quad)
             mat = self._material(f"mat_surf_{name}", None, (0.6, 0.6, 0.6), uv_transform=True)
-            ob.data = self._quad
-            ob.material_slots  # noqa: B018
-            ob.active_material = None
-            # per-object material on the shared quad mesh
-            if len(self._quad.materials) == 0:
-                self._quad.materials.append(None)
             ob.material_slots[0].link = "OBJECT"
             ob.material_slots[0].material = mat
             ob.pass_index = 0
             self.scene.collection.objects.link(ob)
             ob["synth_tex"] = ""
-            ob["synth_mat"] = mat.name
             self._surfaces[name] = ob
         return self._surfaces[name]
 
