@@ -64,12 +64,22 @@ def read_exr(path: str | Path) -> dict[str, np.ndarray]:
         return {name: np.asarray(ch.pixels, np.float32) for name, ch in f.channels().items()}
 
 
+def _cpu_threads() -> int:
+    budget = os.environ.get("SYNTH_RENDER_THREADS") or os.environ.get("LP_NUM_THREADS")
+    return int(budget) if budget and budget.isdigit() and int(budget) > 0 else (os.cpu_count() or 1)
+
+
+def _cpu_label() -> str:
+    n = _cpu_threads()
+    return f"CPU ({n} thread{'s' if n != 1 else ''})"
+
+
 def choose_device(bpy, want: str) -> str:
     """Enable a GPU in Cycles' preferences when wanted/available; returns a description."""
     scene = bpy.context.scene
     scene.cycles.device = "CPU"
     if want == "cpu":
-        return f"CPU ({os.cpu_count()} threads)"
+        return _cpu_label()
     try:
         prefs = bpy.context.preferences.addons["cycles"].preferences
     except KeyError:
@@ -93,7 +103,7 @@ def choose_device(bpy, want: str) -> str:
         prefs.compute_device_type = "NONE"
     if want == "gpu":
         raise SynthError("render.device: 'gpu' asked for but Cycles finds no CUDA/OptiX/HIP/oneAPI/Metal device")
-    return f"CPU ({os.cpu_count()} threads)"
+    return _cpu_label()
 
 
 class BlenderRenderer:
@@ -161,7 +171,13 @@ class BlenderRenderer:
         sc.render.use_compositing = True
         sc.render.use_sequencer = False
         sc.render.film_transparent = False
-        sc.render.threads_mode = "AUTO"
+        # the pipeline gives each of several worker processes a thread budget (LP_NUM_THREADS,
+        # also llvmpipe's); honour it so N workers x Cycles threads do not oversubscribe the CPU
+        if os.environ.get("SYNTH_RENDER_THREADS") or os.environ.get("LP_NUM_THREADS"):
+            sc.render.threads_mode = "FIXED"
+            sc.render.threads = _cpu_threads()
+        else:
+            sc.render.threads_mode = "AUTO"
         sc.render.resolution_percentage = 100
         try:
             cy.use_auto_tile = True
