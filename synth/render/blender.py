@@ -499,19 +499,23 @@ class BlenderRenderer:
             if path in self._envs:
                 self._envs.move_to_end(path)
             else:
-                hdr = bpy.data.images.load(str(path), check_existing=False)
-                hdr.colorspace_settings.name = "Linear Rec.709"
                 ldr_arr, _ = environment_ldr(path)
                 ldr = self._image_from_array(f"envldr_{path.stem}", ldr_arr, "sRGB")
-                mean = load_hdr(path).reshape(-1, 3).mean(0)
+                if path.suffix.lower() == ".exr":
+                    hdr = bpy.data.images.load(str(path), check_existing=False)
+                    hdr.colorspace_settings.name = "Linear Rec.709"
+                    mean = load_hdr(path).reshape(-1, 3).mean(0)
+                else:                     # a PNG/JPEG backdrop lights the scene as it is
+                    hdr = ldr
+                    mean = ((ldr_arr.astype(np.float32) / 255.0) ** 2.2).reshape(-1, 3).mean(0)
                 self._envs[path] = (hdr, ldr, float(max(mean.max(), 1e-6)))
                 while len(self._envs) > MAX_ENVIRONMENTS:
                     _, (h0, l0, _) = self._envs.popitem(last=False)
                     for n in (self._env_hdr, self._env_ldr):
                         if n.image in (h0, l0):
                             n.image = None
-                    bpy.data.images.remove(h0, do_unlink=True)
-                    bpy.data.images.remove(l0, do_unlink=True)
+                    for im in {h0.name: h0, l0.name: l0}.values():
+                        bpy.data.images.remove(im, do_unlink=True)
             hdr, ldr, peak_mean = self._envs[path]
             self._env_hdr.image, self._env_ldr.image = hdr, ldr
             # raster: ambient * albedo * (map mean / its max channel); a uniform sky of radiance L
