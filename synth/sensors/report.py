@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -126,7 +127,8 @@ def _stats(stack: np.ndarray, truth_mm: np.ndarray) -> dict:
     out = {"valid_fraction": round(vf, 5), "std_mm": None, "bias_mm": None}
     enough = n >= max(2, stack.shape[0] // 2)
     if enough.sum() >= 10:
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
             std = np.nanstd(stack, axis=0, ddof=1)
             mean = np.nanmean(stack, axis=0)
         out["std_mm"] = round(float(np.mean(std[enough])), 4)
@@ -193,8 +195,10 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
         z_fg = plane_depth(cam, p_fg, uu, vv) * 1000.0
         z_bg = plane_depth(cam, p_bg, uu, vv) * 1000.0
         valid = np.isfinite(stack)
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)   # all-invalid pixels: NaN, on purpose
             std = np.nanstd(stack, axis=0, ddof=1)
+            row_mean = np.nanmean(np.where(valid[:, (box[1] - box[0]) // 2], stack[:, (box[1] - box[0]) // 2], np.nan), 0)
         inner_fg = fm & ~cv2_dilate(~fm, 4)
         inner_bg = ~fm & ~cv2_dilate(fm, 4)
         s_fg = max(float(np.nanmean(std[inner_fg])) if inner_fg.any() else 1.0, 1.0)
@@ -210,8 +214,7 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
             "band_pixels": int(ring.sum()), "sigma_fg_mm": round(s_fg, 3), "sigma_bg_mm": round(s_bg, 3),
             "profile": {"u": list(range(u0, u1)),
                         "valid_fraction": np.round(valid[:, row].mean(0), 4).tolist(),
-                        "mean_mm": [None if not np.isfinite(x) else round(float(x), 2)
-                                    for x in np.nanmean(np.where(valid[:, row], stack[:, row], np.nan), 0)]
+                        "mean_mm": [None if not np.isfinite(x) else round(float(x), 2) for x in row_mean]
                         if valid[:, row].any() else [],
                         "foreground": [bool(x) for x in fm[row]]},
         })

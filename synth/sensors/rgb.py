@@ -81,7 +81,7 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
     fw = p.full_well_e / gain
     l2 = v ** 2
     sig_lin = np.sqrt(l2 * fw + p.read_noise_e ** 2) / fw
-    sig8 = np.minimum(sig_lin / (2 * np.maximum(v, 0.5 * np.sqrt(sig_lin))), 1.0) * 255.0
+    sig8 = np.minimum(sig_lin / (2 * np.maximum(np.maximum(v, 0.5 * np.sqrt(sig_lin)), 1e-6)), 1.0) * 255.0
     sig_lut = sig8.astype(np.float32).reshape(256, 1)
     sd = cv2.LUT(img, sig_lut)
     noise = normals_from(rng, img.shape)
