@@ -386,7 +386,7 @@ class BlenderRenderer:
             sx, sy = uv
             mp = nodes["uv_map"]
             mp.inputs["Scale"].default_value = (sx, sy, 1.0)
-            mp.inputs["Location"].default_value = (0.0, 1.0 - sy, 0.0)   # raster's v flip, per tile
+            mp.inputs["Location"].default_value = (0.0, 0.0, 0.0)   # raster: (u * sx, v * sy), row 0 at v = 1
         mat["synth_key"] = key
 
     def _build_object(self, path: Path, k: int):
