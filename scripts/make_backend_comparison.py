@@ -67,6 +67,7 @@ def main():
     blender = create_renderer("blender", **kw)
     t = time.perf_counter()
     b = blender.render(scene, cam)
+    _ = b.rgb                                     # the beauty render runs on first access
     dt = time.perf_counter() - t
     blender.close()
 

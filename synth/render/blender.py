@@ -29,6 +29,7 @@ import shutil
 import sys
 import tempfile
 import time
+import weakref
 from collections import OrderedDict
 from pathlib import Path
 
@@ -136,6 +137,7 @@ class BlenderRenderer:
         self._surfaces: dict[str, object] = {}
         self._suns: list = []
         self._synced = None
+        self._pending: list[weakref.ref] = []      # outputs whose beauty render has not run yet
         self._setup_scene()
 
     # --- one-time scene set-up ---------------------------------------------------------------
@@ -692,6 +694,8 @@ class BlenderRenderer:
         depth = np.where(valid, depth, 0.0).astype(np.float32)
         out = LazyRGBOutput(None, depth, ids)
         out._beauty = (self, scene, camera, T_wc, seed)
+        self._pending = [r for r in self._pending if (p := r()) is not None and p._beauty is not None]
+        self._pending.append(weakref.ref(out))
         if "normals" in passes or "ir" in passes:
             nw = _channels(gt, "normal", "XYZ", (H, W))
             R_cw = invert(T_wc)[:3, :3]
@@ -795,6 +799,11 @@ class BlenderRenderer:
         return out
 
     def close(self) -> None:
+        for r in self._pending:                   # outputs still held: render their rgb now
+            p = r()
+            if p is not None and p._beauty is not None:
+                _ = p.rgb
+        self._pending = []
         try:
             self.bpy.ops.wm.read_factory_settings(use_empty=True)
         except Exception:
