@@ -2,7 +2,8 @@
 """Benchmark of the Blender (Cycles) backend: speed at 1280x720, agreement with the raster
 backend, and worker memory over a long run.
 
-    .venv/bin/python scripts/bench_blender.py speed  --frames 4            # default preset, 1280x720
+    .venv/bin/python scripts/bench_blender.py speed  --frames 5            # default preset, 1280x720
+    .venv/bin/python scripts/bench_blender.py speed  --frames 5 --per-scene 6
     .venv/bin/python scripts/bench_blender.py memory --frames 1000 --res 160 90
 
 ``speed`` renders ``--frames`` frames of different scenes (after one warm-up frame) at the
@@ -72,14 +73,15 @@ def agreement(a, b, scene) -> dict:
 
 def speed(args):
     w, h = args.res or (1280, 720)
-    spec = make_spec(w, h, args.frames + 1, 1, json.loads(args.blender))
+    k = args.per_scene
+    spec = make_spec(w, h, args.frames // k + 1, k, json.loads(args.blender))
     sampler = FrameSampler(spec, AssetLibrary.load(), "bench")
     kw = dict(settings=spec.render, znear=spec.camera.znear, zfar=spec.camera.zfar)
     raster = create_renderer("raster", **kw)
     blender = create_renderer("blender", **kw)
     walls, cpus = [], []
     for s in range(args.frames + 1):
-        scene = sampler.frame(s, 0)
+        scene = sampler.frame(s // k, s % k)
         t, c = time.perf_counter(), time.process_time()
         b = blender.render(scene, sampler.camera)
         _ = b.rgb                                   # the beauty render runs on first access
@@ -92,7 +94,7 @@ def speed(args):
         if s:
             walls.append(wall)
             cpus.append(cpu)
-    emit({"bench": "speed-summary", "res": [w, h], "device": blender.device, "frames": len(walls),
+    emit({"bench": "speed-summary", "res": [w, h], "device": blender.device, "frames": len(walls), "per_scene": k,
           "preset": spec.render.blender.model_dump(), "mean_wall_s": round(float(np.mean(walls)), 3),
           "median_wall_s": round(float(np.median(walls)), 3), "mean_cpu_s": round(float(np.mean(cpus)), 3),
           "cpu_cores": os.cpu_count()}, args.json)
@@ -131,6 +133,8 @@ def main():
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--res", type=int, nargs=2, default=None, metavar=("W", "H"))
     ap.add_argument("--every", type=int, default=100, help="memory: RSS sample interval (frames)")
+    ap.add_argument("--per-scene", type=int, default=1,
+                    help="speed: frames per scene (1: every frame a new scene; more: views of one scene)")
     ap.add_argument("--blender", default="{}", help="BlenderOptions overrides as JSON")
     ap.add_argument("--json", default=None, help="append the JSON lines to this file")
     args = ap.parse_args()
