@@ -81,8 +81,16 @@ def _own_context():
     return moderngl.create_context(standalone=True, backend="egl")
 
 
+try:  # compiled rasterisation: ~10x faster than llvmpipe's triangle set-up for ~700k tiny triangles
+    from synth.sensors import _quad_raster as _compiled
+except ImportError:  # pragma: no cover - numba is a pinned dependency
+    _compiled = None
+
+
 class DepthToColour:
     """Transforms depth images of one depth camera into one colour camera (both fixed)."""
+
+    force_gl = False      # True: always the OpenGL path (kept as the reference implementation)
 
     def __init__(self, rays: np.ndarray, R_colour_depth: np.ndarray, t_colour_depth: np.ndarray,
                  colour: CameraModel, ctx=None, zfar: float = 30.0):
@@ -180,10 +188,25 @@ class DepthToColour:
 
     def __call__(self, depth_m: np.ndarray) -> np.ndarray:
         """Depth-camera Z (metres, 0 = invalid) -> colour-camera Z (metres, 0 = no depth)."""
+        if _compiled is not None and not self.force_gl:
+            return self._compiled(depth_m)
         verts, valid = self.vertices(depth_m)
         tris = self.triangles(valid)
         self._current()
         return self._draw(verts, tris)
+
+    def _compiled(self, depth_m: np.ndarray) -> np.ndarray:
+        """The same transformation as the OpenGL draw, rasterised by compiled code (numba)."""
+        c = self.colour
+        z = np.ascontiguousarray(depth_m, np.float32)
+        if self.lut is None:
+            lut, lfx, lfy, lcx, lcy = np.zeros((2, 2, 2), np.float32), 1.0, 1.0, 0.0, 0.0
+        else:
+            lut, lfx, lfy, lcx, lcy = self.lut.map, self.lut.fx, self.lut.fy, self.lut.cx, self.lut.cy
+        U, V, Z, valid = _compiled.project_depth(z, self.rr[0], self.rr[1], self.rr[2], self.t, lut, lfx, lfy,
+                                                 lcx, lcy, c.fx, c.fy, c.cx, c.cy, self.lut is not None,
+                                                 c.height, c.width, 3.0)
+        return _compiled.raster_blocks(U, V, Z, valid, c.height, c.width)
 
     def _draw(self, verts, tris) -> np.ndarray:
         import moderngl

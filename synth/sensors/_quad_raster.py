@@ -1,0 +1,140 @@
+"""Compiled (numba) rasterisation of the SDK's 2x2-block triangles into the colour image.
+
+Same rule as the OpenGL path in :mod:`synth.sensors.transform`: every 2x2 block of depth
+pixels (a b / c d) gives triangles abc and bdc when all four corners are valid, the triangle of
+the other three when exactly one is invalid, nothing otherwise; a colour pixel centre inside a
+triangle (OpenGL's top-left rule on its edges) receives the screen-space linear interpolation of the corners'
+colour-camera Z, and a z-buffer keeps the nearest. On the CPU this costs a few milliseconds per
+frame where llvmpipe's triangle set-up costs ~0.15 us for each of ~700k triangles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+SUBPIXEL = 256.0    # llvmpipe snaps window coordinates to 1/256 pixel (8 sub-pixel bits)
+
+
+@njit(cache=True, inline="always")
+def _top_left(ax, ay, bx, by):
+    """Whether edge a->b of a counter-clockwise triangle (x right, y up) is a top or a left
+    edge: pixel centres exactly on such an edge belong to the triangle (the tie rule Mesa's
+    rasteriser applies; the caller passes y = -v so that it agrees with the OpenGL path)."""
+    return (ay == by and bx < ax) or by < ay
+
+
+@njit(cache=True, inline="always")
+def _tri(u0, v0, z0, u1, v1, z1, u2, v2, z2, zb):
+    H, W = zb.shape
+    ymin = max(int(np.ceil(min(v0, v1, v2))), 0)
+    ymax = min(int(np.floor(max(v0, v1, v2))), H - 1)
+    if ymin > ymax:
+        return
+    xmin = max(int(np.ceil(min(u0, u1, u2))), 0)
+    xmax = min(int(np.floor(max(u0, u1, u2))), W - 1)
+    if xmin > xmax:                     # no pixel centre in the box (most tiny triangles)
+        return
+    v0, v1, v2 = -v0, -v1, -v2          # work with y = -v (see _top_left)
+    area = (u1 - u0) * (v2 - v0) - (u2 - u0) * (v1 - v0)
+    if area == 0.0:
+        return
+    if area < 0:                        # make it counter-clockwise
+        u1, v1, z1, u2, v2, z2 = u2, v2, z2, u1, v1, z1
+        area = -area
+    t0 = _top_left(u1, v1, u2, v2)      # edge opposite vertex 0
+    t1 = _top_left(u2, v2, u0, v0)
+    t2 = _top_left(u0, v0, u1, v1)
+    inv = 1.0 / area
+    for row in range(ymin, ymax + 1):
+        y = -row
+        for x in range(xmin, xmax + 1):
+            e0 = (u2 - u1) * (y - v1) - (v2 - v1) * (x - u1)
+            e1 = (u0 - u2) * (y - v2) - (v0 - v2) * (x - u2)
+            e2 = (u1 - u0) * (y - v0) - (v1 - v0) * (x - u0)
+            if (e0 > 0 or (e0 == 0 and t0)) and (e1 > 0 or (e1 == 0 and t1)) and (e2 > 0 or (e2 == 0 and t2)):
+                z = (e0 * z0 + e1 * z1 + e2 * z2) * inv
+                old = zb[row, x]
+                if old == 0.0 or z < old:       # 0 = empty (valid corners have Z > 1 mm)
+                    zb[row, x] = z
+
+
+@njit(cache=True)
+def raster_blocks(U, V, Z, valid, H, W):
+    """(h, w) colour coordinates U, V and Z of every depth pixel, its validity -> (H, W) Z, 0 = none."""
+    zb = np.zeros((H, W), np.float32)
+    h, w = U.shape
+    for i in range(h - 1):
+        for j in range(w - 1):
+            a = valid[i, j]
+            b = valid[i, j + 1]
+            c = valid[i + 1, j]
+            d = valid[i + 1, j + 1]
+            n = int(a) + int(b) + int(c) + int(d)
+            if n < 3:
+                continue
+            ua, va, za = U[i, j], V[i, j], Z[i, j]
+            ub, vb, zb_ = U[i, j + 1], V[i, j + 1], Z[i, j + 1]
+            uc, vc, zc = U[i + 1, j], V[i + 1, j], Z[i + 1, j]
+            ud, vd, zd = U[i + 1, j + 1], V[i + 1, j + 1], Z[i + 1, j + 1]
+            if n == 4:
+                _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
+                _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
+            elif not d:
+                _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
+            elif not a:
+                _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
+            elif not b:
+                _tri(ua, va, za, ud, vd, zd, uc, vc, zc, zb)
+            else:
+                _tri(ua, va, za, ub, vb, zb_, ud, vd, zd, zb)
+    return zb
+
+
+@njit(cache=True, fastmath=True)
+def project_depth(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorted, H, W, margin):
+    """Depth-camera Z -> colour-camera pixel (u, v) and Z for every depth pixel, and validity.
+
+    Pixel coordinates are snapped to 1/256 px like OpenGL's, so exact ties on triangle edges
+    (pixel centres on an edge) fall the same way as on the OpenGL path.
+
+    ``r*`` are the depth rays rotated into the colour frame, ``t`` the depth -> colour
+    translation; with ``distorted`` the colour lens is applied through ``lut`` (pinhole pixel ->
+    distorted pixel, sampled bilinearly like cv2.remap), else the pinhole intrinsics.
+    """
+    h, w = depth.shape
+    U = np.empty((h, w), np.float32)
+    V = np.empty((h, w), np.float32)
+    Z = np.empty((h, w), np.float32)
+    valid = np.zeros((h, w), np.bool_)
+    lh, lw = lut.shape[0], lut.shape[1]
+    for i in range(h):
+        for j in range(w):
+            z = depth[i, j]
+            Zc = z * r2[i, j] + t[2]
+            Z[i, j] = Zc
+            if not (z > 0 and Zc > 1e-3):
+                continue
+            x = (z * r0[i, j] + t[0]) / Zc
+            y = (z * r1[i, j] + t[1]) / Zc
+            if distorted:
+                mx = x * lfx + lcx
+                my = y * lfy + lcy
+                x0 = int(np.floor(mx))
+                y0 = int(np.floor(my))
+                if x0 < 0 or y0 < 0 or x0 + 1 >= lw or y0 + 1 >= lh:
+                    continue
+                ax = mx - x0
+                ay = my - y0
+                u = ((1 - ax) * (1 - ay) * lut[y0, x0, 0] + ax * (1 - ay) * lut[y0, x0 + 1, 0]
+                     + (1 - ax) * ay * lut[y0 + 1, x0, 0] + ax * ay * lut[y0 + 1, x0 + 1, 0])
+                v = ((1 - ax) * (1 - ay) * lut[y0, x0, 1] + ax * (1 - ay) * lut[y0, x0 + 1, 1]
+                     + (1 - ax) * ay * lut[y0 + 1, x0, 1] + ax * ay * lut[y0 + 1, x0 + 1, 1])
+            else:
+                u = fx * x + cx
+                v = fy * y + cy
+            U[i, j] = np.round(u * SUBPIXEL) / SUBPIXEL     # OpenGL's fixed-point vertex snapping
+            V[i, j] = np.round(v * SUBPIXEL) / SUBPIXEL
+            if u > -margin and u < W - 1 + margin and v > -margin and v < H - 1 + margin:
+                valid[i, j] = True
+    return U, V, Z, valid
