@@ -81,3 +81,25 @@ def test_user_environment_image_shows_behind_the_scene(tmp_path):
     seen = fr["color"][empty].astype(float).mean(0)          # RGB
     assert np.abs(seen - [200, 90, 40]).max() < 12
     assert (fr["label"][empty] == 0).all()
+
+
+def test_object_scale_reaches_renders_models_and_points(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml", {"objects": [{"assets": ["mustard"], "count": 1, "scale": 1.5},
+                                                        {"assets": ["cereal_box"], "count": 1}],
+                                            "dataset": {"scenes": 1, "frames_per_scene": 2}})
+    synth("generate", spec, "--out", tmp_path / "out", "--quiet")
+    from synth.dataset import DTTDReader
+    from synth.dataset.checks import check_frame
+    import json
+    root = tmp_path / "out"
+    info = json.loads((root / "objects" / "mustard" / "model_info.json").read_text())
+    orig = json.loads((REPO / "assets" / "objects" / "mustard" / "model_info.json").read_text())
+    assert np.allclose(info["extents"], np.array(orig["extents"]) * 1.5)
+    pts = np.loadtxt(root / "objects" / "mustard" / "points.xyz")
+    assert np.allclose(np.ptp(pts, axis=0), np.array(orig["extents"]) * 1.5, atol=2e-3)
+    mesh = trimesh.load(root / "objects" / "mustard" / "mustard.obj", force="mesh")
+    assert np.allclose(mesh.extents, np.array(orig["extents"]) * 1.5, atol=1e-5)
+    r = DTTDReader(root)
+    for f in (0, 1):
+        res = check_frame(r, r.scenes()[0], f)
+        assert res[7]["coverage"] >= 0.99 and res[7]["median_mm"] <= 1.0, res   # the written model fits
