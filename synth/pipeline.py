@@ -24,7 +24,6 @@ import numpy as np
 from synth import __version__
 from synth.assets import AssetLibrary
 from synth.dataset.layout import DTTDWriter, FrameRecord
-from synth.geometry import invert
 from synth.render import create_renderer
 from synth.sampling.frame import FrameSampler
 from synth.sampling.placement import asset_scales

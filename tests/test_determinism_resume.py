@@ -10,7 +10,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 
 from conftest import REPO, synth, write_spec
 from synth.assets import AssetLibrary

@@ -55,7 +55,7 @@ def test_pinhole_writes_empty_distortion_and_exact_geometry(tmp_path):
     sc = r.scenes()[0]
     meta = json.loads((tmp_path / "out" / "data" / sc / "data" / "00000_meta.json").read_text())
     assert meta["distortion"] == []
-    for oid, res in check_frame(r, sc, 0).items():
+    for res in check_frame(r, sc, 0).values():
         if res["pixels"] >= 30:
             assert res["coverage"] >= 0.99 and res["median_mm"] <= 1.0, res
 

@@ -19,7 +19,7 @@ from synth.scene import Material, Surface
 from synth.sensors import SENSORS, create_sensor
 from synth.sensors.calibration import (DEVICE_A_DEPTH_PARAMS, DEVICE_A_R_COLOUR_DEPTH, DEVICE_A_T_COLOUR_DEPTH,
                                        load_calibration, rotation_angle_deg)
-from synth.sensors.report import _scene, clean_frame, colour_camera, plane_depth
+from synth.sensors.report import _scene, clean_frame, colour_camera
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "azure_kinect"
 if not DATA.is_dir():

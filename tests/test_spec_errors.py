@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from conftest import REPO, SMALL, merge, synth, write_spec
+from conftest import REPO, synth, write_spec
 
 BAD = [
     ({"objects": [{"count": 1}, {"count": 1}, {"count": 0}]}, "objects[2].count: must be >= 1"),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 
 from conftest import synth, write_spec
 from synth.dataset import DTTDReader

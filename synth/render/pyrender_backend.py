@@ -62,7 +62,6 @@ class PyrenderRenderer:
 
     def _mesh(self, path: Path, material, surface: tuple | None = None):
         """A pyrender mesh per (model or surface, material); cached."""
-        import trimesh
         from PIL import Image
         key = (path, material, surface)
         if key in self._meshes:
