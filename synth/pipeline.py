@@ -240,7 +240,8 @@ def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
     writer = DTTDWriter(out)
     fingerprint = {"content": content_fingerprint(spec), "spec": name, "synth": __version__,
                    "spec_json": spec.model_dump(mode="json")}
-    writer.claim(fingerprint)
+    if writer.claim(fingerprint):
+        writer.remove_stale_temporaries()       # left by a run that was killed mid-write
     writer.write_classes(library.names)
     scales = asset_scales(sampler.groups)
     for a in library:

@@ -69,8 +69,10 @@ def test_resume_after_kill_loses_nothing(tmp_path):
     proc.wait()
     done_before = len(list(out.rglob("*_meta.json")))
     assert 5 <= done_before < 24
+    (out / "data" / "t_00000" / "data" / ".00000_color.jpg.tmp999999").write_bytes(b"half a fil")  # as if cut
     p = synth("generate", spec, "--out", out, "--quiet")
     assert f"({done_before} already complete)" in p.stdout
+    assert not list(out.rglob(".*.tmp*"))                       # no debris of the killed run
     synth("generate", spec, "--out", tmp_path / "clean", "--quiet")
     a, b = frame_files(out), frame_files(tmp_path / "clean")
     assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)

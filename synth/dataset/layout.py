@@ -173,6 +173,15 @@ class DTTDWriter:
         atomic_write_text(run, json.dumps(fingerprint, indent=1, sort_keys=True) + "\n")
         return False
 
+    def remove_stale_temporaries(self) -> int:
+        """Delete the hidden temporary files of writes that never finished (a killed run)."""
+        n = 0
+        for p in self.root.rglob(".*.tmp*"):
+            if p.is_file():
+                p.unlink(missing_ok=True)
+                n += 1
+        return n
+
     def write_classes(self, names: list[str]) -> None:
         atomic_write_text(self.root / "classes.txt", "".join(n + "\n" for n in names))
 
