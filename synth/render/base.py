@@ -21,7 +21,9 @@ from synth.scene import FrameScene
 from synth.sensors.camera import CameraModel
 
 # Passes a caller may ask for. rgb, depth and ids always come; the rest on request.
-PASSES = ("rgb", "depth", "ids", "amodal", "normals", "ir")
+# "no_rgb" tells a backend the colour image will not be used (a sensor's own depth-camera
+# view): it may skip shading and return black.
+PASSES = ("rgb", "depth", "ids", "amodal", "normals", "ir", "no_rgb")
 
 
 @dataclass

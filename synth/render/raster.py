@@ -252,7 +252,8 @@ class RasterRenderer:
         for i, L in enumerate(scene.lights[:n]):
             dirs[i] = T_cw[:3, :3] @ np.asarray(L.direction)
             cols[i] = np.asarray(L.colour) * L.intensity
-        prog["n_lights"].value = n
+        shade = "no_rgb" not in passes          # a depth-camera view needs no lighting
+        prog["n_lights"].value = n if shade else 0
         prog["light_dir"].write(dirs.tobytes())
         prog["light_col"].write(cols.tobytes())
         prog["ambient"].value = tuple((env_mean * scene.environment.ambient).tolist())
@@ -278,6 +279,26 @@ class RasterRenderer:
                        (0.6, 0.6, 0.6), 0, s.material, uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m))
 
         # environment behind everything: only where the depth buffer is still empty
+        if shade:
+            self._environment(camera, T_wc, scene, env_tex)
+        t1 = time.perf_counter()
+
+        rgb = (np.frombuffer(self.env_fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3) if shade
+               else np.zeros((H, W, 3), np.uint8))
+        depth = np.frombuffer(self.dep.read(), np.float32).reshape(H, W).copy()
+        ids = np.frombuffer(self.ids.read(), np.uint16).reshape(H, W)
+        out = RenderOutput(rgb, depth, ids)
+        if aux:
+            a = np.frombuffer(self.aux.read(), np.float32).reshape(H, W, 4)
+            out.normals, out.ir = a[..., :3].copy(), a[..., 3].copy()
+        if "amodal" in passes:
+            out.amodal = self._amodal(scene, camera, T_cw)
+        out.timings = {"draw": t1 - t0, "readback": time.perf_counter() - t1}
+        return out
+
+    def _environment(self, camera, T_wc, scene, env_tex):
+        import moderngl
+        ctx = self.ctx
         self.env_fbo.use()
         ctx.depth_func = "<="
         ep = self.env_prog
@@ -293,19 +314,6 @@ class RasterRenderer:
         ctx.depth_mask = False
         self.env_vao.render(moderngl.TRIANGLES)
         ctx.depth_mask = True
-        t1 = time.perf_counter()
-
-        rgb = np.frombuffer(self.env_fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3)
-        depth = np.frombuffer(self.dep.read(), np.float32).reshape(H, W).copy()
-        ids = np.frombuffer(self.ids.read(), np.uint16).reshape(H, W)
-        out = RenderOutput(rgb, depth, ids)
-        if aux:
-            a = np.frombuffer(self.aux.read(), np.float32).reshape(H, W, 4)
-            out.normals, out.ir = a[..., :3].copy(), a[..., 3].copy()
-        if "amodal" in passes:
-            out.amodal = self._amodal(scene, camera, T_cw)
-        out.timings = {"draw": t1 - t0, "readback": time.perf_counter() - t1}
-        return out
 
     def _draw(self, vao, M, tex, colour, obj_id, material, uv_scale=(1.0, 1.0)):
         p = self.prog

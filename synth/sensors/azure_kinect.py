@@ -140,7 +140,7 @@ class AzureKinect:
     def render_view(self, scene: FrameScene, renderer) -> DepthView:
         g = self.geometry
         T_wd = scene.T_world_cam @ self.T_colour_depth
-        out = renderer.render(scene, g.render_camera, T_world_cam=T_wd, passes=frozenset({"normals", "ir"}))
+        out = renderer.render(scene, g.render_camera, T_world_cam=T_wd, passes=frozenset({"normals", "ir", "no_rgb"}))
         Zr = resample(g, out.depth)
         normals = out.normals if out.normals is not None else normals_from_depth(out.depth, g.render_camera)
         N = resample(g, np.ascontiguousarray(normals, np.float32))
