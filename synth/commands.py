@@ -38,7 +38,11 @@ def cmd_validate(args) -> int:
 
 def cmd_schema(args) -> int:
     from synth.spec.schema import Spec
-    text = json.dumps(Spec.model_json_schema(), indent=1)
+    if args.markdown:
+        from synth.spec.reference import markdown
+        text = markdown().rstrip("\n")
+    else:
+        text = json.dumps(Spec.model_json_schema(), indent=1)
     if args.out:
         Path(args.out).write_text(text + "\n")
     else:
@@ -113,6 +117,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("schema", help="print the spec schema as JSON Schema")
     p.add_argument("--out", help="write to this file instead of stdout")
+    p.add_argument("--markdown", action="store_true", help="the field reference as a Markdown table")
     p.set_defaults(func=cmd_schema)
 
     p = sub.add_parser("generate", help="render a spec into a dataset (unified DTTD layout)")

@@ -76,3 +76,11 @@ def test_bad_cli_values(tmp_path, small_spec):
     assert not (tmp_path / "o").exists()
     p = synth("generate", small_spec, "--out", tmp_path / "o", "--backend", "nope", check=False)
     assert p.returncode == 2 and "backend: unknown renderer 'nope'" in p.stderr
+
+
+def test_spec_reference_is_current():
+    """synth/spec/README.md is the generated field reference; regenerate with
+    `synth schema --markdown --out synth/spec/README.md`."""
+    from synth.spec.reference import markdown
+    assert (REPO / "synth" / "spec" / "README.md").read_text() == markdown()
+    assert "| `objects[].count` |" in markdown() and "| `placement.mix.cluttered` |" in markdown()

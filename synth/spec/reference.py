@@ -1,0 +1,115 @@
+"""The spec reference (every field, its type, default and meaning), generated from the schema.
+
+``synth schema --markdown`` prints it; ``synth/spec/README.md`` is this output, and a test keeps
+the two equal.
+"""
+
+from __future__ import annotations
+
+import json
+
+from pydantic import BaseModel
+
+from synth.spec.schema import Spec
+
+HEADER = """# Scene specs
+
+A spec is a YAML file validated against `synth/spec/schema.py` (unknown keys are errors; every
+error is one line naming the file and the field). Ranges are a number or `[low, high]`, drawn
+uniformly. `synth validate SPEC` checks a spec, `synth schema` prints the JSON Schema. The
+bundled specs: `scene_specs/demo.yaml` (every feature, quick) and
+`scene_specs/dttd_synthetic.yaml` (DTTD-style 20k set).
+
+Sweeps: `sweep: {dotted.field: [values, ...], ...}` renders the Cartesian product of the values,
+each variant a dataset in its own sub-folder of `--out`, indexed in `sweep.json`
+(`synth/spec/sweeps.py`).
+
+This table is generated from the schema (`synth schema --markdown`).
+
+| field | type | default | meaning |
+|---|---|---|---|
+"""
+
+
+# What the schema's fields do where their Field() carries no description.
+NOTES = {
+    "dataset.frames_per_scene": "frames per scene (views of one assortment, or one orbit)",
+    "dataset.seed": "root of every random draw: (seed, scene, frame, stage) -> generator",
+    "camera.preset": "azure_kinect_720p: DTTD's colour camera (intrinsics + 8 rational coefficients); custom: give all",
+    "camera.fx": "focal length x (px); overrides the preset", "camera.fy": "focal length y (px)",
+    "camera.cx": "principal point x (px, pixel centres at integers)", "camera.cy": "principal point y (px)",
+    "camera.znear": "near clip (m)", "camera.zfar": "far clip (m); depth beyond is 0",
+    "sensor.name": "ideal, azure_kinect_nfov_unbinned / _nfov_binned / _wfov_binned / _wfov_unbinned, iphone_lidar",
+    "backend": "raster (fast, default), pyrender, blender (Cycles)",
+    "render.blender.denoise": "OpenImageDenoise on the beauty render",
+    "render.blender.denoiser_quality": "OIDN quality", "render.blender.max_bounces": "total light bounces",
+    "objects": "object groups; each frame holds count distinct assets drawn from each group",
+    "placement.mode": "free: DTTD's synthesizer (random movement and rotation); tabletop: stable resting poses",
+    "placement.volume.center": "free: centre of the volume, camera frame (m)",
+    "placement.rotation": "free: 'uniform' on SO(3), or {axes: [x, y, z]} uniform angles about those axes",
+    "placement.mix.single": "free: weight of single-object frames",
+    "placement.mix.apart": "free: weight of frames with objects kept apart",
+    "placement.mix.cluttered": "free: weight of cluttered frames (pushed apart until collision-free)",
+    "placement.max_tries": "draws per object before it is left out",
+    "camera_motion.mode": "fixed, random_views (look-at views on a shell), orbit (smooth revolution per scene)",
+    "camera_motion.sweep_deg": "orbit: angle swept over a scene's frames",
+    "background.table": "the support surface (null: none)",
+    "background.walls_probability": "share of scenes with room walls (otherwise the environment shows)",
+    "background.room.height": "wall height (m)", "background.floor": "a textured floor under the table",
+    "lighting.preset": "normal, dim, dark (DTTD's conditions), or a list to draw from per scene",
+    "lighting.count": "number of lights (default from the preset)",
+    "lighting.intensity": "per-light intensity, 1 = a bright room (default from the preset)",
+    "lighting.ambient": "ambient level from the environment (default from the preset)",
+    "outputs.jpeg_quality": "quality of NNNNN_color.jpg",
+    "lighting.kelvin": "colour temperature of each light (K)",
+    "lighting.elevation_deg": "light elevation above the horizon (degrees)",
+    "lighting.azimuth_deg": "light azimuth (degrees)",
+    "camera_motion.distance": "camera distance to the objects (m)",
+    "camera_motion.elevation_deg": "random_views: camera elevation above the table plane (degrees)",
+    "camera_motion.roll_deg": "random_views: in-plane roll (degrees)",
+    "camera_motion.height": "orbit: camera height above the objects' centre (m)",
+    "materials.roughness": "surface roughness per object and scene",
+    "materials.specular": "specular level (Blender's convention: 0.5 = F0 0.04)",
+    "materials.value": "texture brightness multiplier",
+    "objects[].count": "distinct assets per frame from this group",
+    "objects[].assets": "'all', or asset names / ids (classes.txt order)",
+}
+
+
+def _type(ann) -> str:
+    import types
+    from typing import Annotated, get_args, get_origin
+    origin = get_origin(ann)
+    if origin is None:
+        return ann.__name__ if isinstance(ann, type) else str(ann).replace("typing.", "")
+    args = get_args(ann)
+    if origin in (types.UnionType,) or str(origin) == "typing.Union":
+        return " or ".join(_type(a) for a in args).replace("NoneType", "null")
+    if str(origin) == "typing.Literal":
+        return " / ".join(repr(a) for a in args)
+    if origin is Annotated:
+        return _type(args[0])
+    return f"{getattr(origin, '__name__', str(origin))}[{', '.join(_type(a) for a in args)}]"
+
+
+def _rows(model: type[BaseModel], prefix: str = ""):
+    for name, f in model.model_fields.items():
+        path = f"{prefix}{name}"
+        ann = f.annotation
+        sub = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+        if sub is not None:
+            yield from _rows(sub, path + ".")
+            continue
+        from pydantic import TypeAdapter
+        default = TypeAdapter(ann).dump_python(f.get_default(call_default_factory=True), mode="json")
+        text = json.dumps(default) if not isinstance(default, str) else default
+        desc = (NOTES.get(path) or f.description or "").replace("|", "/")
+        yield f"| `{path}` | {_type(ann)} | `{text}` | {desc} |"
+        from typing import get_args, get_origin
+        item = get_args(ann)[0] if get_origin(ann) is list and get_args(ann) else None
+        if isinstance(item, type) and issubclass(item, BaseModel):
+            yield from _rows(item, path + "[].")
+
+
+def markdown() -> str:
+    return HEADER + "\n".join(_rows(Spec)) + "\n"
