@@ -13,7 +13,7 @@ def both_rasterisers(tr, depth):
     verts, valid = tr.vertices(depth)
     gl = tr._draw(verts, tr.triangles(valid))
     U, V, Z = (np.ascontiguousarray(verts[:, k].reshape(tr.h, tr.w)) for k in range(3))
-    U, V = (np.round(x * q.SUBPIXEL) / q.SUBPIXEL for x in (U, V))     # as OpenGL snaps them
+    U, V = (np.round(np.nan_to_num(x) * q.SUBPIXEL).astype(np.int32) for x in (U, V))  # fixed point, as GL
     return gl, q.raster_blocks(U, V, Z, valid, tr.colour.height, tr.colour.width)
 
 

@@ -3,9 +3,11 @@
 Same rule as the OpenGL path in :mod:`synth.sensors.transform`: every 2x2 block of depth
 pixels (a b / c d) gives triangles abc and bdc when all four corners are valid, the triangle of
 the other three when exactly one is invalid, nothing otherwise; a colour pixel centre inside a
-triangle (OpenGL's top-left rule on its edges) receives the screen-space linear interpolation of the corners'
-colour-camera Z, and a z-buffer keeps the nearest. On the CPU this costs a few milliseconds per
-frame where llvmpipe's triangle set-up costs ~0.15 us for each of ~700k triangles.
+triangle (OpenGL's top-left rule on its edges) receives the screen-space linear interpolation
+of the corners' colour-camera Z, and a z-buffer keeps the nearest. Vertices are snapped to
+1/256 px and edge functions evaluated in exact integer arithmetic, as llvmpipe does, so even
+ties agree with the OpenGL path. About 10 ms per 1280x720 frame on one CPU core, where
+llvmpipe's triangle set-up costs ~0.15 us for each of ~700k triangles (~70 ms).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ SUBPIXEL = 256.0    # llvmpipe snaps window coordinates to 1/256 pixel (8 sub-pi
 
 
 @njit(cache=True, inline="always")
-def _top_left(ax, ay, bx, by):
+def _tl(ax, ay, bx, by):
     """Whether edge a->b of a counter-clockwise triangle (x right, y up) is a top or a left
     edge: pixel centres exactly on such an edge belong to the triangle (the tie rule Mesa's
     rasteriser applies; the caller passes y = -v so that it agrees with the OpenGL path)."""
@@ -26,42 +28,52 @@ def _top_left(ax, ay, bx, by):
 
 @njit(cache=True, inline="always")
 def _tri(u0, v0, z0, u1, v1, z1, u2, v2, z2, zb):
+    """Rasterise one triangle into the z-buffer. u, v: fixed point, 1/256 px (exact edge
+    functions and ties, as in llvmpipe); z: colour-camera Z."""
     H, W = zb.shape
-    ymin = max(int(np.ceil(min(v0, v1, v2))), 0)
-    ymax = min(int(np.floor(max(v0, v1, v2))), H - 1)
+    u0, v0, u1, v1, u2, v2 = np.int64(u0), np.int64(v0), np.int64(u1), np.int64(v1), np.int64(u2), np.int64(v2)
+    ymin = max((min(v0, v1, v2) + 255) >> 8, 0)
+    ymax = min(max(v0, v1, v2) >> 8, H - 1)
     if ymin > ymax:
         return
-    xmin = max(int(np.ceil(min(u0, u1, u2))), 0)
-    xmax = min(int(np.floor(max(u0, u1, u2))), W - 1)
-    if xmin > xmax:                     # no pixel centre in the box (most tiny triangles)
+    xmin = max((min(u0, u1, u2) + 255) >> 8, 0)
+    xmax = min(max(u0, u1, u2) >> 8, W - 1)
+    if xmin > xmax:
         return
-    v0, v1, v2 = -v0, -v1, -v2          # work with y = -v (see _top_left)
+    v0, v1, v2 = -v0, -v1, -v2
     area = (u1 - u0) * (v2 - v0) - (u2 - u0) * (v1 - v0)
-    if area == 0.0:
+    if area == 0:
         return
-    if area < 0:                        # make it counter-clockwise
+    if area < 0:
         u1, v1, z1, u2, v2, z2 = u2, v2, z2, u1, v1, z1
         area = -area
-    t0 = _top_left(u1, v1, u2, v2)      # edge opposite vertex 0
-    t1 = _top_left(u2, v2, u0, v0)
-    t2 = _top_left(u0, v0, u1, v1)
+    t0 = _tl(u1, v1, u2, v2)
+    t1 = _tl(u2, v2, u0, v0)
+    t2 = _tl(u0, v0, u1, v1)
     inv = 1.0 / area
     for row in range(ymin, ymax + 1):
-        y = -row
-        for x in range(xmin, xmax + 1):
+        y = -row * 256
+        for xi in range(xmin, xmax + 1):
+            x = xi * 256
             e0 = (u2 - u1) * (y - v1) - (v2 - v1) * (x - u1)
+            if e0 < 0 or (e0 == 0 and not t0):
+                continue
             e1 = (u0 - u2) * (y - v2) - (v0 - v2) * (x - u2)
-            e2 = (u1 - u0) * (y - v0) - (v1 - v0) * (x - u0)
-            if (e0 > 0 or (e0 == 0 and t0)) and (e1 > 0 or (e1 == 0 and t1)) and (e2 > 0 or (e2 == 0 and t2)):
-                z = (e0 * z0 + e1 * z1 + e2 * z2) * inv
-                old = zb[row, x]
-                if old == 0.0 or z < old:       # 0 = empty (valid corners have Z > 1 mm)
-                    zb[row, x] = z
+            if e1 < 0 or (e1 == 0 and not t1):
+                continue
+            e2 = area - e0 - e1
+            if e2 < 0 or (e2 == 0 and not t2):
+                continue
+            z = (e0 * z0 + e1 * z1 + e2 * z2) * inv
+            old = zb[row, xi]
+            if old == 0.0 or z < old:
+                zb[row, xi] = z
 
 
 @njit(cache=True)
 def raster_blocks(U, V, Z, valid, H, W):
-    """(h, w) colour coordinates U, V and Z of every depth pixel, its validity -> (H, W) Z, 0 = none."""
+    """(h, w) fixed-point colour coordinates U, V (int32, 1/256 px) and Z of every depth pixel,
+    its validity -> (H, W) colour-camera Z, 0 = none."""
     zb = np.zeros((H, W), np.float32)
     h, w = U.shape
     for i in range(h - 1):
@@ -95,16 +107,16 @@ def raster_blocks(U, V, Z, valid, H, W):
 def project_depth(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorted, H, W, margin):
     """Depth-camera Z -> colour-camera pixel (u, v) and Z for every depth pixel, and validity.
 
-    Pixel coordinates are snapped to 1/256 px like OpenGL's, so exact ties on triangle edges
-    (pixel centres on an edge) fall the same way as on the OpenGL path.
+    Pixel coordinates come out in fixed point (int32, 1/256 px), snapped like OpenGL's, so exact
+    ties on triangle edges (pixel centres on an edge) fall the same way as on the OpenGL path.
 
     ``r*`` are the depth rays rotated into the colour frame, ``t`` the depth -> colour
     translation; with ``distorted`` the colour lens is applied through ``lut`` (pinhole pixel ->
     distorted pixel, sampled bilinearly like cv2.remap), else the pinhole intrinsics.
     """
     h, w = depth.shape
-    U = np.empty((h, w), np.float32)
-    V = np.empty((h, w), np.float32)
+    U = np.zeros((h, w), np.int32)
+    V = np.zeros((h, w), np.int32)
     Z = np.empty((h, w), np.float32)
     valid = np.zeros((h, w), np.bool_)
     lh, lw = lut.shape[0], lut.shape[1]
@@ -133,8 +145,8 @@ def project_depth(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy,
             else:
                 u = fx * x + cx
                 v = fy * y + cy
-            U[i, j] = np.round(u * SUBPIXEL) / SUBPIXEL     # OpenGL's fixed-point vertex snapping
-            V[i, j] = np.round(v * SUBPIXEL) / SUBPIXEL
             if u > -margin and u < W - 1 + margin and v > -margin and v < H - 1 + margin:
+                U[i, j] = np.int32(np.round(u * SUBPIXEL))   # OpenGL's fixed-point vertex snapping
+                V[i, j] = np.int32(np.round(v * SUBPIXEL))
                 valid[i, j] = True
     return U, V, Z, valid
