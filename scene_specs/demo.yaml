@@ -1,5 +1,5 @@
-# A small, quick spec that shows every feature: 4 tabletop scenes (two static views sets,
-# one orbit) ... rendered in well under a minute on a 2-core CPU.
+# A small, quick spec that shows every feature: 4 tabletop scenes orbited by the camera under
+# normal, dim and dark light, seen through the Azure Kinect model; ~10 s on a 2-core CPU.
 #   synth validate scene_specs/demo.yaml
 #   synth generate scene_specs/demo.yaml --out out/demo
 version: 1
@@ -14,7 +14,7 @@ camera:
   preset: azure_kinect_720p      # DTTD's colour camera: intrinsics + 8 rational distortion coefficients
   resolution: [640, 360]         # scaled from 1280x720 to keep the demo quick
 
-sensor: ideal                    # clean depth; see synth/sensors for the Azure Kinect models
+sensor: azure_kinect_nfov_unbinned   # DTTD's depth mode: ToF noise, invalid pixels, SDK alignment (or: ideal)
 backend: raster                  # the fast single-pass rasteriser; also: pyrender, blender
 
 objects:
