@@ -110,6 +110,37 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_check(args) -> int:
+    """Geometry check of a dataset the way a DTTD loader reads it (synthetic or real)."""
+    import numpy as np
+    from synth.dataset import DTTDReader
+    from synth.dataset.checks import check_frame
+    r = DTTDReader(Path(args.dir))
+    frames = [(sc, f) for sc in r.scenes() for f in r.frames(sc)]
+    if not frames:
+        raise SynthError(f"{args.dir}: no complete frames to check")
+    pick = np.linspace(0, len(frames) - 1, min(args.frames, len(frames))).round().astype(int)
+    cov, err, bad = [], [], []
+    for i in sorted(set(pick.tolist())):
+        sc, f = frames[i]
+        for oid, res in check_frame(r, sc, f).items():
+            if res["pixels"] < args.min_pixels:
+                continue
+            cov.append(res["coverage"])
+            err.append(res["median_mm"])
+            if res["coverage"] < args.coverage or res["median_mm"] > args.max_mm:
+                bad.append(f"{sc}/{f:05d} object {oid}: coverage {res['coverage']:.3f}, "
+                           f"median back-projection error {res['median_mm']:.2f} mm")
+    if not cov:
+        raise SynthError(f"{args.dir}: no object with >= {args.min_pixels} labelled pixels in the checked frames")
+    print(f"{args.dir}: {len(cov)} objects in {len(set(pick.tolist()))} frames: label coverage by projected "
+          f"points.xyz min {min(cov):.4f}, median {np.median(cov):.4f}; back-projected depth to model surface "
+          f"median {np.median(err):.2f} mm, worst object {max(err):.2f} mm")
+    for line in bad[:20]:
+        print("  FAIL " + line)
+    return 1 if bad else 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("validate", help="check a spec without rendering")
     p.add_argument("spec")
@@ -140,6 +171,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend")
     p.add_argument("--sensor")
     p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("check", help="geometry check of a dataset as a DTTD loader reads it (poses, "
+                                     "intrinsics, distortion, depth, labels)")
+    p.add_argument("dir")
+    p.add_argument("--frames", type=int, default=20, help="frames to check, spread over the set")
+    p.add_argument("--coverage", type=float, default=0.99, help="min share of label pixels covered by points.xyz")
+    p.add_argument("--max-mm", type=float, default=3.0, help="max median back-projection error per object (mm)")
+    p.add_argument("--min-pixels", type=int, default=50, help="skip objects with fewer labelled pixels")
+    p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("info", help="counts, objects and sizes of a dataset folder")
     p.add_argument("dir")

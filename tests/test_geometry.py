@@ -90,3 +90,17 @@ def test_distortion_model_round_trip_and_remap_values():
     # every output pixel samples inside the pinhole render
     dep = np.full((d.source.height, d.source.width), 1.0, np.float32)
     assert (d.nearest(dep) == 1.0).all()
+
+
+def test_check_command_passes_and_catches_wrong_geometry(tmp_path, small_spec):
+    out = tmp_path / "out"
+    synth("generate", small_spec, "--out", out, "--quiet")
+    p = synth("check", out, "--max-mm", "1.0")
+    assert "label coverage by projected points.xyz min" in p.stdout and "FAIL" not in p.stdout
+    # a frame that claims no distortion although its images are distorted
+    meta_path = sorted(out.glob("data/*/data/00001_meta.json"))[0]
+    meta = json.loads(meta_path.read_text())
+    meta["distortion"] = []
+    meta_path.write_text(json.dumps(meta))
+    p = synth("check", out, "--frames", "100", "--max-mm", "1.0", check=False)
+    assert p.returncode == 1 and "FAIL" in p.stdout and meta_path.parent.parent.name in p.stdout
