@@ -97,10 +97,11 @@ def test_check_command_passes_and_catches_wrong_geometry(tmp_path, small_spec):
     synth("generate", small_spec, "--out", out, "--quiet")
     p = synth("check", out, "--max-mm", "1.0")
     assert "label coverage by projected points.xyz min" in p.stdout and "FAIL" not in p.stdout
-    # a frame that claims no distortion although its images are distorted
+    # a frame whose poses are off by 5 mm sideways (what a bad annotation or a wrong axis does)
     meta_path = sorted(out.glob("data/*/data/00001_meta.json"))[0]
     meta = json.loads(meta_path.read_text())
-    meta["distortion"] = []
+    for T in meta["object_poses"].values():
+        T[0][3] += 0.005
     meta_path.write_text(json.dumps(meta))
     p = synth("check", out, "--frames", "100", "--max-mm", "1.0", check=False)
     assert p.returncode == 1 and "FAIL" in p.stdout and meta_path.parent.parent.name in p.stdout
