@@ -310,10 +310,19 @@ def _run(spec, name, out, todo, workers, library):
         except BrokenProcessPool:
             raise SynthError("generate: a worker process died (out of memory, or the renderer failed to start); "
                              "complete frames are kept - rerun the same command to resume") from None
-        except BaseException:
+        except BaseException:               # Ctrl-C, an error in a frame: stop the workers now
             for fut in running:
                 fut.cancel()
+            _stop_workers(pool)
             raise
+
+
+def _stop_workers(pool) -> None:
+    """Terminate a pool's worker processes (a frame being written is lost, never half-kept:
+    its files are temporaries until renamed, and the next run deletes them)."""
+    for proc in list(getattr(pool, "_processes", {}).values()):
+        proc.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _finish(spec: Spec, writer: DTTDWriter, tasks, objects_seen) -> None:

@@ -118,3 +118,29 @@ def test_full_disk_is_one_line(tmp_path):
     assert p.returncode == 2, p.stderr
     assert p.stderr.count("\n") == 1 and "write failed" in p.stderr or "no space" in p.stderr
     assert not list((tmp_path / "o").rglob(".*.tmp*"))
+
+
+def test_ctrl_c_stops_workers_and_resumes(tmp_path):
+    spec = write_spec(tmp_path / "int.yaml", {"dataset": {"scenes": 3, "frames_per_scene": 8}})
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "synth.cli", "generate", str(spec), "--out", str(out),
+                             "--workers", "2", "--quiet"], cwd=REPO, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(out.rglob("*_meta.json"))) < 3:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)              # the main process only, as a shell's Ctrl-C
+    _, err = proc.communicate(timeout=60)        # no hang waiting for workers
+    assert proc.returncode == 130 and "synth: interrupted" in err
+    left = ""
+    for _ in range(50):                          # workers (and multiprocessing's helper) exit
+        left = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(proc.pid)], capture_output=True,
+                              text=True).stdout.strip()
+        if not left:
+            break
+        time.sleep(0.1)
+    assert not left, left
+    done = len(list(out.rglob("*_meta.json")))
+    p = synth("generate", spec, "--out", out, "--quiet")
+    assert f"({done} already complete)" in p.stdout
+    assert len(list(out.rglob("*_meta.json"))) == 24 and not list(out.rglob(".*.tmp*"))
