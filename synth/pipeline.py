@@ -23,7 +23,7 @@ import numpy as np
 
 from synth import __version__
 from synth.assets import AssetLibrary
-from synth.dataset.layout import DTTDWriter, FrameRecord
+from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord
 from synth.render import create_renderer
 from synth.sampling.frame import FrameSampler
 from synth.sampling.placement import asset_scales
@@ -254,10 +254,10 @@ def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
     summary = RunSummary(skipped=len(tasks) - len(todo), out=out)
     objects_seen: dict[int, dict[int, list[int]]] = {}
     pending = set(todo)
+    done = DTTDReader(out)
     for s, f in tasks:
         if (s, f) not in pending:
-            meta = json.loads((writer.frame_dir(scene_name(spec, s)) / f"{f:05d}_meta.json").read_text())
-            objects_seen.setdefault(s, {})[f] = meta["objects"]
+            objects_seen.setdefault(s, {})[f] = done.meta(scene_name(spec, s), f)["objects"]
     workers = workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(todo) or 1))
     stage_times: dict[str, list[float]] = {k: [] for k in STAGES}

@@ -99,8 +99,7 @@ def dataset_info(root: Path) -> dict:
         frames += len(fs)
         camera = r.scene_meta(sc).get("camera")
         for f in fs:
-            import json
-            meta = json.loads((root / "data" / sc / "data" / f"{f:05d}_meta.json").read_text())
+            meta = r.meta(sc, f)
             for i in meta["objects"]:
                 present[i] = present.get(i, 0) + 1
             dist = meta["distortion"]

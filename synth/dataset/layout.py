@@ -20,7 +20,6 @@ The writer takes a :class:`FrameRecord`, whoever produced it: a renderer or a re
 from __future__ import annotations
 
 import json
-import shutil
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -294,18 +293,18 @@ class DTTDReader:
         p = self.root / f"{split}_data_list.txt"
         return [x.strip() for x in p.read_text().splitlines() if x.strip()] if p.is_file() else []
 
+    def meta(self, scene: str, frame: int) -> dict:
+        """A frame's ``NNNNN_meta.json`` alone (no images)."""
+        return json.loads((self.root / "data" / scene / "data" / f"{frame_stem(frame)}_meta.json").read_text())
+
     def read(self, scene: str, frame: int) -> dict:
         d = self.root / "data" / scene / "data"
         stem = frame_stem(frame)
         color = cv2.imread(str(d / f"{stem}_color.jpg"), cv2.IMREAD_COLOR)
         depth = cv2.imread(str(d / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
         label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
-        meta = json.loads((d / f"{stem}_meta.json").read_text())
         return {"color": color[:, :, ::-1] if color is not None else None, "depth": depth, "label": label,
-                "meta": meta, "scene_meta": self.scene_meta(scene)}
+                "meta": self.meta(scene, frame), "scene_meta": self.scene_meta(scene)}
 
     def points(self, name: str) -> np.ndarray:
         return np.loadtxt(self.root / "objects" / name / "points.xyz").reshape(-1, 3)
-
-    def remove(self) -> None:  # pragma: no cover - convenience for tools
-        shutil.rmtree(self.root)
