@@ -245,6 +245,8 @@ def test_registry_and_parameter_errors():
         create_sensor("azure_kinect_wfov_binned", sigma_1m_mm="high")
     with pytest.raises(SynthError, match=r"^sensor\.params\.edge_gap_m: must be > 0"):
         create_sensor("azure_kinect_nfov_binned", edge_gap_m=0)
+    with pytest.raises(SynthError, match=r"^sensor\.params\.mixed_depth: expected one of dominant, phase_mix"):
+        create_sensor("azure_kinect_nfov_unbinned", mixed_depth="average")
     with pytest.raises(SynthError, match=r"^sensor\.params\.t_colour_depth: expected a list of 3"):
         create_sensor("azure_kinect_nfov_unbinned", t_colour_depth=[1, 2])
     with pytest.raises(SynthError, match=r"^sensor\.params\.R_colour_depth: not a rotation"):

@@ -88,10 +88,27 @@ def test_grazing_incidence_is_noisier(report):
 
 def test_edges(report):
     far, near = edge(report, 1.0, 3.0), edge(report, 1.0, 1.05)
-    assert far["band_invalid_fraction"] >= 0.5, far
-    assert near["band_invalid_fraction"] <= 0.05, near
-    # big gaps: mixed pixels are filtered out, no flying pixels survive in the colour image
-    assert far["flying_fraction"] < 0.01, far
+    # the colour-aligned depth a user gets, and the depth camera's own image before the transform
+    for image in (lambda e: e, lambda e: e["depth_camera_image"]):
+        assert image(far)["band_invalid_fraction"] >= 0.5, far
+        assert image(near)["band_invalid_fraction"] <= 0.05, near
+        # big gaps: mixed pixels are dropped; a wall close behind: the edge is kept and each kept
+        # pixel reads its dominant surface (the depth engine's filter), so no flying pixels either way
+        assert image(far)["flying_fraction"] < 0.01, far
+        assert image(near)["flying_fraction"] < 0.01, near
+        assert image(near)["band_pixels"] >= 50 and image(far)["band_pixels"] >= 50
+
+
+def test_phase_mixed_edges_fly(renderer):
+    """`mixed_depth: phase_mix` keeps the raw AMCW phasor mix of kept edge pixels: flying pixels."""
+    kw = dict(width=1280, reps=8, plots=False, renderer=renderer, distances=(), reflectivities=(), incidences=(),
+              edges=((1.0, 1.05),))
+    mixed = run_report("azure_kinect_nfov_unbinned", None, params={"mixed_depth": "phase_mix"}, **kw)["edges"][0]
+    dominant = run_report("azure_kinect_nfov_unbinned", None, **kw)["edges"][0]
+    assert mixed["depth_camera_image"]["flying_fraction"] > 0.5, mixed
+    assert dominant["depth_camera_image"]["flying_fraction"] < 0.02, dominant
+    # the same edge pixels are dropped either way: mixing changes depth, not validity
+    assert mixed["depth_camera_image"]["band_invalid_fraction"] == dominant["depth_camera_image"]["band_invalid_fraction"]
 
 
 def test_grazing_far_dark_surface_loses_signal(renderer):

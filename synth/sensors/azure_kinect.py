@@ -53,6 +53,9 @@ def rgb_params(p: dict) -> RGBParams:
                      jpeg_quality=p["jpeg_quality"])
 
 
+MIXED_DEPTH = ("dominant", "phase_mix")
+
+
 @dataclass
 class DepthView:
     """The depth camera's clean view of one frame (depth camera frame)."""
@@ -78,6 +81,7 @@ class AzureKinect:
             "min_range_m": m["min_range_m"], "range_max_m": m["range_max_m"], "max_range_m": None,
             "bias_mm": 1.0, "wiggle_mm": 1.5, "wiggle_period_m": 0.1875,
             "edge_rel_threshold": 0.02, "edge_gap_m": 0.15, "edge_distance_exponent": 1.0, "edge_gap_power": 4.0,
+            "mixed_depth": "dominant",
             "multipath_window": 7 if unbinned else 4, "multipath_bias_mm": 10.0, "multipath_invalid": 0.6,
             "hexagon_top_fraction": 0.5, "fov_half_angle_deg": 60.0,
             "temporal_noise": True, "edge_filter": True, "multipath": True, "render_scale": 1.0,
@@ -88,6 +92,9 @@ class AzureKinect:
                     positive=("sigma_1m_mm", "saturation", "range_max_m", "reference_reflectivity", "wiggle_period_m",
                               "edge_rel_threshold", "edge_gap_m", "render_scale", "fov_half_angle_deg"),
                     unit=("hexagon_top_fraction", "multipath_invalid"))
+        if p["mixed_depth"] not in MIXED_DEPTH:
+            raise SynthError(f"sensor.params.mixed_depth: expected one of {', '.join(MIXED_DEPTH)}, "
+                             f"got {p['mixed_depth']!r}")
         self.params = p
         cal = load_calibration(p["calibration_file"]) if p["calibration_file"] else default_calibration()
         self.depth_camera: CameraModel = cal.depth_camera(self.mode)
@@ -113,7 +120,7 @@ class AzureKinect:
             edge_gap_power=p["edge_gap_power"],
             multipath_window=p["multipath_window"], multipath_bias_mm=p["multipath_bias_mm"],
             multipath_invalid=p["multipath_invalid"], temporal_noise=p["temporal_noise"],
-            edge_filter=p["edge_filter"], multipath=p["multipath"])
+            edge_filter=p["edge_filter"], multipath=p["multipath"], mixed_depth=p["mixed_depth"])
         self.rgb = rgb_params(p)
         self._geom: DepthGeometry | None = None
         self._transforms: dict = {}

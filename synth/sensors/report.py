@@ -101,20 +101,23 @@ class _Repeater:
         H, W = g.camera.height, g.camera.width
         self.r0, self.r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, H)
         self.c0, self.c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, W)
-        s = (slice(self.r0, self.r1), slice(self.c0, self.c1))
+        s = self.window = (slice(self.r0, self.r1), slice(self.c0, self.c1))
+        self.pad = pad
         self.geom = crop(g, self.r0, self.r1, self.c0, self.c1)
         self.Z, self.N, self.ir = view.Z[s], view.normals[s], view.ir[s]
         self.sensor = sensor
         self.tr = DepthToColour(self.geom.rays, sensor.R, sensor.t, cam, ctx=getattr(renderer, "ctx", None))
         self.box = box
 
-    def __call__(self, rng) -> np.ndarray:
+    def __call__(self, rng) -> tuple[np.ndarray, np.ndarray]:
+        """One repetition: (colour-box depth, depth-camera window depth), mm, NaN = invalid."""
         from synth.sensors.tof import simulate_tof
         tof = simulate_tof(self.geom, self.Z, self.N, self.ir, self.sensor.tof, rng)
         zc = self.tr(tof.depth_m)
         v0, v1, u0, u1 = self.box
         mm = np.rint(zc[v0:v1, u0:u1] * 1000.0)
-        return np.where(mm > 0, mm, np.nan)
+        native = np.rint(tof.depth_m * 1000.0)
+        return np.where(mm > 0, mm, np.nan), np.where(native > 0, native, np.nan)
 
     def close(self):
         self.tr.release()
@@ -134,6 +137,33 @@ def _stats(stack: np.ndarray, truth_mm: np.ndarray) -> dict:
         out["std_mm"] = round(float(np.mean(std[enough])), 4)
         out["bias_mm"] = round(float(np.mean((mean - truth_mm)[enough])), 4)
     return out
+
+
+def _edge_stats(stack: np.ndarray, fg: np.ndarray, z_fg: np.ndarray, z_bg: np.ndarray, inside: np.ndarray) -> dict:
+    """Silhouette-band statistics of repeated depth images (mm, NaN = invalid).
+
+    The band is the foreground's 1-px inner silhouette (4-neighbourhood) within ``inside``.
+    A valid band pixel is flying when it lies more than 3 sigma from both surfaces *as measured*:
+    exact depth plus that surface's mean bias, sigma its mean temporal std (each over its pixels
+    at least 4 px from the silhouette; sigma at least 1 mm, the quantisation step).
+    """
+    ring = fg & ~(np.roll(fg, 1, 1) & np.roll(fg, -1, 1) & np.roll(fg, 1, 0) & np.roll(fg, -1, 0)) & inside
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # all-invalid pixels: NaN, on purpose
+        std = np.nanstd(stack, axis=0, ddof=1)
+        err = np.nanmean(stack, axis=0)
+    surf = {}
+    for name, m, z in (("fg", fg & ~cv2_dilate(~fg, 4) & inside, z_fg), ("bg", ~fg & ~cv2_dilate(fg, 4) & inside, z_bg)):
+        ok = m & np.isfinite(std)
+        surf[name] = (max(float(np.mean(std[ok])), 1.0), float(np.mean((err - z)[ok]))) if ok.any() else (1.0, 0.0)
+    (s_fg, b_fg), (s_bg, b_bg) = surf["fg"], surf["bg"]
+    band = stack[:, ring]
+    bv = np.isfinite(band)
+    far = (np.abs(band - (z_fg[ring] + b_fg)) > 3 * s_fg) & (np.abs(band - (z_bg[ring] + b_bg)) > 3 * s_bg) & bv
+    return {"band_invalid_fraction": round(float(1 - bv.mean()), 5) if bv.size else None,
+            "flying_fraction": round(float(far.sum() / max(bv.sum(), 1)), 5),
+            "band_pixels": int(ring.sum()), "sigma_fg_mm": round(s_fg, 3), "sigma_bg_mm": round(s_bg, 3),
+            "bias_fg_mm": round(b_fg, 3), "bias_bg_mm": round(b_bg, 3)}
 
 
 def _box(cam, centre_uv, half):
@@ -165,7 +195,7 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
         centre = cam.project((T_cd @ np.array([0.0, 0.0, d, 1.0]))[None, :3])[0]
         box = _box(cam, centre, half)
         rep = _Repeater(sensor, view, cam, renderer, box)
-        stack = np.stack([rep(np.random.default_rng([seed, k, i])) for i in range(reps)])
+        stack = np.stack([rep(np.random.default_rng([seed, k, i]))[0] for i in range(reps)])
         rep.close()
         vv, uu = np.mgrid[box[0]:box[1], box[2]:box[3]].astype(np.float64)
         truth = plane_depth(cam, plane, uu, vv) * 1000.0
@@ -178,44 +208,42 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
     for k, (fg, bg) in enumerate(edges):
         scene, scene_bg, p_fg, p_bg = edge_target(cam, T_cd, fg, bg)
         view = sensor.render_view(scene, renderer)
+        view_bg = sensor.render_view(scene_bg, renderer)
         clean = clean_frame(scene, renderer)
         clean_bg = clean_frame(scene_bg, renderer)
-        fgmask = (clean.depth > 0) & (clean.depth < clean_bg.depth - 1e-3)
         centre = cam.project((T_cd @ np.array([0.0, 0.0, fg, 1.0]))[None, :3])[0]
         box = _box(cam, centre, 2 * half)
         rep = _Repeater(sensor, view, cam, renderer, box)
-        stack = np.stack([rep(np.random.default_rng([seed, 1000 + k, i])) for i in range(reps)])
+        runs = [rep(np.random.default_rng([seed, 1000 + k, i])) for i in range(reps)]
         rep.close()
+        colour_stack = np.stack([c for c, _ in runs])
+        depth_stack = np.stack([d for _, d in runs])
+        # depth camera's own image: the sensor's output before the SDK transform (edges are planes
+        # at constant depth-camera Z, so the clean views hold the exact truth)
+        zf, zb = view.Z[rep.window] * 1000.0, view_bg.Z[rep.window] * 1000.0
+        fm_d = (zf > 0) & (zf < zb - 1.0)
+        inside = np.zeros_like(fm_d)
+        inside[rep.pad:-rep.pad, rep.pad:-rep.pad] = True
+        native = _edge_stats(depth_stack, fm_d, zf, zb, inside)
+        # colour image: the delivered, colour-aligned depth (SDK triangles across kept edges)
         v0, v1, u0, u1 = box
-        fm = fgmask[v0:v1, u0:u1]
-        ring = fm & ~(np.roll(fm, 1, 1) & np.roll(fm, -1, 1) & np.roll(fm, 1, 0) & np.roll(fm, -1, 0))
-        ring[[0, -1], :] = False
-        ring[:, [0, -1]] = False
+        fm = ((clean.depth > 0) & (clean.depth < clean_bg.depth - 1e-3))[v0:v1, u0:u1]
         vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)
-        z_fg = plane_depth(cam, p_fg, uu, vv) * 1000.0
-        z_bg = plane_depth(cam, p_bg, uu, vv) * 1000.0
-        valid = np.isfinite(stack)
+        inside = np.ones_like(fm)
+        inside[[0, -1], :] = inside[:, [0, -1]] = False
+        colour = _edge_stats(colour_stack, fm, plane_depth(cam, p_fg, uu, vv) * 1000.0,
+                             plane_depth(cam, p_bg, uu, vv) * 1000.0, inside)
+        row = (v1 - v0) // 2
+        valid = np.isfinite(colour_stack[:, row])
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)   # all-invalid pixels: NaN, on purpose
-            std = np.nanstd(stack, axis=0, ddof=1)
-            row_mean = np.nanmean(np.where(valid[:, (box[1] - box[0]) // 2], stack[:, (box[1] - box[0]) // 2], np.nan), 0)
-        inner_fg = fm & ~cv2_dilate(~fm, 4)
-        inner_bg = ~fm & ~cv2_dilate(fm, 4)
-        s_fg = max(float(np.nanmean(std[inner_fg])) if inner_fg.any() else 1.0, 1.0)
-        s_bg = max(float(np.nanmean(std[inner_bg])) if inner_bg.any() else 1.0, 1.0)
-        band = stack[:, ring]
-        bv = np.isfinite(band)
-        far = (np.abs(band - z_fg[ring]) > 3 * s_fg) & (np.abs(band - z_bg[ring]) > 3 * s_bg) & bv
-        row = (v1 - v0) // 2
+            row_mean = np.nanmean(np.where(valid, colour_stack[:, row], np.nan), 0)
         report["edges"].append({
-            "foreground_m": fg, "background_m": bg,
-            "band_invalid_fraction": round(float(1 - bv.mean()), 5),
-            "flying_fraction": round(float(far.sum() / max(bv.sum(), 1)), 5),
-            "band_pixels": int(ring.sum()), "sigma_fg_mm": round(s_fg, 3), "sigma_bg_mm": round(s_bg, 3),
+            "foreground_m": fg, "background_m": bg, **colour, "depth_camera_image": native,
             "profile": {"u": list(range(u0, u1)),
-                        "valid_fraction": np.round(valid[:, row].mean(0), 4).tolist(),
+                        "valid_fraction": np.round(valid.mean(0), 4).tolist(),
                         "mean_mm": [None if not np.isfinite(x) else round(float(x), 2) for x in row_mean]
-                        if valid[:, row].any() else [],
+                        if valid.any() else [],
                         "foreground": [bool(x) for x in fm[row]]},
         })
         if plots:
@@ -290,7 +318,9 @@ def write_plots(report: dict, examples: dict, out: Path) -> None:
             a.plot(pr["u"], [np.nan if m is None else m for m in pr["mean_mm"]], ".-", label="mean depth (mm)")
         a.set(xlabel="colour column u", ylabel="depth (mm)",
               title=f"edge {e['foreground_m']} m before {e['background_m']} m: band invalid "
-                    f"{e['band_invalid_fraction']:.2f}, flying {e['flying_fraction']:.3f}")
+                    f"{e['band_invalid_fraction']:.2f}, flying {e['flying_fraction']:.3f} (depth camera's image: "
+                    f"{e['depth_camera_image']['band_invalid_fraction']:.2f}, "
+                    f"{e['depth_camera_image']['flying_fraction']:.3f})")
         b = a.twinx()
         b.plot(pr["u"], pr["valid_fraction"], color="C2", label="valid fraction")
         b.fill_between(pr["u"], 0, [0.1 if f else 0 for f in pr["foreground"]], color="C3", alpha=0.3, label="foreground (truth)")

@@ -133,6 +133,7 @@ class ToFParams:
     temporal_noise: bool = True
     edge_filter: bool = True
     multipath: bool = True
+    mixed_depth: str = "dominant"  # a kept mixed pixel reads: "dominant" surface (depth engine filter) | "phase_mix"
 
 
 @dataclass
@@ -221,9 +222,10 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
             d_other = de * ratio
             A_o = np.where(other_empty, 0.0, Se / (ratio * ratio))
             f = rng.uniform(0.5, 1.0, n_edge).astype(np.float32)      # footprint share of the pixel's own surface
-            w = (1 - f) * A_o / (f * Se + (1 - f) * A_o + 1e-12)
-            d_out = d.copy()
-            d_out.ravel()[e] = de + w * (d_other - de)
+            if p.mixed_depth == "phase_mix":        # raw AMCW phasor mix: a flying pixel between the surfaces
+                w = (1 - f) * A_o / (f * Se + (1 - f) * A_o + 1e-12)
+                d_out = d.copy()
+                d_out.ravel()[e] = de + w * (d_other - de)
             S.ravel()[e] = f * Se + (1 - f) * A_o
             gapm = np.where(other_empty, 0.0, np.abs(best))
             dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent

@@ -9,11 +9,13 @@ more invalid corners are dropped; a quad with exactly one invalid corner keeps t
 its three valid corners. There is no discontinuity test, so across valid edges triangles
 stretch, exactly like the SDK.
 
-The rasterisation is one OpenGL draw (moderngl; the raster backend's context when there is
-one, else a private headless context). The triangle list is built per frame from the validity
-mask with four precomputed index tables; the distortion is applied through a cached
-pinhole -> distorted lookup table sampled bilinearly (cv2.remap), which matches the exact
-model to well below 0.01 px.
+The default path rasterises in compiled code (`_quad_raster`, numba): fixed-point (1/256 px)
+exact-integer edge functions with the same tie rule as the GPU, ~15 ms per 1280x720 frame on
+one core. The reference path (``force_gl``, or when numba is missing) is one OpenGL draw
+(moderngl; the raster backend's context when there is one, else a private headless context)
+of a triangle list built per frame from the validity mask with four precomputed index tables;
+the two agree pixel for pixel. The distortion is applied through a cached pinhole -> distorted
+lookup table sampled bilinearly, which matches the exact model to well below 0.01 px.
 """
 
 from __future__ import annotations
