@@ -92,6 +92,9 @@ class FrameScene:
     environment: Environment
     lighting_preset: str = "normal"
     exposure: float = 1.0
+    # the camera's motion over one frame interval, where frames form a continuous path (orbit):
+    # the next frame's camera pose in this camera's frame; None for independent views
+    T_cam_next: np.ndarray | None = None
 
     def T_cam_obj(self, obj: ObjectInstance) -> np.ndarray:
         from synth.geometry import invert

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from synth.assets import AssetLibrary
-from synth.geometry import look_at, transform_points
+from synth.geometry import invert, look_at, transform_points
 from synth.sampling.background import environment_maps, sample_background, texture_pools
 from synth.sampling.lights import sample_lights
 from synth.sampling.placement import Placed, choose_assets, place_free, place_tabletop, resolve_groups
@@ -117,17 +117,20 @@ class FrameSampler:
             assets = choose_assets(self.groups, r)
             placed = tuple(place_free(assets, spec.placement, setup.T_world_ref, kind, r))
         motion = spec.camera_motion
+        T_cam_next = None
         if motion.mode == "fixed":
             T_wc = setup.T_world_ref if spec.placement.mode == "free" else \
                 random_view(motion, setup.target, scene_rng(self.seed, s, "camera"))
         elif motion.mode == "random_views":
             T_wc = random_view(motion, setup.target, frame_rng(self.seed, s, f, "camera"))
         else:
-            T_wc = orbit_view(motion, setup.target, f, spec.dataset.frames_per_scene,
-                              scene_rng(self.seed, s, "camera"))
+            n = spec.dataset.frames_per_scene
+            T_wc = orbit_view(motion, setup.target, f, n, scene_rng(self.seed, s, "camera"))
+            T_next = orbit_view(motion, setup.target, f + 1, n, scene_rng(self.seed, s, "camera"))
+            T_cam_next = invert(T_wc) @ T_next
         objects = tuple(
             ObjectInstance(i + 1, p.asset.id, p.asset.name, p.asset.mesh_path, p.T_world_obj,
                            scale=p.asset.scale, material=setup.materials[p.asset.id])
             for i, p in enumerate(placed))
         return FrameScene(s, f, self.seed, self.camera, T_wc, objects, setup.surfaces, setup.lights,
-                          setup.environment, setup.preset)
+                          setup.environment, setup.preset, T_cam_next=T_cam_next)

@@ -38,6 +38,7 @@ MODES = {
 RGB_DEFAULTS = {
     "rgb_effects": True, "full_well_e": 6000.0, "read_noise_e": 3.0, "light_ref": 1.25, "max_gain": 8.0,
     "exposure_jitter": 0.05, "wb_jitter": 0.03, "motion_blur_px": 0.0, "motion_blur_angle_deg": None,
+    "motion_blur_shutter": 0.0,
     "jpeg_quality": 0, "preset_gain": None,
 }
 RGB_KINDS = {"motion_blur_angle_deg": float, "jpeg_quality": int, "preset_gain": "dict"}
@@ -46,10 +47,16 @@ RGB_KINDS = {"motion_blur_angle_deg": float, "jpeg_quality": int, "preset_gain":
 def rgb_params(p: dict) -> RGBParams:
     if p["jpeg_quality"] and not 1 <= p["jpeg_quality"] <= 100:
         raise SynthError(f"sensor.params.jpeg_quality: must be 0 (off) or 1..100, got {p['jpeg_quality']}")
+    if not 0.0 <= p["motion_blur_shutter"] <= 1.0:
+        raise SynthError(f"sensor.params.motion_blur_shutter: must be in [0, 1] (a fraction of the frame "
+                         f"interval), got {p['motion_blur_shutter']}")
+    if p["motion_blur_px"] < 0:
+        raise SynthError(f"sensor.params.motion_blur_px: must be >= 0, got {p['motion_blur_px']}")
     return RGBParams(enabled=p["rgb_effects"], full_well_e=p["full_well_e"], read_noise_e=p["read_noise_e"],
                      light_ref=p["light_ref"], max_gain=p["max_gain"], preset_gain=p["preset_gain"],
                      exposure_jitter=p["exposure_jitter"], wb_jitter=p["wb_jitter"],
                      motion_blur_px=p["motion_blur_px"], motion_blur_angle_deg=p["motion_blur_angle_deg"],
+                     motion_blur_shutter=p["motion_blur_shutter"],
                      jpeg_quality=p["jpeg_quality"])
 
 
@@ -177,7 +184,7 @@ class AzureKinect:
         tof = self.noisy_depth(view, rng_depth)
         zc = self.to_colour(tof.depth_m, scene.camera, renderer)
         depth_mm = depth_to_mm(zc)
-        out_rgb, rgb_extra = apply_rgb(scene, clean.rgb, self.rgb, rng_rgb) if rgb else (clean.rgb, {})
+        out_rgb, rgb_extra = apply_rgb(scene, clean.rgb, self.rgb, rng_rgb, clean.depth) if rgb else (clean.rgb, {})
         extra = {"model": self.name, "depth_mode": self.mode, "exposure_ms": MODES[self.mode]["exposure_ms"],
                  "depth_camera": self.depth_camera.to_json(),
                  "T_colour_depth": np.round(self.T_colour_depth, 9).tolist(),
@@ -281,7 +288,7 @@ class IPhoneLiDAR:
         up = cv2.resize(z, (W, H), interpolation=interp)
         if interp == cv2.INTER_LINEAR:
             up[cv2.resize((z == 0).astype(np.uint8), (W, H), interpolation=cv2.INTER_LINEAR) > 0] = 0
-        rgb, extra = apply_rgb(scene, clean.rgb, self.rgb, rng_rgb)
+        rgb, extra = apply_rgb(scene, clean.rgb, self.rgb, rng_rgb, clean.depth)
         return SensorOutput(rgb, depth_to_mm(up), {"model": self.name, "depth_resolution": [w, h], "rgb": extra})
 
 

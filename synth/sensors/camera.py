@@ -134,6 +134,16 @@ def _render_setup(cam: CameraModel, margin: int = 2):
     return hit
 
 
+def undistorted_grid(cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised undistorted coordinates (x, y) of every pixel centre of ``cam`` (float32, cached
+    with the camera's render set-up)."""
+    if cam.is_pinhole:
+        u, v = np.meshgrid(np.arange(cam.width, dtype=np.float32), np.arange(cam.height, dtype=np.float32))
+        return (u - np.float32(cam.cx)) / np.float32(cam.fx), (v - np.float32(cam.cy)) / np.float32(cam.fy)
+    pin, mx, my = _render_setup(cam)
+    return (mx - np.float32(pin.cx)) / np.float32(pin.fx), (my - np.float32(pin.cy)) / np.float32(pin.fy)
+
+
 class Distorter:
     """Resamples pinhole renders of ``camera.render_camera()`` into ``camera``'s distorted image."""
 

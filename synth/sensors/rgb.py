@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from synth.scene import FrameScene
+from synth.sensors.camera import CameraModel
 
 
 @dataclass
@@ -29,6 +30,7 @@ class RGBParams:
     wb_jitter: float = 0.03            # std of log red/blue gains (green fixed)
     motion_blur_px: float = 0.0        # blur length in pixels (0 = off)
     motion_blur_angle_deg: float | None = None   # None: random per frame
+    motion_blur_shutter: float = 0.0   # shutter open for this fraction of the frame interval (orbit paths)
     jpeg_quality: int = 0              # 0 = off; else an extra JPEG round trip at this quality
 
 
@@ -46,9 +48,57 @@ def analogue_gain(scene: FrameScene, p: RGBParams) -> float:
     return float(g * presets.get(scene.lighting_preset, 1.0))
 
 
-def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+def camera_motion_flow(cam: CameraModel, depth: np.ndarray, T_cam_next: np.ndarray, t: float) -> np.ndarray:
+    """(H, W, 2) image displacement in pixels of every pixel's surface point when the camera moves
+    by the fraction ``t`` of its motion over one frame interval (rotation scaled about its axis,
+    translation linearly). Pixels without depth (sky, environment) are taken 1 km away."""
+    from synth.sensors.camera import undistorted_grid
+    x, y = undistorted_grid(cam)
+    rvec, _ = cv2.Rodrigues(np.ascontiguousarray(T_cam_next[:3, :3], np.float64))
+    R, _ = cv2.Rodrigues(rvec * t)
+    c = (T_cam_next[:3, 3] * t).astype(np.float32)
+    Rt = R.T.astype(np.float32)                     # X_t = R^T (X - c)
+    Z = np.where(depth > 0, depth, np.float32(1e3)).astype(np.float32)
+    X, Y = x * Z - c[0], y * Z - c[1]
+    Zs = Z - c[2]
+    xt = Rt[0, 0] * X + Rt[0, 1] * Y + Rt[0, 2] * Zs
+    yt = Rt[1, 0] * X + Rt[1, 1] * Y + Rt[1, 2] * Zs
+    zt = np.maximum(Rt[2, 0] * X + Rt[2, 1] * Y + Rt[2, 2] * Zs, np.float32(1e-3))
+    xn, yn = xt / zt, yt / zt
+    if not cam.is_pinhole:
+        xn, yn = cam.distort_normalized(xn, yn)
+        x, y = cam.distort_normalized(x, y)
+    flow = np.empty(depth.shape + (2,), np.float32)
+    flow[..., 0] = np.float32(cam.fx) * (xn - x)
+    flow[..., 1] = np.float32(cam.fy) * (yn - y)
+    return flow
+
+
+def camera_motion_blur(img: np.ndarray, depth: np.ndarray, cam: CameraModel, T_cam_next: np.ndarray,
+                       shutter: float) -> tuple[np.ndarray, dict]:
+    """Blur along each pixel's own image path while the shutter is open (``shutter`` x the frame
+    interval, centred on the frame's pose): the mean of the image sampled along the path, which
+    follows the camera's rotation and translation with per-pixel parallax from ``depth``."""
+    F = camera_motion_flow(cam, depth, T_cam_next, 0.5 * shutter)      # displacement at shutter close
+    length = 2.0 * np.hypot(F[..., 0], F[..., 1])
+    n = int(np.clip(np.ceil(np.percentile(length, 99.5)) + 1, 2, 48))   # ~1 px apart along the path
+    u, v = np.meshgrid(np.arange(img.shape[1], dtype=np.float32), np.arange(img.shape[0], dtype=np.float32))
+    acc = np.zeros(img.shape, np.float32)
+    for tau in np.linspace(-1.0, 1.0, n, dtype=np.float32):
+        acc += cv2.remap(img, u - tau * F[..., 0], v - tau * F[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+    acc *= np.float32(1.0 / n)
+    acc += 0.5
+    info = {"shutter": shutter, "samples": n, "median_px": round(float(np.median(length)), 3),
+            "max_px": round(float(length.max()), 3)}
+    return acc.astype(img.dtype), info
+
+
+def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.Generator,
+              depth: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Exposure/white balance through per-channel lookup tables (in linear light), optional motion
-    blur, then shot + read noise whose per-value standard deviation is also tabulated: the
+    blur (along the camera's path where the frame has one and ``depth`` is given, else a linear
+    kernel), then shot + read noise whose per-value standard deviation is also tabulated: the
     8-bit image needs one table lookup per step instead of full-precision arithmetic."""
     if not p.enabled:
         return rgb, {}
@@ -63,7 +113,10 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
     lin = v[:, None] ** 2 * (expo * wb)[None, :]                   # (256, 3) linear light per channel
     lut = np.rint(np.sqrt(np.clip(lin, 0, 1)) * 255).astype(np.uint8).reshape(256, 1, 3)
     img = cv2.LUT(np.ascontiguousarray(rgb), lut)
-    if p.motion_blur_px and p.motion_blur_px > 0:
+    if p.motion_blur_shutter > 0 and scene.T_cam_next is not None and depth is not None:
+        img, extra["motion_blur"] = camera_motion_blur(img, depth, scene.camera, scene.T_cam_next,
+                                                       p.motion_blur_shutter)
+    elif p.motion_blur_px and p.motion_blur_px > 0:
         ang = p.motion_blur_angle_deg if p.motion_blur_angle_deg is not None else float(rng.uniform(0, 180))
         n = int(np.ceil(p.motion_blur_px)) | 1
         k = np.zeros((n, n), np.float32)
