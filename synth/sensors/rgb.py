@@ -67,11 +67,16 @@ def camera_motion_flow(cam: CameraModel, depth: np.ndarray, T_cam_next: np.ndarr
     xn, yn = xt / zt, yt / zt
     if not cam.is_pinhole:
         xn, yn = cam.distort_normalized(xn, yn)
-        x, y = cam.distort_normalized(x, y)
-    flow = np.empty(depth.shape + (2,), np.float32)
-    flow[..., 0] = np.float32(cam.fx) * (xn - x)
-    flow[..., 1] = np.float32(cam.fy) * (yn - y)
+    u, v = _pixel_grid(depth.shape)
+    flow = np.empty(depth.shape + (2,), np.float32)      # pixel at t minus pixel now (its centre)
+    flow[..., 0] = np.float32(cam.fx) * xn + np.float32(cam.cx) - u
+    flow[..., 1] = np.float32(cam.fy) * yn + np.float32(cam.cy) - v
     return flow
+
+
+def _pixel_grid(shape) -> tuple[np.ndarray, np.ndarray]:
+    u, v = np.meshgrid(np.arange(shape[1], dtype=np.float32), np.arange(shape[0], dtype=np.float32))
+    return u, v
 
 
 def camera_motion_blur(img: np.ndarray, depth: np.ndarray, cam: CameraModel, T_cam_next: np.ndarray,
@@ -80,16 +85,19 @@ def camera_motion_blur(img: np.ndarray, depth: np.ndarray, cam: CameraModel, T_c
     interval, centred on the frame's pose): the mean of the image sampled along the path, which
     follows the camera's rotation and translation with per-pixel parallax from ``depth``."""
     F = camera_motion_flow(cam, depth, T_cam_next, 0.5 * shutter)      # displacement at shutter close
-    length = 2.0 * np.hypot(F[..., 0], F[..., 1])
-    n = int(np.clip(np.ceil(np.percentile(length, 99.5)) + 1, 2, 48))   # ~1 px apart along the path
-    u, v = np.meshgrid(np.arange(img.shape[1], dtype=np.float32), np.arange(img.shape[0], dtype=np.float32))
+    length = 2.0 * cv2.magnitude(F[..., 0], F[..., 1])
+    sub = length[::4, ::4].ravel()                      # every 16th pixel sizes the sampling
+    k = int(0.995 * (sub.size - 1))
+    n = int(np.clip(np.ceil(np.partition(sub, k)[k]) + 1, 2, 48))    # samples ~1 px apart along the paths
+    u, v = _pixel_grid(depth.shape)
+    grid = cv2.merge([u, v])
     acc = np.zeros(img.shape, np.float32)
     for tau in np.linspace(-1.0, 1.0, n, dtype=np.float32):
-        acc += cv2.remap(img, u - tau * F[..., 0], v - tau * F[..., 1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+        cv2.accumulate(cv2.remap(img, cv2.scaleAdd(F, float(-tau), grid), None, cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_REPLICATE), acc)
     acc *= np.float32(1.0 / n)
     acc += 0.5
-    info = {"shutter": shutter, "samples": n, "median_px": round(float(np.median(length)), 3),
+    info = {"shutter": shutter, "samples": n, "median_px": round(float(np.median(sub)), 3),
             "max_px": round(float(length.max()), 3)}
     return acc.astype(img.dtype), info
 
