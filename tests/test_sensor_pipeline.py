@@ -58,3 +58,44 @@ def test_sensor_param_errors_in_a_spec(tmp_path):
                                                           "params": {"no_such": 1}}})
     p = synth("validate", spec, check=False)
     assert p.returncode == 2 and "sensor.params.no_such: unknown parameter" in p.stderr
+
+
+def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
+    """`objects[].reflectivity_ir` sets the 850 nm reflectivity the ToF model sees: a near-black
+    object at ~1 m returns too little signal and loses its depth, a bright one keeps it."""
+    from synth.assets import AssetLibrary
+    from synth.render import create_renderer
+    from synth.sampling.frame import FrameSampler
+    from synth.sensors import create_sensor
+    from synth.sensors.report import clean_frame
+    from synth.spec.load import load_spec
+    base = {"camera": {"resolution": [640, 360]}, "dataset": {"scenes": 1, "frames_per_scene": 1},
+            "placement": {"mode": "tabletop"}, "background": {"walls_probability": 0.0},
+            "camera_motion": {"mode": "random_views", "distance": [1.0, 1.0], "elevation_deg": [40, 40]}}
+    lib = AssetLibrary.load()
+    sensor = create_sensor("azure_kinect_nfov_unbinned")
+    r = create_renderer("raster")
+    try:
+        valid = {}
+        for refl in (0.01, 0.9):
+            spec = load_spec(write_spec(tmp_path / f"r{refl}.yaml", base | {"objects": [
+                {"assets": ["cheez-it_box", "cereal_box"], "count": 2, "reflectivity_ir": refl}]}))
+            scene = FrameSampler(spec, lib, "r.yaml").frame(0, 0)
+            assert {o.material.reflectivity_ir for o in scene.objects} == {refl}
+            clean = clean_frame(scene, r)
+            out = sensor.simulate(scene, clean, r, np.random.default_rng(0), np.random.default_rng(1))
+            import cv2
+            obj = cv2.erode((clean.ids > 0).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+            assert obj.sum() > 500
+            valid[refl] = float((out.depth_mm[obj] > 0).mean())
+        assert valid[0.01] < 0.05 and valid[0.9] > 0.9, valid
+    finally:
+        r.close()
+    bad = write_spec(tmp_path / "bad.yaml", base | {"objects": [{"assets": "all", "count": 1, "reflectivity_ir": 1.5}]})
+    p = synth("validate", bad, check=False)
+    assert p.returncode == 2 and "objects[0].reflectivity_ir" in p.stderr and "[0, 1]" in p.stderr, p.stderr
+    two = write_spec(tmp_path / "two.yaml", base | {"objects": [
+        {"assets": ["mustard"], "count": 1, "reflectivity_ir": 0.2},
+        {"assets": ["mustard", "spam_can"], "count": 1, "reflectivity_ir": 0.8}]})
+    p = synth("validate", two, check=False)
+    assert p.returncode == 2 and "objects[1].reflectivity_ir: asset 'mustard' already has [0.2, 0.2]" in p.stderr, p.stderr

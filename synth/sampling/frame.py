@@ -7,6 +7,7 @@ frame's generators): the camera view and, in ``free`` mode, the objects and thei
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,7 +16,8 @@ from synth.assets import AssetLibrary
 from synth.geometry import invert, look_at, transform_points
 from synth.sampling.background import environment_maps, sample_background, texture_pools
 from synth.sampling.lights import sample_lights
-from synth.sampling.placement import Placed, choose_assets, place_free, place_tabletop, resolve_groups
+from synth.sampling.placement import (Placed, choose_assets, place_free, place_tabletop, reflectivity_overrides,
+                                      resolve_groups)
 from synth.sampling.rng import frame_rng, scene_rng, uniform
 from synth.sampling.views import orbit_view, random_view
 from synth.scene import Environment, FrameScene, Light, Material, ObjectInstance, Surface
@@ -63,6 +65,7 @@ class FrameSampler:
         self.library = library
         self.camera = camera_from_spec(spec.camera)
         self.groups = resolve_groups(spec, library, name)
+        self.reflectivity = reflectivity_overrides(spec, self.groups, name)
         self.pools = texture_pools(spec.background, name)
         self.envs = environment_maps(spec.background, name)
         self._cache: tuple[int, SceneSetup] | None = None
@@ -91,6 +94,8 @@ class FrameSampler:
             materials[a.id] = Material(roughness=uniform(r_render, m.roughness), specular=uniform(r_render, m.specular),
                                        hue_shift=float(r_render.uniform(-m.hue_jitter, m.hue_jitter)),
                                        value_scale=uniform(r_render, m.value))
+        for aid, refl in sorted(self.reflectivity.items()):       # drawn after the rest: specs without it are unchanged
+            materials[aid] = dataclasses.replace(materials[aid], reflectivity_ir=uniform(r_render, refl))
         placed: tuple[Placed, ...] = ()
         target = centre
         if tabletop:

@@ -59,6 +59,19 @@ def resolve_groups(spec: Spec, lib: AssetLibrary, name: str) -> list[tuple[list[
     return groups
 
 
+def reflectivity_overrides(spec: Spec, groups, name: str) -> dict[int, tuple[float, float]]:
+    """Asset id -> the 850 nm reflectivity range its object group sets (one value per object id)."""
+    out: dict[int, tuple[float, float]] = {}
+    for gi, (g, (pool, _)) in enumerate(zip(spec.objects, groups)):
+        if g.reflectivity_ir is None:
+            continue
+        for a in pool:
+            if out.setdefault(a.id, tuple(g.reflectivity_ir)) != tuple(g.reflectivity_ir):
+                raise SynthError(f"{name}: objects[{gi}].reflectivity_ir: asset '{a.name}' already has "
+                                 f"{list(out[a.id])} in another group (one material per object id)")
+    return out
+
+
 def choose_assets(groups, rng: np.random.Generator, total: int | None = None) -> list[Asset]:
     """Distinct assets: ``count`` from each group (or ``total`` overall, taken in group order)."""
     chosen: list[Asset] = []

@@ -6,7 +6,7 @@ a draw from a range is uniform. ``synth schema`` exports this as JSON Schema.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -87,7 +87,24 @@ class ObjectGroup(Strict):
     assets: Union[Literal["all"], list[Union[str, int]]] = Field("all", description="'all' or names/ids")
     count: IntRange = (1, 1)
     scale: float = Field(1.0, gt=0, description="model scale applied at load (e.g. 0.001 for mm models)")
+    reflectivity_ir: Optional[FloatRange] = Field(
+        None, description="850 nm reflectivity of these objects for the depth sensor (a number or [low, high] "
+                          "drawn per scene); unset: the texture's mean linear albedo")
     locals().update(ranges("count"))
+
+    @field_validator("reflectivity_ir", mode="before")
+    @classmethod
+    def _refl_pre(cls, v):
+        return None if v is None else _as_range(v)
+
+    @field_validator("reflectivity_ir")
+    @classmethod
+    def _refl(cls, v):
+        if v is not None:
+            _check_range(v)
+            if not (0.0 <= v[0] and v[1] <= 1.0):
+                raise ValueError("must lie in [0, 1]")
+        return v
 
     @field_validator("count")
     @classmethod
