@@ -9,13 +9,14 @@ job (``outputs.jpeg_quality``); ``jpeg_quality`` here adds an extra pre-compress
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from synth.scene import FrameScene
-from synth.sensors.camera import CameraModel
+from synth.sensors.camera import CameraModel, undistorted_grid
 
 
 @dataclass
@@ -52,7 +53,6 @@ def camera_motion_flow(cam: CameraModel, depth: np.ndarray, T_cam_next: np.ndarr
     """(H, W, 2) image displacement in pixels of every pixel's surface point when the camera moves
     by the fraction ``t`` of its motion over one frame interval (rotation scaled about its axis,
     translation linearly). Pixels without depth (sky, environment) are taken 1 km away."""
-    from synth.sensors.camera import undistorted_grid
     x, y = undistorted_grid(cam)
     rvec, _ = cv2.Rodrigues(np.ascontiguousarray(T_cam_next[:3, :3], np.float64))
     R, _ = cv2.Rodrigues(rvec * t)
@@ -74,8 +74,11 @@ def camera_motion_flow(cam: CameraModel, depth: np.ndarray, T_cam_next: np.ndarr
     return flow
 
 
+@functools.lru_cache(maxsize=4)
 def _pixel_grid(shape) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-centre coordinates u, v (float32, read-only, cached per image size)."""
     u, v = np.meshgrid(np.arange(shape[1], dtype=np.float32), np.arange(shape[0], dtype=np.float32))
+    u.flags.writeable = v.flags.writeable = False
     return u, v
 
 

@@ -90,20 +90,13 @@ class ObjectGroup(Strict):
     reflectivity_ir: Optional[FloatRange] = Field(
         None, description="850 nm reflectivity of these objects for the depth sensor (a number or [low, high] "
                           "drawn per scene); unset: the texture's mean linear albedo")
-    locals().update(ranges("count"))
-
-    @field_validator("reflectivity_ir", mode="before")
-    @classmethod
-    def _refl_pre(cls, v):
-        return None if v is None else _as_range(v)
+    locals().update(ranges("count", "reflectivity_ir"))
 
     @field_validator("reflectivity_ir")
     @classmethod
     def _refl(cls, v):
-        if v is not None:
-            _check_range(v)
-            if not (0.0 <= v[0] and v[1] <= 1.0):
-                raise ValueError("must lie in [0, 1]")
+        if v is not None and not (0.0 <= v[0] and v[1] <= 1.0):
+            raise ValueError("must lie in [0, 1]")
         return v
 
     @field_validator("count")
