@@ -63,6 +63,8 @@ def test_sensor_param_errors_in_a_spec(tmp_path):
 def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
     """`objects[].reflectivity_ir` sets the 850 nm reflectivity the ToF model sees: a near-black
     object at ~1 m returns too little signal and loses its depth, a bright one keeps it."""
+    import cv2
+
     from synth.assets import AssetLibrary
     from synth.render import create_renderer
     from synth.sampling.frame import FrameSampler
@@ -84,7 +86,6 @@ def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
             assert {o.material.reflectivity_ir for o in scene.objects} == {refl}
             clean = clean_frame(scene, r)
             out = sensor.simulate(scene, clean, r, np.random.default_rng(0), np.random.default_rng(1))
-            import cv2
             obj = cv2.erode((clean.ids > 0).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
             assert obj.sum() > 500
             valid[refl] = float((out.depth_mm[obj] > 0).mean())
