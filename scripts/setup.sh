@@ -8,10 +8,11 @@ cd "$(dirname "$0")/.."
 DEMO=1
 [ "${1:-}" = "--no-demo" ] && DEMO=0
 
-# 1. System libraries: Mesa EGL/OSMesa (offscreen OpenGL on the CPU), what Blender's module links.
+# 1. System libraries: Mesa EGL/OSMesa (offscreen OpenGL on the CPU), what Blender's module links,
+#    libusb (Open3D imports it) and Chromium (the status page's browser test, driven by Playwright).
 PKGS="libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2 libosmesa6 libglu1-mesa libglx-mesa0
       libx11-6 libxext6 libxrender1 libxi6 libxkbcommon0 libsm6 libice6 libxxf86vm1 libxfixes3
-      libgomp1 libusb-1.0-0 libgbm1"
+      libgomp1 libusb-1.0-0 libgbm1 chromium fonts-dejavu-core"
 PY="${PYTHON:-}"
 if [ -z "$PY" ]; then
   for c in python3.11 python3; do
