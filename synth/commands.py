@@ -51,31 +51,14 @@ def cmd_schema(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from synth.pipeline import check_spec, generate
-    from synth.spec.sweeps import expand
+    from synth.sweep import run_spec
     spec = _load(args, scenes=args.scenes, seed=args.seed, backend=args.backend, sensor=args.sensor)
-    name = Path(args.spec).name
-    if args.frames is not None and args.frames < 1:
-        raise SynthError("--frames: must be >= 1")
-    if args.workers is not None and args.workers < 1:
-        raise SynthError("--workers: must be >= 1")
-    variants = expand(spec, name)
-    if not variants:
-        _report(generate(spec, name, args.out, frames=args.frames, workers=args.workers, progress=not args.quiet))
-        return 0
-    for _, _, v in variants:      # every variant is checked before anything is written
-        check_spec(v, name)
-    out = Path(args.out)
-    from synth.dataset.io import atomic_write_text, ensure_dir
-    if (out / "synth_run.json").exists() or (out.is_dir() and not (out / "sweep.json").exists()
-                                             and any(out.iterdir())):
-        raise SynthError(f"{out}: holds other output; a sweep needs an empty folder or its own earlier sweep")
-    ensure_dir(out)
-    index = [{"variant": label, "values": values, "folder": label} for label, values, _ in variants]
-    atomic_write_text(out / "sweep.json", json.dumps({"spec": name, "variants": index}, indent=1) + "\n")
-    for label, values, v in variants:
+
+    def announce(label, values):
         print(f"synth: sweep variant {label}: " + ", ".join(f"{k}={val!r}" for k, val in values.items()))
-        _report(generate(v, name, out / label, frames=args.frames, workers=args.workers, progress=not args.quiet))
+
+    run_spec(spec, Path(args.spec).name, args.out, frames=args.frames, workers=args.workers,
+             progress=not args.quiet, on_variant=announce, on_run=lambda run: _report(run.summary))
     return 0
 
 
@@ -113,32 +96,15 @@ def cmd_info(args) -> int:
 def cmd_check(args) -> int:
     """Geometry check of a dataset the way a DTTD loader reads it (synthetic or real)."""
     import numpy as np
-    from synth.dataset import DTTDReader
-    from synth.dataset.checks import check_frame
-    r = DTTDReader(Path(args.dir))
-    frames = [(sc, f) for sc in r.scenes() for f in r.frames(sc)]
-    if not frames:
-        raise SynthError(f"{args.dir}: no complete frames to check")
-    pick = np.linspace(0, len(frames) - 1, min(args.frames, len(frames))).round().astype(int)
-    cov, err, bad = [], [], []
-    for i in sorted(set(pick.tolist())):
-        sc, f = frames[i]
-        for oid, res in check_frame(r, sc, f).items():
-            if res["pixels"] < args.min_pixels:
-                continue
-            cov.append(res["coverage"])
-            err.append(res["median_mm"])
-            if res["coverage"] < args.coverage or res["median_mm"] > args.max_mm:
-                bad.append(f"{sc}/{f:05d} object {oid}: coverage {res['coverage']:.3f}, "
-                           f"median back-projection error {res['median_mm']:.2f} mm")
-    if not cov:
-        raise SynthError(f"{args.dir}: no object with >= {args.min_pixels} labelled pixels in the checked frames")
-    print(f"{args.dir}: {len(cov)} objects in {len(set(pick.tolist()))} frames: label coverage by projected "
-          f"points.xyz min {min(cov):.4f}, median {np.median(cov):.4f}; back-projected depth to model surface "
-          f"median {np.median(err):.2f} mm, worst object {max(err):.2f} mm")
-    for line in bad[:20]:
+    from synth.dataset.checks import check_dataset
+    res = check_dataset(Path(args.dir), frames=args.frames, min_coverage=args.coverage, max_mm=args.max_mm,
+                        min_pixels=args.min_pixels)
+    print(f"{args.dir}: {len(res.coverage)} objects in {res.frames_checked} frames: label coverage by projected "
+          f"points.xyz min {min(res.coverage):.4f}, median {np.median(res.coverage):.4f}; back-projected depth "
+          f"to model surface median {np.median(res.median_mm):.2f} mm, worst object {max(res.median_mm):.2f} mm")
+    for line in res.failures[:20]:
         print("  FAIL " + line)
-    return 1 if bad else 0
+    return 0 if res.passed else 1
 
 
 def register(sub: argparse._SubParsersAction) -> None:

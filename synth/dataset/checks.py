@@ -5,6 +5,7 @@ sees it: project each object's ``points.xyz`` with the written pose, intrinsic a
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -111,3 +112,45 @@ def dataset_info(root: Path) -> dict:
             "test": len(r.list_file("test")), "bytes": size, "resolution": res, "camera": camera,
             "distortion": dist,
             "objects": [{"id": i + 1, "name": n, "frames": present.get(i + 1, 0)} for i, n in enumerate(r.classes)]}
+
+
+@dataclass
+class DatasetCheck:
+    """The aggregate behind ``synth check``: per-object coverage and back-projection error over a
+    spread of frames, and the objects that fail the thresholds (``passed`` is False then)."""
+
+    root: Path
+    frames_checked: int
+    coverage: list[float]          # per checked object
+    median_mm: list[float]         # per checked object
+    failures: list[str]            # "<scene>/<frame> object <id>: coverage ..., median ... mm"
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures
+
+
+def check_dataset(root: Path, frames: int = 20, min_coverage: float = 0.99, max_mm: float = 3.0,
+                  min_pixels: int = 50) -> DatasetCheck:
+    """Check up to ``frames`` complete frames spread over the set; objects with fewer than
+    ``min_pixels`` labelled pixels are skipped. Raises SynthError when there is nothing to check."""
+    from synth.errors import SynthError
+    r = DTTDReader(Path(root))
+    all_frames = [(sc, f) for sc in r.scenes() for f in r.frames(sc)]
+    if not all_frames:
+        raise SynthError(f"{root}: no complete frames to check")
+    pick = sorted(set(np.linspace(0, len(all_frames) - 1, min(frames, len(all_frames))).round().astype(int).tolist()))
+    cov, err, bad = [], [], []
+    for i in pick:
+        sc, f = all_frames[i]
+        for oid, res in check_frame(r, sc, f).items():
+            if res["pixels"] < min_pixels:
+                continue
+            cov.append(res["coverage"])
+            err.append(res["median_mm"])
+            if res["coverage"] < min_coverage or res["median_mm"] > max_mm:
+                bad.append(f"{sc}/{f:05d} object {oid}: coverage {res['coverage']:.3f}, "
+                           f"median back-projection error {res['median_mm']:.2f} mm")
+    if not cov:
+        raise SynthError(f"{root}: no object with >= {min_pixels} labelled pixels in the checked frames")
+    return DatasetCheck(Path(root), len(pick), cov, err, bad)
