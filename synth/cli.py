@@ -18,6 +18,8 @@ COMMAND_MODULES = (
     "synth.commands",          # validate, schema, generate, preview, info
     "synth.meshfix.cli",       # repair, add-object
     "synth.sensors.cli",       # sensor-report
+    "synth.dataset.cli",       # export bop, export coco
+    "synth.eval.cli",          # eval
 )
 
 

@@ -1,0 +1,483 @@
+"""BOP export of a dataset in the unified layout (``synth export bop``).
+
+The format is BOP's (see ``shared/reference/bop-format.md``)::
+
+    OUT/camera.json, models/obj_NNNNNN.ply (mm) + models_info.json
+    OUT/SPLIT/SCENE/scene_camera.json, scene_gt.json, scene_gt_info.json, scene_gt_coco.json,
+                    rgb/IMID.jpg, depth/IMID.png, mask/IMID_GTID.png, mask_visib/IMID_GTID.png
+    OUT/README.md (how it was made), OUT/synth_export.json (BOP image -> layout frame)
+
+Frames are taken in layout order (scenes sorted, frames ascending) and packed into BOP scene
+folders of ``chunk`` images (BOP's ``train_pbr`` convention): global frame index ``g`` becomes
+``scene_id = g // chunk``, ``im_id = g % chunk`` (:func:`bop_image_id`; ``synth eval`` numbers
+a layout dataset the same way). BOP object ids are the layout's object ids; gt ids are the index
+in the image's ``scene_gt`` list (objects sorted by id).
+
+Masks: ``mask_visib`` is the label image's pixels of the object; ``mask`` (amodal) is the
+renderer's amodal pass - the dataset's ``NNNNN_amodal_<id>.png`` where the spec wrote them, else
+rendered from the dataset's models at the poses through the renderer interface (exact coverage,
+no depth test), then distorted exactly as the pipeline distorts its passes.
+
+Lens distortion: BOP assumes a pinhole camera. By default images are undistorted onto the
+same K (colour bilinear; depth and masks nearest: output pixel = source pixel
+``round(map_x), round(map_y)`` of ``cv2.initUndistortRectifyMap(K, D, None, K)``); output
+pixels whose source lies outside the distorted image are invalid (colour black, depth 0, masks
+0) and marked 0 in ``SCENE/valid_region.png``. With ``keep_distortion`` the images are copied
+as they are and each ``scene_camera`` entry carries ``cam_dist_coeffs`` (OpenCV order).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from synth.dataset.io import atomic_write_bytes, atomic_write_text, ensure_dir
+from synth.errors import SynthError
+
+DEPTH_SCALE = 1.0          # the layout's depth is in millimetres: value x 1.0 = mm
+
+
+# --- numbering ----------------------------------------------------------------------------------
+
+def layout_frames(reader, frames: int | None = None) -> list[tuple[str, int]]:
+    """Complete frames of a layout dataset in export order: scenes sorted, frames ascending."""
+    out = [(sc, f) for sc in reader.scenes() for f in reader.frames(sc)]
+    if not out:                 # frames written, scene metadata not (yet): still exportable
+        d = reader.root / "data"
+        scenes = sorted(p.name for p in d.iterdir() if (p / "data").is_dir()) if d.is_dir() else []
+        out = [(sc, f) for sc in scenes for f in reader.frames(sc)]
+    return out if frames is None else out[:frames]
+
+
+def bop_image_id(index: int, chunk: int = 1000) -> tuple[int, int]:
+    """(scene_id, im_id) of the ``index``-th frame in export order."""
+    return index // chunk, index % chunk
+
+
+# --- models -------------------------------------------------------------------------------------
+
+def write_ply(path: Path, vertices_mm: np.ndarray, normals: np.ndarray, faces: np.ndarray,
+              uv: np.ndarray | None = None, colours: np.ndarray | None = None,
+              texture_file: str | None = None) -> None:
+    """Binary little-endian PLY as BOP's models use it: x y z nx ny nz, then texture_u texture_v
+    (with a ``TextureFile`` comment) or red green blue; faces as uchar-counted int lists.
+    Written here (a few lines of numpy) because trimesh's PLY writer drops the texture name."""
+    n = len(vertices_mm)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if uv is not None:
+        fields += [("texture_u", "<f4"), ("texture_v", "<f4")]
+    elif colours is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    v = np.empty(n, dtype=fields)
+    v["x"], v["y"], v["z"] = vertices_mm.T
+    v["nx"], v["ny"], v["nz"] = normals.T
+    if uv is not None:
+        v["texture_u"], v["texture_v"] = uv.T
+    elif colours is not None:
+        v["red"], v["green"], v["blue"] = colours.T
+    f = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    f["n"] = 3
+    f["i"] = faces
+    kind = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", "comment synth export bop (units: mm)"]
+    if texture_file:
+        header.append(f"comment TextureFile {texture_file}")
+    header.append(f"element vertex {n}")
+    header += [f"property {kind[t]} {name}" for name, t in fields]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    atomic_write_bytes(path, ("\n".join(header) + "\n").encode() + v.tobytes() + f.tobytes())
+
+
+def _box_info(v_mm: np.ndarray) -> dict:
+    from synth.dataset.objects import diameter
+    lo, hi = v_mm.min(0), v_mm.max(0)
+    r = lambda x: round(float(x), 6) + 0.0     # noqa: E731 - float32 models: 1e-6 mm is plenty
+    return {"diameter": r(diameter(v_mm)), "min_x": r(lo[0]), "min_y": r(lo[1]), "min_z": r(lo[2]),
+            "size_x": r(hi[0] - lo[0]), "size_y": r(hi[1] - lo[1]), "size_z": r(hi[2] - lo[2])}
+
+
+def export_models(src: Path, out_models: Path, table: dict[int, str]) -> dict[str, dict]:
+    """``models/obj_NNNNNN.ply`` (mm, normals, texture or vertex colours, the layout model's
+    origin) and ``models_info.json`` for every object of the layout that has a model."""
+    from synth.assets.mesh import load_mesh
+    from synth.dataset.objects import model_file, model_info, symmetries
+    ensure_dir(out_models)
+    infos: dict[str, dict] = {}
+    for oid, name in sorted(table.items()):
+        path = model_file(src, name)
+        if path is None:
+            continue
+        mesh = load_mesh(path)
+        v_mm = mesh.vertices.astype(np.float64) * 1000.0
+        stem = f"obj_{oid:06d}"
+        if mesh.texture is not None:
+            tex = f"{stem}.png"
+            ok, buf = cv2.imencode(".png", cv2.cvtColor(mesh.texture, cv2.COLOR_RGB2BGR))
+            atomic_write_bytes(out_models / tex, buf.tobytes())
+            write_ply(out_models / f"{stem}.ply", v_mm, mesh.normals, mesh.faces, uv=mesh.uv, texture_file=tex)
+        else:
+            col = np.tile(np.clip(np.round(np.asarray(mesh.colour) * 255), 0, 255).astype(np.uint8), (len(v_mm), 1))
+            write_ply(out_models / f"{stem}.ply", v_mm, mesh.normals, mesh.faces, colours=col)
+        info = _box_info(v_mm)
+        sym = symmetries(model_info(src, name), mesh.vertices.astype(np.float64))
+        if sym.continuous:
+            info["symmetries_continuous"] = [{"axis": list(a), "offset": [float(o) * 1000 for o in off]}
+                                             for a, off in sym.continuous]
+        if sym.discrete:
+            mats = []
+            for m in sym.discrete:
+                m = np.array(m, float)
+                m[:3, 3] *= 1000.0
+                mats.append([float(x) + 0.0 for x in np.round(m, 9).reshape(-1)])
+            info["symmetries_discrete"] = mats
+        infos[str(oid)] = info
+    atomic_write_text(out_models / "models_info.json", json.dumps(infos, indent=1) + "\n")
+    return infos
+
+
+# --- amodal masks -------------------------------------------------------------------------------
+
+class AmodalSource:
+    """Amodal masks of a layout frame, in the frame's own (possibly distorted) image.
+
+    The dataset's amodal pass (``NNNNN_amodal_<id>.png``) where it has one for every object;
+    otherwise the objects are rendered from ``objects/<name>/`` at the meta poses through the
+    renderer interface (``amodal`` pass), pinhole with margin, then distorted with the pipeline's
+    own :class:`~synth.sensors.camera.Distorter` (nearest) - what the pipeline would have written.
+    """
+
+    def __init__(self, root: Path, table: dict[int, str], backend: str = "raster"):
+        self.root, self.table, self.backend = Path(root), table, backend
+        self._renderer = None
+        self._distorters: dict = {}
+        self.rendered = 0
+
+    def masks(self, scene: str, frame: int, meta: dict, W: int, H: int) -> dict[int, np.ndarray]:
+        d = self.root / "data" / scene / "data"
+        objs = [int(i) for i in meta["objects"]]
+        files = {i: d / f"{frame:05d}_amodal_{i}.png" for i in objs}
+        if all(p.is_file() for p in files.values()):
+            out = {}
+            for i, p in files.items():
+                m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                if m is None or m.shape != (H, W):
+                    raise SynthError(f"{p}: unreadable amodal mask or wrong size")
+                out[i] = (m > 0).astype(np.uint8)
+            return out
+        return self.render(meta, W, H)
+
+    def render(self, meta: dict, W: int, H: int) -> dict[int, np.ndarray]:
+        from synth.dataset.objects import model_file
+        from synth.render import create_renderer
+        from synth.scene import Environment, FrameScene, ObjectInstance
+        from synth.sensors.camera import CameraModel, Distorter
+        K = np.asarray(meta["intrinsic"], float)
+        dist = tuple(float(x) for x in meta.get("distortion") or ())
+        cam = CameraModel(int(W), int(H), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), dist)
+        dis = self._distorters.get(cam)
+        if dis is None:
+            dis = self._distorters[cam] = Distorter(cam)
+        objs = []
+        for k, oid in enumerate(sorted(int(i) for i in meta["objects"]), start=1):
+            name = self.table.get(oid)
+            path = model_file(self.root, name) if name else None
+            if path is None:
+                raise SynthError(f"{self.root}: object {oid} ({name}) has no model in objects/ to render "
+                                 "its amodal mask from")
+            objs.append(ObjectInstance(k, oid, name, path, np.asarray(meta["object_poses"][str(oid)], float)))
+        scene = FrameScene(0, 0, 0, cam, np.eye(4), tuple(objs), (), (), Environment(None))
+        if self._renderer is None:
+            self._renderer = create_renderer(self.backend)
+        out = self._renderer.render(scene, dis.source, passes=frozenset({"amodal", "no_rgb"}))
+        self.rendered += 1
+        return {o.class_id: dis.nearest(out.amodal[o.instance_id]) for o in objs}
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+# --- undistortion -------------------------------------------------------------------------------
+
+class Undistorter:
+    """Resamples a distorted frame onto the pinhole camera with the same K (see module doc)."""
+
+    def __init__(self, K: np.ndarray, dist: list[float], W: int, H: int):
+        mx, my = cv2.initUndistortRectifyMap(np.asarray(K, float), np.asarray(dist, float), None,
+                                             np.asarray(K, float), (W, H), cv2.CV_32FC1)
+        self.mx, self.my = mx, my
+        ix, iy = np.rint(mx).astype(np.int64), np.rint(my).astype(np.int64)
+        self.valid = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+        self._flat = np.where(self.valid, np.clip(iy, 0, H - 1) * W + np.clip(ix, 0, W - 1), 0)
+        self._invalid = ~self.valid
+
+    def nearest(self, img: np.ndarray) -> np.ndarray:
+        out = np.take(img.reshape(-1, *img.shape[2:]), self._flat, axis=0)
+        out[self._invalid] = 0
+        return out
+
+    def colour(self, img: np.ndarray) -> np.ndarray:
+        out = cv2.remap(img, self.mx, self.my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out[self._invalid] = 0
+        return out
+
+
+# --- the export ---------------------------------------------------------------------------------
+
+@dataclass
+class ExportSummary:
+    out: Path
+    images: int = 0
+    instances: int = 0
+    scenes: int = 0
+    objects: int = 0
+    rendered_amodal: int = 0
+    undistorted: bool = True
+    bytes: int = 0
+    seconds: float = 0.0
+    stage_s: dict = field(default_factory=dict)
+
+
+def _bbox(mask: np.ndarray) -> list[int]:
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+def _bbox_points(uv: np.ndarray) -> list[int]:
+    """BOP's bbox_obj: the box of the projected model, not clipped to the image."""
+    if not len(uv) or not np.all(np.isfinite(uv)):
+        return [-1, -1, -1, -1]
+    x0, y0 = np.floor(uv.min(0) + 0.5).astype(int)
+    x1, y1 = np.floor(uv.max(0) + 0.5).astype(int)
+    return [int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)]
+
+
+def _mask_png(mask: np.ndarray) -> bytes:
+    from synth.dataset.layout import encode_png
+    return encode_png(mask.astype(np.uint8) * 255, sparse=True)
+
+
+def _dump(obj) -> str:
+    return json.dumps(obj, indent=1) + "\n"
+
+
+def export_bop(src: str | Path, out: str | Path, *, split: str = "train_pbr", chunk: int = 1000,
+               keep_distortion: bool = False, frames: int | None = None, backend: str = "raster",
+               jpeg_quality: int = 95, progress: bool = False) -> ExportSummary:
+    """Export the layout dataset ``src`` to a BOP dataset at ``out`` (a new folder).
+
+    The export is built in a hidden sibling folder and renamed into place when complete, so an
+    error or an interruption leaves no half-written ``out``.
+    """
+    from synth.dataset.checks import project_points
+    from synth.dataset.coco import annotation, categories
+    from synth.dataset.layout import DTTDReader, frame_stem
+    from synth.dataset.objects import object_table, points
+    src, out = Path(src), Path(out)
+    t_start = time.perf_counter()
+    if chunk < 1:
+        raise SynthError("--chunk: must be >= 1")
+    if not split or "/" in split or split.startswith("."):
+        raise SynthError(f"--split: {split!r} is not a folder name")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise SynthError(f"{out}: exists and is not an empty folder; choose another --out")
+    reader = DTTDReader(src)
+    table = object_table(src)
+    todo = layout_frames(reader, frames)
+    if not todo:
+        raise SynthError(f"{src}: no complete frames to export")
+    tmp = out.parent / f".{out.name}.partial{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    ensure_dir(tmp)
+    summary = ExportSummary(out=out, undistorted=not keep_distortion)
+    stages = {k: 0.0 for k in ("read", "amodal", "undistort", "write", "masks")}
+    amodal_src = AmodalSource(src, table, backend)
+    pts_cache: dict[int, np.ndarray] = {}
+    undist_cache: dict = {}
+    try:
+        infos = export_models(src, tmp / "models", table)
+        summary.objects = len(infos)
+        camera_json = None
+        source_map: dict[str, dict[str, str]] = {}
+        state = None            # (scene_id, dicts) of the chunk being written
+        bar = _bar(len(todo), progress)
+
+        def flush(st):
+            sid, sdir, cams, gts, ginfos, coco_imgs, coco_anns, valid = st
+            atomic_write_text(sdir / "scene_camera.json", _dump(cams))
+            atomic_write_text(sdir / "scene_gt.json", _dump(gts))
+            atomic_write_text(sdir / "scene_gt_info.json", _dump(ginfos))
+            atomic_write_text(sdir / "scene_gt_coco.json", json.dumps(
+                {"info": {"description": f"BOP scene {sid:06d} (synth export bop)"}, "images": coco_imgs,
+                 "annotations": coco_anns, "categories": categories(table)}) + "\n")
+            if valid is not None:
+                atomic_write_bytes(sdir / "valid_region.png", _mask_png(valid))
+
+        for g, (scene, f) in enumerate(todo):
+            sid, im = bop_image_id(g, chunk)
+            if state is None or state[0] != sid:
+                if state is not None:
+                    flush(state)
+                sdir = tmp / split / f"{sid:06d}"
+                for sub in ("rgb", "depth", "mask", "mask_visib"):
+                    ensure_dir(sdir / sub)
+                state = [sid, sdir, {}, {}, {}, [], [], None]
+                summary.scenes += 1
+            _, sdir, cams, gts, ginfos, coco_imgs, coco_anns, _ = state
+            t0 = time.perf_counter()
+            d = src / "data" / scene / "data"
+            stem = frame_stem(f)
+            meta = reader.meta(scene, f)
+            label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
+            depth = cv2.imread(str(d / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
+            if label is None or depth is None:
+                raise SynthError(f"{d}/{stem}: missing or unreadable label or depth image")
+            H, W = label.shape
+            K = np.asarray(meta["intrinsic"], float)
+            dist = [float(x) for x in meta.get("distortion") or []]
+            distorted = any(dist)
+            objs = sorted(int(i) for i in meta["objects"])
+            for oid in objs:
+                if oid not in table:
+                    raise SynthError(f"{d / (stem + '_meta.json')}: objects: id {oid} is not in the object list")
+            t1 = time.perf_counter()
+            amodal = amodal_src.masks(scene, f, meta, W, H)
+            t2 = time.perf_counter()
+            color_bytes = (d / f"{stem}_color.jpg").read_bytes()
+            und = None
+            if distorted and not keep_distortion:
+                key = (tuple(K.ravel()), tuple(dist), W, H)
+                und = undist_cache.get(key)
+                if und is None:
+                    und = undist_cache[key] = Undistorter(K, dist, W, H)
+                color = cv2.imdecode(np.frombuffer(color_bytes, np.uint8), cv2.IMREAD_COLOR)
+                ok, buf = cv2.imencode(".jpg", und.colour(color), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+                color_bytes = buf.tobytes()
+                label, depth = und.nearest(label), und.nearest(depth)
+                amodal = {i: und.nearest(m) for i, m in amodal.items()}
+                if state[7] is None:
+                    state[7] = und.valid
+            t3 = time.perf_counter()
+            from synth.dataset.layout import encode_png
+            atomic_write_bytes(sdir / "rgb" / f"{im:06d}.jpg", color_bytes)
+            if und is None:
+                atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", (d / f"{stem}_depth.png").read_bytes())
+            else:
+                atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", encode_png(depth))
+            cam = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": DEPTH_SCALE}
+            if "camera_pose" in meta:
+                T_wc = np.asarray(meta["camera_pose"], float)
+                R_w2c = T_wc[:3, :3].T
+                cam["cam_R_w2c"] = [float(x) for x in R_w2c.ravel()]
+                cam["cam_t_w2c"] = [float(x) for x in (-R_w2c @ T_wc[:3, 3] * 1000.0)]
+            if keep_distortion and distorted:
+                cam["cam_dist_coeffs"] = dist
+            cams[str(im)] = cam
+            if camera_json is None:
+                camera_json = {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
+                               "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": int(H), "width": int(W)}
+                if keep_distortion and distorted:
+                    camera_json["dist_coeffs"] = dist
+            coco_imgs.append({"id": im, "file_name": f"rgb/{im:06d}.jpg", "width": int(W), "height": int(H)})
+            gt_list, info_list = [], []
+            t4 = time.perf_counter()
+            for gt_id, oid in enumerate(objs):
+                T = np.asarray(meta["object_poses"][str(oid)], float)
+                gt_list.append({"cam_R_m2c": [float(x) for x in T[:3, :3].ravel()],
+                                "cam_t_m2c": [float(x) for x in T[:3, 3] * 1000.0], "obj_id": oid})
+                vis = label == oid
+                am = amodal[oid].astype(bool)
+                if oid not in pts_cache:
+                    pts_cache[oid] = points(src, table[oid])
+                uv = project_points(pts_cache[oid], T, K, dist if (keep_distortion and distorted) else [])
+                n_all, n_vis = int(np.count_nonzero(am)), int(np.count_nonzero(vis))
+                info_list.append({"bbox_obj": _bbox_points(uv), "bbox_visib": _bbox(vis),
+                                  "px_count_all": n_all, "px_count_valid": int(np.count_nonzero(am & (depth > 0))),
+                                  "px_count_visib": n_vis,
+                                  "visib_fract": float(n_vis / n_all) if n_all else 0.0})
+                atomic_write_bytes(sdir / "mask" / f"{im:06d}_{gt_id:06d}.png", _mask_png(am))
+                atomic_write_bytes(sdir / "mask_visib" / f"{im:06d}_{gt_id:06d}.png", _mask_png(vis))
+                coco_anns.append(annotation(len(coco_anns) + 1, im, oid, vis))
+                summary.instances += 1
+            gts[str(im)] = gt_list
+            ginfos[str(im)] = info_list
+            source_map.setdefault(f"{sid:06d}", {})[str(im)] = f"{scene}/data/{stem}"
+            t5 = time.perf_counter()
+            for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+                stages[k] += v
+            summary.images += 1
+            bar.update(1)
+        bar.close()
+        if state is not None:
+            flush(state)
+        atomic_write_text(tmp / "camera.json", _dump(camera_json))
+        atomic_write_text(tmp / "synth_export.json", _dump({
+            "source": str(src.resolve()), "split": split, "chunk": chunk, "undistorted": bool(not keep_distortion),
+            "images": summary.images, "frames": source_map}))
+        atomic_write_text(tmp / "README.md", _readme(src, split, chunk, keep_distortion, summary, amodal_src.rendered))
+        summary.rendered_amodal = amodal_src.rendered
+        if out.exists():
+            out.rmdir()                 # empty (checked above)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        amodal_src.close()
+    summary.seconds = time.perf_counter() - t_start
+    summary.bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    summary.stage_s = stages
+    return summary
+
+
+def _readme(src: Path, split: str, chunk: int, keep: bool, s: ExportSummary, rendered: int) -> str:
+    dist = ("Images are **distorted** as captured/rendered (`--keep-distortion`): BOP assumes a pinhole "
+            "camera, so each `scene_camera.json` entry (and `camera.json`) carries the lens coefficients "
+            "in the extra key `cam_dist_coeffs` (`dist_coeffs`), OpenCV order (k1, k2, p1, p2, k3, k4, k5, k6)."
+            if keep else
+            "Images are **undistorted** onto a pinhole camera with the same K (BOP assumes pinhole): colour "
+            "bilinear, depth and masks nearest (output pixel = source pixel `round(map_x), round(map_y)` of "
+            "`cv2.initUndistortRectifyMap(K, D, None, K)`). Pixels whose source lies outside the distorted "
+            "image are invalid: colour black, depth 0, masks 0; `SCENE/valid_region.png` marks the valid "
+            "pixels (255). Frames that were pinhole already are copied unchanged.")
+    return f"""# BOP export of `{src.name}`
+
+Written by `synth export bop` from a dataset in the unified (DTTD) layout.
+
+- {s.images} images in `{split}/` scene folders of at most {chunk} images (layout frames in order:
+  scenes sorted, frames ascending; `synth_export.json` maps each BOP image to its layout frame).
+- Object ids are the layout's ids; `models/obj_NNNNNN.ply` in millimetres, origin as the layout's
+  models; gt ids index each image's `scene_gt` list (objects sorted by id).
+- Depth: uint16, x depth_scale (1.0) = millimetres, 0 = no depth.
+- `mask_visib`: the label image's pixels of the object. `mask` (amodal): the renderer's amodal pass
+  (the dataset's own where it has one; {rendered} frames rendered from the models at the poses).
+  `visib_fract` = visible / amodal pixel count.
+- {dist}
+"""
+
+
+class _NoBar:
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
+def _bar(total: int, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+    return tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True)
