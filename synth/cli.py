@@ -19,7 +19,6 @@ COMMAND_MODULES = (
     "synth.meshfix.cli",       # repair, add-object
     "synth.sensors.cli",       # sensor-report
     "synth.dataset.cli",       # export bop, export coco
-    "synth.eval.cli",          # eval
 )
 
 
