@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "synth.meshfix.cli",       # repair, add-object
     "synth.sensors.cli",       # sensor-report
     "synth.dataset.cli",       # export bop, export coco
+    "synth.service.cli",       # serve, submit, jobs
 )
 
 

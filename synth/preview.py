@@ -35,6 +35,36 @@ def annotate(rgb: np.ndarray, label: np.ndarray, meta: dict, axis_len: float = 0
     return img
 
 
+def _tile(rgb: np.ndarray, label: np.ndarray, depth_mm: np.ndarray, meta: dict, caption: str,
+          tile_w: int) -> np.ndarray:
+    """One contact-sheet tile: label overlay and pose axes, depth inset bottom right."""
+    img = annotate(rgb, label, meta)
+    depth = depth_mm.astype(np.float32)
+    dv = np.zeros_like(img)
+    valid = depth > 0
+    if valid.any():
+        lo, hi = np.percentile(depth[valid], [1, 99])
+        norm = np.clip((depth - lo) / max(hi - lo, 1), 0, 1)
+        dv = cv2.applyColorMap((255 - norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1]
+        dv[~valid] = 0
+    h = int(img.shape[0] * tile_w / img.shape[1])
+    tile = cv2.resize(img, (tile_w, h), interpolation=cv2.INTER_AREA)
+    iw, ih = tile_w // 3, h // 3           # depth inset, bottom right
+    tile[h - ih:, tile_w - iw:] = cv2.resize(dv, (iw, ih), interpolation=cv2.INTER_NEAREST)
+    cv2.putText(tile, caption, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
+    return tile
+
+
+def _write_sheet(tiles: list[np.ndarray], out: Path, cols: int) -> None:
+    while len(tiles) % cols:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.hstack(tiles[i:i + cols]) for i in range(0, len(tiles), cols)]
+    sheet = np.vstack(rows)
+    ok, buf = cv2.imencode(".png", sheet[:, :, ::-1])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, buf.tobytes())
+
+
 def contact_sheet(spec: Spec, name: str, out: Path, n: int = 6, cols: int = 3, tile_w: int = 640) -> None:
     from synth.pipeline import FrameProducer, plan_frames
     prod = FrameProducer(spec, name)
@@ -44,26 +74,29 @@ def contact_sheet(spec: Spec, name: str, out: Path, n: int = 6, cols: int = 3, t
     for i in idx:
         s, f = tasks[i]
         rec = prod.produce(s, f)
-        img = annotate(rec.color, rec.label, rec.meta())
-        depth = rec.depth_mm.astype(np.float32)
-        dv = np.zeros_like(img)
-        valid = depth > 0
-        if valid.any():
-            lo, hi = np.percentile(depth[valid], [1, 99])
-            norm = np.clip((depth - lo) / max(hi - lo, 1), 0, 1)
-            dv = cv2.applyColorMap((255 - norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1]
-            dv[~valid] = 0
-        h = int(img.shape[0] * tile_w / img.shape[1])
-        tile = cv2.resize(img, (tile_w, h), interpolation=cv2.INTER_AREA)
-        iw, ih = tile_w // 3, h // 3           # depth inset, bottom right
-        tile[h - ih:, tile_w - iw:] = cv2.resize(dv, (iw, ih), interpolation=cv2.INTER_NEAREST)
-        cv2.putText(tile, f"scene {s} frame {f}", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
-        tiles.append(tile)
+        tiles.append(_tile(rec.color, rec.label, rec.depth_mm, rec.meta(), f"scene {s} frame {f}", tile_w))
     prod.close()
-    while len(tiles) % cols:
-        tiles.append(np.zeros_like(tiles[0]))
-    rows = [np.hstack(tiles[i:i + cols]) for i in range(0, len(tiles), cols)]
-    sheet = np.vstack(rows)
-    ok, buf = cv2.imencode(".png", sheet[:, :, ::-1])
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out, buf.tobytes())
+    _write_sheet(tiles, out, cols)
+
+
+def dataset_contact_sheet(root: Path, out: Path, frames: list[tuple[str, int]] | None = None, n: int = 6,
+                          cols: int = 3, tile_w: int = 320) -> None:
+    """A contact sheet of frames already written to a dataset folder (complete frames only; the
+    service shows one per job). ``frames``: (scene, frame) pairs to pick from, default all."""
+    from synth.dataset.layout import DTTDReader
+    r = DTTDReader(root)
+    if frames is None:
+        d = Path(root) / "data"
+        frames = sorted((p.parent.parent.name, int(p.name[:5])) for p in d.glob("*/data/[0-9]*_meta.json"))
+    if not frames:
+        return
+    idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int)
+    tiles = []
+    for i in idx:
+        sc, f = frames[i]
+        dd = Path(root) / "data" / sc / "data"
+        rgb = cv2.imread(str(dd / f"{f:05d}_color.jpg"), cv2.IMREAD_COLOR)[:, :, ::-1]
+        depth = cv2.imread(str(dd / f"{f:05d}_depth.png"), cv2.IMREAD_UNCHANGED)
+        label = cv2.imread(str(dd / f"{f:05d}_label.png"), cv2.IMREAD_UNCHANGED)
+        tiles.append(_tile(rgb, label, depth, r.meta(sc, f), f"{sc} {f}", tile_w))
+    _write_sheet(tiles, Path(out), cols)

@@ -1,0 +1,120 @@
+"""A real `synth serve` process on a free loopback port, for the service tests."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+from conftest import REPO, SMALL, merge
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spec_yaml(over: dict | None = None) -> str:
+    import yaml
+    return yaml.safe_dump(merge(SMALL, over or {}), sort_keys=False)
+
+
+class Server:
+    def __init__(self, root: Path, *extra: str):
+        self.root = Path(root)
+        self.extra = [str(e) for e in extra]
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, timeout: float = 60) -> "Server":
+        self.log = open(self.root.parent / f"serve-{self.port}.log", "ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "synth.cli", "serve", "--root", str(self.root), "--port", str(self.port),
+             "--workers", "1", *self.extra], cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
+            start_new_session=True)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"synth serve exited with {self.proc.returncode}: {self.read_log()[-2000:]}")
+            try:
+                if httpx.get(self.url + "/v1/health", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise AssertionError("synth serve did not answer within the timeout")
+
+    def read_log(self) -> str:
+        return (self.root.parent / f"serve-{self.port}.log").read_text(errors="replace")
+
+    @property
+    def token(self) -> str:
+        return (self.root / "token").read_text().strip()
+
+    def client(self):
+        from synth.client import Client
+        return Client(self.url, token=self.token)
+
+    def kill(self) -> None:
+        """SIGKILL the server alone (its job children see their parent die)."""
+        os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        kill_job_groups(self.root)
+        self.log.close()
+
+
+def job_pgids(root: Path) -> list[int]:
+    out = []
+    for p in (Path(root) / "jobs").glob("*/job.json"):
+        pg = json.loads(p.read_text()).get("pgid")
+        if pg:
+            out.append(pg)
+    return out
+
+
+def group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except (ProcessLookupError, PermissionError):
+        return False
+
+
+def kill_job_groups(root: Path) -> None:
+    """Leave nothing running: every job's process group recorded under root."""
+    for pg in job_pgids(root):
+        if group_alive(pg):
+            try:
+                cmd = Path(f"/proc/{pg}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if str(root).encode() in cmd:
+                os.killpg(pg, signal.SIGKILL)
+
+
+def wait_for(pred, timeout: float, what: str, step: float = 0.1):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
