@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from synth.assets import AssetLibrary  # noqa: E402
 from synth.render.base import create_renderer  # noqa: E402
 from synth.sampling.frame import FrameSampler  # noqa: E402
+from synth.scene import Pass  # noqa: E402
 from synth.spec.schema import Spec  # noqa: E402
 
 
@@ -84,7 +85,6 @@ def speed(args):
         scene = sampler.frame(s // k, s % k)
         t, c = time.perf_counter(), time.process_time()
         b = blender.render(scene, sampler.camera)
-        _ = b.rgb                                   # the beauty render runs on first access
         wall, cpu = time.perf_counter() - t, time.process_time() - c
         a = raster.render(scene, sampler.camera)
         rec = {"bench": "speed", "frame": s, "res": [w, h], "warmup": s == 0, "wall_s": round(wall, 3),
@@ -107,12 +107,12 @@ def memory(args):
     spec = make_spec(w, h, (args.frames + per_scene - 1) // per_scene, per_scene, json.loads(args.blender))
     sampler = FrameSampler(spec, AssetLibrary.load(), "bench")
     blender = create_renderer("blender", settings=spec.render, znear=spec.camera.znear, zfar=spec.camera.zfar)
-    passes = frozenset({"amodal"})
+    passes = frozenset({Pass.RGB, Pass.AMODAL})
     marks = {}
     t0 = time.perf_counter()
     for i in range(args.frames):
         scene = sampler.frame(i // per_scene, i % per_scene)
-        _ = blender.render(scene, sampler.camera, passes=passes).rgb
+        blender.render(scene, sampler.camera, passes=passes)
         n = i + 1
         if n in (1, 10, 100) or n % args.every == 0 or n == args.frames:
             marks[n] = rss_mb()

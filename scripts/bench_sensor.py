@@ -26,6 +26,7 @@ import numpy as np  # noqa: E402
 
 from synth.render import create_renderer  # noqa: E402
 from synth.sensors import create_sensor  # noqa: E402
+from synth.sensors.base import sense  # noqa: E402
 from synth.sensors.report import clean_frame, colour_camera, edge_target  # noqa: E402
 from synth.sensors.tof import simulate_tof  # noqa: E402
 from synth.sensors.rgb import apply_rgb  # noqa: E402
@@ -54,7 +55,7 @@ def main(argv=None) -> int:
     cam = colour_camera(1280)
     scene, _, _, _ = edge_target(cam, sensor.T_colour_depth, 1.0, 3.0)
     clean = clean_frame(scene, renderer)
-    tr = sensor.transform_for(cam, renderer)
+    tr = sensor.transform_for(cam, renderer.gl_context())
     times = {"render_depth_view": [], "tof_noise": [], "transform": [], "rgb": [], "simulate_total": []}
     for i in range(a.runs + 2):
         rng = np.random.default_rng(i)
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
         t3 = time.perf_counter()
         apply_rgb(scene, clean.rgb, sensor.rgb, rng)
         t4 = time.perf_counter()
-        sensor.simulate(scene, clean, renderer, rng, rng)
+        sense(sensor, scene, clean, renderer, rng, rng)
         t5 = time.perf_counter()
         if i >= 2:   # warm-up: shader compilation, caches
             for k, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):

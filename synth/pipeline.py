@@ -25,12 +25,14 @@ from synth import __version__
 from synth.assets import AssetLibrary
 from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord
 from synth.render import create_renderer
+from synth.render.base import render_views
 from synth.sampling.frame import FrameSampler
 from synth.sampling.placement import asset_scales
 from synth.sampling.rng import frame_rng
 from synth.sensors import CleanFrame, create_sensor
 from synth.sensors.camera import Distorter
 from synth.errors import SynthError
+from synth.scene import Pass
 from synth.spec import Spec, content_fingerprint, parse_spec
 
 STAGES = ("sampling", "render", "distortion", "sensor", "encode", "write")
@@ -69,6 +71,7 @@ class FrameProducer:
         self.sensor = create_sensor(spec.sensor.name, **spec.sensor.params)
         self.renderer = create_renderer(spec.backend, settings=spec.render, znear=spec.camera.znear,
                                         zfar=spec.camera.zfar)
+        self.gl_context = self.renderer.gl_context()    # shared with the sensor where the backend has one
 
     def produce(self, s: int, f: int, timings: dict | None = None) -> FrameRecord:
         spec = self.spec
@@ -76,8 +79,8 @@ class FrameProducer:
         t0 = time.perf_counter()
         scene = self.sampler.frame(s, f)
         t1 = time.perf_counter()
-        passes = frozenset({"amodal"}) if (spec.outputs.visibility or spec.outputs.amodal_masks) else frozenset()
-        out = self.renderer.render(scene, self.distorter.source, passes=passes)
+        passes = {Pass.RGB} | ({Pass.AMODAL} if (spec.outputs.visibility or spec.outputs.amodal_masks) else set())
+        out = self.renderer.render(scene, self.distorter.source, passes=frozenset(passes))
         t2 = time.perf_counter()
         d = self.distorter
         rgb, depth, ids = d.colour(out.rgb), d.nearest(out.depth), d.nearest(out.ids)
@@ -85,9 +88,10 @@ class FrameProducer:
         fractions = _visible_fractions(out.ids, out.amodal)
         amodal = {i: d.nearest(m) for i, m in out.amodal.items()} if spec.outputs.amodal_masks else {}
         t3 = time.perf_counter()
-        sensed = self.sensor.simulate(scene, CleanFrame(rgb, depth, ids), self.renderer,
+        views = render_views(self.renderer, scene, self.sensor.views(scene))   # e.g. its depth camera
+        sensed = self.sensor.simulate(scene, CleanFrame(rgb, depth, ids), views,
                                       frame_rng(spec.dataset.seed, s, f, "sensor"),
-                                      frame_rng(spec.dataset.seed, s, f, "rgb"))
+                                      frame_rng(spec.dataset.seed, s, f, "rgb"), gl_context=self.gl_context)
         t4 = time.perf_counter()
         rec = self._record(scene, sensed.rgb, sensed.depth_mm, ids, amodal, fractions, sensed.extra)
         t.update(sampling=t1 - t0, render=t2 - t1, distortion=t3 - t2, sensor=t4 - t3)

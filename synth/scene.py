@@ -8,6 +8,7 @@ All poses are ``T_world_x`` (world Z up, metres); the camera pose is an OpenCV c
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -99,3 +100,33 @@ class FrameScene:
     def T_cam_obj(self, obj: ObjectInstance) -> np.ndarray:
         from synth.geometry import invert
         return invert(self.T_world_cam) @ obj.T_world_obj
+
+
+class Pass(Enum):
+    """What a backend can be asked to render. ``DEPTH`` and ``IDS`` always come (every consumer
+    needs them and they fall out of the same rasterisation); the others only on request - a view
+    without ``RGB`` (a sensor's depth camera) gets no colour image (``RenderOutput.rgb is None``)
+    and the backend skips shading. Backends check the passes they are given at render time."""
+
+    RGB = "rgb"
+    DEPTH = "depth"
+    IDS = "ids"
+    AMODAL = "amodal"        # per-instance full silhouettes
+    NORMALS = "normals"      # camera-frame unit normals
+    IR = "ir"                # 850 nm reflectivity
+
+
+COLOUR = frozenset({Pass.RGB})
+
+
+@dataclass(frozen=True, eq=False)
+class View:
+    """One extra view of a frame that a consumer (a sensor model) needs rendered: through the
+    pinhole ``camera``, from ``T_world_cam`` (None: the frame's own camera pose), with ``passes``
+    (a backend that cannot render one is an error) and ``optional`` passes (rendered where the
+    backend can; the consumer copes without them)."""
+
+    camera: "CameraModel"
+    T_world_cam: np.ndarray | None = None
+    passes: frozenset[Pass] = COLOUR
+    optional: frozenset[Pass] = frozenset()

@@ -20,7 +20,7 @@ from synth.assets import AssetLibrary  # noqa: E402
 from synth.geometry import make_transform  # noqa: E402
 from synth.render.base import create_renderer  # noqa: E402
 from synth.sampling.frame import FrameSampler  # noqa: E402
-from synth.scene import Environment, FrameScene, Light, Surface  # noqa: E402
+from synth.scene import Environment, FrameScene, Light, Pass, Surface  # noqa: E402
 from synth.sensors.camera import CameraModel  # noqa: E402
 from synth.spec.schema import Spec  # noqa: E402
 
@@ -60,8 +60,8 @@ def test_ground_truth_matches_raster(spec, renderers, s, f, shaded):
     sampler = FrameSampler(spec, AssetLibrary.load(), "bltest")
     scene = sampler.frame(s, f)
     cam = sampler.camera
-    passes = frozenset({"amodal", "normals", "ir"} if shaded else {"amodal"})
-    a = raster.render(scene, cam, passes=frozenset({"amodal", "normals", "ir"}))
+    passes = frozenset({Pass.RGB, Pass.AMODAL, Pass.NORMALS, Pass.IR} if shaded else {Pass.RGB, Pass.AMODAL})
+    a = raster.render(scene, cam, passes=frozenset({Pass.RGB, Pass.AMODAL, Pass.NORMALS, Pass.IR}))
     b = blender.render(scene, cam, passes=passes)
     assert b.rgb.shape == (cam.height, cam.width, 3) and b.rgb.dtype == np.uint8
     assert b.depth.dtype == np.float32 and b.ids.dtype == np.uint16

@@ -8,6 +8,7 @@ from conftest import SMALL, merge
 from synth.assets import AssetLibrary
 from synth.render import create_renderer
 from synth.sampling.frame import FrameSampler
+from synth.scene import Pass
 from synth.spec import parse_spec
 
 
@@ -16,13 +17,13 @@ def test_passes_share_one_rasterisation():
     sampler = FrameSampler(spec, AssetLibrary.load(), "t.yaml")
     r = create_renderer("raster")
     fr = sampler.frame(0, 0)
-    full = r.render(fr, sampler.camera, passes=frozenset({"normals", "ir", "amodal"}))
-    lean = r.render(fr, sampler.camera, passes=frozenset({"normals", "ir", "no_rgb"}))
+    full = r.render(fr, sampler.camera, passes=frozenset({Pass.RGB, Pass.NORMALS, Pass.IR, Pass.AMODAL}))
+    lean = r.render(fr, sampler.camera, passes=frozenset({Pass.NORMALS, Pass.IR}))
     plain = r.render(fr, sampler.camera)
     for out in (lean, plain):
         assert np.array_equal(out.depth, full.depth) and np.array_equal(out.ids, full.ids)
     assert np.array_equal(lean.normals, full.normals) and np.array_equal(lean.ir, full.ir)
-    assert not lean.rgb.any() and full.rgb.mean() > 20 and np.array_equal(plain.rgb, full.rgb)
+    assert lean.rgb is None and full.rgb.mean() > 20 and np.array_equal(plain.rgb, full.rgb)
     # unit normals facing the camera wherever there is geometry; IR reflectivity in [0, 1]
     m = full.depth > 0
     n = full.normals[m]

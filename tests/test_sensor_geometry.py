@@ -15,8 +15,9 @@ import pytest
 
 from synth.errors import SynthError
 from synth.render import create_renderer
-from synth.scene import Material, Surface
+from synth.scene import COLOUR, Material, Pass, Surface
 from synth.sensors import SENSORS, create_sensor
+from synth.sensors.base import sense
 from synth.sensors.calibration import (DEVICE_A_DEPTH_PARAMS, DEVICE_A_R_COLOUR_DEPTH, DEVICE_A_T_COLOUR_DEPTH,
                                        load_calibration, rotation_angle_deg)
 from synth.sensors.report import _scene, clean_frame, colour_camera
@@ -169,7 +170,7 @@ def wall_scene(cam, z=1.0, reflectivity=0.5, plate=None):
 
 def simulate(sensor, scene, renderer, seed=0):
     clean = clean_frame(scene, renderer)
-    out = sensor.simulate(scene, clean, renderer, np.random.default_rng(seed), np.random.default_rng(seed + 1))
+    out = sense(sensor, scene, clean, renderer, np.random.default_rng(seed), np.random.default_rng(seed + 1))
     return out, clean
 
 
@@ -321,23 +322,46 @@ def test_transform_z_buffer_keeps_the_nearest_and_reports_colour_z(renderer):
 
 
 def test_backend_without_normals_or_ir_passes(renderer):
-    """A backend that ignores the normals/ir passes still works: normals come from the depth,
-    reflectivity defaults to 0.5."""
+    """A backend that cannot render the normals/ir passes (and shares no GL context) still works:
+    the depth view's optional passes are left out, normals come from the depth, reflectivity 0.5."""
     class Bare:
-        ctx = renderer.ctx          # (the raster backend underneath never re-selects its context)
+        name = "bare"
+        passes = frozenset({Pass.RGB, Pass.AMODAL})
+        seen = []
 
-        def render(self, scene, camera, *, T_world_cam=None, passes=frozenset()):
-            out = renderer.render(scene, camera, T_world_cam=T_world_cam)
-            out.normals, out.ir = None, None
-            return out
+        def render(self, scene, camera, *, T_world_cam=None, passes=COLOUR):
+            self.seen.append(passes)
+            return renderer.render(scene, camera, T_world_cam=T_world_cam, passes=passes)
+
+        def gl_context(self):
+            return None
 
     cam = colour_camera(640)
     s = create_sensor("azure_kinect_nfov_unbinned")
     scene = wall_scene(cam, 1.0)
     clean = clean_frame(scene, renderer)
-    out = s.simulate(scene, clean, Bare(), np.random.default_rng(0), np.random.default_rng(1))
+    out = sense(s, scene, clean, Bare(), np.random.default_rng(0), np.random.default_rng(1))
+    assert Bare.seen == [frozenset()]                # the depth view: no colour, no normals/ir
     d = out.depth_mm.astype(float)
     assert (d > 0).mean() > 0.5 and abs(np.median(d[d > 0]) - 1000) <= 4
+
+
+def test_passes_are_checked_at_render_time(renderer):
+    cam = colour_camera(160)
+    scene = wall_scene(cam, 1.0)
+    with pytest.raises(TypeError, match="Pass"):
+        renderer.render(scene, cam.render_camera(), passes=frozenset({"normals"}))
+    plain = renderer.render(scene, cam.render_camera(), passes=frozenset())
+    assert plain.rgb is None and (plain.depth > 0).all()
+    from synth.render import create_renderer
+    pyr = create_renderer("pyrender")
+    try:
+        with pytest.raises(SynthError, match="cannot render pass"):
+            pyr.render(scene, cam.render_camera(), passes=frozenset({Pass.NORMALS}))
+        lean = pyr.render(scene, cam.render_camera(), passes=frozenset())
+        assert lean.rgb is None and np.allclose(lean.depth, plain.depth, atol=1e-4)
+    finally:
+        pyr.close()
 
 
 def test_transform_with_a_private_context_in_a_fresh_process():

@@ -16,6 +16,7 @@ from conftest import synth
 from synth.render import create_renderer
 from synth.scene import Light
 from synth.sensors import create_sensor
+from synth.sensors.base import sense
 from synth.sensors.report import clean_frame, colour_camera, edge_target, plane_target, run_report
 
 IN_RANGE = (0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 3.5)
@@ -161,7 +162,7 @@ def test_deterministic_from_generators_and_switches(renderer):
     s = create_sensor("azure_kinect_nfov_unbinned")
     scene, _, _, _ = edge_target(cam, s.T_colour_depth, 1.0, 3.0)
     clean = clean_frame(scene, renderer)
-    run = lambda sensor, a, b: sensor.simulate(scene, clean, renderer, np.random.default_rng(a), np.random.default_rng(b))
+    run = lambda sensor, a, b: sense(sensor, scene, clean, renderer, np.random.default_rng(a), np.random.default_rng(b))
     o1, o2, o3 = run(s, 1, 2), run(s, 1, 2), run(s, 3, 4)
     assert np.array_equal(o1.depth_mm, o2.depth_mm) and np.array_equal(o1.rgb, o2.rgb)
     assert not np.array_equal(o1.depth_mm, o3.depth_mm) and not np.array_equal(o1.rgb, o3.rgb)
@@ -201,7 +202,7 @@ def test_iphone_lidar_is_low_resolution_and_aligned(renderer):
     T_cd = np.eye(4)
     scene, plane = plane_target(cam, T_cd, 1.2, 20, 0.5)
     clean = clean_frame(scene, renderer)
-    out = s.simulate(scene, clean, renderer, np.random.default_rng(0), np.random.default_rng(1))
+    out = sense(s, scene, clean, renderer, np.random.default_rng(0), np.random.default_rng(1))
     d = out.depth_mm
     assert d.shape == clean.depth.shape and d.dtype == np.uint16
     assert out.extra["depth_resolution"] == [256, 192]

@@ -69,6 +69,7 @@ def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
     from synth.render import create_renderer
     from synth.sampling.frame import FrameSampler
     from synth.sensors import create_sensor
+    from synth.sensors.base import sense
     from synth.sensors.report import clean_frame
     from synth.spec.load import load_spec
     base = {"camera": {"resolution": [640, 360]}, "dataset": {"scenes": 1, "frames_per_scene": 1},
@@ -85,7 +86,7 @@ def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
             scene = FrameSampler(spec, lib, "r.yaml").frame(0, 0)
             assert {o.material.reflectivity_ir for o in scene.objects} == {refl}
             clean = clean_frame(scene, r)
-            out = sensor.simulate(scene, clean, r, np.random.default_rng(0), np.random.default_rng(1))
+            out = sense(sensor, scene, clean, r, np.random.default_rng(0), np.random.default_rng(1))
             obj = cv2.erode((clean.ids > 0).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
             assert obj.sum() > 500
             valid[refl] = float((out.depth_mm[obj] > 0).mean())

@@ -37,7 +37,7 @@ def test_compiled_matches_opengl_on_a_rendered_edge(renderer):
     scene, _, _, _ = edge_target(cam, sensor.T_colour_depth, 1.0, 3.0)
     view = sensor.render_view(scene, renderer)
     depth = sensor.noisy_depth(view, np.random.default_rng(0)).depth_m
-    tr = sensor.transform_for(cam, renderer)
+    tr = sensor.transform_for(cam, renderer.gl_context())
     gl, nb = both_rasterisers(tr, depth)
     assert (gl > 0).mean() > 0.3
     assert ((gl > 0) != (nb > 0)).mean() < 1e-4

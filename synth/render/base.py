@@ -4,8 +4,11 @@ A backend renders one :class:`~synth.scene.FrameScene` through a *pinhole* camer
 pipeline asks for ``scene.camera.render_camera()`` and applies lens distortion afterwards, the
 same way for every backend) and returns a :class:`RenderOutput`. Backends hold their GPU/GL or
 Blender state for the life of the worker process; only poses, lights and materials change from
-frame to frame. Adding a backend means adding a module and a line to :data:`BACKENDS` - spec,
-sampling and writer code stay untouched.
+frame to frame. What to render is a set of :class:`~synth.scene.Pass` es, checked at render time;
+extra views a sensor needs (its own depth camera) are :class:`~synth.scene.View` s that the
+pipeline renders through :func:`render_views`. A backend may share its GL context
+(:meth:`Renderer.gl_context`). Adding a backend means adding a module and a line to
+:data:`BACKENDS` - spec, sampling and writer code stay untouched.
 """
 
 from __future__ import annotations
@@ -17,18 +20,16 @@ from typing import Protocol
 import numpy as np
 
 from synth.errors import SynthError
-from synth.scene import FrameScene
+from synth.scene import COLOUR, FrameScene, Pass, View
 from synth.sensors.camera import CameraModel
 
-# Passes a caller may ask for. rgb, depth and ids always come; the rest on request.
-# "no_rgb" tells a backend the colour image will not be used (a sensor's own depth-camera
-# view): it may skip shading and return black.
-PASSES = ("rgb", "depth", "ids", "amodal", "normals", "ir", "no_rgb")
+__all__ = ["COLOUR", "Pass", "View", "RenderOutput", "Renderer", "BACKENDS", "check_passes", "create_renderer",
+           "render_views"]
 
 
 @dataclass
 class RenderOutput:
-    rgb: np.ndarray                  # (H, W, 3) uint8, sRGB
+    rgb: np.ndarray | None           # (H, W, 3) uint8, sRGB; None when Pass.RGB was not asked for
     depth: np.ndarray                # (H, W) float32, camera Z in metres, 0 = nothing
     ids: np.ndarray                  # (H, W) uint16, ObjectInstance.instance_id, 0 = background
     amodal: dict[int, np.ndarray] = field(default_factory=dict)   # instance id -> (H, W) uint8 0/1
@@ -39,13 +40,41 @@ class RenderOutput:
 
 class Renderer(Protocol):
     name: str
+    passes: frozenset[Pass]          # the passes this backend can render
 
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[str] = frozenset()) -> RenderOutput:
-        """Render ``scene`` through the pinhole ``camera`` (default pose: ``scene.T_world_cam``)."""
+               passes: frozenset[Pass] = COLOUR) -> RenderOutput:
+        """Render ``scene`` through the pinhole ``camera`` (default pose: ``scene.T_world_cam``).
+        Depth and ids always; the other :class:`~synth.scene.Pass` es as asked (checked with
+        :func:`check_passes`); no colour image unless ``Pass.RGB`` is asked for."""
+
+    def gl_context(self):
+        """Optional capability: the moderngl context this backend renders with, current in this
+        thread, for a consumer that draws in it too (the sensor's depth -> colour transform);
+        None when the backend has none to share (the consumer then makes its own)."""
 
     def close(self) -> None:
         ...
+
+
+def check_passes(passes, supported: frozenset[Pass], backend: str) -> frozenset[Pass]:
+    """The passes a backend was asked for, checked: every one a :class:`Pass` it can render."""
+    passes = frozenset(passes)
+    wrong = sorted(repr(p) for p in passes if not isinstance(p, Pass))
+    if wrong:
+        raise TypeError(f"{backend}: passes must be synth.scene.Pass members, got {', '.join(wrong)}")
+    missing = sorted(p.value for p in passes - supported - {Pass.DEPTH, Pass.IDS})
+    if missing:
+        raise SynthError(f"backend {backend!r} cannot render pass(es) {', '.join(missing)}")
+    return passes
+
+
+def render_views(renderer: Renderer, scene: FrameScene, views: dict[str, View]) -> dict[str, RenderOutput]:
+    """Render the extra views a consumer asked for (:meth:`Sensor.views`) through ``renderer``:
+    each view's passes, plus those of its optional passes the backend can render."""
+    return {name: renderer.render(scene, v.camera, T_world_cam=v.T_world_cam,
+                                  passes=v.passes | (v.optional & renderer.passes))
+            for name, v in views.items()}
 
 
 BACKENDS = {

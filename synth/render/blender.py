@@ -29,7 +29,6 @@ import shutil
 import sys
 import tempfile
 import time
-import weakref
 from collections import OrderedDict
 from pathlib import Path
 
@@ -39,8 +38,8 @@ from synth.assets.images import environment_ldr, load_hdr, load_texture
 from synth.assets.mesh import MeshData, load_mesh
 from synth.errors import SynthError
 from synth.geometry import invert
-from synth.render.base import RenderOutput, hue_matrix, object_bbox_pixels
-from synth.scene import FrameScene, Material
+from synth.render.base import RenderOutput, check_passes, hue_matrix, object_bbox_pixels
+from synth.scene import COLOUR, FrameScene, Material, Pass
 from synth.sensors.camera import CameraModel
 
 # OpenCV camera axes (x right, y down, z forward) -> Blender camera axes (x right, y up, -z forward)
@@ -111,6 +110,7 @@ class BlenderRenderer:
     """Cycles backend. One instance (one warm Blender scene) per worker process."""
 
     name = "blender"
+    passes = frozenset(Pass)
 
     def __init__(self, settings=None, znear: float = 0.05, zfar: float = 20.0):
         from synth.spec.schema import BlenderOptions, RenderSettings
@@ -136,8 +136,6 @@ class BlenderRenderer:
         self._envs: OrderedDict[Path, tuple] = OrderedDict()
         self._surfaces: dict[str, object] = {}
         self._suns: list = []
-        self._synced = None
-        self._pending: list[weakref.ref] = []      # outputs whose beauty render has not run yet
         self._setup_scene()
 
     # --- one-time scene set-up ---------------------------------------------------------------
@@ -579,7 +577,6 @@ class BlenderRenderer:
 
     # --- rendering -----------------------------------------------------------------------------
     def _sync(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray):
-        self._synced = (scene, camera, T_wc)
         counts: dict[Path, int] = {}
         used = set()
         for o in scene.objects:
@@ -674,7 +671,8 @@ class BlenderRenderer:
         return data
 
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[str] = frozenset()) -> RenderOutput:
+               passes: frozenset[Pass] = COLOUR) -> RenderOutput:
+        passes = check_passes(passes, self.passes, self.name)
         t0, c0 = time.perf_counter(), time.process_time()
         T_wc = np.asarray(scene.T_world_cam if T_world_cam is None else T_world_cam, float)
         W, H = camera.width, camera.height
@@ -684,7 +682,7 @@ class BlenderRenderer:
         seed = int(scene.seed + 7919 * scene.frame_index + 104729 * scene.scene_index) % (2**31 - 1)
         t1 = time.perf_counter()
 
-        self._set_mode("truth", shaded="ir" in passes)
+        self._set_mode("truth", shaded=Pass.IR in passes)
         gt = self._render_file(self._out_gt, seed)
         t3 = time.perf_counter()
         depth = _channel(gt, "depth", (H, W))
@@ -692,11 +690,8 @@ class BlenderRenderer:
         valid = (depth > 0) & (depth < BACKGROUND_DEPTH) & (depth <= self.zfar * 1.001)
         ids = np.where(valid, np.rint(index), 0).astype(np.uint16)
         depth = np.where(valid, depth, 0.0).astype(np.float32)
-        out = LazyRGBOutput(None, depth, ids)
-        out._beauty = (self, scene, camera, T_wc, seed)
-        self._pending = [r for r in self._pending if (p := r()) is not None and p._beauty is not None]
-        self._pending.append(weakref.ref(out))
-        if "normals" in passes or "ir" in passes:
+        out = RenderOutput(None, depth, ids)
+        if Pass.NORMALS in passes or Pass.IR in passes:
             nw = _channels(gt, "normal", "XYZ", (H, W))
             R_cw = invert(T_wc)[:3, :3]
             n = nw @ R_cw.T                                    # world -> OpenCV camera frame
@@ -708,29 +703,25 @@ class BlenderRenderer:
             n = np.where((np.sum(n * ray, -1) > 0)[..., None], -n, n)
             out.normals = np.where(valid[..., None], n, 0.0).astype(np.float32)
             out.ir = np.where(valid, _channel(gt, "ir", (H, W)), 0.0).astype(np.float32)
-        if "amodal" in passes:
+        if Pass.AMODAL in passes:
             self._set_mode("truth")
             out.amodal = self._amodal(scene, camera, T_wc, seed)
         t4 = time.perf_counter()
         # wall seconds per stage, plus the process CPU seconds (all Cycles threads) of the frame
-        out.timings = {"sync": t1 - t0, "truth": t3 - t1, "amodal": t4 - t3, "cpu": time.process_time() - c0}
+        out.timings = {"sync": t1 - t0, "truth": t3 - t1, "amodal": t4 - t3}
+        if Pass.RGB in passes:                    # the path-traced image only when colour is wanted
+            out.rgb = self._render_beauty(scene, camera, seed)
+            out.timings["beauty"] = time.perf_counter() - t4
+        out.timings["cpu"] = time.process_time() - c0
         return out
 
-    def _render_beauty(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray, seed: int,
-                       timings: dict) -> np.ndarray:
-        """The RGB image (sRGB uint8) of a frame ``render`` has already set up."""
-        t0, c0 = time.perf_counter(), time.process_time()
-        last = self._synced
-        if last is None or any(a is not b for a, b in zip(last, (scene, camera, T_wc))):
-            self._sync(scene, camera, T_wc)        # another view was rendered meanwhile
+    def _render_beauty(self, scene: FrameScene, camera: CameraModel, seed: int) -> np.ndarray:
+        """The RGB image (sRGB uint8) of the frame ``render`` has just set up."""
         self.scene.render.use_border = False
         self._set_mode("beauty")
         beauty = self._render_file(self._out_rgb, seed)
         lin = _channels(beauty, "rgb", "RGB", (camera.height, camera.width))
-        rgb = (_srgb_encode(lin * scene.exposure) * 255.0 + 0.5).astype(np.uint8)
-        timings["beauty"] = time.perf_counter() - t0
-        timings["cpu"] = timings.get("cpu", 0.0) + time.process_time() - c0
-        return rgb
+        return (_srgb_encode(lin * scene.exposure) * 255.0 + 0.5).astype(np.uint8)
 
     def _amodal(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray, seed: int) -> dict[int, np.ndarray]:
         """Full silhouettes: truth renders with the surfaces and all other objects hidden from camera
@@ -798,47 +789,15 @@ class BlenderRenderer:
                 ob.visible_camera = True
         return out
 
+    def gl_context(self):
+        return None          # Cycles renders without a GL context to share
+
     def close(self) -> None:
-        for r in self._pending:                   # outputs still held: render their rgb now
-            p = r()
-            if p is not None and p._beauty is not None:
-                _ = p.rgb
-        self._pending = []
         try:
             self.bpy.ops.wm.read_factory_settings(use_empty=True)
         except Exception:
             pass
         shutil.rmtree(self.tmp, ignore_errors=True)
-
-
-class LazyRGBOutput(RenderOutput):
-    """A RenderOutput whose ``rgb`` (the expensive beauty render) is rendered on first access.
-
-    Ground truth is rendered eagerly in :meth:`BlenderRenderer.render`; callers that only need
-    depth, normals and IR - the depth-camera view of a sensor model - never pay for the path
-    tracing. The beauty render re-syncs the frame first, so other renders in between are fine;
-    it must happen before the renderer is closed (pickling renders it too).
-    """
-
-    _beauty = None
-
-    @property
-    def rgb(self) -> np.ndarray:
-        if self._rgb is None and self._beauty is not None:
-            renderer, scene, camera, T_wc, seed = self._beauty
-            self._rgb = renderer._render_beauty(scene, camera, T_wc, seed, self.timings)
-            self._beauty = None
-        return self._rgb
-
-    @rgb.setter
-    def rgb(self, value) -> None:
-        self._rgb = value
-
-    def __getstate__(self):
-        state = dict(self.__dict__)
-        state["_rgb"] = self.rgb
-        state.pop("_beauty", None)
-        return state
 
 
 class _quiet_stdout:

@@ -17,8 +17,8 @@ import numpy as np
 
 from synth.assets.images import environment_ldr, load_texture
 from synth.assets.mesh import load_mesh
-from synth.render.base import RenderOutput, environment_background, hue_matrix
-from synth.scene import FrameScene
+from synth.render.base import RenderOutput, check_passes, environment_background, hue_matrix
+from synth.scene import COLOUR, FrameScene, Pass
 from synth.sensors.camera import CameraModel
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -38,6 +38,7 @@ def _pick_platform(requested: str) -> str:
 
 class PyrenderRenderer:
     name = "pyrender"
+    passes = frozenset({Pass.RGB, Pass.AMODAL})     # no normals/IR pass: consumers derive or default them
 
     def __init__(self, settings=None, znear: float = 0.05, zfar: float = 20.0, platform: str | None = None):
         platform = platform or os.environ.get("SYNTH_PYRENDER_PLATFORM", "auto")
@@ -94,7 +95,8 @@ class PyrenderRenderer:
         return mesh
 
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[str] = frozenset()) -> RenderOutput:
+               passes: frozenset[Pass] = COLOUR) -> RenderOutput:
+        passes = check_passes(passes, self.passes, self.name)
         pr = self.pyrender
         W, H = camera.width, camera.height
         T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
@@ -125,19 +127,22 @@ class PyrenderRenderer:
             node = s.add(self._mesh(o.mesh_path, o.material), pose=o.T_world_obj @ np.diag([o.scale] * 3 + [1.0]))
             seg[node] = o.instance_id
         r = self._renderer(W, H)
-        rgb, depth = r.render(s, flags=pr.RenderFlags.NONE)
+        if Pass.RGB in passes:
+            rgb, depth = r.render(s, flags=pr.RenderFlags.NONE)
+            rgb = np.array(rgb[..., :3])
+        else:                                     # no colour: no shading either
+            rgb, depth = None, r.render(s, flags=pr.RenderFlags.DEPTH_ONLY)
         seg_map = {n: _id_colour(i) for n, i in seg.items()}
         ids_rgb, _ = r.render(s, flags=pr.RenderFlags.SEG, seg_node_map=seg_map)
         ids = (ids_rgb[..., 0].astype(np.uint16) | (ids_rgb[..., 1].astype(np.uint16) << 8))
-        rgb = np.array(rgb[..., :3])
-        if scene.environment.image is not None:   # the environment where nothing was drawn
+        if rgb is not None and scene.environment.image is not None:   # the environment where nothing was drawn
             empty = depth == 0
             if empty.any():
                 bg_img = environment_background(camera, T_wc, ldr, scene.environment.rotation,
                                                 scene.environment.strength * scene.exposure)
                 rgb[empty] = bg_img[empty]
         out = RenderOutput(rgb, depth.astype(np.float32), ids)
-        if "amodal" in passes:
+        if Pass.AMODAL in passes:
             for o in scene.objects:
                 s1 = pr.Scene(bg_color=[0, 0, 0, 1])
                 s1.add(cam, pose=T_wc @ OPENCV_TO_OPENGL)
@@ -145,6 +150,9 @@ class PyrenderRenderer:
                 m, _ = r.render(s1, flags=pr.RenderFlags.SEG, seg_node_map={n1: (255, 255, 255)})
                 out.amodal[o.instance_id] = (m[..., 0] > 0).astype(np.uint8)
         return out
+
+    def gl_context(self):
+        return None          # pyrender's context is its own (PyOpenGL, not moderngl)
 
     def close(self) -> None:
         if self._r is not None:

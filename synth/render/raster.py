@@ -20,8 +20,8 @@ import numpy as np
 from synth.assets.images import environment_ldr, load_texture
 from synth.assets.mesh import MeshData, load_mesh
 from synth.geometry import invert
-from synth.render.base import RenderOutput, hue_matrix, object_bbox_pixels, opengl_projection
-from synth.scene import FrameScene
+from synth.render.base import RenderOutput, check_passes, hue_matrix, object_bbox_pixels, opengl_projection
+from synth.scene import COLOUR, FrameScene, Pass
 from synth.sensors.camera import CameraModel
 
 MAX_LIGHTS = 4
@@ -139,6 +139,7 @@ class RasterRenderer:
     """Single-pass MRT rasteriser. One instance per worker process."""
 
     name = "raster"
+    passes = frozenset(Pass)
 
     def __init__(self, settings=None, znear: float = 0.05, zfar: float = 20.0):
         self.ctx = _egl_context(settings.device if settings is not None else "auto")
@@ -231,12 +232,14 @@ class RasterRenderer:
 
     # --- rendering -----------------------------------------------------------------------
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[str] = frozenset()) -> RenderOutput:
+               passes: frozenset[Pass] = COLOUR) -> RenderOutput:
         import moderngl
         t0 = time.perf_counter()
+        passes = check_passes(passes, self.passes, self.name)
         ctx = self.ctx
+        ctx.__enter__()          # current again, should a private context (a consumer's) have been made current
         W, H = camera.width, camera.height
-        aux = "normals" in passes or "ir" in passes
+        aux = Pass.NORMALS in passes or Pass.IR in passes
         self._framebuffers(W, H, aux)
         T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
         T_cw = invert(T_wc)
@@ -252,7 +255,7 @@ class RasterRenderer:
         for i, L in enumerate(scene.lights[:n]):
             dirs[i] = T_cw[:3, :3] @ np.asarray(L.direction)
             cols[i] = np.asarray(L.colour) * L.intensity
-        shade = "no_rgb" not in passes          # a depth-camera view needs no lighting
+        shade = Pass.RGB in passes              # a depth-camera view needs no lighting
         prog["n_lights"].value = n if shade else 0
         prog["light_dir"].write(dirs.tobytes())
         prog["light_col"].write(cols.tobytes())
@@ -283,15 +286,14 @@ class RasterRenderer:
             self._environment(camera, T_wc, scene, env_tex)
         t1 = time.perf_counter()
 
-        rgb = (np.frombuffer(self.env_fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3) if shade
-               else np.zeros((H, W, 3), np.uint8))
+        rgb = np.frombuffer(self.env_fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3) if shade else None
         depth = np.frombuffer(self.dep.read(), np.float32).reshape(H, W).copy()
         ids = np.frombuffer(self.ids.read(), np.uint16).reshape(H, W)
         out = RenderOutput(rgb, depth, ids)
         if aux:
             a = np.frombuffer(self.aux.read(), np.float32).reshape(H, W, 4)
             out.normals, out.ir = a[..., :3].copy(), a[..., 3].copy()
-        if "amodal" in passes:
+        if Pass.AMODAL in passes:
             out.amodal = self._amodal(scene, camera, T_cw)
         out.timings = {"draw": t1 - t0, "readback": time.perf_counter() - t1}
         return out
@@ -385,6 +387,11 @@ class RasterRenderer:
             ctx.blend_equation = moderngl.FUNC_ADD
             ctx.enable(moderngl.DEPTH_TEST)
         return out
+
+    def gl_context(self):
+        """The backend's EGL context (made current by every render; a consumer drawing in it after a
+        render needs no switch)."""
+        return self.ctx
 
     def close(self) -> None:
         self.ctx.release()

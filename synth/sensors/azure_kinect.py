@@ -1,9 +1,10 @@
 """Azure Kinect (four depth modes) and iPhone LiDAR sensor models.
 
 Azure Kinect, per frame:
-1. render the depth camera's own view (pose = colour pose x depth->colour extrinsics, its own
-   intrinsics and distortion from the factory calibration, its illumination mask): Z, camera
-   frame normals and 850 nm reflectivity (``renderer.render(..., passes={"normals", "ir"})``);
+1. the depth camera's own view (pose = colour pose x depth->colour extrinsics, its own
+   intrinsics and distortion from the factory calibration, its illumination mask), declared by
+   :meth:`AzureKinect.views` and rendered by the pipeline without colour: Z, camera frame
+   normals and 850 nm reflectivity (optional passes ``Pass.NORMALS``, ``Pass.IR``);
 2. time-of-flight noise and invalidation in the depth camera (:mod:`synth.sensors.tof`);
 3. the SDK's depth -> colour transformation (:mod:`synth.sensors.transform`) into the spec's
    colour camera (its distortion included), then uint16 millimetres.
@@ -19,7 +20,7 @@ import cv2
 import numpy as np
 
 from synth.errors import SynthError
-from synth.scene import FrameScene
+from synth.scene import FrameScene, Pass, View
 from synth.sensors.base import CleanFrame, SensorOutput, depth_to_mm
 from synth.sensors.calibration import DEPTH_MODE_INFO, default_calibration, load_calibration
 from synth.sensors.camera import CameraModel
@@ -61,6 +62,7 @@ def rgb_params(p: dict) -> RGBParams:
 
 
 MIXED_DEPTH = ("dominant", "phase_mix")
+DEPTH_VIEW = "depth_camera"      # the name of the depth camera's view in views() / simulate()
 
 
 @dataclass
@@ -142,19 +144,29 @@ class AzureKinect:
                                         metric_radius=self.metric_radius, render_scale=p["render_scale"])
         return self._geom
 
-    def transform_for(self, colour: CameraModel, renderer=None):
+    def transform_for(self, colour: CameraModel, gl_context=None):
+        """The depth -> colour transform into ``colour``, drawing in ``gl_context`` (a backend's
+        shared moderngl context) or, without one, in a private context."""
         from synth.sensors.transform import DepthToColour
-        ctx = getattr(renderer, "ctx", None)
-        key = (colour, id(ctx))
+        key = (colour, id(gl_context))
         if key not in self._transforms:
-            self._transforms[key] = DepthToColour(self.geometry.rays, self.R, self.t, colour, ctx=ctx)
+            self._transforms[key] = DepthToColour(self.geometry.rays, self.R, self.t, colour, ctx=gl_context)
         return self._transforms[key]
 
     # --- the three steps ---------------------------------------------------------------------
+    def views(self, scene: FrameScene) -> dict[str, View]:
+        """The depth camera's view: no colour; normals and IR where the backend renders them."""
+        return {DEPTH_VIEW: View(self.geometry.render_camera, scene.T_world_cam @ self.T_colour_depth,
+                                 passes=frozenset(), optional=frozenset({Pass.NORMALS, Pass.IR}))}
+
     def render_view(self, scene: FrameScene, renderer) -> DepthView:
+        """:meth:`views` rendered through ``renderer`` (the backend interface) and read."""
+        from synth.render.base import render_views
+        return self.depth_view(render_views(renderer, scene, self.views(scene))[DEPTH_VIEW])
+
+    def depth_view(self, out) -> DepthView:
+        """The depth camera's clean view from the render of :meth:`views` (a ``RenderOutput``)."""
         g = self.geometry
-        T_wd = scene.T_world_cam @ self.T_colour_depth
-        out = renderer.render(scene, g.render_camera, T_world_cam=T_wd, passes=frozenset({"normals", "ir", "no_rgb"}))
         Zr = resample(g, out.depth)
         normals = out.normals if out.normals is not None else normals_from_depth(out.depth, g.render_camera)
         N = resample(g, np.ascontiguousarray(normals, np.float32))
@@ -176,13 +188,13 @@ class AzureKinect:
     def noisy_depth(self, view: DepthView, rng_depth: np.random.Generator):
         return simulate_tof(self.geometry, view.Z, view.normals, view.ir, self.tof, rng_depth)
 
-    def to_colour(self, depth_m: np.ndarray, colour: CameraModel, renderer=None) -> np.ndarray:
-        return self.transform_for(colour, renderer)(depth_m)
+    def to_colour(self, depth_m: np.ndarray, colour: CameraModel, gl_context=None) -> np.ndarray:
+        return self.transform_for(colour, gl_context)(depth_m)
 
-    def process(self, scene: FrameScene, clean: CleanFrame, view: DepthView, renderer, rng_depth, rng_rgb,
-                rgb: bool = True) -> SensorOutput:
+    def process(self, scene: FrameScene, clean: CleanFrame, view: DepthView, rng_depth, rng_rgb,
+                rgb: bool = True, gl_context=None) -> SensorOutput:
         tof = self.noisy_depth(view, rng_depth)
-        zc = self.to_colour(tof.depth_m, scene.camera, renderer)
+        zc = self.to_colour(tof.depth_m, scene.camera, gl_context)
         depth_mm = depth_to_mm(zc)
         out_rgb, rgb_extra = apply_rgb(scene, clean.rgb, self.rgb, rng_rgb, clean.depth) if rgb else (clean.rgb, {})
         extra = {"model": self.name, "depth_mode": self.mode, "exposure_ms": MODES[self.mode]["exposure_ms"],
@@ -191,10 +203,10 @@ class AzureKinect:
                  "depth_invalid_px": tof.reasons, "rgb": rgb_extra}
         return SensorOutput(out_rgb, depth_mm, extra)
 
-    def simulate(self, scene: FrameScene, clean: CleanFrame, renderer, rng_depth: np.random.Generator,
-                 rng_rgb: np.random.Generator) -> SensorOutput:
-        view = self.render_view(scene, renderer)
-        return self.process(scene, clean, view, renderer, rng_depth, rng_rgb)
+    def simulate(self, scene: FrameScene, clean: CleanFrame, rendered: dict, rng_depth: np.random.Generator,
+                 rng_rgb: np.random.Generator, *, gl_context=None) -> SensorOutput:
+        view = self.depth_view(rendered[DEPTH_VIEW])
+        return self.process(scene, clean, view, rng_depth, rng_rgb, gl_context=gl_context)
 
 
 def normals_from_depth(depth: np.ndarray, cam: CameraModel) -> np.ndarray:
@@ -271,7 +283,10 @@ class IPhoneLiDAR:
         self.params = p
         self.rgb = rgb_params(p)
 
-    def simulate(self, scene, clean, renderer, rng_depth, rng_rgb) -> SensorOutput:
+    def views(self, scene) -> dict[str, View]:
+        return {}            # works on the colour-aligned clean depth
+
+    def simulate(self, scene, clean, rendered, rng_depth, rng_rgb, *, gl_context=None) -> SensorOutput:
         p = self.params
         H, W = clean.depth.shape
         w, h = p["depth_width"], p["depth_height"]

@@ -1,11 +1,15 @@
 """Sensor models: what turns clean renders into what a real camera delivers.
 
-A sensor receives the frame's clean images *in the final colour camera* (already distorted:
-``rgb`` uint8, ``depth`` float32 metres Z, ``ids`` uint16) plus the renderer itself, so a
-model that needs its own viewpoint (a depth camera with its own pose, intrinsics and passes)
-can render it. It returns the delivered colour image and uint16 millimetre depth aligned to the
-colour image (0 = no depth). Randomness arrives as explicit generators (one for depth, one for
-colour), derived from the frame's seed.
+A sensor states the extra views it needs of a frame (:meth:`Sensor.views`: camera model, pose,
+passes - e.g. a depth camera with its own pose and intrinsics); the pipeline renders them
+through the backend interface (:func:`synth.render.base.render_views`) and hands the sensor
+the results together with the frame's clean images *in the final colour camera* (already
+distorted: ``rgb`` uint8, ``depth`` float32 metres Z, ``ids`` uint16). A sensor never sees a
+renderer: where a backend shares its GL context (an optional capability,
+``Renderer.gl_context()``), the pipeline passes that context along for the sensor to draw in.
+It returns the delivered colour image and uint16 millimetre depth aligned to the colour image
+(0 = no depth). Randomness arrives as explicit generators (one for depth, one for colour),
+derived from the frame's seed.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from synth.errors import SynthError
-from synth.scene import FrameScene
+from synth.scene import FrameScene, View
 
 
 @dataclass
@@ -36,9 +40,22 @@ class SensorOutput:
 class Sensor(Protocol):
     name: str
 
-    def simulate(self, scene: FrameScene, clean: CleanFrame, renderer, rng_depth: np.random.Generator,
-                 rng_rgb: np.random.Generator) -> SensorOutput:
-        ...
+    def views(self, scene: FrameScene) -> dict[str, View]:
+        """The extra views of ``scene`` this sensor needs rendered, by name (often none)."""
+
+    def simulate(self, scene: FrameScene, clean: CleanFrame, rendered: dict, rng_depth: np.random.Generator,
+                 rng_rgb: np.random.Generator, *, gl_context=None) -> SensorOutput:
+        """``rendered``: name -> :class:`~synth.render.base.RenderOutput` of each view asked for;
+        ``gl_context``: the backend's shared moderngl context, or None."""
+
+
+def sense(sensor: Sensor, scene: FrameScene, clean: CleanFrame, renderer, rng_depth: np.random.Generator,
+          rng_rgb: np.random.Generator) -> SensorOutput:
+    """A sensor's output for one frame, its extra views rendered through ``renderer`` (the backend
+    interface only; the backend's GL context shared where it offers one) - what the pipeline does."""
+    from synth.render.base import render_views
+    return sensor.simulate(scene, clean, render_views(renderer, scene, sensor.views(scene)), rng_depth, rng_rgb,
+                           gl_context=renderer.gl_context())
 
 
 def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
@@ -57,7 +74,10 @@ class IdealSensor:
         if params:
             raise SynthError(f"sensor: 'ideal' takes no parameters (got {', '.join(params)})")
 
-    def simulate(self, scene, clean, renderer, rng_depth, rng_rgb) -> SensorOutput:
+    def views(self, scene) -> dict[str, View]:
+        return {}
+
+    def simulate(self, scene, clean, rendered, rng_depth, rng_rgb, *, gl_context=None) -> SensorOutput:
         return SensorOutput(clean.rgb, depth_to_mm(clean.depth))
 
 

@@ -89,7 +89,7 @@ class _Repeater:
         from synth.sensors.tof import crop
         from synth.sensors.transform import DepthToColour
         v0, v1, u0, u1 = box
-        verts, valid = sensor.transform_for(cam, renderer).vertices(view.Z)
+        verts, valid = sensor.transform_for(cam, renderer.gl_context()).vertices(view.Z)
         g = sensor.geometry
         uv = verts.reshape(g.camera.height, g.camera.width, 3)
         m = 4
@@ -106,7 +106,7 @@ class _Repeater:
         self.geom = crop(g, self.r0, self.r1, self.c0, self.c1)
         self.Z, self.N, self.ir = view.Z[s], view.normals[s], view.ir[s]
         self.sensor = sensor
-        self.tr = DepthToColour(self.geom.rays, sensor.R, sensor.t, cam, ctx=getattr(renderer, "ctx", None))
+        self.tr = DepthToColour(self.geom.rays, sensor.R, sensor.t, cam, ctx=renderer.gl_context())
         self.box = box
 
     def __call__(self, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -202,9 +202,9 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
         report["planes"].append({"distance_m": d, "reflectivity": r, "incidence_deg": a} | _stats(stack, truth))
         if plots and a == 0 and r == 0.5 and d in (1.0, 3.0, 4.5) or (plots and a == 75):
             clean = clean_frame(scene, renderer)
-            examples[f"plane_{d}m_r{r}_inc{a}"] = sensor.process(scene, clean, view, renderer,
-                                                                 np.random.default_rng([seed, k]),
-                                                                 np.random.default_rng([seed, k, 1]), rgb=False).depth_mm
+            examples[f"plane_{d}m_r{r}_inc{a}"] = sensor.process(scene, clean, view, np.random.default_rng([seed, k]),
+                                                                 np.random.default_rng([seed, k, 1]), rgb=False,
+                                                                 gl_context=renderer.gl_context()).depth_mm
     for k, (fg, bg) in enumerate(edges):
         scene, scene_bg, p_fg, p_bg = edge_target(cam, T_cd, fg, bg)
         view = sensor.render_view(scene, renderer)
@@ -247,8 +247,9 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
                         "foreground": [bool(x) for x in fm[row]]},
         })
         if plots:
-            examples[f"edge_{fg}m_{bg}m"] = sensor.process(scene, clean, view, renderer, np.random.default_rng([seed, 7]),
-                                                           np.random.default_rng([seed, 8]), rgb=False).depth_mm
+            examples[f"edge_{fg}m_{bg}m"] = sensor.process(scene, clean, view, np.random.default_rng([seed, 7]),
+                                                           np.random.default_rng([seed, 8]), rgb=False,
+                                                           gl_context=renderer.gl_context()).depth_mm
     report["seconds"] = round(time.perf_counter() - t0, 2)
     if own:
         renderer.close()
