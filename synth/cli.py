@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "synth.sensors.cli",       # sensor-report
     "synth.dataset.cli",       # export bop, export coco
     "synth.service.cli",       # serve, submit, jobs
+    "synth.dataset.importers.cli",   # import, compare
 )
 
 

@@ -77,7 +77,7 @@ def check_frame(reader: DTTDReader, scene: str, frame: int, models: dict | None 
     cam_scale = fr["scene_meta"]["cam_scale"]
     out = {}
     for oid in meta["objects"]:
-        name = reader.classes[oid - 1]
+        name = reader.name_of(oid)
         pts = models[name] if models and name in models else reader.points(name)
         T = meta["object_poses"][str(oid)]
         uv = project_points(pts, T, meta["intrinsic"], meta["distortion"])
@@ -111,7 +111,7 @@ def dataset_info(root: Path) -> dict:
     return {"scenes": len(scenes), "frames": frames, "train": len(r.list_file("train")),
             "test": len(r.list_file("test")), "bytes": size, "resolution": res, "camera": camera,
             "distortion": dist,
-            "objects": [{"id": i + 1, "name": n, "frames": present.get(i + 1, 0)} for i, n in enumerate(r.classes)]}
+            "objects": [{"id": i, "name": n, "frames": present.get(i, 0)} for i, n in sorted(r.object_ids.items())]}
 
 
 @dataclass

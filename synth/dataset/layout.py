@@ -184,6 +184,13 @@ class DTTDWriter:
     def write_classes(self, names: list[str]) -> None:
         atomic_write_text(self.root / "classes.txt", "".join(n + "\n" for n in names))
 
+    def write_object_ids(self, ids: dict[int, str]) -> None:
+        """``objects/objectids.csv`` - the id table DTTD's loaders read ("id,name", ids as in the
+        labels and meta; they need not be consecutive)."""
+        ensure_dir(self.root / "objects")
+        atomic_write_text(self.root / "objects" / "objectids.csv",
+                          "id,name\n" + "".join(f"{int(i)},{ids[i]}\n" for i in sorted(ids)))
+
     def write_object(self, name: str, mesh_path: Path, points_path: Path | None, info: dict | None,
                      scale: float = 1.0) -> None:
         """Copy a model (with its .mtl and textures) into objects/<name>/, plus points and info.
@@ -269,6 +276,35 @@ class DTTDWriter:
             atomic_write_bytes(d / name, data)
 
 
+def write_object_table(writer: DTTDWriter, ids: dict[int, str]) -> None:
+    """``classes.txt`` (names in id order) and ``objects/objectids.csv`` (the ids themselves)."""
+    writer.write_classes([ids[i] for i in sorted(ids)])
+    writer.write_object_ids(ids)
+
+
+def read_object_ids(path: Path) -> dict[int, str]:
+    """An ``objectids.csv`` ("id,name" header, then "ID,NAME" rows) as {id: name}."""
+    import csv
+    out: dict[int, str] = {}
+    try:
+        rows = list(csv.reader(Path(path).read_text().splitlines()))
+    except OSError as exc:
+        raise SynthError(f"{path}: cannot read ({exc.strerror})") from None
+    for n, row in enumerate(rows, start=1):
+        if not row or (n == 1 and row[0].strip().lower() == "id"):
+            continue
+        try:
+            i = int(row[0])
+        except ValueError:
+            raise SynthError(f"{path}: line {n}: id {row[0]!r} is not an integer") from None
+        if len(row) < 2 or not row[1].strip():
+            raise SynthError(f"{path}: line {n}: id {i} has no name")
+        if i < 1 or i > 65535 or i in out:
+            raise SynthError(f"{path}: line {n}: id {i} is {'repeated' if i in out else 'outside 1..65535'}")
+        out[i] = row[1].strip()
+    return out
+
+
 class DTTDReader:
     """Reads the unified layout the way DTTD's loaders do."""
 
@@ -277,6 +313,11 @@ class DTTDReader:
         if not (self.root / "classes.txt").is_file():
             raise SynthError(f"{self.root}: not a dataset in the unified layout (no classes.txt)")
         self.classes = [n.strip() for n in (self.root / "classes.txt").read_text().splitlines() if n.strip()]
+        ids = self.root / "objects" / "objectids.csv"
+        self.object_ids = read_object_ids(ids) if ids.is_file() else {i + 1: n for i, n in enumerate(self.classes)}
+
+    def name_of(self, oid: int) -> str:
+        return self.object_ids[int(oid)]
 
     def scenes(self) -> list[str]:
         d = self.root / "data"

@@ -1,0 +1,173 @@
+"""BOP scene folders -> the layout.
+
+Conventions followed (BOP format documentation, ``shared/reference/bop-format.md``):
+- ``scene_camera.json``: per image id, ``cam_K`` (9 numbers, row-major) and ``depth_scale``
+  (raw depth x depth_scale = millimetres); intrinsics are taken per image.
+- ``scene_gt.json``: per image id, a list of ``{obj_id, cam_R_m2c (9, row-major), cam_t_m2c (mm)}``;
+  the GT id is the index in that list. Poses become T_cam_obj in metres.
+- ``rgb/IMID.png|jpg`` (or ``gray/``), ``depth/IMID.png`` (uint16), optional ``mask_visib/IMID_GTID.png``.
+- ``models/obj_OBJID.ply`` in millimetres, ``models/models_info.json``.
+- Object ids are BOP's (1-based) and stay the layout's ids; images are pinhole (distortion ``[]``).
+The layout keeps one pose per object id per frame: a second instance of the same object in one
+image is not imported and is listed in the frame's ``source.dropped_instances``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from synth.dataset.importers.common import SourceFrame, SourceModel
+from synth.errors import SynthError
+
+
+def _json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SynthError(f"{path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise SynthError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+
+
+def scene_folders(source: Path) -> list[Path]:
+    source = Path(source)
+    if (source / "scene_gt.json").is_file():
+        return [source]
+    if not source.is_dir():
+        raise SynthError(f"{source}: BOP source folder not found")
+    scenes = sorted(p for p in source.iterdir() if p.is_dir() and (p / "scene_gt.json").is_file())
+    if not scenes:
+        raise SynthError(f"{source}: no BOP scene folders (NNNNNN/scene_gt.json)")
+    return scenes
+
+
+def find_models(source: Path, models: Path | None) -> Path:
+    if models is not None:
+        cands = [Path(models)]
+    else:
+        s = Path(source).resolve()
+        cands = [s / "models", s.parent / "models", s.parent.parent / "models"]
+    for c in cands:
+        if (c / "models_info.json").is_file():
+            return c
+    raise SynthError(f"{cands[0]}: no BOP models folder with models_info.json (give --models DIR)")
+
+
+def _image(folder: Path, im_id: int, kinds=("rgb", "gray")) -> Path:
+    for kind in kinds:
+        for suf in (".png", ".jpg", ".jpeg", ".tif"):
+            p = folder / kind / f"{im_id:06d}{suf}"
+            if p.is_file():
+                return p
+    raise SynthError(f"{folder / kinds[0] / f'{im_id:06d}.png'}: image not found (image id {im_id})")
+
+
+def read_color(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise SynthError(f"{path}: cannot read image")
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 2:
+        return np.repeat(img[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(img[:, :, 2::-1])
+
+
+def read_depth(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2:
+        raise SynthError(f"{path}: cannot read a single-channel depth image")
+    return img
+
+
+def depth_to_mm(raw: np.ndarray, scale_to_mm: float) -> np.ndarray:
+    mm = np.rint(raw.astype(np.float64) * scale_to_mm)
+    return np.clip(mm, 0, 65535).astype(np.uint16)
+
+
+def pose_from_bop(gt: dict, where: str) -> np.ndarray:
+    try:
+        R = np.asarray(gt["cam_R_m2c"], float).reshape(3, 3)     # row-major
+        t = np.asarray(gt["cam_t_m2c"], float).reshape(3) / 1000.0   # mm -> m
+    except (KeyError, ValueError):
+        raise SynthError(f"{where}: needs cam_R_m2c (9 numbers) and cam_t_m2c (3 numbers)") from None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def plan(source: Path) -> list[tuple[Path, int]]:
+    """(scene folder, image id) of every image, in order."""
+    out = []
+    for sc in scene_folders(source):
+        gt = _json(sc / "scene_gt.json")
+        out.extend((sc, int(k)) for k in sorted(gt, key=int))
+    return out
+
+
+def load_models(models_dir: Path, ids: set[int]) -> dict[int, SourceModel]:
+    info = _json(models_dir / "models_info.json")
+    out = {}
+    for i in sorted(ids):
+        if str(i) not in info:
+            raise SynthError(f"{models_dir / 'models_info.json'}: no entry for obj_id {i}")
+        ply = models_dir / f"obj_{i:06d}.ply"
+        if not ply.is_file():
+            raise SynthError(f"{ply}: model file not found (obj_id {i})")
+        out[i] = SourceModel(i, f"obj_{i:06d}", ply, scale=0.001)
+    return out
+
+
+def frames(items: list[tuple[Path, int]], prefix: str):
+    cache: dict[Path, tuple[dict, dict]] = {}
+    for sc, im in items:
+        if sc not in cache:
+            cache[sc] = (_json(sc / "scene_camera.json"), _json(sc / "scene_gt.json"))
+        cams, gts = cache[sc]
+        where = f"{sc / 'scene_camera.json'}: image {im}"
+        cam = cams.get(str(im))
+        if cam is None or "cam_K" not in cam:
+            raise SynthError(f"{where}: no cam_K")
+        K = np.asarray(cam["cam_K"], float).reshape(3, 3)           # row-major
+        depth_scale = float(cam.get("depth_scale", 1.0))
+        rgb_path = _image(sc, im)
+        depth_path = sc / "depth" / f"{im:06d}.png"
+        color = read_color(rgb_path)
+        depth = depth_to_mm(read_depth(depth_path), depth_scale)
+        poses, masks, gt_ids, dropped = {}, {}, {}, []
+        for g, gt in enumerate(gts[str(im)]):
+            oid = int(gt["obj_id"])
+            if oid in poses:
+                dropped.append({"gt_id": g, "obj_id": oid})
+                continue
+            poses[oid] = pose_from_bop(gt, f"{sc / 'scene_gt.json'}: image {im}, gt {g}")
+            gt_ids[str(oid)] = g
+            mp = sc / "mask_visib" / f"{im:06d}_{g:06d}.png"
+            if mp.is_file():
+                m = cv2.imread(str(mp), cv2.IMREAD_UNCHANGED)
+                if m is not None:
+                    masks[oid] = (m.reshape(m.shape[:2]) if m.ndim == 3 else m) > 0
+        src = {"format": "bop", "file": str(rgb_path.relative_to(sc.parent)), "scene_id": int(sc.name)
+               if sc.name.isdigit() else sc.name, "im_id": im, "depth_scale": depth_scale, "gt_ids": gt_ids}
+        if dropped:
+            src["dropped_instances"] = dropped
+        name = f"{prefix}_{int(sc.name):06d}" if sc.name.isdigit() else f"{prefix}_{sc.name}"
+        yield SourceFrame(name, color, depth, K, [], poses, src, masks=masks)
+
+
+def open_source(source: Path, models: Path | None, select):
+    """(frames iterator, models, scene-name prefix, fingerprint) for ``synth import bop``."""
+    source = Path(source)
+    items = select(plan(source))
+    ids = set()
+    for sc, im in items:
+        ids.update(int(g["obj_id"]) for g in _json(sc / "scene_gt.json")[str(im)])
+    mdir = find_models(source, models)
+    split = (source if not (source / "scene_gt.json").is_file() else source.parent).name.lower()
+    prefix = "bop_synthetic" if ("pbr" in split or "synt" in split) else "bop"   # DTTD routes by the word
+    return frames(items, prefix), load_models(mdir, ids), {"format": "bop", "source": str(source.resolve()),
+                                                          "models": str(mdir.resolve()), "frames": len(items)}

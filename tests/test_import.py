@@ -1,0 +1,269 @@
+"""`synth import` (bop, ycbv, capture) end to end: fixtures written in each format's documented
+conventions from generated frames, imported through the real CLI, read back with a reader built
+from DTTD's loading rules, and checked in millimetres, degrees and IoU."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+import yaml
+from scipy.io import savemat
+from scipy.spatial.transform import Rotation
+
+from conftest import synth, write_spec
+from dttd_rules import cloud_to_model_mm, read_dataset
+
+PINHOLE = {"preset": "custom", "resolution": [320, 180], "fx": 300.0, "fy": 300.0, "cx": 159.5, "cy": 89.5,
+           "distortion": []}
+ASYMMETRIC = ["cereal_box", "cheez-it_box", "pop-tarts_box", "mustard"]
+
+
+@pytest.fixture(scope="module")
+def gen(tmp_path_factory):
+    """Two clean pinhole frames of asymmetric objects (ground truth for every fixture below)."""
+    d = tmp_path_factory.mktemp("imp")
+    spec = write_spec(d / "g.yaml", {"dataset": {"name": "g", "scenes": 1, "frames_per_scene": 2},
+                                     "camera": PINHOLE, "objects": [{"assets": ASYMMETRIC, "count": [3, 4]}],
+                                     "camera_motion": {"distance": [0.55, 0.7]}})
+    synth("generate", spec, "--out", d / "gen", "--quiet", "--workers", "1")
+    return d / "gen"
+
+
+@pytest.fixture(scope="module")
+def gen_free(tmp_path_factory):
+    """DTTD's synthetic test frames: free-floating objects kept apart, uniform rotations, fixed camera.
+    (Depth-only ICP cannot see a slide along an edge whose end is hidden - by the image border or a
+    neighbour - so tabletop clusters are not where its accuracy is defined.)"""
+    d = tmp_path_factory.mktemp("impfree")
+    spec = write_spec(d / "g.yaml", {"dataset": {"name": "g", "scenes": 1, "frames_per_scene": 3},
+                                     "camera": PINHOLE, "objects": [{"assets": ASYMMETRIC, "count": [2, 3]}],
+                                     "placement": {"mode": "free", "volume": {"center": [0, 0, 0.65],
+                                                                             "extent": [0.12, 0.06, 0.08]},
+                                                   "mix": {"single": 0, "apart": 1, "cluttered": 0}},
+                                     "camera_motion": {"mode": "fixed"}})
+    synth("generate", spec, "--out", d / "gen", "--quiet", "--workers", "1")
+    return d / "gen"
+
+
+def gen_frames(gen: Path):
+    for sc in sorted(p.name for p in (gen / "data").iterdir()):
+        for m in sorted((gen / "data" / sc / "data").glob("*_meta.json")):
+            stem = m.name[:5]
+            base = m.parent / stem
+            yield (json.loads(m.read_text()), cv2.imread(f"{base}_color.jpg"),
+                   cv2.imread(f"{base}_depth.png", cv2.IMREAD_UNCHANGED), cv2.imread(f"{base}_label.png", cv2.IMREAD_UNCHANGED))
+
+
+def names_of(gen: Path) -> list[str]:
+    return (gen / "classes.txt").read_text().split()
+
+
+def perturb(T, rng, dt=0.01, ddeg=3.0):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    P = np.array(T, float).copy()
+    P[:3, :3] = Rotation.from_rotvec(np.radians(ddeg) * axis).as_matrix() @ P[:3, :3]
+    P[:3, 3] += dt * d
+    return P
+
+
+def make_bop(gen: Path, root: Path, depth_scale: float = 0.1, poses=None, im_ids=(3, 8, 11)) -> Path:
+    """A BOP dataset written from the format document: PLY models in mm, row-major R, t in mm,
+    depth x depth_scale = mm, 6-digit image ids, mask_visib per GT."""
+    names = names_of(gen)
+    (root / "models").mkdir(parents=True)
+    info = {}
+    for i, n in enumerate(names, start=1):
+        mesh = trimesh.load(gen / "objects" / n / f"{n}.obj", force="mesh", process=False)
+        mesh.apply_scale(1000.0)
+        mesh.export(root / "models" / f"obj_{i:06d}.ply")
+        lo, hi = mesh.bounds
+        info[str(i)] = {"diameter": float(np.linalg.norm(hi - lo)), "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
+                        "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2]}
+    (root / "models" / "models_info.json").write_text(json.dumps(info))
+    sc = root / "train_pbr" / "000002"
+    for sub in ("rgb", "depth", "mask_visib"):
+        (sc / sub).mkdir(parents=True)
+    cams, gts = {}, {}
+    for k, (meta, color, depth, label) in enumerate(gen_frames(gen)):
+        im = im_ids[k]
+        cams[str(im)] = {"cam_K": np.array(meta["intrinsic"]).reshape(-1).tolist(), "depth_scale": depth_scale}
+        gts[str(im)] = []
+        for g, oid in enumerate(meta["objects"]):
+            T = np.array(meta["object_poses"][str(oid)]) if poses is None else poses[(k, oid)]
+            gts[str(im)].append({"obj_id": oid, "cam_R_m2c": T[:3, :3].reshape(-1).tolist(),
+                                 "cam_t_m2c": (T[:3, 3] * 1000).tolist()})
+            cv2.imwrite(str(sc / "mask_visib" / f"{im:06d}_{g:06d}.png"), ((label == oid) * 255).astype(np.uint8))
+        cv2.imwrite(str(sc / "rgb" / f"{im:06d}.png"), color)
+        cv2.imwrite(str(sc / "depth" / f"{im:06d}.png"), np.rint(depth / depth_scale).astype(np.uint16))
+    (sc / "scene_camera.json").write_text(json.dumps(cams))
+    (sc / "scene_gt.json").write_text(json.dumps(gts))
+    return root / "train_pbr"
+
+
+def label_iou(a, b, oid):
+    return np.count_nonzero((a == oid) & (b == oid)) / max(np.count_nonzero((a == oid) | (b == oid)), 1)
+
+
+def test_bop_round_trip(gen, tmp_path):
+    """BOP fixture from generated frames -> import: same poses (1e-6 m), labels IoU >= 0.99,
+    synth check passes, the DTTD-rule reader reads it, PBR scenes are named synthetic."""
+    src = make_bop(gen, tmp_path / "bop")
+    out = tmp_path / "imported"
+    res = synth("import", "bop", src, "--out", out, "--report", tmp_path / "rep.json")
+    assert "imported 2 frames (bop)" in res.stdout
+    truth = list(gen_frames(gen))
+    got = list(read_dataset(out))
+    assert len(got) == 2 and all(f["synthetic"] for f in got)        # train_pbr: DTTD's synthetic route
+    assert [f["line"] for f in got] == ["bop_synthetic_000002/data/00000", "bop_synthetic_000002/data/00001"]
+    for (meta, _, depth, label), fr in zip(truth, got):
+        assert (fr["depth"] == depth).all()                          # raw x 0.1 = mm, back to uint16 mm
+        assert np.allclose(fr["K"], meta["intrinsic"]) and fr["distortion"].size == 0
+        assert sorted(o["id"] for o in fr["objects"]) == meta["objects"]
+        for o in fr["objects"]:
+            T = np.array(meta["object_poses"][str(o["id"])])
+            assert np.abs(o["t"] - T[:3, 3]).max() < 1e-6 and np.abs(o["R"] - T[:3, :3]).max() < 1e-6
+            assert label_iou(fr["label"], label, o["id"]) >= 0.99
+            assert cloud_to_model_mm(o) < 1.5
+    imeta = json.loads((out / "data/bop_synthetic_000002/data/00001_meta.json").read_text())
+    assert imeta["source"]["format"] == "bop" and imeta["source"]["im_id"] == 8
+    assert imeta["source"]["file"] == "000002/rgb/000008.png"
+    for oid, q in imeta["quality"].items():
+        assert q["mask_iou"] >= 0.99 and q["residual_median_mm"] <= 1.0, (oid, q)
+    ids = (out / "objects" / "objectids.csv").read_text().splitlines()
+    assert ids[0] == "id,name" and all(line.split(",")[1].startswith("obj_") for line in ids[1:])
+    first = ids[1].split(",")
+    assert first[1] == f"obj_{int(first[0]):06d}"
+    pts = np.loadtxt(out / "objects" / first[1] / "points.xyz")
+    assert pts.shape == (50000, 3) and np.ptp(pts, axis=0).max() < 0.5          # metres, not mm
+    chk = synth("check", out, check=False)
+    assert chk.returncode == 0, chk.stdout + chk.stderr
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    assert rep["frames"] == 2 and not rep["flagged"]
+    assert "resid med" in res.stdout
+
+
+def test_bop_visibility_rule_and_occluder(gen, tmp_path):
+    """A measured surface more than --visib-delta in front of the model is an occluder: not labelled."""
+    src = make_bop(gen, tmp_path / "bop", depth_scale=1.0)
+    im = src / "000002" / "depth" / "000003.png"
+    d = cv2.imread(str(im), cv2.IMREAD_UNCHANGED)
+    meta = next(gen_frames(gen))[0]
+    label = next(gen_frames(gen))[3]
+    oid = meta["objects"][0]
+    ys, xs = np.nonzero(label == oid)
+    y0, x0 = int(np.median(ys)), int(np.median(xs))
+    box = (slice(y0 - 3, y0 + 3), slice(x0 - 3, x0 + 3))
+    assert (label[box] == oid).all()
+    d[box] = d[box] - 40                       # a thin occluder 40 mm in front of the object
+    cv2.imwrite(str(im), d)
+    out = tmp_path / "imp"
+    synth("import", "bop", src, "--out", out)
+    lab = cv2.imread(str(out / "data/bop_synthetic_000002/data/00000_label.png"), cv2.IMREAD_UNCHANGED)
+    assert (lab[box] == 0).all()               # occluded pixels are not labelled
+    assert label_iou(lab, label, oid) > 0.95   # the rest is
+    out2 = tmp_path / "imp2"                   # a tolerance larger than the occluder keeps them
+    synth("import", "bop", src, "--out", out2, "--visib-delta", "50")
+    lab2 = cv2.imread(str(out2 / "data/bop_synthetic_000002/data/00000_label.png"), cv2.IMREAD_UNCHANGED)
+    assert (lab2[box] == oid).all()
+
+
+def test_bop_bad_input_is_one_line(gen, tmp_path):
+    src = make_bop(gen, tmp_path / "bop")
+    gt = src / "000002" / "scene_gt.json"
+    gt.write_text(gt.read_text()[:-5])
+    r = synth("import", "bop", src, "--out", tmp_path / "o", check=False)
+    assert r.returncode == 2 and "scene_gt.json: not valid JSON" in r.stderr and "Traceback" not in r.stderr
+    r = synth("import", "bop", tmp_path / "nothing", "--out", tmp_path / "o", check=False)
+    assert r.returncode == 2 and "nothing: BOP source folder not found" in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def make_ycbv(gen: Path, root: Path, factor_depth: float = 10000.0) -> Path:
+    """YCB-Video-style frames: -color/-depth/-label PNGs, -meta.mat with 3x4xN poses,
+    1-based cls_indexes, intrinsic_matrix, factor_depth; models/NAME/{textured.obj, points.xyz}."""
+    names = names_of(gen)
+    (root / "image_sets").mkdir(parents=True)
+    (root / "image_sets" / "classes.txt").write_text("".join(n + "\n" for n in names))
+    for n in names:
+        d = root / "models" / n
+        d.mkdir(parents=True)
+        for f in (gen / "objects" / n).iterdir():
+            shutil.copy(f, d / ("textured.obj" if f.name == f"{n}.obj" else f.name))
+    vid = root / "data" / "0048"
+    vid.mkdir(parents=True)
+    for k, (meta, color, depth, label) in enumerate(gen_frames(gen)):
+        stem = f"{k + 1:06d}"
+        ids = meta["objects"]
+        poses = np.stack([np.array(meta["object_poses"][str(i)])[:3, :4] for i in ids], -1)
+        savemat(vid / f"{stem}-meta.mat", {"poses": poses, "cls_indexes": np.array(ids, np.float64).reshape(-1, 1),
+                                           "intrinsic_matrix": np.array(meta["intrinsic"]),
+                                           "factor_depth": np.array([[factor_depth]])})
+        cv2.imwrite(str(vid / f"{stem}-color.png"), color)
+        cv2.imwrite(str(vid / f"{stem}-depth.png"), np.rint(depth * factor_depth / 1000).astype(np.uint16))
+        cv2.imwrite(str(vid / f"{stem}-label.png"), label.astype(np.uint8))
+    return root
+
+
+def test_ycbv_import(gen, tmp_path):
+    src = make_ycbv(gen, tmp_path / "YCB_Video_Dataset")
+    out = tmp_path / "imported"
+    res = synth("import", "ycbv", src, "--out", out)
+    assert "imported 2 frames (ycbv)" in res.stdout
+    truth = list(gen_frames(gen))
+    got = list(read_dataset(out))
+    assert [f["line"] for f in got] == ["ycbv_0048/data/00000", "ycbv_0048/data/00001"]
+    assert not any(f["synthetic"] for f in got)
+    for (meta, _, depth, label), fr in zip(truth, got):
+        assert (fr["depth"] == depth).all()                   # raw / factor_depth metres -> mm
+        assert (fr["label"] == label).all()                   # the source's label image, ids kept
+        for o in fr["objects"]:
+            T = np.array(meta["object_poses"][str(o["id"])])
+            assert np.abs(o["t"] - T[:3, 3]).max() < 1e-9 and np.abs(o["R"] - T[:3, :3]).max() < 1e-9
+            assert o["name"] == names_of(gen)[o["id"] - 1]    # 1-based class index
+            assert cloud_to_model_mm(o) < 1.5
+    m = json.loads((out / "data/ycbv_0048/data/00000_meta.json").read_text())
+    assert m["source"]["cls_indexes"] == truth[0][0]["objects"] and m["source"]["factor_depth"] == 10000.0
+    for q in m["quality"].values():
+        assert q["label_iou"] >= 0.99 and q["residual_median_mm"] <= 1.0
+    assert synth("check", out, check=False).returncode == 0
+
+
+def test_icp_refine_recovers_perturbed_poses(gen_free, tmp_path):
+    """Poses perturbed by 1 cm / 3 deg come back to within 2 mm / 0.5 deg with --refine icp;
+    a correction above the bound is not applied and is reported."""
+    rng = np.random.default_rng(5)
+    truth = {(k, oid): np.array(meta["object_poses"][str(oid)])
+             for k, (meta, *_rest) in enumerate(gen_frames(gen_free)) for oid in meta["objects"]}
+    bad = {key: perturb(T, rng) for key, T in truth.items()}
+    src = make_bop(gen_free, tmp_path / "bop", poses=bad)
+    out = tmp_path / "refined"
+    res = synth("import", "bop", src, "--out", out, "--refine", "icp")
+    errs = []
+    for k, fr in enumerate(read_dataset(out)):
+        for o in fr["objects"]:
+            T = truth[(k, o["id"])]
+            dt = np.linalg.norm(o["t"] - T[:3, 3]) * 1000
+            dr = np.degrees(Rotation.from_matrix(o["R"] @ T[:3, :3].T).magnitude())
+            errs.append((dt, dr))
+    errs = np.array(errs)
+    print("ICP residual errors (mm, deg):", errs.round(3).tolist())
+    assert len(errs) >= 4
+    assert errs[:, 0].max() < 2.0 and errs[:, 1].max() < 0.5, errs
+    # bound: a 5 mm limit rejects the ~10 mm corrections, and says so
+    out2 = tmp_path / "bounded"
+    res = synth("import", "bop", src, "--out", out2, "--refine", "icp", "--icp-max-mm", "5")
+    m = json.loads((out2 / "data/bop_synthetic_000002/data/00000_meta.json").read_text())
+    for oid, q in m["quality"].items():
+        assert q["icp"]["applied"] is False and q["icp"]["translation_mm"] > 5
+        T = np.array(m["object_poses"][oid]) if oid in m["object_poses"] else bad[(0, int(oid))]
+        assert np.allclose(T, bad[(0, int(oid))], atol=1e-9)
+    assert "ICP rej" in res.stdout
