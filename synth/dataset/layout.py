@@ -282,29 +282,6 @@ def write_object_table(writer: DTTDWriter, ids: dict[int, str]) -> None:
     writer.write_object_ids(ids)
 
 
-def read_object_ids(path: Path) -> dict[int, str]:
-    """An ``objectids.csv`` ("id,name" header, then "ID,NAME" rows) as {id: name}."""
-    import csv
-    out: dict[int, str] = {}
-    try:
-        rows = list(csv.reader(Path(path).read_text().splitlines()))
-    except OSError as exc:
-        raise SynthError(f"{path}: cannot read ({exc.strerror})") from None
-    for n, row in enumerate(rows, start=1):
-        if not row or (n == 1 and row[0].strip().lower() == "id"):
-            continue
-        try:
-            i = int(row[0])
-        except ValueError:
-            raise SynthError(f"{path}: line {n}: id {row[0]!r} is not an integer") from None
-        if len(row) < 2 or not row[1].strip():
-            raise SynthError(f"{path}: line {n}: id {i} has no name")
-        if i < 1 or i > 65535 or i in out:
-            raise SynthError(f"{path}: line {n}: id {i} is {'repeated' if i in out else 'outside 1..65535'}")
-        out[i] = row[1].strip()
-    return out
-
-
 class DTTDReader:
     """Reads the unified layout the way DTTD's loaders do."""
 
@@ -313,8 +290,8 @@ class DTTDReader:
         if not (self.root / "classes.txt").is_file():
             raise SynthError(f"{self.root}: not a dataset in the unified layout (no classes.txt)")
         self.classes = [n.strip() for n in (self.root / "classes.txt").read_text().splitlines() if n.strip()]
-        ids = self.root / "objects" / "objectids.csv"
-        self.object_ids = read_object_ids(ids) if ids.is_file() else {i + 1: n for i, n in enumerate(self.classes)}
+        from synth.dataset.objects import object_table
+        self.object_ids = object_table(self.root)     # objects/objectids.csv, else classes.txt line numbers
 
     def name_of(self, oid: int) -> str:
         return self.object_ids[int(oid)]
