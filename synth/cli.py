@@ -15,7 +15,7 @@ from synth.errors import SynthError
 
 # Modules that define sub-commands, in the order `synth --help` lists them.
 COMMAND_MODULES = (
-    "synth.commands",          # validate, schema, generate, preview, info
+    "synth.commands",          # validate, schema, generate, status, preview, info
     "synth.meshfix.cli",       # repair, add-object
     "synth.sensors.cli",       # sensor-report
     "synth.dataset.cli",       # export bop, export coco

@@ -1,4 +1,4 @@
-"""Sub-commands for the main job: validate, schema, generate, preview, info."""
+"""Sub-commands for the main job: validate, schema, generate, status, preview, info."""
 
 from __future__ import annotations
 
@@ -53,20 +53,47 @@ def cmd_schema(args) -> int:
 def cmd_generate(args) -> int:
     from synth.sweep import run_spec
     spec = _load(args, scenes=args.scenes, seed=args.seed, backend=args.backend, sensor=args.sensor)
+    for flag in ("batch", "recycle_frames", "max_attempts"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
+            raise SynthError(f"--{flag.replace('_', '-')}: must be >= 1")
+    farm = dict(executor=args.executor, address=args.address, batch=args.batch, recycle_frames=args.recycle_frames,
+                memory_limit_mb=args.memory_limit_mb, max_attempts=args.max_attempts or 3)
 
     def announce(label, values):
         print(f"synth: sweep variant {label}: " + ", ".join(f"{k}={val!r}" for k, val in values.items()))
 
+    status = []
     run_spec(spec, Path(args.spec).name, args.out, frames=args.frames, workers=args.workers,
-             progress=not args.quiet, on_variant=announce, on_run=lambda run: _report(run.summary))
+             progress=not args.quiet, on_variant=announce, on_run=lambda run: status.append(_report(run.summary)),
+             **farm)
+    return max(status, default=0)
+
+
+def _report(s) -> int:
+    """The summary line; quarantined tasks listed on stderr and exit status 1."""
+    import sys
+    fps = s.written / s.seconds if s.seconds > 0 and s.written else 0.0
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items())
+    where = f" on {s.workers} {s.executor} workers" + (f" ({len(s.hosts)} hosts)" if len(s.hosts) > 1 else "") \
+        if s.workers else ""
+    print(f"synth: wrote {s.written} frames ({s.skipped} already complete) to {s.out} in {s.seconds:.1f} s"
+          f" = {fps:.2f} frames/s{where}" + (f"; per frame ms: {stages}" if stages else ""))
+    if s.quarantined:
+        lost = sum(len(q["frames"]) for q in s.quarantined)
+        print(f"synth: FAILED: {len(s.quarantined)} task(s) quarantined after repeated failures, {lost} frame(s) "
+              f"not written (the index lists every complete frame; rerun to retry them):", file=sys.stderr)
+        for q in s.quarantined:
+            fr = q["frames"]
+            print(f"  {q['scene']} frames {fr[0]}-{fr[-1]} ({q['attempts']} attempts): {q['error']}", file=sys.stderr)
+        return 1
     return 0
 
 
-def _report(s) -> None:
-    fps = s.written / s.seconds if s.seconds > 0 and s.written else 0.0
-    stages = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items())
-    print(f"synth: wrote {s.written} frames ({s.skipped} already complete) to {s.out} in {s.seconds:.1f} s"
-          f" = {fps:.2f} frames/s" + (f"; per frame ms: {stages}" if stages else ""))
+def cmd_status(args) -> int:
+    from render_farm.status import read_status, format_status
+    st = read_status(Path(args.dir))
+    print(json.dumps(st, indent=1) if args.json else format_status(st))
+    return 0
 
 
 def cmd_preview(args) -> int:
@@ -127,7 +154,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", help="raster (default, fast), pyrender, blender")
     p.add_argument("--sensor", help="sensor model name (e.g. ideal, azure_kinect_nfov_unbinned)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--executor", default="local", choices=("local", "ray"),
+                   help="local: worker processes here (default); ray: Ray actors (a cluster with --address)")
+    p.add_argument("--address", help="Ray cluster to join: auto or HOST:PORT (default: start Ray here)")
+    p.add_argument("--batch", type=int, help="frames per task (default: up to one scene)")
+    p.add_argument("--recycle-frames", type=int, help="restart a worker after this many frames")
+    p.add_argument("--memory-limit-mb", type=float, help="restart a worker above this resident memory")
+    p.add_argument("--max-attempts", type=int, help="tries per task before it is quarantined (default 3)")
     p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("status", help="progress, throughput, ETA, workers and failures of a job (while it runs "
+                                      "or after)")
+    p.add_argument("dir")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("preview", help="contact sheet of a few frames with labels and pose axes")
     p.add_argument("spec")

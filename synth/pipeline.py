@@ -1,39 +1,35 @@
 """The main job: spec -> sampled frames -> render -> distort -> sensor -> DTTD-layout dataset.
 
 :class:`FrameProducer` makes one frame's :class:`~synth.dataset.FrameRecord` from
-``(scene, frame)`` alone, so any frame can be re-rendered by itself. :func:`generate` runs
-many frames on a pool of worker processes, each with one long-lived renderer; each worker
-writes its frames itself (atomically, meta last), and the main process tracks progress,
-then writes the per-scene metadata and the train/test lists. A rerun into the same folder
-skips complete frames; a folder holding other content is refused.
+``(scene, frame)`` alone, so any frame can be re-rendered by itself, by any process on any
+machine. :func:`generate` runs a job through the render farm (render_farm/: an executor's
+long-lived workers - local processes or Ray actors - write their frames themselves,
+atomically, meta last; a ledger in the folder records every task; the lists and scene metas
+are then assembled from what is on disk). A rerun into the same folder skips complete
+frames; a folder holding other content, or whose inputs changed, is refused.
 """
 
 from __future__ import annotations
 
-import json
-import multiprocessing as mp
-import os
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
 
-from synth import __version__
 from synth.assets import AssetLibrary
-from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord
+from synth.dataset.layout import FrameRecord
 from synth.render import create_renderer
 from synth.render.base import render_views
 from synth.sampling.frame import FrameSampler
-from synth.sampling.placement import asset_scales
 from synth.sampling.rng import frame_rng
 from synth.sensors import CleanFrame, create_sensor
 from synth.sensors.camera import Distorter
 from synth.errors import SynthError
 from synth.scene import Pass
-from synth.spec import Spec, content_fingerprint, parse_spec
+from synth.spec import Spec
 
 STAGES = ("sampling", "render", "distortion", "sensor", "encode", "write")
 
@@ -168,56 +164,8 @@ def _visible_fractions(ids: np.ndarray, amodal: dict[int, np.ndarray]) -> dict[i
 
 
 # --- the job ---------------------------------------------------------------------------------
-
-@dataclass
-class RunSummary:
-    written: int = 0
-    skipped: int = 0
-    seconds: float = 0.0
-    stage_ms: dict = field(default_factory=dict)
-    out: Path | None = None
-
-
-def plan_frames(spec: Spec, frames: int | None) -> list[tuple[int, int]]:
-    F = spec.dataset.frames_per_scene
-    total = spec.dataset.scenes * F
-    n = total if frames is None else min(frames, total)
-    return [(g // F, g % F) for g in range(n)]
-
-
-_WORKER: dict = {}
-
-
-def _init_worker(spec_json: str, name: str, out: str, threads: int):
-    os.environ["LP_NUM_THREADS"] = str(threads)   # llvmpipe: one thread per worker process
-    try:
-        import cv2
-        cv2.setNumThreads(threads)
-        spec = parse_spec(json.loads(spec_json), name)
-        _WORKER["producer"] = FrameProducer(spec, name)
-        _WORKER["writer"] = DTTDWriter(out)
-    except Exception as exc:  # reported on the first task, as one line
-        _WORKER["error"] = exc if isinstance(exc, SynthError) else SynthError(
-            f"{name}: backend {json.loads(spec_json)['backend']!r} failed to start in a worker: "
-            f"{type(exc).__name__}: {exc}")
-
-
-def _render_one(task: tuple[int, int]):
-    if "error" in _WORKER:
-        raise _WORKER["error"]
-    return _produce_and_write(_WORKER["producer"], _WORKER["writer"], *task)
-
-
-def _produce_and_write(producer: FrameProducer, writer: DTTDWriter, s: int, f: int):
-    t: dict = {}
-    rec = producer.produce(s, f, t)
-    t0 = time.perf_counter()
-    files = writer.encode(rec)
-    t1 = time.perf_counter()
-    writer.write_frame(rec, files)
-    t["encode"], t["write"] = t1 - t0, time.perf_counter() - t1
-    return s, f, rec.objects(), t
-
+# The run layer (executors, ledger, retries, finalising) lives in render_farm/; generate() is
+# its entry point for the CLI and library callers.
 
 def check_spec(spec: Spec, name: str) -> tuple[AssetLibrary, FrameSampler]:
     """Everything that can be checked without rendering: assets, textures, maps, backend, sensor."""
@@ -238,126 +186,47 @@ def check_spec(spec: Spec, name: str) -> tuple[AssetLibrary, FrameSampler]:
 
 
 def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
-             progress: bool = True) -> RunSummary:
-    out = Path(out)
-    library, sampler = check_spec(spec, name)    # before anything is written
-    writer = DTTDWriter(out)
-    fingerprint = {"content": content_fingerprint(spec), "spec": name, "synth": __version__,
-                   "spec_json": spec.model_dump(mode="json")}
-    if writer.claim(fingerprint):
-        writer.remove_stale_temporaries()       # left by a run that was killed mid-write
-    writer.write_classes(library.names)
-    scales = asset_scales(sampler.groups)
-    for a in library:
-        writer.write_object(a.name, a.mesh_path, a.points_path, a.info, scale=scales.get(a.id, 1.0))
-    cam = sampler.camera
-    writer.write_camera(camera_name(spec), cam.K, list(cam.distortion))
-
-    tasks = plan_frames(spec, frames)
-    todo = [t for t in tasks if not writer.is_complete(scene_name(spec, t[0]), t[1])]
-    summary = RunSummary(skipped=len(tasks) - len(todo), out=out)
-    objects_seen: dict[int, dict[int, list[int]]] = {}
-    pending = set(todo)
-    done = DTTDReader(out)
-    for s, f in tasks:
-        if (s, f) not in pending:
-            objects_seen.setdefault(s, {})[f] = done.meta(scene_name(spec, s), f)["objects"]
-    workers = workers or os.cpu_count() or 1
-    workers = max(1, min(workers, len(todo) or 1))
-    stage_times: dict[str, list[float]] = {k: [] for k in STAGES}
-    bar = _progress(len(tasks), summary.skipped, progress)
-    t_start = time.perf_counter()
+             progress: bool | Callable | None = True, executor: str = "local", address: str | None = None,
+             **options) -> "RunSummary":
+    """Render ``spec`` into ``out`` (resuming what is there). ``progress``: True for the CLI's bar
+    on stderr, a callable to receive :class:`render_farm.job.Progress` after each change, or
+    False/None. ``options``: batch, max_attempts, backoff_s, recycle_frames, memory_limit_mb
+    (see :func:`render_farm.job.run_job`). Quarantined tasks are in the summary (not raised)."""
+    from render_farm.job import run_job
+    callback = progress if callable(progress) else (_ProgressBar() if progress else None)
     try:
-        for s, f, objs, t in _run(spec, name, out, todo, workers, library):
-            objects_seen.setdefault(s, {})[f] = objs
-            for k, v in t.items():
-                stage_times.setdefault(k, []).append(v)
-            summary.written += 1
-            bar.update(1)
+        return run_job(spec, name, out, frames=frames, workers=workers, executor=executor, address=address,
+                       progress=callback, **options)
     finally:
-        bar.close()
-        summary.seconds = time.perf_counter() - t_start
-        _finish(spec, writer, tasks, objects_seen)
-    summary.stage_ms = {k: 1000 * float(np.median(v)) for k, v in stage_times.items() if v}
-    return summary
+        if isinstance(callback, _ProgressBar):
+            callback.close()
 
 
-def _run(spec, name, out, todo, workers, library):
-    if not todo:
-        return
-    if workers == 1:
-        producer, writer = FrameProducer(spec, name, library), DTTDWriter(out)
-        try:
-            for s, f in todo:
-                yield _produce_and_write(producer, writer, s, f)
-        finally:
-            producer.close()
-        return
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-    spec_json = json.dumps(spec.model_dump(mode="json"))
-    # A worker that fails to start (or dies) breaks the pool: the run stops with an error
-    # instead of hanging; complete frames stay, and a rerun resumes after them.
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                             initargs=(spec_json, name, str(out), 1)) as pool:
-        queue = iter(todo)
-        running = set()
-        try:
-            for task in queue:
-                running.add(pool.submit(_render_one, task))
-                if len(running) >= 2 * workers:
-                    done, running = wait(running, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        yield fut.result()
-            for fut in running:
-                yield fut.result()
-        except BrokenProcessPool:
-            raise SynthError("generate: a worker process died (out of memory, or the renderer failed to start); "
-                             "complete frames are kept - rerun the same command to resume") from None
-        except BaseException:               # Ctrl-C, an error in a frame: stop the workers now
-            for fut in running:
-                fut.cancel()
-            _stop_workers(pool)
-            raise
+class _ProgressBar:
+    """The CLI's consumer of progress: a tqdm bar on stderr."""
+
+    def __init__(self):
+        self.bar = None
+
+    def __call__(self, p) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+            self.bar = tqdm(total=p.total, initial=p.done, unit="frame", dynamic_ncols=True, file=sys.stderr,
+                            smoothing=0.1, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "
+                                                      "[{elapsed}<{remaining}, {rate_fmt}]{postfix}")
+        if p.done > self.bar.n:
+            self.bar.update(p.done - self.bar.n)
+        post = f"{p.workers} workers" + (f", {p.failed_tasks} retrying" if p.failed_tasks else "") + \
+            (f", {p.quarantined} quarantined" if p.quarantined else "")
+        self.bar.set_postfix_str(post, refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
-def _stop_workers(pool) -> None:
-    """Terminate a pool's worker processes (a frame being written is lost, never half-kept:
-    its files are temporaries until renamed, and the next run deletes them)."""
-    for proc in list(getattr(pool, "_processes", {}).values()):
-        proc.terminate()
-    pool.shutdown(wait=False, cancel_futures=True)
-
-
-def _finish(spec: Spec, writer: DTTDWriter, tasks, objects_seen) -> None:
-    """Scene metadata and lists for every complete, contiguous run of frames from 00000."""
-    train, test = [], []
-    F = spec.dataset.frames_per_scene
-    for s in sorted({s for s, _ in tasks}):
-        seen = objects_seen.get(s, {})
-        n = 0
-        while n < F and n in seen:
-            n += 1
-        if n == 0:
-            continue
-        sc = scene_name(spec, s)
-        objs = sorted({i for f in range(n) for i in seen[f]})
-        writer.write_scene_meta(sc, camera_name(spec), n, objs)
-        (test if is_test_scene(spec, s) else train).extend(f"{sc}/data/{f:05d}" for f in range(n))
-    writer.write_lists(train, test)
-
-
-class _NoBar:
-    def update(self, n):
-        pass
-
-    def close(self):
-        pass
-
-
-def _progress(total: int, done: int, enabled: bool):
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-    return tqdm(total=total, initial=done, unit="frame", dynamic_ncols=True, file=sys.stderr,
-                smoothing=0.1, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}, {rate_fmt}]")
+def __getattr__(name):           # RunSummary and plan_frames moved to render_farm.job
+    if name in ("RunSummary", "plan_frames", "Progress"):
+        import render_farm.job
+        return getattr(render_farm.job, name)
+    raise AttributeError(name)

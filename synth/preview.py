@@ -66,7 +66,8 @@ def _write_sheet(tiles: list[np.ndarray], out: Path, cols: int) -> None:
 
 
 def contact_sheet(spec: Spec, name: str, out: Path, n: int = 6, cols: int = 3, tile_w: int = 640) -> None:
-    from synth.pipeline import FrameProducer, plan_frames
+    from render_farm.job import plan_frames
+    from synth.pipeline import FrameProducer
     prod = FrameProducer(spec, name)
     tasks = plan_frames(spec, None)
     idx = np.linspace(0, len(tasks) - 1, min(n, len(tasks))).round().astype(int)

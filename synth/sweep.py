@@ -46,10 +46,12 @@ class SpecRun:
 
 
 def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
-             progress: bool = True, on_variant: Callable[[str, dict], None] | None = None,
-             on_run: Callable[[VariantRun], None] | None = None) -> SpecRun:
+             progress: bool | Callable = True, on_variant: Callable[[str, dict], None] | None = None,
+             on_run: Callable[[VariantRun], None] | None = None, **farm) -> SpecRun:
     """Render ``spec`` into ``out``; ``on_variant(label, values)`` is called before each sweep
-    variant starts and ``on_run(run)`` after each dataset is written."""
+    variant starts and ``on_run(run)`` after each dataset is written. ``progress``: True for the
+    CLI bar or a callable receiving :class:`render_farm.job.Progress`; ``farm``: executor, address,
+    batch, recycle_frames, memory_limit_mb, max_attempts, backoff_s (see :func:`synth.pipeline.generate`)."""
     if frames is not None and frames < 1:
         raise SynthError("--frames: must be >= 1")
     if workers is not None and workers < 1:
@@ -58,7 +60,8 @@ def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
     variants = expand(spec, name)
     result = SpecRun(out=out, sweep=bool(variants))
     if not variants:
-        run = VariantRun("", {}, generate(spec, name, out, frames=frames, workers=workers, progress=progress))
+        run = VariantRun("", {}, generate(spec, name, out, frames=frames, workers=workers, progress=progress,
+                                            **farm))
         result.runs.append(run)
         if on_run:
             on_run(run)
@@ -76,7 +79,7 @@ def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
         if on_variant:
             on_variant(label, values)
         run = VariantRun(label, values, generate(v, name, out / label, frames=frames, workers=workers,
-                                                 progress=progress))
+                                                 progress=progress, **farm))
         result.runs.append(run)
         if on_run:
             on_run(run)

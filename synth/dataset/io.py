@@ -1,22 +1,79 @@
 """Atomic file writes: a temporary file beside the target, then a rename.
 
-A reader never sees half a file; an interrupted write leaves only a hidden ``.tmp`` that the
-next run ignores and overwrites. A full disk or a missing permission becomes one SynthError
-line naming the file.
+A reader never sees half a file; an interrupted write leaves only a hidden temporary
+``.<name>.tmp.<host>.<pid>.<token>`` beside the target. The name says who wrote it, so a later
+run (on any machine sharing the folder) removes only temporaries whose writer is gone
+(:func:`temporary_owner_alive`), never the in-flight files of a live worker. A full disk or a
+missing permission becomes one SynthError line naming the file.
 """
 
 from __future__ import annotations
 
 import errno
 import os
+import re
+import secrets
 import shutil
+import socket
+import time
 from pathlib import Path
 
 from synth.errors import SynthError
 
 
+HOST = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:64] or "host"
+_TMP_RE = re.compile(r"^\.(?P<target>.+)\.tmp(?:\.(?P<host>[A-Za-z0-9_-]+)\.(?P<pid>\d+)\.(?P<token>[0-9a-f]+)"
+                     r"|(?P<oldpid>\d+))$")
+# A temporary written on another machine whose owner cannot be asked is stale after this long
+# (a frame's files are written in milliseconds; only a dead writer leaves one this old).
+REMOTE_STALE_S = 15 * 60
+
+
 def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp{os.getpid()}")
+    return path.with_name(f".{path.name}.tmp.{HOST}.{os.getpid()}.{secrets.token_hex(4)}")
+
+
+def parse_temporary(name: str) -> tuple[str, int] | None:
+    """(host, pid) of a temporary's writer from its file name; None if it is not a temporary.
+    Names of older versions (``.x.tmp<pid>``) are read as written on this host."""
+    m = _TMP_RE.match(name)
+    if m is None:
+        return None
+    if m.group("oldpid"):
+        return HOST, int(m.group("oldpid"))
+    return m.group("host"), int(m.group("pid"))
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:                                  # a zombie has exited: its files are orphans
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def temporary_owner_alive(path: Path, live: set[tuple[str, int]] = frozenset()) -> bool:
+    """Whether the process that is writing temporary ``path`` may still be running: on this host
+    asked by pid; on another host only ``live`` (host, pid) pairs known to the caller count,
+    else the file's age decides."""
+    owner = parse_temporary(path.name)
+    if owner is None:
+        return True
+    host, pid = owner
+    if host == HOST:
+        return pid_alive(pid)
+    if owner in live:
+        return True
+    try:
+        return time.time() - path.stat().st_mtime < REMOTE_STALE_S
+    except FileNotFoundError:
+        return False
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -19,9 +19,12 @@ The writer takes a :class:`FrameRecord`, whoever produced it: a renderer or a re
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import struct
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +33,8 @@ import cv2
 import numpy as np
 import yaml
 
-from synth.dataset.io import atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir
+from synth.dataset.io import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
+                              temporary_owner_alive)
 from synth.errors import SynthError
 
 CAM_SCALE = 0.001
@@ -71,6 +75,14 @@ class FrameRecord:
         }
         meta.update(self.extra)
         return meta
+
+
+def _input_path(key: str) -> str:
+    """An input file's name as the run record keys it ("bundled:objects/x/x.obj" or absolute)."""
+    if key.startswith("bundled:"):
+        from synth.assets.registry import BUNDLED
+        return str(BUNDLED / key[len("bundled:"):])
+    return key
 
 
 def frame_stem(frame: int) -> str:
@@ -149,10 +161,31 @@ class DTTDWriter:
         self.root = Path(root)
 
     # --- dataset level ----------------------------------------------------------------------
+    @contextmanager
+    def lock(self):
+        """Hold the folder's exclusive lock (``flock`` on the folder itself, so nothing is left
+        behind) for a run: a second run into the same folder is refused, however close their
+        starts. One line names the folder; the ledger says which run holds it."""
+        if self.root.exists() and not self.root.is_dir():
+            raise SynthError(f"{self.root}: output path exists and is not a folder")
+        ensure_dir(self.root)
+        fd = os.open(self.root, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise SynthError(f"{self.root}: another synth run is writing into this folder "
+                                 f"(see `synth status {self.root}`); wait for it or choose another --out") from None
+            yield
+        finally:
+            os.close(fd)
+
     def claim(self, fingerprint: dict) -> bool:
         """Take ownership of ``root`` for a run; True if resuming an earlier run of the same content.
 
-        A folder holding another spec's output (or anything else) is refused, never mixed.
+        Call it holding :meth:`lock`. A folder holding another spec's output (or anything else)
+        is refused, never mixed; so is one whose input files (``fingerprint["inputs"]``: key ->
+        sha256 of every model, texture and environment map) changed since, naming the file.
         """
         run = self.root / self.RUN_FILE
         if self.root.exists() and not self.root.is_dir():
@@ -165,6 +198,19 @@ class DTTDWriter:
             if old.get("content") != fingerprint.get("content"):
                 raise SynthError(f"{self.root}: holds the output of a different spec "
                                  f"({old.get('spec', '?')}, content {old.get('content')}); choose another --out")
+            before, now = old.get("inputs"), fingerprint.get("inputs")
+            if before is not None and now is not None and before != now:
+                changed = sorted(k for k in before.keys() & now.keys() if before[k] != now[k])
+                if changed:
+                    raise SynthError(f"{_input_path(changed[0])}: changed since {self.root} was written "
+                                     f"(sha256 {before[changed[0]][:12]} -> {now[changed[0]][:12]})"
+                                     + (f" with {len(changed) - 1} more file(s)" if len(changed) > 1 else "")
+                                     + "; restore it or choose another --out")
+                gone, new = sorted(before.keys() - now.keys()), sorted(now.keys() - before.keys())
+                raise SynthError(f"{_input_path((gone or new)[0])}: "
+                                 + ("no longer used" if gone else "newly used")
+                                 + f" by the spec since {self.root} was written; restore the inputs or choose "
+                                   "another --out")
             return True
         if self.root.is_dir() and any(p for p in self.root.iterdir() if not p.name.startswith(".")):
             raise SynthError(f"{self.root}: folder is not empty and was not written by synth; choose another --out")
@@ -172,11 +218,12 @@ class DTTDWriter:
         atomic_write_text(run, json.dumps(fingerprint, indent=1, sort_keys=True) + "\n")
         return False
 
-    def remove_stale_temporaries(self) -> int:
-        """Delete the hidden temporary files of writes that never finished (a killed run)."""
+    def remove_stale_temporaries(self, live: set[tuple[str, int]] = frozenset()) -> int:
+        """Delete the hidden temporary files of writes that never finished (a killed run) - only
+        those whose writer is gone; a live worker's in-flight files stay (see dataset/io.py)."""
         n = 0
         for p in self.root.rglob(".*.tmp*"):
-            if p.is_file():
+            if p.is_file() and parse_temporary(p.name) is not None and not temporary_owner_alive(p, live):
                 p.unlink(missing_ok=True)
                 n += 1
         return n

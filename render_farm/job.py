@@ -1,0 +1,371 @@
+"""The coordinator: one job (spec -> dataset folder) over an executor's workers.
+
+1. Check the spec (nothing is written for a bad one); take the folder's exclusive lock and
+   claim it (a folder of another spec, or whose input files changed, is refused); remove the
+   temporaries of writers that are gone; write classes, objects/ and cameras/.
+2. Plan: every frame of the set (or the first ``--frames``) not complete on disk, in tasks of
+   up to ``batch`` frames of one scene. Frames on disk are the truth; the ledger records how
+   they got there, so a rerun continues whatever executor ran before.
+3. Run: idle workers get tasks; a task that raises is retried after a backoff (1, 2, 4 ... s),
+   and quarantined after ``max_attempts``; a worker that dies is replaced and its task retried.
+   Frames a failed attempt completed are kept. Progress goes to a callback.
+4. Finalise from what is on disk (:func:`finalise`): lists and scene metas for every complete
+   frame in the folder, also when the run ends by an error or Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from render_farm.executors import Event, create_executor
+from render_farm.ledger import Ledger, TaskRow
+from render_farm.worker import FAULT_ENV, TaskSpec, WorkerConfig, parse_faults
+from synth import __version__
+from synth.errors import SynthError
+
+
+@dataclass
+class Progress:
+    """What a progress consumer (the CLI bar, the HTTP service) is told after each change."""
+
+    total: int                  # frames this run covers (complete ones included)
+    done: int                   # complete now
+    skipped: int                # already complete when the run started
+    written: int                # written by this run
+    failed_tasks: int           # tasks waiting for a retry
+    quarantined: int            # tasks given up
+    workers: int                # workers up
+    elapsed: float              # seconds since the run started
+    rate: float                 # frames written per second by this run
+    eta: float | None           # seconds left at that rate
+
+
+@dataclass
+class RunSummary:
+    written: int = 0
+    skipped: int = 0
+    seconds: float = 0.0
+    stage_ms: dict = field(default_factory=dict)
+    out: Path | None = None
+    executor: str = "local"
+    workers: int = 0
+    hosts: list[str] = field(default_factory=list)
+    quarantined: list[dict] = field(default_factory=list)   # scene, frames, attempts, error
+
+    @property
+    def ok(self) -> bool:
+        return not self.quarantined
+
+
+# --- inputs and the run record ---------------------------------------------------------------
+
+def input_files(library, sampler) -> list[Path]:
+    """Every file whose content decides the frames or objects/: each asset's model, material,
+    textures, points and model info; the background textures; the environment maps."""
+    files: list[Path] = []
+    for a in library:
+        files.append(a.mesh_path)
+        if a.mesh_path.suffix.lower() == ".obj":
+            mtl = a.mesh_path.with_suffix(".mtl")
+            if mtl.is_file():
+                files.append(mtl)
+                for line in mtl.read_text(errors="replace").splitlines():
+                    parts = line.split()
+                    if parts and parts[0].lower().startswith("map_") and (a.mesh_path.parent / parts[-1]).is_file():
+                        files.append(a.mesh_path.parent / parts[-1])
+        for extra in (a.points_path, a.mesh_path.parent / "model_info.json"):
+            if extra is not None and extra.is_file():
+                files.append(extra)
+    for pool in sampler.pools.values():
+        files.extend(pool)
+    files.extend(sampler.envs)
+    seen, out = set(), []
+    for f in files:
+        r = Path(f).resolve()
+        if r not in seen:
+            seen.add(r)
+            out.append(r)
+    return out
+
+
+def _input_key(path: Path) -> str:
+    from synth.assets.registry import BUNDLED
+    try:
+        return "bundled:" + path.relative_to(BUNDLED.resolve()).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def hash_inputs(files: list[Path]) -> dict[str, str]:
+    out = {}
+    for f in files:
+        h = hashlib.sha256()
+        with open(f, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+        out[_input_key(f)] = h.hexdigest()
+    return dict(sorted(out.items()))
+
+
+def run_fingerprint(spec, name: str, library, sampler) -> dict:
+    from synth.spec import content_fingerprint
+    return {"content": content_fingerprint(spec), "spec": name, "synth": __version__,
+            "spec_json": spec.model_dump(mode="json"), "inputs": hash_inputs(input_files(library, sampler))}
+
+
+# --- planning --------------------------------------------------------------------------------
+
+def plan_frames(spec, frames: int | None) -> list[tuple[int, int]]:
+    F = spec.dataset.frames_per_scene
+    total = spec.dataset.scenes * F
+    n = total if frames is None else min(frames, total)
+    return [(g // F, g % F) for g in range(n)]
+
+
+def default_batch(spec, todo: int, workers: int) -> int:
+    """Frames per task: a scene (the sampler's per-scene setup is then built once), at most
+    enough that every worker gets about four tasks (a short job still spreads)."""
+    per_worker = max(1, -(-todo // (4 * max(1, workers))))
+    return max(1, min(spec.dataset.frames_per_scene, per_worker, 32))
+
+
+def plan_tasks(todo: list[tuple[int, int]], batch: int) -> list[tuple[int, list[int]]]:
+    tasks: list[tuple[int, list[int]]] = []
+    for s, f in todo:
+        if tasks and tasks[-1][0] == s and len(tasks[-1][1]) < batch:
+            tasks[-1][1].append(f)
+        else:
+            tasks.append((s, [f]))
+    return tasks
+
+
+# --- finalising from disk --------------------------------------------------------------------
+
+def finalise(root: str | Path, spec, ledger: Ledger | None = None) -> tuple[int, int]:
+    """Lists and ``scene_meta.yaml`` for every complete frame in the folder (any writer, any
+    run): lists name every complete frame; a scene's ``num_frames`` counts its complete frames
+    from 00000 without a gap. Objects come from the ledger, else from each frame's meta.
+    Returns (scenes, frames) indexed."""
+    from synth.dataset.layout import DTTDWriter
+    from synth.pipeline import camera_name, is_test_scene
+    writer = DTTDWriter(root)
+    known = ledger.frame_objects() if ledger is not None else {}
+    prefix = spec.dataset.name + "_"
+    data = Path(root) / "data"
+    train, test = [], []
+    n_frames = n_scenes = 0
+    scenes = sorted(p.name for p in data.iterdir() if p.is_dir()) if data.is_dir() else []
+    for sc in scenes:
+        tail = sc[len(prefix):]
+        if not (sc.startswith(prefix) and len(tail) == 5 and tail.isdigit()):
+            continue
+        fdir = writer.frame_dir(sc)
+        complete = sorted(int(p.name[:5]) for p in fdir.glob("[0-9][0-9][0-9][0-9][0-9]_meta.json"))
+        if not complete:
+            continue
+        objs: set[int] = set()
+        for f in complete:
+            o = known.get((sc, f))
+            if o is None:
+                o = json.loads((fdir / f"{f:05d}_meta.json").read_text())["objects"]
+            objs.update(int(i) for i in o)
+        n = 0
+        while n < len(complete) and complete[n] == n:
+            n += 1
+        writer.write_scene_meta(sc, camera_name(spec), n, sorted(objs))
+        (test if is_test_scene(spec, int(tail)) else train).extend(f"{sc}/data/{f:05d}" for f in complete)
+        n_scenes += 1
+        n_frames += len(complete)
+    writer.write_lists(train, test)
+    return n_scenes, n_frames
+
+
+def _frames_on_disk(writer, scene_name: str, frames: list[int]) -> list[dict]:
+    """Ledger entries for frames complete on disk (read back: objects and file hashes)."""
+    out = []
+    d = writer.frame_dir(scene_name)
+    for f in frames:
+        if not writer.is_complete(scene_name, f):
+            continue
+        stem = f"{f:05d}"
+        files = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.glob(f"{stem}_*"))}
+        objects = json.loads((d / f"{stem}_meta.json").read_text())["objects"]
+        out.append({"scene": scene_name, "frame": f, "objects": objects, "files": files})
+    return out
+
+
+# --- the job ---------------------------------------------------------------------------------
+
+def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
+            executor: str = "local", address: str | None = None, batch: int | None = None,
+            max_attempts: int = 3, backoff_s: float = 1.0, recycle_frames: int | None = None,
+            memory_limit_mb: float | None = None,
+            progress: Callable[[Progress], None] | None = None) -> RunSummary:
+    from synth.dataset.io import HOST
+    from synth.dataset.layout import DTTDWriter
+    from synth.pipeline import STAGES, camera_name, check_spec, scene_name
+    from synth.sampling.placement import asset_scales
+    out = Path(out)
+    if max_attempts < 1:
+        raise SynthError("--max-attempts: must be >= 1")
+    library, sampler = check_spec(spec, name)    # before anything is written
+    ex = create_executor(executor, address)      # an unknown executor is refused before writing too
+    writer = DTTDWriter(out)
+    fingerprint = run_fingerprint(spec, name, library, sampler)
+    with writer.lock():
+        writer.claim(fingerprint)
+        writer.remove_stale_temporaries()       # only those whose writer is gone
+        writer.write_classes(library.names)
+        scales = asset_scales(sampler.groups)
+        for a in library:
+            writer.write_object(a.name, a.mesh_path, a.points_path, a.info, scale=scales.get(a.id, 1.0))
+        cam = sampler.camera
+        writer.write_camera(camera_name(spec), cam.K, list(cam.distortion))
+
+        planned = plan_frames(spec, frames)
+        todo = [t for t in planned if not writer.is_complete(scene_name(spec, t[0]), t[1])]
+        summary = RunSummary(skipped=len(planned) - len(todo), out=out, executor=executor)
+        ledger = Ledger.open(out)
+        try:
+            ledger.set_meta(fingerprint=json.dumps(fingerprint, sort_keys=True), spec=name, out=str(out.resolve()))
+            run = ledger.start_run(executor, address, HOST, os.getpid(), len(planned), summary.skipped)
+            state, status = "interrupted", 130
+            try:
+                _dispatch(spec, name, out, ex, ledger, run, todo, workers, batch, max_attempts, backoff_s,
+                          recycle_frames, memory_limit_mb, progress, summary, len(planned))
+                state, status = ("done", 0) if summary.ok else ("failed", 1)
+            except SynthError:
+                state, status = "interrupted", 2
+                raise
+            finally:
+                try:
+                    finalise(out, spec, ledger)
+                finally:
+                    ledger.finish_run(run, state, status)
+        finally:
+            ledger.close(checkpoint=True)
+    times = summary.__dict__.pop("_stage_times", {})
+    summary.stage_ms = {k: 1000 * float(np.median(times[k])) for k in STAGES if times.get(k)}
+    return summary
+
+
+def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, workers, batch, max_attempts, backoff_s,
+              recycle_frames, memory_limit_mb, progress, summary: RunSummary, total: int) -> None:
+    from synth.dataset.layout import DTTDWriter
+    from synth.pipeline import scene_name
+    writer = DTTDWriter(out)
+    t_start = time.perf_counter()
+    stage_times: dict[str, list[float]] = {}
+    summary._stage_times = stage_times
+    n_quarantined = 0
+
+    def report(n_workers: int, failed: int) -> None:
+        if progress is None:
+            return
+        el = time.perf_counter() - t_start
+        rate = summary.written / el if el > 0 else 0.0
+        left = total - summary.skipped - summary.written
+        progress(Progress(total, summary.skipped + summary.written, summary.skipped, summary.written, failed,
+                          n_quarantined, n_workers, el, rate, left / rate if rate > 0 else None))
+
+    if not todo:
+        report(0, 0)
+        summary.seconds = 0.0
+        return
+    cfg = WorkerConfig(json.dumps(spec.model_dump(mode="json")), name, str(out),
+                       faults=parse_faults(os.environ.get(FAULT_ENV)))
+    want = max(1, min(workers or os.cpu_count() or 1, len(todo)))
+    b = batch or default_batch(spec, len(todo), want)
+    rows = ledger.add_tasks(run, [(s, scene_name(spec, s), fs) for s, fs in plan_tasks(todo, b)])
+    tasks = {t.id: t for t in rows}
+    queue: deque[TaskRow] = deque(rows)
+    retry: list[tuple[float, TaskRow]] = []
+    idle: list[str] = []
+    up: dict[str, Event] = {}
+    in_flight: dict[int, str] = {}
+    try:
+        n = ex.start(cfg, want, recycle_frames, memory_limit_mb)
+        ledger.set_run_workers(run, n)
+        summary.workers = n
+        report(0, 0)
+        while queue or retry or in_flight:
+            now = time.time()
+            for item in [r for r in retry if r[0] <= now]:
+                retry.remove(item)
+                queue.append(item[1])
+            while idle and queue:
+                t, w = queue.popleft(), idle.pop(0)
+                ledger.task_started(t, w, up[w].host, up[w].pid)
+                in_flight[t.id] = w
+                ex.submit(w, TaskSpec(t.id, t.scene, list(t.frames)))
+            wait = 0.5 if not retry else max(0.01, min(0.5, min(r[0] for r in retry) - time.time()))
+            events = ex.poll(wait)
+            for ev in events:
+                if ev.kind == "ready":
+                    up[ev.worker] = ev
+                    idle.append(ev.worker)
+                    ledger.worker_up(run, ev.worker, ex.name, ev.host, ev.pid, ev.device)
+                    if ev.host and ev.host not in summary.hosts:
+                        summary.hosts.append(ev.host)
+                    continue
+                task = tasks.get(ev.task) if ev.task is not None else None
+                if task is not None:
+                    in_flight.pop(task.id, None)
+                if ev.kind == "done":
+                    res = ev.result
+                    ledger.frames_written(run, task.id, ev.worker, res.host, res.frames)
+                    ledger.task_done(task, len(res.frames), ev.worker, res.rss_mb)
+                    summary.written += len(res.frames)
+                    for t in res.timings:
+                        for k, v in t.items():
+                            stage_times.setdefault(k, []).append(v)
+                    if ev.retired:
+                        ledger.worker_down(ev.worker, "retired", ev.retired)
+                        up.pop(ev.worker, None)
+                    else:
+                        idle.append(ev.worker)
+                    continue
+                # "failed" (the task raised) or "lost" (the worker died)
+                if ev.kind == "lost":
+                    ledger.worker_down(ev.worker, "lost", ev.error or "died")
+                    up.pop(ev.worker, None)
+                    if ev.worker in idle:
+                        idle.remove(ev.worker)
+                else:
+                    idle.append(ev.worker)
+                if task is None:
+                    continue
+                if ev.kind == "failed" and ev.fatal:
+                    raise SynthError(ev.error)
+                kept = _frames_on_disk(writer, task.scene_name, task.frames)
+                if kept:                     # frames the failed attempt completed stay
+                    ledger.frames_written(run, task.id, ev.worker, up.get(ev.worker, ev).host, kept)
+                    summary.written += len(kept)
+                    done_f = {k["frame"] for k in kept}
+                    ledger.task_pending(task, [f for f in task.frames if f not in done_f])
+                if not task.frames:
+                    ledger.task_done(task, len(kept), ev.worker, None)
+                    continue
+                if task.attempts >= max_attempts:
+                    ledger.task_failed(task, ev.error, True, 0)
+                    n_quarantined += 1
+                else:
+                    at = time.time() + backoff_s * 2 ** (task.attempts - 1)
+                    ledger.task_failed(task, ev.error, False, at)
+                    retry.append((at, task))
+            if events:
+                report(len(up), len(retry))
+    finally:
+        ex.shutdown()
+        summary.seconds = time.perf_counter() - t_start
+    summary.quarantined = ledger.quarantined(run)

@@ -1,0 +1,239 @@
+"""The job ledger: an SQLite database (WAL mode) in the output folder, ``synth_ledger.sqlite``.
+
+It is the durable record of a job: every task (a batch of frames of one scene), its state and
+attempts, every frame written (by which worker on which host, with the sha256 of each file) and
+every worker. Only the coordinator writes it; any other process may read it while a job runs
+(``synth status``, the HTTP service): WAL mode lets readers see the last committed state without
+blocking the writer. Readers on the coordinator's host only - SQLite's WAL needs shared memory,
+so the ledger is not for network filesystems; workers on other machines never touch it.
+
+Schema (version 1; ``meta.schema_version``) - a stable contract for other readers:
+
+``meta(key, value)``
+    ``schema_version``, ``fingerprint`` (the run record, JSON), ``spec`` (spec name),
+    ``out`` (dataset folder).
+``runs(id, started, finished, executor, address, host, pid, workers, planned, skipped, state,
+exit_status)``
+    One row per ``synth generate`` into the folder. ``state``: ``running``, ``done``,
+    ``failed`` (tasks quarantined), ``interrupted`` (an error or Ctrl-C), or ``running`` left
+    behind by a killed coordinator (``pid`` is no longer alive). ``planned``: frames this run
+    asked for; ``skipped``: those already complete when it started. Times are Unix seconds.
+``tasks(id, run, scene, scene_name, frames, state, attempts, not_before, worker, host, pid,
+started, finished, frames_done, error)``
+    ``frames``: JSON list of frame indices. ``state``: ``pending``, ``running`` (``worker``,
+    ``host``, ``pid``, ``started``), ``done`` (``frames_done``), ``failed`` (``error``; retried at
+    ``not_before``, exponential backoff) or ``quarantined`` (failed ``attempts`` times; the job
+    exits non-zero listing it).
+``attempts(task, attempt, worker, host, started, finished, error)``
+    Every try of every task; ``error`` NULL for a success.
+``frames(scene, frame, run, task, worker, host, written, objects, files)``
+    Every complete frame known to the ledger: ``objects`` the JSON list of ids in its label
+    image, ``files`` JSON ``{file name: sha256}``.
+``workers(id, run, executor, host, pid, device, started, last_seen, frames, rss_mb, state,
+reason)``
+    ``state``: ``starting``, ``idle``, ``busy``, ``retired`` (recycled: ``reason`` says frames or
+    memory), ``lost`` (died; its task is retried) or ``stopped``.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+LEDGER_FILE = "synth_ledger.sqlite"
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS runs (
+    id INTEGER PRIMARY KEY, started REAL NOT NULL, finished REAL, executor TEXT NOT NULL, address TEXT,
+    host TEXT NOT NULL, pid INTEGER NOT NULL, workers INTEGER, planned INTEGER NOT NULL,
+    skipped INTEGER NOT NULL, state TEXT NOT NULL, exit_status INTEGER);
+CREATE TABLE IF NOT EXISTS tasks (
+    id INTEGER PRIMARY KEY, run INTEGER NOT NULL, scene INTEGER NOT NULL, scene_name TEXT NOT NULL,
+    frames TEXT NOT NULL, state TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0,
+    not_before REAL NOT NULL DEFAULT 0, worker TEXT, host TEXT, pid INTEGER, started REAL, finished REAL,
+    frames_done INTEGER NOT NULL DEFAULT 0, error TEXT);
+CREATE INDEX IF NOT EXISTS tasks_state ON tasks (run, state);
+CREATE TABLE IF NOT EXISTS attempts (
+    task INTEGER NOT NULL, attempt INTEGER NOT NULL, worker TEXT, host TEXT, started REAL, finished REAL,
+    error TEXT, PRIMARY KEY (task, attempt));
+CREATE TABLE IF NOT EXISTS frames (
+    scene TEXT NOT NULL, frame INTEGER NOT NULL, run INTEGER, task INTEGER, worker TEXT, host TEXT,
+    written REAL, objects TEXT NOT NULL, files TEXT NOT NULL, PRIMARY KEY (scene, frame));
+CREATE TABLE IF NOT EXISTS workers (
+    id TEXT PRIMARY KEY, run INTEGER NOT NULL, executor TEXT NOT NULL, host TEXT, pid INTEGER, device TEXT,
+    started REAL NOT NULL, last_seen REAL NOT NULL, frames INTEGER NOT NULL DEFAULT 0, rss_mb REAL,
+    state TEXT NOT NULL, reason TEXT);
+"""
+
+
+@dataclass
+class TaskRow:
+    id: int
+    scene: int
+    scene_name: str
+    frames: list[int]
+    attempts: int
+
+
+class Ledger:
+    """The coordinator's handle (reads and writes); :meth:`open_readonly` for other processes."""
+
+    def __init__(self, path: Path, conn: sqlite3.Connection):
+        self.path = path
+        self.db = conn
+
+    @classmethod
+    def open(cls, root: str | Path) -> "Ledger":
+        path = Path(root) / LEDGER_FILE
+        conn = sqlite3.connect(path, timeout=30, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=NORMAL")
+        conn.executescript(_SCHEMA)
+        conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        return cls(path, conn)
+
+    @classmethod
+    def open_readonly(cls, root: str | Path) -> "Ledger | None":
+        path = Path(root) / LEDGER_FILE
+        if not path.is_file():
+            return None
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=30, isolation_level=None)
+        conn.row_factory = sqlite3.Row
+        return cls(path, conn)
+
+    def close(self, checkpoint: bool = False) -> None:
+        """``checkpoint``: fold the WAL back in and leave one file (the job is over)."""
+        if checkpoint:
+            try:
+                self.db.execute("PRAGMA journal_mode=DELETE")
+            except sqlite3.OperationalError:      # a reader holds it open: stays in WAL, still fine
+                pass
+        self.db.close()
+
+    # --- writes (coordinator) ------------------------------------------------------------------
+    def _tx(self):
+        return _Tx(self.db)
+
+    def set_meta(self, **values) -> None:
+        with self._tx():
+            for k, v in values.items():
+                self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)",
+                                (k, v if isinstance(v, str) else json.dumps(v, sort_keys=True)))
+
+    def start_run(self, executor: str, address: str | None, host: str, pid: int, planned: int, skipped: int) -> int:
+        with self._tx():
+            # a task left 'running' by a coordinator that died is not running any more
+            self.db.execute("UPDATE tasks SET state='pending', worker=NULL, host=NULL, pid=NULL "
+                            "WHERE state IN ('running', 'pending', 'failed')")
+            self.db.execute("UPDATE workers SET state='stopped', reason='coordinator gone' "
+                            "WHERE state IN ('starting', 'idle', 'busy')")
+            self.db.execute("UPDATE runs SET state='interrupted' WHERE state='running'")
+            cur = self.db.execute("INSERT INTO runs (started, executor, address, host, pid, planned, skipped, state) "
+                                  "VALUES (?, ?, ?, ?, ?, ?, ?, 'running')",
+                                  (time.time(), executor, address, host, pid, planned, skipped))
+            return int(cur.lastrowid)
+
+    def set_run_workers(self, run: int, workers: int) -> None:
+        with self._tx():
+            self.db.execute("UPDATE runs SET workers=? WHERE id=?", (workers, run))
+
+    def finish_run(self, run: int, state: str, exit_status: int) -> None:
+        with self._tx():
+            self.db.execute("UPDATE runs SET finished=?, state=?, exit_status=? WHERE id=?",
+                            (time.time(), state, exit_status, run))
+            self.db.execute("UPDATE workers SET state='stopped' WHERE run=? AND state IN ('starting','idle','busy')",
+                            (run,))
+
+    def add_tasks(self, run: int, tasks: list[tuple[int, str, list[int]]]) -> list[TaskRow]:
+        rows = []
+        with self._tx():
+            for scene, name, frames in tasks:
+                cur = self.db.execute("INSERT INTO tasks (run, scene, scene_name, frames, state) "
+                                      "VALUES (?, ?, ?, ?, 'pending')", (run, scene, name, json.dumps(frames)))
+                rows.append(TaskRow(int(cur.lastrowid), scene, name, list(frames), 0))
+        return rows
+
+    def task_started(self, task: TaskRow, worker: str, host: str | None, pid: int | None) -> None:
+        now = time.time()
+        with self._tx():
+            self.db.execute("UPDATE tasks SET state='running', attempts=attempts+1, worker=?, host=?, pid=?, "
+                            "started=?, error=NULL WHERE id=?", (worker, host, pid, now, task.id))
+            self.db.execute("INSERT OR REPLACE INTO attempts (task, attempt, worker, host, started) "
+                            "VALUES (?, ?, ?, ?, ?)", (task.id, task.attempts + 1, worker, host, now))
+            self.db.execute("UPDATE workers SET state='busy', last_seen=? WHERE id=?", (now, worker))
+        task.attempts += 1
+
+    def frames_written(self, run: int, task: int | None, worker: str | None, host: str | None,
+                       frames: list[dict]) -> None:
+        """``frames``: dicts with scene, frame, objects, files (name -> sha256)."""
+        now = time.time()
+        with self._tx():
+            for fr in frames:
+                self.db.execute("INSERT OR REPLACE INTO frames VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                                (fr["scene"], fr["frame"], run, task, worker, host, fr.get("written", now),
+                                 json.dumps(fr["objects"]), json.dumps(fr["files"], sort_keys=True)))
+
+    def task_done(self, task: TaskRow, frames_done: int, worker: str, rss_mb: float | None) -> None:
+        now = time.time()
+        with self._tx():
+            self.db.execute("UPDATE tasks SET state='done', finished=?, frames_done=? WHERE id=?",
+                            (now, frames_done, task.id))
+            self.db.execute("UPDATE attempts SET finished=? WHERE task=? AND attempt=?", (now, task.id, task.attempts))
+            self.db.execute("UPDATE workers SET state='idle', last_seen=?, frames=frames+?, rss_mb=COALESCE(?, rss_mb) "
+                            "WHERE id=?", (now, frames_done, rss_mb, worker))
+
+    def task_failed(self, task: TaskRow, error: str, quarantine: bool, retry_at: float) -> None:
+        now = time.time()
+        with self._tx():
+            self.db.execute("UPDATE tasks SET state=?, finished=?, error=?, not_before=? WHERE id=?",
+                            ("quarantined" if quarantine else "failed", now, error, retry_at, task.id))
+            self.db.execute("UPDATE attempts SET finished=?, error=? WHERE task=? AND attempt=?",
+                            (now, error, task.id, task.attempts))
+
+    def task_pending(self, task: TaskRow, frames: list[int]) -> None:
+        with self._tx():
+            self.db.execute("UPDATE tasks SET state='pending', frames=? WHERE id=?", (json.dumps(frames), task.id))
+        task.frames = list(frames)
+
+    def worker_up(self, run: int, worker: str, executor: str, host: str | None, pid: int | None,
+                  device: str | None) -> None:
+        now = time.time()
+        with self._tx():
+            self.db.execute("INSERT OR REPLACE INTO workers (id, run, executor, host, pid, device, started, last_seen, "
+                            "state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'idle')",
+                            (worker, run, executor, host, pid, device, now, now))
+
+    def worker_down(self, worker: str, state: str, reason: str) -> None:
+        with self._tx():
+            self.db.execute("UPDATE workers SET state=?, reason=?, last_seen=? WHERE id=?",
+                            (state, reason, time.time(), worker))
+
+    # --- reads (anyone) ------------------------------------------------------------------------
+    def meta(self) -> dict:
+        return {k: v for k, v in self.db.execute("SELECT key, value FROM meta")}
+
+    def frame_objects(self) -> dict[tuple[str, int], list[int]]:
+        return {(s, f): json.loads(o) for s, f, o in self.db.execute("SELECT scene, frame, objects FROM frames")}
+
+    def quarantined(self, run: int) -> list[dict]:
+        cur = self.db.execute("SELECT scene_name, frames, attempts, error FROM tasks WHERE run=? AND state='quarantined' "
+                              "ORDER BY id", (run,))
+        return [{"scene": s, "frames": json.loads(f), "attempts": a, "error": e} for s, f, a, e in cur]
+
+
+class _Tx:
+    """BEGIN IMMEDIATE ... COMMIT: each ledger update is one atomic transaction."""
+
+    def __init__(self, db: sqlite3.Connection):
+        self.db = db
+
+    def __enter__(self):
+        self.db.execute("BEGIN IMMEDIATE")
+
+    def __exit__(self, exc_type, *_):
+        self.db.execute("ROLLBACK" if exc_type else "COMMIT")
