@@ -44,8 +44,9 @@ def _env() -> dict:
 
 
 def digest(root: Path) -> dict[str, str]:
+    # the job ledger (render_farm/ledger.py) records times, hosts and pids: not output bytes
     return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+            for p in sorted(root.rglob("*")) if p.is_file() and not p.name.startswith("synth_ledger.sqlite")}
 
 
 def digest_file(backend: str) -> Path:
