@@ -138,7 +138,7 @@ class ModelRenderer:
                                     np.asarray(poses[i], float), scale=self.models[i].scale)
                      for k, i in enumerate(ids))
         scene = FrameScene(0, 0, 0, cam, np.eye(4), objs, (), (), Environment(None))
-        out = self._renderer.render(scene, d.source, passes=frozenset({"no_rgb"}))
+        out = self._renderer.render(scene, d.source, passes=frozenset())      # depth and ids, no colour
         lut = np.zeros(len(ids) + 1, np.uint16)
         lut[1:] = ids
         inst = d.nearest(out.ids)
