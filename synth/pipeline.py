@@ -64,7 +64,7 @@ class FrameProducer:
         self.library = library or load_library(spec, name)
         self.sampler = FrameSampler(spec, self.library, name)
         self.distorter = Distorter(self.sampler.camera)
-        self.sensor = create_sensor(spec.sensor.name, **spec.sensor.params)
+        self.sensor = create_sensor(spec.sensor.name, spec.sensor.params)
         self.renderer = create_renderer(spec.backend, settings=spec.render, znear=spec.camera.znear,
                                         zfar=spec.camera.zfar)
         self.gl_context = self.renderer.gl_context()    # shared with the sensor where the backend has one
@@ -179,7 +179,7 @@ def check_spec(spec: Spec, name: str) -> tuple[AssetLibrary, FrameSampler]:
         raise SynthError(f"{name}: sensor.name: unknown sensor {spec.sensor.name!r} "
                          f"(choose from {', '.join(SENSORS)})")
     try:
-        create_sensor(spec.sensor.name, **spec.sensor.params)
+        create_sensor(spec.sensor.name, spec.sensor.params)
     except SynthError as exc:
         raise SynthError(f"{name}: {exc}") from None
     return library, sampler

@@ -115,5 +115,5 @@ def test_orbit_blur_end_to_end_and_errors(tmp_path):
     assert mb["shutter"] == 0.3 and mb["max_px"] > 5
     grad = lambda im: np.abs(np.diff(im, axis=1)).mean()
     assert grad(img1) < 0.8 * grad(img0)                    # visibly smeared
-    with pytest.raises(SynthError, match=r"^sensor\.params\.motion_blur_shutter: must be in \[0, 1\]"):
+    with pytest.raises(SynthError, match=r"^sensor\.params\.motion_blur_shutter: input should be less than or equal to 1, got 1\.5"):
         create_sensor("azure_kinect_nfov_unbinned", motion_blur_shutter=1.5)

@@ -240,15 +240,15 @@ def test_occlusion_shadow_grows_with_gap_and_baseline(renderer):
 def test_registry_and_parameter_errors():
     for name in list(MODES) + ["ideal", "iphone_lidar"]:
         assert name in SENSORS
-    with pytest.raises(SynthError, match=r"^sensor\.params\.nope: unknown parameter"):
+    with pytest.raises(SynthError, match=r"^sensor\.params\.nope: unknown field"):
         create_sensor("azure_kinect_nfov_unbinned", nope=1)
-    with pytest.raises(SynthError, match=r"^sensor\.params\.sigma_1m_mm: expected a number"):
+    with pytest.raises(SynthError, match=r"^sensor\.params\.sigma_1m_mm: input should be a valid number"):
         create_sensor("azure_kinect_wfov_binned", sigma_1m_mm="high")
-    with pytest.raises(SynthError, match=r"^sensor\.params\.edge_gap_m: must be > 0"):
+    with pytest.raises(SynthError, match=r"^sensor\.params\.edge_gap_m: input should be greater than 0"):
         create_sensor("azure_kinect_nfov_binned", edge_gap_m=0)
-    with pytest.raises(SynthError, match=r"^sensor\.params\.mixed_depth: expected one of dominant, phase_mix"):
+    with pytest.raises(SynthError, match=r"^sensor\.params\.mixed_depth: input should be 'dominant' or 'phase_mix'"):
         create_sensor("azure_kinect_nfov_unbinned", mixed_depth="average")
-    with pytest.raises(SynthError, match=r"^sensor\.params\.t_colour_depth: expected a list of 3"):
+    with pytest.raises(SynthError, match=r"^sensor\.params\.t_colour_depth: list should have at least 3 items"):
         create_sensor("azure_kinect_nfov_unbinned", t_colour_depth=[1, 2])
     with pytest.raises(SynthError, match=r"^sensor\.params\.R_colour_depth: not a rotation"):
         create_sensor("azure_kinect_nfov_unbinned", R_colour_depth=[[1, 0, 0], [0, 1, 0], [0, 0, 2]])
@@ -256,7 +256,7 @@ def test_registry_and_parameter_errors():
         create_sensor("azure_kinect_nfov_unbinned", calibration_file="/nonexistent.json")
     with pytest.raises(SynthError, match=r"^sensor\.params\.upsample"):
         create_sensor("iphone_lidar", upsample="cubic")
-    with pytest.raises(SynthError, match=r"^sensor\.params\.depth_camera\.fx: expected a positive number"):
+    with pytest.raises(SynthError, match=r"^sensor\.params\.depth_camera\.fx: input should be greater than 0"):
         create_sensor("azure_kinect_nfov_unbinned", depth_camera={"fx": -1})
     s = create_sensor("azure_kinect_nfov_unbinned", depth_camera={"fx": 500.0, "distortion": []})
     assert s.depth_camera.fx == 500.0 and s.depth_camera.is_pinhole and s.geometry.mask.any()

@@ -222,6 +222,6 @@ def test_cli_sensor_report(tmp_path):
     bad = synth("sensor-report", "--sensor", "azure_kinect_nfov_unbinned", "--out", tmp_path / "x",
                 "--params", '{"sigma_1m_mm": "x"}', check=False)
     assert bad.returncode == 2
-    assert bad.stderr.strip().splitlines() == ["synth: error: sensor.params.sigma_1m_mm: expected a number, got 'x'"]
+    assert bad.stderr.strip().splitlines() == ["synth: error: sensor.params.sigma_1m_mm: input should be a valid number, got 'x'"]
     bad = synth("sensor-report", "--sensor", "nope", "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "unknown sensor" in bad.stderr

@@ -53,11 +53,11 @@ def test_sensor_param_errors_in_a_spec(tmp_path):
     p = synth("validate", spec, check=False)
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "sensor.params.sigma_1m_mm: must be > 0" in lines[0], p.stderr
+    assert len(lines) == 1 and "sensor.params.sigma_1m_mm: input should be greater than 0, got -1" in lines[0], p.stderr
     spec = write_spec(tmp_path / "bad2.yaml", {"sensor": {"name": "azure_kinect_nfov_unbinned",
                                                           "params": {"no_such": 1}}})
     p = synth("validate", spec, check=False)
-    assert p.returncode == 2 and "sensor.params.no_such: unknown parameter" in p.stderr
+    assert p.returncode == 2 and "sensor.params.no_such: unknown field" in p.stderr
 
 
 def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):

@@ -15,18 +15,20 @@ defaults and their sources are listed in ``synth/sensors/README.md``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, Literal, Optional
 
 import cv2
 import numpy as np
+from pydantic import Field, field_validator
 
 from synth.errors import SynthError
 from synth.scene import FrameScene, Pass, View
 from synth.sensors.base import CleanFrame, SensorOutput, depth_to_mm
 from synth.sensors.calibration import DEPTH_MODE_INFO, default_calibration, load_calibration
 from synth.sensors.camera import CameraModel
-from synth.sensors.params import resolve
+from synth.sensors.params import SensorParams, lax, validate_params, with_defaults
 from synth.sensors.rgb import RGBParams, apply_rgb
-from synth.sensors.tof import REFERENCE_REFLECTIVITY, DepthGeometry, ToFParams, depth_geometry, resample, simulate_tof
+from synth.sensors.tof import ANCHOR_RANGE_MAX_M, DepthGeometry, ToFParams, depth_geometry, resample, simulate_tof
 
 # Published per-mode figures (Microsoft hardware specification; shared/reference/azure-kinect.md).
 MODES = {
@@ -36,29 +38,60 @@ MODES = {
     "wfov_unbinned": dict(min_range_m=0.25, range_max_m=2.21, exposure_ms=20.3, mask="circle", fov=(120, 120)),
 }
 
-RGB_DEFAULTS = {
-    "rgb_effects": True, "full_well_e": 6000.0, "read_noise_e": 3.0, "light_ref": 1.25, "max_gain": 8.0,
-    "exposure_jitter": 0.05, "wb_jitter": 0.03, "motion_blur_px": 0.0, "motion_blur_angle_deg": None,
-    "motion_blur_shutter": 0.0,
-    "jpeg_quality": 0, "preset_gain": None,
-}
-RGB_KINDS = {"motion_blur_angle_deg": float, "jpeg_quality": int, "preset_gain": "dict"}
+Finite = Annotated[float, Field(ge=-1e6, le=1e6)]
 
 
-def rgb_params(p: dict) -> RGBParams:
-    if p["jpeg_quality"] and not 1 <= p["jpeg_quality"] <= 100:
-        raise SynthError(f"sensor.params.jpeg_quality: must be 0 (off) or 1..100, got {p['jpeg_quality']}")
-    if not 0.0 <= p["motion_blur_shutter"] <= 1.0:
-        raise SynthError(f"sensor.params.motion_blur_shutter: must be in [0, 1] (a fraction of the frame "
-                         f"interval), got {p['motion_blur_shutter']}")
-    if p["motion_blur_px"] < 0:
-        raise SynthError(f"sensor.params.motion_blur_px: must be >= 0, got {p['motion_blur_px']}")
-    return RGBParams(enabled=p["rgb_effects"], full_well_e=p["full_well_e"], read_noise_e=p["read_noise_e"],
-                     light_ref=p["light_ref"], max_gain=p["max_gain"], preset_gain=p["preset_gain"],
-                     exposure_jitter=p["exposure_jitter"], wb_jitter=p["wb_jitter"],
-                     motion_blur_px=p["motion_blur_px"], motion_blur_angle_deg=p["motion_blur_angle_deg"],
-                     motion_blur_shutter=p["motion_blur_shutter"],
-                     jpeg_quality=p["jpeg_quality"])
+class DepthCameraOverride(SensorParams):
+    """Override of the depth camera's intrinsics for this mode (the resolution is the mode's)."""
+
+    fx: Optional[float] = Field(None, gt=0, le=1e5, description="focal length x (px)")
+    fy: Optional[float] = Field(None, gt=0, le=1e5, description="focal length y (px)")
+    cx: Optional[float] = Field(None, ge=-1e4, le=1e4, description="principal point x (px)")
+    cy: Optional[float] = Field(None, ge=-1e4, le=1e4, description="principal point y (px)")
+    distortion: Optional[list[Annotated[float, Field(ge=-1e3, le=1e3)]]] = lax(
+        default=None, description="0, 4, 5 or 8 OpenCV coefficients")
+
+    @field_validator("distortion")
+    @classmethod
+    def _dist(cls, v):
+        if v is not None and len(v) not in (0, 4, 5, 8):
+            raise ValueError(f"expected 0, 4, 5 or 8 OpenCV coefficients, got {len(v)}")
+        return v
+
+
+class AzureKinectParams(ToFParams, RGBParams):
+    """Azure Kinect DK: the ToF depth camera (calibration, illumination, noise) plus colour effects."""
+
+    calibration_file: Optional[str] = Field(None, min_length=1, description="factory calibration JSON (Azure "
+                                            "Kinect SDK / pyk4a export; null: the bundled device_a)")
+    depth_camera: Optional[DepthCameraOverride] = Field(None, description="override of the depth camera's "
+                                                        "intrinsics (fx, fy, cx, cy px; distortion)")
+    R_colour_depth: Optional[list[Annotated[list[Finite], Field(min_length=3, max_length=3)]]] = lax(
+        default=None, min_length=3, max_length=3, description="depth -> colour rotation (3x3; null: calibration)")
+    t_colour_depth: Optional[list[Finite]] = lax(default=None, min_length=3, max_length=3,
+                                                 description="depth -> colour translation (m, 3; null: calibration)")
+    hexagon_top_fraction: float = Field(0.5, ge=0, le=1, description="NFOV: width of the hexagon mask's flat "
+                                        "top/bottom edges relative to the image width")
+    fov_half_angle_deg: float = Field(60.0, gt=0, le=90, description="WFOV: half angle of the circular mask (deg)")
+    render_scale: float = Field(1.0, gt=0, le=4, description="focal of the depth camera's pinhole render relative "
+                                "to the depth camera's (capped to 1600 px)")
+
+    @field_validator("R_colour_depth", mode="before")
+    @classmethod
+    def _rows(cls, v):
+        """A flat list of 9 numbers is accepted as the 3x3 matrix in row order."""
+        if isinstance(v, (list, tuple)) and len(v) == 9 and not any(isinstance(x, (list, tuple)) for x in v):
+            return [list(v[0:3]), list(v[3:6]), list(v[6:9])]
+        return v
+
+    @field_validator("R_colour_depth")
+    @classmethod
+    def _rotation(cls, v):
+        if v is not None:
+            R = np.array(v, float)
+            if abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
+                raise ValueError("not a rotation matrix")
+        return v
 
 
 MIXED_DEPTH = ("dominant", "phase_mix")
@@ -80,57 +113,22 @@ class AzureKinect:
     mode = "nfov_unbinned"
     name = "azure_kinect_nfov_unbinned"
 
-    def __init__(self, **params):
-        m = MODES[self.mode]
-        unbinned = self.mode.endswith("unbinned")
-        defaults = {
-            "calibration_file": None, "depth_camera": None, "R_colour_depth": None, "t_colour_depth": None,
-            "sigma_1m_mm": 1.5, "ambient_ir": 0.2, "amplitude_noise": 0.08, "saturation": 1500.0,
-            "vignetting": 2.0, "reference_reflectivity": REFERENCE_REFLECTIVITY,
-            "min_range_m": m["min_range_m"], "range_max_m": m["range_max_m"], "max_range_m": None,
-            "bias_mm": 1.0, "wiggle_mm": 1.5, "wiggle_period_m": 0.1875,
-            "edge_rel_threshold": 0.02, "edge_gap_m": 0.15, "edge_distance_exponent": 1.0, "edge_gap_power": 4.0,
-            "mixed_depth": "dominant",
-            "multipath_window": 7 if unbinned else 4, "multipath_bias_mm": 10.0, "multipath_invalid": 0.6,
-            "hexagon_top_fraction": 0.5, "fov_half_angle_deg": 60.0,
-            "temporal_noise": True, "edge_filter": True, "multipath": True, "render_scale": 1.0,
-        } | RGB_DEFAULTS
-        kinds = {"calibration_file": str, "depth_camera": "dict", "R_colour_depth": "mat3", "t_colour_depth": "vec3", "max_range_m": float,
-                 "multipath_window": int} | RGB_KINDS
-        p = resolve(defaults, kinds, params,
-                    positive=("sigma_1m_mm", "saturation", "range_max_m", "reference_reflectivity", "wiggle_period_m",
-                              "edge_rel_threshold", "edge_gap_m", "render_scale", "fov_half_angle_deg"),
-                    unit=("hexagon_top_fraction", "multipath_invalid"))
-        if p["mixed_depth"] not in MIXED_DEPTH:
-            raise SynthError(f"sensor.params.mixed_depth: expected one of {', '.join(MIXED_DEPTH)}, "
-                             f"got {p['mixed_depth']!r}")
-        self.params = p
-        cal = load_calibration(p["calibration_file"]) if p["calibration_file"] else default_calibration()
+    Params = AzureKinectParams
+
+    def __init__(self, params: AzureKinectParams | dict | None = None, **overrides):
+        p = self.params = validate_params(self.Params, params if params is not None else overrides)
+        cal = load_calibration(p.calibration_file) if p.calibration_file else default_calibration()
         self.depth_camera: CameraModel = cal.depth_camera(self.mode)
-        if p["depth_camera"]:
-            self.depth_camera = _override_camera(self.depth_camera, p["depth_camera"])
+        if p.depth_camera:
+            self.depth_camera = _override_camera(self.depth_camera, p.depth_camera)
         self.metric_radius = cal.metric_radius
-        self.R = np.array(p["R_colour_depth"], float).reshape(3, 3) if p["R_colour_depth"] else cal.R_colour_depth
-        self.t = np.array(p["t_colour_depth"], float) if p["t_colour_depth"] else cal.t_colour_depth
-        if abs(np.linalg.det(self.R) - 1) > 1e-3 or np.abs(self.R @ self.R.T - np.eye(3)).max() > 1e-3:
-            raise SynthError("sensor.params.R_colour_depth: not a rotation matrix")
+        self.R = np.array(p.R_colour_depth, float).reshape(3, 3) if p.R_colour_depth else cal.R_colour_depth
+        self.t = np.array(p.t_colour_depth, float) if p.t_colour_depth else cal.t_colour_depth
         self.T_colour_depth = np.eye(4)
         self.T_colour_depth[:3, :3], self.T_colour_depth[:3, 3] = self.R, self.t
-        self.gain = p["range_max_m"] ** 2 / p["reference_reflectivity"]
-        # k from the anchor: sigma_1m_mm at 1 m, 50 % reflectivity, head-on, on axis, NFOV unbinned.
-        s_ref = MODES["nfov_unbinned"]["range_max_m"] ** 2 / REFERENCE_REFLECTIVITY * 0.5
-        k = p["sigma_1m_mm"] * s_ref / np.sqrt(s_ref + p["ambient_ir"])
-        self.tof = ToFParams(
-            gain=self.gain, k_mm=k, ambient=p["ambient_ir"], amplitude_noise=p["amplitude_noise"],
-            saturation=p["saturation"], vignetting=p["vignetting"], min_range_m=p["min_range_m"],
-            max_range_m=p["max_range_m"], bias_mm=p["bias_mm"], wiggle_mm=p["wiggle_mm"],
-            wiggle_period_m=p["wiggle_period_m"], edge_rel_threshold=p["edge_rel_threshold"],
-            edge_gap_m=p["edge_gap_m"], edge_distance_exponent=p["edge_distance_exponent"],
-            edge_gap_power=p["edge_gap_power"],
-            multipath_window=p["multipath_window"], multipath_bias_mm=p["multipath_bias_mm"],
-            multipath_invalid=p["multipath_invalid"], temporal_noise=p["temporal_noise"],
-            edge_filter=p["edge_filter"], multipath=p["multipath"], mixed_depth=p["mixed_depth"])
-        self.rgb = rgb_params(p)
+        self.gain = p.gain
+        self.tof: ToFParams = p
+        self.rgb: RGBParams = p
         self._geom: DepthGeometry | None = None
         self._transforms: dict = {}
 
@@ -140,8 +138,8 @@ class AzureKinect:
         if self._geom is None:
             p = self.params
             self._geom = depth_geometry(self.depth_camera, MODES[self.mode]["mask"],
-                                        half_angle_deg=p["fov_half_angle_deg"], top_fraction=p["hexagon_top_fraction"],
-                                        metric_radius=self.metric_radius, render_scale=p["render_scale"])
+                                        half_angle_deg=p.fov_half_angle_deg, top_fraction=p.hexagon_top_fraction,
+                                        metric_radius=self.metric_radius, render_scale=p.render_scale)
         return self._geom
 
     def transform_for(self, colour: CameraModel, gl_context=None):
@@ -227,41 +225,57 @@ def normals_from_depth(depth: np.ndarray, cam: CameraModel) -> np.ndarray:
     return n.astype(np.float32)
 
 
-def _override_camera(cam: CameraModel, over: dict) -> CameraModel:
+def _override_camera(cam: CameraModel, over: DepthCameraOverride) -> CameraModel:
     d = dict(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
              distortion=cam.distortion)
-    for k, v in over.items():
-        where = f"sensor.params.depth_camera.{k}"
-        if k in ("fx", "fy", "cx", "cy"):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or (k in ("fx", "fy") and v <= 0):
-                raise SynthError(f"{where}: expected a positive number, got {v!r}" if k in ("fx", "fy")
-                                 else f"{where}: expected a number, got {v!r}")
-            d[k] = float(v)
-        elif k == "distortion":
-            if not (isinstance(v, (list, tuple)) and len(v) in (0, 4, 5, 8)
-                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-                raise SynthError(f"{where}: expected 0, 4, 5 or 8 OpenCV coefficients, got {v!r}")
-            d[k] = tuple(float(x) for x in v)
-        else:
-            raise SynthError(f"{where}: unknown key (choose from fx, fy, cx, cy, distortion; the resolution "
-                             f"is the mode's)")
+    for k, v in over.model_dump(exclude_none=True).items():
+        d[k] = tuple(v) if k == "distortion" else float(v)
     return CameraModel(**d)
+
+
+def _mode_params(mode: str) -> type[AzureKinectParams]:
+    m = MODES[mode]
+    return with_defaults(AzureKinectParams, "AzureKinect" + "".join(w.upper() if w == "nfov" or w == "wfov" else
+                                                                     w.capitalize() for w in mode.split("_")) + "Params",
+                         doc=f"Azure Kinect DK, depth mode {mode}.",
+                         min_range_m=m["min_range_m"], range_max_m=m["range_max_m"],
+                         multipath_window=7 if mode.endswith("unbinned") else 4)
 
 
 class AzureKinectNFOVUnbinned(AzureKinect):
     mode, name = "nfov_unbinned", "azure_kinect_nfov_unbinned"
+    Params = _mode_params(mode)
 
 
 class AzureKinectNFOVBinned(AzureKinect):
     mode, name = "nfov_binned", "azure_kinect_nfov_binned"
+    Params = _mode_params(mode)
 
 
 class AzureKinectWFOVBinned(AzureKinect):
     mode, name = "wfov_binned", "azure_kinect_wfov_binned"
+    Params = _mode_params(mode)
 
 
 class AzureKinectWFOVUnbinned(AzureKinect):
     mode, name = "wfov_unbinned", "azure_kinect_wfov_unbinned"
+    Params = _mode_params(mode)
+
+
+class IPhoneLiDARParams(RGBParams):
+    """iPhone/iPad LiDAR (ARKit sceneDepth, as DTTD v2 recorded it) plus colour effects."""
+
+    depth_width: int = Field(256, ge=8, le=4096, description="depth map width (px)")
+    depth_height: int = Field(192, ge=8, le=4096, description="depth map height (px)")
+    sigma_mm: float = Field(2.0, ge=0, le=1000, description="depth noise std at 0 m (mm)")
+    sigma_per_m_mm: float = Field(6.0, ge=0, le=1000, description="depth noise std growth per metre (mm/m)")
+    bias_mm: float = Field(0.0, ge=-1000, le=1000, description="constant depth offset (mm)")
+    min_range_m: float = Field(0.2, ge=0, le=100, description="depth below this reads 0 (m)")
+    max_range_m: float = Field(5.0, gt=0, le=100, description="depth beyond this reads 0 (m)")
+    edge_gap_m: float = Field(0.1, gt=0, le=100, description="depth range in a 3x3 block above this: low "
+                              "confidence, 0 (m)")
+    upsample: Literal["nearest", "linear"] = Field("nearest", description="upsampling to the colour image")
+    temporal_noise: bool = Field(True, description="depth noise on")
 
 
 class IPhoneLiDAR:
@@ -271,17 +285,10 @@ class IPhoneLiDAR:
     confidence (edge) invalidation, and is upsampled back (nearest by default, as DTTD v2 did)."""
 
     name = "iphone_lidar"
+    Params = IPhoneLiDARParams
 
-    def __init__(self, **params):
-        defaults = {"depth_width": 256, "depth_height": 192, "sigma_mm": 2.0, "sigma_per_m_mm": 6.0,
-                    "bias_mm": 0.0, "min_range_m": 0.2, "max_range_m": 5.0, "edge_gap_m": 0.1,
-                    "upsample": "nearest", "temporal_noise": True} | RGB_DEFAULTS
-        kinds = {"depth_width": int, "depth_height": int, "upsample": str} | RGB_KINDS
-        p = resolve(defaults, kinds, params, positive=("depth_width", "depth_height", "max_range_m", "edge_gap_m"))
-        if p["upsample"] not in ("nearest", "linear"):
-            raise SynthError(f"sensor.params.upsample: choose nearest or linear, got {p['upsample']!r}")
-        self.params = p
-        self.rgb = rgb_params(p)
+    def __init__(self, params: IPhoneLiDARParams | dict | None = None, **overrides):
+        self.params = self.rgb = validate_params(self.Params, params if params is not None else overrides)
 
     def views(self, scene) -> dict[str, View]:
         return {}            # works on the colour-aligned clean depth
@@ -289,17 +296,17 @@ class IPhoneLiDAR:
     def simulate(self, scene, clean, rendered, rng_depth, rng_rgb, *, gl_context=None) -> SensorOutput:
         p = self.params
         H, W = clean.depth.shape
-        w, h = p["depth_width"], p["depth_height"]
+        w, h = p.depth_width, p.depth_height
         z = cv2.resize(clean.depth.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
-        valid = (z >= p["min_range_m"]) & (z <= p["max_range_m"])
+        valid = (z >= p.min_range_m) & (z <= p.max_range_m)
         zmax = cv2.dilate(z, np.ones((3, 3), np.uint8))
         zmin = cv2.erode(np.where(z > 0, z, 1e3).astype(np.float32), np.ones((3, 3), np.uint8))
-        valid &= (zmax - zmin) < p["edge_gap_m"]          # ARKit low confidence at depth edges
-        if p["temporal_noise"]:
-            sigma = (p["sigma_mm"] + p["sigma_per_m_mm"] * z) * 1e-3
-            z = z + sigma * rng_depth.standard_normal(z.shape, dtype=np.float32) + p["bias_mm"] * 1e-3
+        valid &= (zmax - zmin) < p.edge_gap_m          # ARKit low confidence at depth edges
+        if p.temporal_noise:
+            sigma = (p.sigma_mm + p.sigma_per_m_mm * z) * 1e-3
+            z = z + sigma * rng_depth.standard_normal(z.shape, dtype=np.float32) + p.bias_mm * 1e-3
         z = np.where(valid, z, 0).astype(np.float32)
-        interp = cv2.INTER_NEAREST if p["upsample"] == "nearest" else cv2.INTER_LINEAR
+        interp = cv2.INTER_NEAREST if p.upsample == "nearest" else cv2.INTER_LINEAR
         up = cv2.resize(z, (W, H), interpolation=interp)
         if interp == cv2.INTER_LINEAR:
             up[cv2.resize((z == 0).astype(np.uint8), (W, H), interpolation=cv2.INTER_LINEAR) > 0] = 0
@@ -314,3 +321,4 @@ def register(registry: dict) -> None:
 
 
 assert set(MODES) == set(DEPTH_MODE_INFO)
+assert MODES["nfov_unbinned"]["range_max_m"] == ANCHOR_RANGE_MAX_M

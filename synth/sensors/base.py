@@ -21,6 +21,7 @@ import numpy as np
 
 from synth.errors import SynthError
 from synth.scene import FrameScene, View
+from synth.sensors.params import SensorParams, validate_params
 
 
 @dataclass
@@ -39,6 +40,7 @@ class SensorOutput:
 
 class Sensor(Protocol):
     name: str
+    Params: type[SensorParams]      # the parameter model (part of the spec schema)
 
     def views(self, scene: FrameScene) -> dict[str, View]:
         """The extra views of ``scene`` this sensor needs rendered, by name (often none)."""
@@ -65,14 +67,18 @@ def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     return mm.astype(np.uint16)
 
 
+class IdealParams(SensorParams):
+    """The ideal sensor takes no parameters."""
+
+
 class IdealSensor:
     """Clean depth (rounded to millimetres) and the rendered colour unchanged."""
 
     name = "ideal"
+    Params = IdealParams
 
-    def __init__(self, **params):
-        if params:
-            raise SynthError(f"sensor: 'ideal' takes no parameters (got {', '.join(params)})")
+    def __init__(self, params: IdealParams | dict | None = None, **overrides):
+        self.params = validate_params(self.Params, params if params is not None else overrides)
 
     def views(self, scene) -> dict[str, View]:
         return {}
@@ -84,10 +90,12 @@ class IdealSensor:
 SENSORS: dict[str, type] = {"ideal": IdealSensor}
 
 
-def create_sensor(name: str, **params) -> Sensor:
+def create_sensor(name: str, params: SensorParams | dict | None = None, **overrides) -> Sensor:
+    """A sensor by registry name, from its parameter model (``spec.sensor.params``), a mapping, or
+    keyword overrides; bad parameters raise one ``sensor.params.<field>: ...`` line."""
     if name not in SENSORS:
         raise SynthError(f"sensor: unknown sensor {name!r} (choose from {', '.join(SENSORS)})")
-    return SENSORS[name](**params)
+    return SENSORS[name](params if params is not None else overrides)
 
 
 # The physical sensor models register themselves here (Azure Kinect modes, iPhone LiDAR).

@@ -1,65 +1,57 @@
-"""Parameter validation shared by the sensor models: defaults in, overrides checked by type."""
+"""Sensor parameters: one pydantic model per sensor, part of the spec's schema.
+
+Every sensor class names its parameter model (``Sensor.Params``); the spec's ``sensor`` field is
+a tagged union of them selected by ``sensor.name`` (:mod:`synth.spec.schema`), so ``synth schema``
+and ``synth/spec/README.md`` document every parameter with its unit and bounds, and a misspelt or
+out-of-range parameter is the usual one-line error naming ``sensor.params.<field>``. The models
+themselves are what the physics reads (``ToFParams``, ``RGBParams`` and their combinations): no
+dict of defaults is copied into parameter classes.
+
+Numbers are strict (no ``"1.5"`` strings, no ``true`` for 1) and finite (no NaN/inf).
+"""
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
-from synth.errors import SynthError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
+
+from synth.errors import SynthError, describe_validation_error, model_fields_at
 
 
-def _check(key: str, value: Any, default: Any, kind: type | tuple | None):
-    where = f"sensor.params.{key}"
-    if kind is None:
-        kind = type(default) if default is not None else float
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise SynthError(f"{where}: expected true or false, got {value!r}")
-        return value
-    if kind in (int, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SynthError(f"{where}: expected a number, got {value!r}")
-        return kind(value) if kind is float or float(value).is_integer() else \
-            _fail(where, f"expected an integer, got {value!r}")
-    if kind is str:
-        if not isinstance(value, str):
-            raise SynthError(f"{where}: expected a string, got {value!r}")
-        return value
-    if kind == "vec3":
-        if not (isinstance(value, (list, tuple)) and len(value) == 3 and all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-            raise SynthError(f"{where}: expected a list of 3 numbers, got {value!r}")
-        return [float(v) for v in value]
-    if kind == "mat3":
-        flat = [v for row in value for v in (row if isinstance(row, (list, tuple)) else [row])] \
-            if isinstance(value, (list, tuple)) else None
-        if not (flat and len(flat) == 9 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in flat)):
-            raise SynthError(f"{where}: expected a 3x3 rotation (9 numbers), got {value!r}")
-        return [float(v) for v in flat]
-    if kind == "dict":
-        if not isinstance(value, dict):
-            raise SynthError(f"{where}: expected a mapping, got {value!r}")
-        return value
-    return value
+class SensorParams(BaseModel):
+    """Base of every sensor's parameter model: unknown keys are errors, numbers strict and finite."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
-def _fail(where, msg):
-    raise SynthError(f"{where}: {msg}")
+def lax(**kw):
+    """A Field that accepts lists and tuples alike (strict mode would take only lists)."""
+    return Field(strict=False, **kw)
 
 
-def resolve(defaults: dict[str, Any], kinds: dict[str, Any], params: dict[str, Any],
-            positive: tuple[str, ...] = (), unit: tuple[str, ...] = ()) -> dict[str, Any]:
-    out = dict(defaults)
-    for key, value in params.items():
-        if key not in defaults:
-            raise SynthError(f"sensor.params.{key}: unknown parameter (known: {', '.join(sorted(defaults))})")
-        if value is None and (defaults[key] is None or kinds.get(key) in ("vec3", "mat3")):
-            out[key] = None
-            continue
-        out[key] = _check(key, value, defaults[key], kinds.get(key))
-    for key in positive:
-        if out.get(key) is not None and out[key] <= 0:
-            raise SynthError(f"sensor.params.{key}: must be > 0, got {out[key]!r}")
-    for key in unit:
-        if out.get(key) is not None and not 0 <= out[key] <= 1:
-            raise SynthError(f"sensor.params.{key}: must be within 0..1, got {out[key]!r}")
-    return out
+def with_defaults(base: type[SensorParams], name: str, doc: str | None = None, **defaults) -> type[SensorParams]:
+    """A subclass of ``base`` whose named fields have other defaults (same type, bounds and text),
+    e.g. the per-mode ranges of the Azure Kinect."""
+    fields: dict[str, Any] = {}
+    for key, value in defaults.items():
+        info = copy.copy(base.model_fields[key])
+        info.default = value
+        fields[key] = (base.model_fields[key].annotation, info)
+    model = create_model(name, __base__=base, __module__=base.__module__, **fields)
+    model.__doc__ = doc or base.__doc__
+    return model
+
+
+def validate_params(model: type[SensorParams], params: SensorParams | dict | None) -> SensorParams:
+    """A parameter model from a mapping (or the model itself), errors as ``sensor.params.<field>: ...``."""
+    if isinstance(params, model):
+        return params
+    if isinstance(params, BaseModel):
+        params = params.model_dump(exclude_unset=True)
+    try:
+        return model.model_validate(params or {})
+    except ValidationError as exc:
+        path, msg = describe_validation_error(exc, fields_at=lambda loc: model_fields_at(model, loc))
+        raise SynthError(f"sensor.params.{path}: {msg}" if path != "<root>" else f"sensor.params: {msg}") from None

@@ -10,29 +10,42 @@ job (``outputs.jpeg_quality``); ``jpeg_quality`` here adds an extra pre-compress
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from typing import Annotated, Literal, Optional
 
 import cv2
 import numpy as np
+from pydantic import Field
 
 from synth.scene import FrameScene
 from synth.sensors.camera import CameraModel, undistorted_grid
+from synth.sensors.params import SensorParams
 
 
-@dataclass
-class RGBParams:
-    enabled: bool = True
-    full_well_e: float = 6000.0        # photo-electrons at white (gain 1)
-    read_noise_e: float = 3.0          # read noise, electrons rms
-    light_ref: float = 1.25            # scene light giving gain 1 (one light of intensity 1 + ambient 0.25)
-    max_gain: float = 8.0
-    preset_gain: dict | None = None    # extra gain per lighting preset
-    exposure_jitter: float = 0.05      # std of log exposure
-    wb_jitter: float = 0.03            # std of log red/blue gains (green fixed)
-    motion_blur_px: float = 0.0        # blur length in pixels (0 = off)
-    motion_blur_angle_deg: float | None = None   # None: random per frame
-    motion_blur_shutter: float = 0.0   # shutter open for this fraction of the frame interval (orbit paths)
-    jpeg_quality: int = 0              # 0 = off; else an extra JPEG round trip at this quality
+class RGBParams(SensorParams):
+    """Colour sensor effects (every sensor except ``ideal``)."""
+
+    rgb_effects: bool = Field(True, description="colour effects on (false: the rendered colour unchanged)")
+    full_well_e: float = Field(6000.0, gt=0, le=1e15, description="photo-electrons at white at gain 1 (e-)")
+    read_noise_e: float = Field(3.0, ge=0, le=1e4, description="read noise (e- rms)")
+    light_ref: float = Field(1.25, gt=0, le=1e3, description="scene light giving gain 1 (sum of light intensity "
+                             "x colour + ambient; 1.25 = one light of intensity 1 plus ambient 0.25)")
+    max_gain: float = Field(8.0, ge=1, le=1e3, description="auto-exposure gain cap: gain = clip(light_ref / "
+                            "scene light, 1, max_gain)")
+    preset_gain: Optional[dict[Literal["normal", "dim", "dark"], Annotated[float, Field(gt=0, le=1e3)]]] = Field(
+        None, description="extra gain per lighting preset (default normal 1, dim 1.5, dark 2.5)")
+    exposure_jitter: float = Field(0.05, ge=0, le=2, description="std of log exposure per frame")
+    wb_jitter: float = Field(0.03, ge=0, le=2, description="std of log red/blue white-balance gains per frame")
+    motion_blur_px: float = Field(0.0, ge=0, le=1000, description="linear blur kernel length (px, 0 = off)")
+    motion_blur_angle_deg: Optional[float] = Field(None, ge=-360, le=360,
+                                                   description="linear blur direction (deg; null: random per frame)")
+    motion_blur_shutter: float = Field(0.0, ge=0, le=1, description="shutter open for this share of the frame "
+                                       "interval along an orbit's camera path (0 = off)")
+    jpeg_quality: int = Field(0, ge=0, le=100, description="extra JPEG round trip at this quality before the "
+                              "writer's own (0 = off)")
+
+    @property
+    def enabled(self) -> bool:
+        return self.rgb_effects
 
 
 DEFAULT_PRESET_GAIN = {"normal": 1.0, "dim": 1.5, "dark": 2.5}

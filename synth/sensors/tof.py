@@ -17,11 +17,14 @@ or above ``saturation`` (IR saturated). See ``synth/sensors/README.md`` for ever
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal, Optional
 
 import cv2
 import numpy as np
+from pydantic import Field
 
 from synth.sensors.camera import CameraModel
+from synth.sensors.params import SensorParams
 
 REFERENCE_REFLECTIVITY = 0.15     # the published ranges hold for 15-95 % reflectivity
 
@@ -110,30 +113,63 @@ def resample(geom: DepthGeometry, img: np.ndarray) -> np.ndarray:
     return cv2.remap(img, geom.map_x, geom.map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-@dataclass
-class ToFParams:
-    gain: float                  # G_mode (signal at 1 m, reflectivity 1, head-on, on axis)
-    k_mm: float                  # sigma = k * sqrt(S + B) / S
-    ambient: float               # B
-    amplitude_noise: float       # sigma_S = amplitude_noise * sqrt(S + B)
-    saturation: float            # S above this: saturated
-    vignetting: float            # exponent of cos(ray angle)
-    min_range_m: float
-    max_range_m: float | None
-    bias_mm: float
-    wiggle_mm: float
-    wiggle_period_m: float
-    edge_rel_threshold: float    # |second difference of 1/Z| / (1/Z) above this: a depth discontinuity
-    edge_gap_m: float            # gap that invalidates a mixed pixel with prob. 1 - 1/e, at 1 m
-    edge_distance_exponent: float
-    edge_gap_power: float
-    multipath_window: int        # px
-    multipath_bias_mm: float
-    multipath_invalid: float     # concavity strength above which the pixel is invalid
-    temporal_noise: bool = True
-    edge_filter: bool = True
-    multipath: bool = True
-    mixed_depth: str = "dominant"  # a kept mixed pixel reads: "dominant" surface (depth engine filter) | "phase_mix"
+# sigma_1m_mm's anchor: the NFOV unbinned mode's published maximum range (all modes share k).
+ANCHOR_RANGE_MAX_M = 3.86
+
+
+class ToFParams(SensorParams):
+    """Time-of-flight noise and invalidation in the depth camera (``simulate_tof``)."""
+
+    sigma_1m_mm: float = Field(1.5, gt=0, le=1000, description="radial temporal std at 1 m, 50 % reflectivity, "
+                               "head-on, on axis, NFOV unbinned (mm); fixes k of sigma = k sqrt(S + B) / S")
+    ambient_ir: float = Field(0.2, ge=0, le=1e4, description="ambient IR + read noise B (units of the threshold "
+                              "signal)")
+    amplitude_noise: float = Field(0.08, ge=0, le=10, description="amplitude noise sigma_S = amplitude_noise "
+                                   "sqrt(S + B): a soft range limit")
+    saturation: float = Field(1500.0, gt=0, le=1e9, description="signal above this saturates and reads 0 "
+                              "(threshold units)")
+    vignetting: float = Field(2.0, ge=0, le=20, description="exponent of the cos(ray angle) illumination falloff")
+    reference_reflectivity: float = Field(REFERENCE_REFLECTIVITY, gt=0, le=1, description="reflectivity that is "
+                                          "exactly at threshold at range_max_m")
+    min_range_m: float = Field(0.5, ge=0, le=100, description="radial distances below this read 0 (m)")
+    range_max_m: float = Field(3.86, gt=0, le=100, description="published range end; sets the signal gain "
+                               "G = range_max_m^2 / reference_reflectivity (m)")
+    max_range_m: Optional[float] = Field(None, gt=0, le=1000, description="optional hard cut beyond which depth "
+                                         "reads 0 (m; null: only the signal limits the range)")
+    bias_mm: float = Field(1.0, ge=-1000, le=1000, description="constant depth offset (mm)")
+    wiggle_mm: float = Field(1.5, ge=0, le=1000, description="AMCW periodic (wiggling) error amplitude (mm)")
+    wiggle_period_m: float = Field(0.1875, gt=0, le=100, description="period of the wiggling error in distance (m)")
+    edge_rel_threshold: float = Field(0.02, gt=0, le=10, description="discontinuity test: |second difference of "
+                                      "1/Z| above this share of 1/Z")
+    edge_gap_m: float = Field(0.15, gt=0, le=100, description="gap that invalidates a mixed pixel with probability "
+                              "1 - 1/e, at 1 m (m)")
+    edge_distance_exponent: float = Field(1.0, ge=-10, le=10, description="edge gap scale ~ (1 m / d)^exponent")
+    edge_gap_power: float = Field(4.0, gt=0, le=100, description="steepness of the edge-drop probability in the gap")
+    mixed_depth: Literal["dominant", "phase_mix"] = Field("dominant", description="what a kept mixed edge pixel "
+                                                          "reads: its dominant surface, or the raw phase mix")
+    multipath_window: int = Field(7, ge=1, le=255, description="box filter of the concavity measure (px)")
+    multipath_bias_mm: float = Field(10.0, ge=-1000, le=1000, description="depth bias in a 90 deg concave "
+                                     "corner (mm, scaled by its strength)")
+    multipath_invalid: float = Field(0.6, ge=0, le=1, description="concavity strength above which a pixel is "
+                                     "invalid")
+    temporal_noise: bool = Field(True, description="temporal depth noise on")
+    edge_filter: bool = Field(True, description="mixed-pixel invalidation on")
+    multipath: bool = Field(True, description="multipath bias and invalidation on")
+
+    @property
+    def gain(self) -> float:
+        """G_mode: signal at 1 m, reflectivity 1, head-on, on axis (threshold units)."""
+        return self.range_max_m ** 2 / self.reference_reflectivity
+
+    @property
+    def k_mm(self) -> float:
+        """k of sigma = k sqrt(S + B) / S, from the sigma_1m_mm anchor (NFOV unbinned, 1 m, 50 %)."""
+        s_ref = ANCHOR_RANGE_MAX_M ** 2 / REFERENCE_REFLECTIVITY * 0.5
+        return self.sigma_1m_mm * s_ref / float(np.sqrt(s_ref + self.ambient_ir))
+
+    @property
+    def ambient(self) -> float:
+        return self.ambient_ir
 
 
 @dataclass

@@ -13,36 +13,12 @@ from pathlib import Path
 import yaml
 from pydantic import ValidationError
 
-from synth.errors import SynthError
-from synth.spec.schema import Spec
-
-_MESSAGES = {
-    "extra_forbidden": "unknown field",
-    "missing": "required field missing",
-}
-
-
-def field_path(loc) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif part in ("tuple[float, float]", "tuple[int, int]") or "[" in str(part) or part.startswith("function-"):
-            continue  # union branch names pydantic adds to locations
-        else:
-            out += ("." if out else "") + str(part)
-    return out or "<root>"
-
+from synth.errors import SynthError, describe_validation_error, field_path, model_fields_at
+from synth.spec.schema import SENSOR_NAMES, Spec
 
 def format_validation_error(name: str, exc: ValidationError) -> str:
-    err = exc.errors(include_url=False)[0]
-    msg = _MESSAGES.get(err["type"], err["msg"])
-    if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
-    msg = msg[0].lower() + msg[1:] if msg else msg
-    more = len(exc.errors()) - 1
-    tail = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
-    return f"{name}: {field_path(err['loc'])}: {msg}{tail}"
+    path, msg = describe_validation_error(exc, skip=SENSOR_NAMES, fields_at=lambda loc: model_fields_at(Spec, loc))
+    return f"{name}: {path}: {msg}"
 
 
 def parse_spec(data, name: str) -> Spec:

@@ -10,6 +10,7 @@ import json
 
 from pydantic import BaseModel
 
+from synth.sensors import SENSORS
 from synth.spec.schema import Spec
 
 HEADER = """# Scene specs
@@ -95,6 +96,11 @@ def _type(ann) -> str:
 def _rows(model: type[BaseModel], prefix: str = ""):
     for name, f in model.model_fields.items():
         path = f"{prefix}{name}"
+        if path == "sensor":
+            names = " / ".join(repr(n) for n in SENSORS)
+            yield f"| `sensor.name` | {names} | `ideal` | {NOTES['sensor.name']} (a bare name is short for {{name: ...}}) |"
+            yield "| `sensor.params` | mapping | `{}` | the sensor's parameters: see [Sensor parameters](#sensor-parameters) |"
+            continue
         ann = f.annotation
         sub = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
         if sub is not None:
@@ -111,5 +117,68 @@ def _rows(model: type[BaseModel], prefix: str = ""):
             yield from _rows(item, path + "[].")
 
 
+SENSOR_HEADER = """
+## Sensor parameters
+
+`sensor: {name: NAME, params: {...}}`: each sensor model's parameters (`synth/sensors`: the
+model's `Params`), validated like every other field (unknown or out-of-range parameters are one
+line naming `sensor.params.<field>`). Sensors with the same parameters share one table; where
+their defaults differ, the default column lists each. Physics and sources:
+`synth/sensors/README.md`.
+"""
+
+
+def _default_text(field) -> str:
+    from pydantic import TypeAdapter
+    value = TypeAdapter(field.annotation).dump_python(field.get_default(call_default_factory=True), mode="json")
+    return json.dumps(value) if not isinstance(value, str) else value
+
+
+def sensor_tables() -> str:
+    groups: dict[tuple, list[str]] = {}
+    for name, cls in SENSORS.items():
+        groups.setdefault(tuple(cls.Params.model_fields), []).append(name)
+    out = [SENSOR_HEADER]
+    for fields, names in groups.items():
+        models = [SENSORS[n].Params for n in names]
+        out.append(f"### {', '.join(f'`{n}`' for n in names)}\n")
+        common = next(c for c in models[0].__mro__ if all(issubclass(m, c) for m in models))
+        out.append((common.__doc__ or "").strip().splitlines()[0] + "\n")
+        if not fields:
+            out.append("No parameters.\n")
+            continue
+        out.append("| parameter | type | default | meaning |\n|---|---|---|---|")
+        for key, f, defaults in _param_rows(models):
+            if len(set(defaults)) == 1:
+                dtext = f"`{defaults[0]}`"
+            else:
+                dtext = "; ".join(f"`{d}` ({n})" for n, d in zip(names, defaults))
+            bounds = _bounds(f)
+            desc = ((f.description or "") + (f" [{bounds}]" if bounds else "")).replace("|", "/")
+            out.append(f"| `{key}` | {_type(f.annotation)} | {dtext} | {desc} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def _param_rows(models, prefix=""):
+    """(dotted name, field, per-model default texts) of the models' fields, nested models expanded."""
+    from typing import get_args
+    for key, f in models[0].model_fields.items():
+        yield prefix + key, f, [_default_text(m.model_fields[key]) for m in models]
+        sub = [a for a in get_args(f.annotation) if isinstance(a, type) and issubclass(a, BaseModel)]
+        if sub:
+            yield from _param_rows(sub, prefix + key + ".")
+
+
+def _bounds(f) -> str:
+    parts = []
+    for m in f.metadata:
+        for attr, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+            v = getattr(m, attr, None)
+            if v is not None:
+                parts.append(f"{sym} {v:g}" if isinstance(v, (int, float)) else f"{sym} {v}")
+    return ", ".join(parts)
+
+
 def markdown() -> str:
-    return HEADER + "\n".join(_rows(Spec)) + "\n"
+    return HEADER + "\n".join(_rows(Spec)) + "\n" + sensor_tables()

@@ -231,12 +231,31 @@ class RenderSettings(Strict):
     blender: BlenderOptions = BlenderOptions()
 
 
-class SensorSpec(Strict):
-    """A sensor model by name (see ``synth.sensors``) and its parameter overrides."""
+def _sensor_specs():
+    """``sensor``: a tagged union by ``sensor.name``, one branch per registered sensor model with its
+    own parameter model (``synth.sensors``: ``Sensor.Params``)."""
+    from pydantic import create_model, field_serializer
 
-    name: str = "ideal"
-    params: dict[str, Any] = Field(default_factory=dict,
-                                   description="overrides of the model's documented parameters")
+    from synth.sensors import SENSORS
+
+    def dump_set(self, v):          # only the parameters the spec sets (stable run fingerprints)
+        return v.model_dump(mode="json", exclude_unset=True)
+
+    branches = []
+    for name, cls in SENSORS.items():
+        branches.append(create_model(
+            cls.Params.__name__.removesuffix("Params") + "Sensor", __base__=Strict, __module__=__name__,
+            __doc__=cls.__doc__,
+            __validators__={"_dump": field_serializer("params")(dump_set)},
+            name=(Literal[name], Field(description="sensor model")),
+            params=(cls.Params, Field(default_factory=cls.Params,
+                                      description="the model's parameters (see the sensor tables)"))))
+    return tuple(branches)
+
+
+SENSOR_SPECS = _sensor_specs()
+SENSOR_NAMES = frozenset(b.model_fields["name"].annotation.__args__[0] for b in SENSOR_SPECS)
+SensorSpec = Annotated[Union[SENSOR_SPECS], Field(discriminator="name")]
 
 
 class Spec(Strict):
@@ -245,7 +264,8 @@ class Spec(Strict):
     version: Literal[1] = 1
     dataset: Dataset = Dataset()
     camera: Camera = Camera()
-    sensor: SensorSpec = SensorSpec()
+    sensor: SensorSpec = Field(default_factory=lambda: SENSOR_SPECS[0](name="ideal"),
+                               description="sensor model: a name, or {name, params}")
     backend: str = "raster"
     render: RenderSettings = RenderSettings()
     asset_library: str | None = Field(None, description="folder with classes.txt + objects/ (default: bundled)")
@@ -277,4 +297,8 @@ class Spec(Strict):
     @field_validator("sensor", mode="before")
     @classmethod
     def _sensor_name(cls, v):
-        return {"name": v} if isinstance(v, str) else v
+        if isinstance(v, str):
+            return {"name": v}
+        if isinstance(v, dict) and "name" not in v:
+            return {"name": "ideal", **v}
+        return v
