@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "synth.dataset.cli",       # export bop, export coco
     "synth.service.cli",       # serve, submit, jobs
     "synth.dataset.importers.cli",   # import, compare
+    "synth.eval.cli",          # eval
 )
 
 
