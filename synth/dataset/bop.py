@@ -177,7 +177,7 @@ class AmodalSource:
     def render(self, meta: dict, W: int, H: int) -> dict[int, np.ndarray]:
         from synth.dataset.objects import model_file
         from synth.render import create_renderer
-        from synth.scene import Environment, FrameScene, ObjectInstance
+        from synth.scene import Environment, FrameScene, ObjectInstance, Pass
         from synth.sensors.camera import CameraModel, Distorter
         K = np.asarray(meta["intrinsic"], float)
         dist = tuple(float(x) for x in meta.get("distortion") or ())
@@ -196,7 +196,7 @@ class AmodalSource:
         scene = FrameScene(0, 0, 0, cam, np.eye(4), tuple(objs), (), (), Environment(None))
         if self._renderer is None:
             self._renderer = create_renderer(self.backend)
-        out = self._renderer.render(scene, dis.source, passes=frozenset({"amodal", "no_rgb"}))
+        out = self._renderer.render(scene, dis.source, passes=frozenset({Pass.AMODAL}))   # no colour
         self.rendered += 1
         return {o.class_id: dis.nearest(out.amodal[o.instance_id]) for o in objs}
 
