@@ -20,15 +20,23 @@ def object_table(root: str | Path) -> dict[int, str]:
     csv_path = root / "objects" / "objectids.csv"
     if csv_path.is_file():
         out: dict[int, str] = {}
-        with open(csv_path, newline="") as f:
-            rows = list(csv.reader(f))
+        try:
+            with open(csv_path, newline="") as f:
+                rows = list(csv.reader(f))
+        except OSError as exc:
+            raise SynthError(f"{csv_path}: cannot read ({exc.strerror})") from None
         for n, row in enumerate(rows, start=1):
             if not row or (n == 1 and row[0].strip().lower() == "id"):
                 continue
             try:
-                out[int(row[0])] = row[1].strip()
-            except (ValueError, IndexError):
-                raise SynthError(f"{csv_path}: line {n}: expected 'ID,NAME', got {','.join(row)!r}") from None
+                i = int(row[0])
+            except ValueError:
+                raise SynthError(f"{csv_path}: line {n}: id {row[0]!r} is not an integer") from None
+            if len(row) < 2 or not row[1].strip():
+                raise SynthError(f"{csv_path}: line {n}: id {i} has no name")
+            if i < 1 or i > 65535 or i in out:
+                raise SynthError(f"{csv_path}: line {n}: id {i} is {'repeated' if i in out else 'outside 1..65535'}")
+            out[i] = row[1].strip()
         return out
     classes = root / "classes.txt"
     if not classes.is_file():
