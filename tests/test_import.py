@@ -267,3 +267,98 @@ def test_icp_refine_recovers_perturbed_poses(gen_free, tmp_path):
         T = np.array(m["object_poses"][oid]) if oid in m["object_poses"] else bad[(0, int(oid))]
         assert np.allclose(T, bad[(0, int(oid))], atol=1e-9)
     assert "ICP rej" in res.stdout
+
+
+def test_capture_import_recovers_offset_and_poses(tmp_path):
+    """A rendered orbit written as a DTTD-style capture: camera (rig) poses in a mocap CSV at
+    120 Hz (frames at 15 Hz), a known time offset of 23.7 ms, noise, a rig-to-camera extrinsic,
+    mm and wxyz and microseconds as declared in the manifest. The import recovers the offset to
+    within one mocap sample and every object pose to within 2 mm / 0.5 deg."""
+    from synth.pipeline import load_library
+    from synth.sampling.frame import FrameSampler
+    from synth.sampling.rng import scene_rng
+    from synth.sampling.views import orbit_view
+    from synth.spec import load_spec
+
+    spec_path = write_spec(tmp_path / "orbit.yaml", {
+        "dataset": {"name": "orb", "scenes": 1, "frames_per_scene": 8},
+        "objects": [{"assets": ASYMMETRIC, "count": [2, 3]}],
+        "camera_motion": {"mode": "orbit", "distance": [0.7, 0.8], "height": [0.35, 0.45], "sweep_deg": 20}})
+    gen = tmp_path / "gen"
+    synth("generate", spec_path, "--out", gen, "--quiet", "--workers", "1")
+    spec = load_spec(spec_path)
+    sampler = FrameSampler(spec, load_library(spec, "orbit.yaml"), "orbit.yaml")
+    target = sampler.scene(0).target
+
+    def T_world_cam(f: float) -> np.ndarray:
+        return orbit_view(spec.camera_motion, target, f, 8, scene_rng(spec.dataset.seed, 0, "camera"))
+
+    metas = [json.loads((gen / f"data/orb_00000/data/{f:05d}_meta.json").read_text()) for f in range(8)]
+    assert np.allclose(T_world_cam(3), metas[3]["camera_pose"], atol=1e-12)      # the continuous path
+    T_world_obj = {}
+    for m in metas:
+        for oid in m["objects"]:
+            T_world_obj[int(oid)] = np.array(m["camera_pose"]) @ np.array(m["object_poses"][str(oid)])
+
+    cap = tmp_path / "capture"
+    (cap / "color").mkdir(parents=True)
+    (cap / "depth").mkdir()
+    fps, rate, offset, t0 = 15.0, 120.0, 0.0237, 1.0
+    rows = ["frame,timestamp_us"]
+    for f in range(8):
+        shutil.copy(gen / f"data/orb_00000/data/{f:05d}_color.jpg", cap / "color" / f"{100 + f:06d}.jpg")
+        shutil.copy(gen / f"data/orb_00000/data/{f:05d}_depth.png", cap / "depth" / f"{100 + f:06d}.png")
+        rows.append(f"{100 + f},{round((t0 + f / fps) * 1e6)}")
+    (cap / "frames.csv").write_text("\n".join(rows) + "\n")
+    T_rig_cam = np.eye(4)
+    T_rig_cam[:3, :3] = Rotation.from_euler("xyz", [8, -5, 90], degrees=True).as_matrix()
+    T_rig_cam[:3, 3] = [0.04, -0.03, 0.02]
+    rng = np.random.default_rng(3)
+    lines = ["time,x_mm,y_mm,z_mm,qw,qx,qy,qz"]
+    for k in range(int(0.6 * rate), int(1.8 * rate)):
+        tau = k / rate                                    # mocap clock = frame clock + offset
+        T = T_world_cam((tau - offset - t0) * fps) @ np.linalg.inv(T_rig_cam)
+        q = (Rotation.from_rotvec(np.radians(0.02) * rng.normal(size=3)) * Rotation.from_matrix(T[:3, :3])).as_quat()
+        x = T[:3, 3] * 1000 + rng.normal(0, 0.2, 3)
+        lines.append(f"{tau:.6f}," + ",".join(f"{v:.4f}" for v in x) + f",{q[3]:.8f},{q[0]:.8f},{q[1]:.8f},{q[2]:.8f}")
+    (cap / "mocap.csv").write_text("\n".join(lines) + "\n")
+    for oid in T_world_obj:
+        name = metas[0]["object_names"][str(oid)] if str(oid) in metas[0]["object_names"] else \
+            next(m["object_names"][str(oid)] for m in metas if str(oid) in m["object_names"])
+        shutil.copytree(gen / "objects" / name, cap / "models" / name)
+    K = np.array(metas[0]["intrinsic"])
+    manifest = {
+        "version": 1, "scene": "kitchen_0001",
+        "camera": {"name": "az_camera1", "intrinsic": K.tolist(), "distortion": metas[0]["distortion"]},
+        "frames": {"list": "frames.csv", "color": "color/{frame:06d}.jpg", "depth": "depth/{frame:06d}.png",
+                   "depth_unit_mm": 1.0, "time_unit": "us"},
+        "mocap": {"file": "mocap.csv", "time_unit": "s", "translation_unit": "mm", "quaternion_order": "wxyz"},
+        "rig_to_camera": T_rig_cam.tolist(),
+        "estimate_time_offset": {"range": [-0.05, 0.08], "step": 0.004},
+        "objects": [{"id": oid, "name": next(m["object_names"][str(oid)] for m in metas if str(oid) in m["object_names"]),
+                     "T_world_obj": T.tolist()} for oid, T in sorted(T_world_obj.items())],
+        "models": "models"}
+    (cap / "capture.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    out = tmp_path / "imported"
+    res = synth("import", "capture", cap, "--out", out, "--report", tmp_path / "rep.json")
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    print(res.stdout)
+    assert abs(rep["time_offset"] - offset) < 1 / rate, rep["time_offset"]
+    assert rep["time_offset_from"] == "estimated"
+    got = list(read_dataset(out))
+    assert len(got) == 8 and {f["scene_meta"]["camera"] for f in got} == {"az_camera1"}
+    assert got[0]["line"] == "kitchen_0001/data/00000" and len(got[0]["distortion"]) == 8
+    worst = (0.0, 0.0)
+    for f, fr in enumerate(got):
+        assert sorted(o["id"] for o in fr["objects"]) == metas[f]["objects"]
+        for o in fr["objects"]:
+            T = np.array(metas[f]["object_poses"][str(o["id"])])
+            dt = np.linalg.norm(o["t"] - T[:3, 3]) * 1000
+            dr = np.degrees(Rotation.from_matrix(o["R"] @ T[:3, :3].T).magnitude())
+            worst = (max(worst[0], dt), max(worst[1], dr))
+            assert cloud_to_model_mm(o) < 3.0
+    print("capture: offset error ms", (rep["time_offset"] - offset) * 1000, "worst pose error mm/deg", worst)
+    assert worst[0] < 2.0 and worst[1] < 0.5, worst
+    m = json.loads((out / "data/kitchen_0001/data/00003_meta.json").read_text())
+    assert m["source"]["format"] == "capture" and m["source"]["file"] == "color/000103.jpg"
+    assert synth("check", out, check=False).returncode == 0
