@@ -71,7 +71,9 @@ def describe_validation_error(exc, skip: frozenset[str] = frozenset(), fields_at
         close = difflib.get_close_matches(str(err["loc"][-1]), known, n=1)
         if close:
             msg += f" (did you mean {close[0]}?)"
-    more = len(errors) - 1
+    import re
+    distinct = {(re.sub(r"\[\d+\]$", "", field_path(e["loc"], skip)), e["type"]) for e in errors}
+    more = len(distinct) - 1
     tail = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
     return field_path(loc, skip), msg + tail
 

@@ -215,7 +215,7 @@ class DTTDWriter:
         if self.root.is_dir() and any(p for p in self.root.iterdir() if not p.name.startswith(".")):
             raise SynthError(f"{self.root}: folder is not empty and was not written by synth; choose another --out")
         ensure_dir(self.root)
-        atomic_write_text(run, json.dumps(fingerprint, indent=1, sort_keys=True) + "\n")
+        atomic_write_text(run, json.dumps(fingerprint, indent=1, sort_keys=True, allow_nan=False) + "\n")
         return False
 
     def remove_stale_temporaries(self, live: set[tuple[str, int]] = frozenset()) -> int:
@@ -277,7 +277,7 @@ class DTTDWriter:
                                                      if k in info})
             info["diameter"] = info.get("diameter", 0.0) * scale
         if info is not None and not (d / "model_info.json").exists():
-            atomic_write_text(d / "model_info.json", json.dumps(info, indent=1) + "\n")
+            atomic_write_text(d / "model_info.json", json.dumps(info, indent=1, allow_nan=False) + "\n")
 
     def write_camera(self, name: str, K: np.ndarray, distortion: list[float]) -> None:
         d = self.root / "cameras" / name
@@ -313,7 +313,7 @@ class DTTDWriter:
         ]
         for cid, mask in sorted(rec.amodal.items()):
             files.append((f"{stem}_amodal_{cid}.png", encode_png((mask > 0).astype(np.uint8) * 255, sparse=True)))
-        files.append((f"{stem}_meta.json", (json.dumps(rec.meta(), indent=1) + "\n").encode()))
+        files.append((f"{stem}_meta.json", (json.dumps(rec.meta(), indent=1, allow_nan=False) + "\n").encode()))
         return files
 
     def write_frame(self, rec: FrameRecord, encoded: list[tuple[str, bytes]] | None = None) -> None:

@@ -47,6 +47,13 @@ def resolve_groups(spec: Spec, lib: AssetLibrary, name: str) -> list[tuple[list[
             pool = list(lib)
         else:
             pool = [lib.resolve(ref, f"{name}: objects[{gi}].assets[{j}]") for j, ref in enumerate(g.assets)]
+            first: dict[int, int] = {}
+            for j, a in enumerate(pool):
+                if a.id in first:
+                    raise SynthError(f"{name}: objects[{gi}].assets[{j}]: '{a.name}' is already assets[{first[a.id]}] "
+                                     f"of this group (the DTTD layout keys poses by object id, so an object appears "
+                                     f"once per frame)")
+                first[a.id] = j
         pool = [lib.with_scale(a, g.scale) for a in pool]
         for a in pool:
             if scales.setdefault(a.id, g.scale) != g.scale:
@@ -55,6 +62,13 @@ def resolve_groups(spec: Spec, lib: AssetLibrary, name: str) -> list[tuple[list[
         if g.count[1] > len(pool):
             raise SynthError(f"{name}: objects[{gi}].count: at most {len(pool)} distinct assets are available "
                              f"(the DTTD layout keys poses by object id, so an object appears once per frame)")
+        # Earlier groups draw first and may take this group's assets: its count must still be met.
+        ids = {a.id for a in pool}
+        taken = sum(min(c[1], len(ids & {a.id for a in p})) for p, c in groups)
+        if taken and g.count[1] > len(pool) - taken:
+            raise SynthError(f"{name}: objects[{gi}].count: earlier groups may take {taken} of this group's "
+                             f"{len(pool)} assets, leaving {max(len(pool) - taken, 0)} for a count of up to "
+                             f"{g.count[1]} (an object appears once per frame; make the groups disjoint)")
         groups.append((pool, g.count))
     return groups
 

@@ -16,6 +16,7 @@ from pydantic import ValidationError
 from synth.errors import SynthError, describe_validation_error, field_path, model_fields_at
 from synth.spec.schema import SENSOR_NAMES, Spec
 
+
 def format_validation_error(name: str, exc: ValidationError) -> str:
     path, msg = describe_validation_error(exc, skip=SENSOR_NAMES, fields_at=lambda loc: model_fields_at(Spec, loc))
     return f"{name}: {path}: {msg}"
@@ -27,9 +28,106 @@ def parse_spec(data, name: str) -> Spec:
     if not isinstance(data, dict):
         raise SynthError(f"{name}: <root>: a spec must be a mapping of fields, not {type(data).__name__}")
     try:
-        return Spec.model_validate(data)
+        spec = Spec.model_validate(data)
     except ValidationError as exc:
         raise SynthError(format_validation_error(name, exc)) from None
+    cross_check(spec, name)
+    return spec
+
+
+def cross_check(spec: Spec, name: str) -> None:
+    """Checks between fields of different sections (each names the field that is out of place)."""
+    cam, motion = spec.camera, spec.camera_motion
+    lo, hi = motion.distance
+    if spec.placement.mode == "tabletop" or motion.mode != "fixed":
+        if hi >= cam.zfar:
+            raise SynthError(f"{name}: camera_motion.distance: {hi} m is beyond the far plane "
+                             f"(camera.zfar {cam.zfar} m): the objects would not be rendered")
+        if lo <= cam.znear:
+            raise SynthError(f"{name}: camera_motion.distance: {lo} m is inside the near plane "
+                             f"(camera.znear {cam.znear} m)")
+    if spec.placement.mode == "free":
+        v = spec.placement.volume
+        near, far = v.center[2] - v.extent[2], v.center[2] + v.extent[2]
+        if near <= cam.znear or far >= cam.zfar:
+            raise SynthError(f"{name}: placement.volume: its depth span [{near:g}, {far:g}] m must lie between "
+                             f"camera.znear ({cam.znear} m) and camera.zfar ({cam.zfar} m)")
+
+
+# A spec is a small document: bounds on its size and on what its aliases expand to.
+MAX_SPEC_BYTES = 1 << 20
+MAX_NODES = 100_000
+
+
+def _children(node) -> list:
+    if isinstance(node, yaml.MappingNode):
+        return [x for kv in node.value for x in kv]
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    return []
+
+
+def _check_nodes(root, name: str) -> None:
+    """Refuse duplicate keys (at any depth, naming the line), aliases that refer to themselves,
+    and documents whose aliases expand to more than MAX_NODES values (an alias bomb)."""
+    sizes: dict[int, int] = {}
+    active: set[int] = set()
+    stack = [(root, False)]
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        if done:
+            active.discard(key)
+            sizes[key] = 1 + sum(sizes[id(c)] for c in _children(node))
+            if sizes[key] > MAX_NODES:
+                raise SynthError(f"{name}: line {node.start_mark.line + 1}: the document expands to more than "
+                                 f"{MAX_NODES} values (aliases repeated too often)")
+            continue
+        if key in sizes:
+            continue
+        if key in active:
+            raise SynthError(f"{name}: line {node.start_mark.line + 1}: an alias refers to the node that holds it")
+        active.add(key)
+        if isinstance(node, yaml.MappingNode):
+            seen: dict = {}
+            for k, _ in node.value:
+                if isinstance(k, yaml.ScalarNode) and k.tag != "tag:yaml.org,2002:merge":
+                    ident = (k.tag, k.value)
+                    if ident in seen:
+                        raise SynthError(f"{name}: line {k.start_mark.line + 1}: duplicate key {k.value!r} "
+                                         f"(first on line {seen[ident] + 1})")
+                    seen[ident] = k.start_mark.line
+        stack.append((node, True))
+        for c in _children(node):
+            if id(c) in active:
+                raise SynthError(f"{name}: line {c.start_mark.line + 1}: an alias refers to the node that holds it")
+            if id(c) not in sizes:
+                stack.append((c, False))
+
+
+def _yaml_error(exc, name: str) -> SynthError:
+    mark = getattr(exc, "problem_mark", None)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+    return SynthError(f"{name}: {where}{getattr(exc, 'problem', None) or 'invalid YAML'}")
+
+
+def read_yaml(text: str, name: str):
+    """YAML text -> Python data: safe types only, no duplicate keys, bounded alias expansion."""
+    if len(text) > MAX_SPEC_BYTES:
+        raise SynthError(f"{name}: {len(text)} bytes; a spec is at most {MAX_SPEC_BYTES} bytes")
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_nodes(node, name)
+        return loader.construct_document(node)
+    except yaml.YAMLError as exc:
+        raise _yaml_error(exc, name) from None
+    except RecursionError:
+        raise SynthError(f"{name}: nested too deeply") from None
+    finally:
+        loader.dispose()
 
 
 def load_spec(path: str | Path) -> Spec:
@@ -38,15 +136,15 @@ def load_spec(path: str | Path) -> Spec:
     if not path.is_file():
         raise SynthError(f"{path}: spec file not found")
     try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        problem = getattr(exc, "problem", None) or "invalid YAML"
-        raise SynthError(f"{name}: {where}{problem}") from None
+        size = path.stat().st_size
+        if size > MAX_SPEC_BYTES:
+            raise SynthError(f"{name}: {size} bytes; a spec is at most {MAX_SPEC_BYTES} bytes")
+        text = path.read_text()
     except UnicodeDecodeError:
         raise SynthError(f"{name}: not a text file") from None
-    return parse_spec(data, name)
+    except OSError as exc:
+        raise SynthError(f"{name}: cannot read ({exc.strerror or exc})") from None
+    return parse_spec(read_yaml(text, name), name)
 
 
 def with_overrides(spec: Spec, name: str, **fields) -> Spec:

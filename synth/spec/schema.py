@@ -12,7 +12,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Every number is finite (NaN / inf are refused where they are read, naming the field).
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def _as_range(v):
@@ -39,24 +40,57 @@ def ranges(*names):
     }
 
 
+def _interval(gt=None, ge=None, lt=None, le=None) -> str:
+    lo = f"({gt:g}" if gt is not None else (f"[{ge:g}" if ge is not None else "(-inf")
+    hi = f"{lt:g})" if lt is not None else (f"{le:g}]" if le is not None else "inf)")
+    return f"{lo}, {hi}"
+
+
+def within(*names, gt=None, ge=None, lt=None, le=None):
+    """Validators bounding every value of the named ranges (or numbers): physically meaningful spans."""
+    span = _interval(gt, ge, lt, le)
+
+    def check(cls, v):
+        if v is None:
+            return v
+        for x in (v if isinstance(v, tuple) else (v,)):
+            if (gt is not None and not x > gt) or (ge is not None and not x >= ge) or \
+                    (lt is not None and not x < lt) or (le is not None and not x <= le):
+                shown = list(v) if isinstance(v, tuple) else v
+                raise ValueError(f"must lie in {span}, got {shown}")
+        return v
+    return {f"_within_{'_'.join(names)}": field_validator(*names)(check)}
+
+
+MAX_FRAMES = 1_000_000       # frames in one dataset (the run plans every frame up front)
+
+
 class Dataset(Strict):
     name: str = Field("synth", pattern=r"^[A-Za-z0-9_.-]+$", description="dataset and scene-name prefix")
-    scenes: int = Field(1, ge=1, description="number of scenes")
+    scenes: int = Field(1, ge=1, le=MAX_FRAMES, description="number of scenes")
     frames_per_scene: int = Field(1, ge=1, le=99999)
     seed: int = Field(0, ge=0, lt=2**63)
     test_fraction: float = Field(0.1, ge=0.0, le=1.0, description="share of scenes in the test list")
+
+    @model_validator(mode="after")
+    def _total(self):
+        if self.scenes * self.frames_per_scene > MAX_FRAMES:
+            raise ValueError(f"scenes x frames_per_scene = {self.scenes * self.frames_per_scene} frames; at most "
+                             f"{MAX_FRAMES} in one dataset (split a larger set into several)")
+        return self
 
 
 class Camera(Strict):
     preset: Literal["azure_kinect_720p", "custom"] = "azure_kinect_720p"
     resolution: tuple[int, int] | None = Field(None, description="[width, height]; scales the preset")
-    fx: float | None = Field(None, gt=0)
-    fy: float | None = Field(None, gt=0)
-    cx: float | None = None
-    cy: float | None = None
-    distortion: list[float] | None = Field(None, description="[] (pinhole), 5 or 8 OpenCV coefficients")
-    znear: float = Field(0.05, gt=0)
-    zfar: float = Field(20.0, gt=0)
+    fx: float | None = Field(None, gt=0, le=1e6)
+    fy: float | None = Field(None, gt=0, le=1e6)
+    cx: float | None = Field(None, ge=-1e5, le=1e5)
+    cy: float | None = Field(None, ge=-1e5, le=1e5)
+    distortion: list[Annotated[float, Field(ge=-1e4, le=1e4)]] | None = Field(
+        None, description="[] (pinhole), 5 or 8 OpenCV coefficients")
+    znear: float = Field(0.05, gt=0, le=100)
+    zfar: float = Field(20.0, gt=0, le=10000)
 
     @field_validator("resolution")
     @classmethod
@@ -74,6 +108,8 @@ class Camera(Strict):
 
     @model_validator(mode="after")
     def _custom(self):
+        if self.znear >= self.zfar:
+            raise ValueError(f"znear ({self.znear}) must be < zfar ({self.zfar})")
         if self.preset == "custom":
             missing = [k for k in ("resolution", "fx", "fy", "cx", "cy") if getattr(self, k) is None]
             if missing:
@@ -86,7 +122,7 @@ class ObjectGroup(Strict):
 
     assets: Union[Literal["all"], list[Union[str, int]]] = Field("all", description="'all' or names/ids")
     count: IntRange = (1, 1)
-    scale: float = Field(1.0, gt=0, description="model scale applied at load (e.g. 0.001 for mm models)")
+    scale: float = Field(1.0, gt=0, le=1000, description="model scale applied at load (e.g. 0.001 for mm models)")
     reflectivity_ir: Optional[FloatRange] = Field(
         None, description="850 nm reflectivity of these objects for the depth sensor (a number or [low, high] "
                           "drawn per scene); unset: the texture's mean linear albedo")
@@ -104,18 +140,22 @@ class ObjectGroup(Strict):
     def _count(cls, v):
         if v[0] < 1:
             raise ValueError("must be >= 1")
+        if v[1] > 1000:
+            raise ValueError(f"at most 1000 objects per group, got {v[1]}")
         return v
 
 
 class FreeVolume(Strict):
     center: tuple[float, float, float] = (0.0, 0.0, 0.9)
     extent: tuple[float, float, float] = Field((0.3, 0.2, 0.3), description="half sizes, camera frame")
+    locals().update(within("center", ge=-100, le=100))
+    locals().update(within("extent", ge=0, le=100))
 
 
 class Mix(Strict):
-    single: float = Field(0.2, ge=0)
-    apart: float = Field(0.5, ge=0)
-    cluttered: float = Field(0.3, ge=0)
+    single: float = Field(0.2, ge=0, le=1e6)
+    apart: float = Field(0.5, ge=0, le=1e6)
+    cluttered: float = Field(0.3, ge=0, le=1e6)
 
     @model_validator(mode="after")
     def _sum(self):
@@ -134,11 +174,11 @@ class Placement(Strict):
     volume: FreeVolume = FreeVolume()
     rotation: Union[Literal["uniform"], AxesRotation] = "uniform"
     mix: Mix = Mix()
-    apart_gap: float = Field(0.05, ge=0, description="min gap between objects in 'apart' frames (m)")
+    apart_gap: float = Field(0.05, ge=0, le=10, description="min gap between objects in 'apart' frames (m)")
     # tabletop: stable resting poses on the support surface
-    spread: float = Field(0.3, gt=0, description="radius of the assortment on the table (m)")
-    min_gap: float = Field(0.005, ge=0, description="min gap between objects (m)")
-    max_tries: int = Field(200, ge=1)
+    spread: float = Field(0.3, gt=0, le=100, description="radius of the assortment on the table (m)")
+    min_gap: float = Field(0.005, ge=0, le=10, description="min gap between objects (m)")
+    max_tries: int = Field(200, ge=1, le=100000)
 
 
 class CameraMotion(Strict):
@@ -146,24 +186,30 @@ class CameraMotion(Strict):
     distance: FloatRange = (0.7, 1.5)
     elevation_deg: FloatRange = (15.0, 60.0)
     roll_deg: FloatRange = (-10.0, 10.0)
-    look_jitter: float = Field(0.03, ge=0, description="look-at point jitter (m)")
+    look_jitter: float = Field(0.03, ge=0, le=10, description="look-at point jitter (m)")
     # orbit: a half circle around the assortment per scene, like DTTD's cart captures
     sweep_deg: float = Field(180.0, gt=0, le=360)
     height: FloatRange = (0.3, 0.6)
     locals().update(ranges("distance", "elevation_deg", "roll_deg", "height"))
+    locals().update(within("distance", gt=0, le=1000))
+    locals().update(within("elevation_deg", ge=-90, le=90))
+    locals().update(within("roll_deg", ge=-180, le=180))
+    locals().update(within("height", ge=0, le=1000))
 
 
 class Room(Strict):
     half_size: FloatRange = (1.8, 3.0)
-    height: float = Field(2.6, gt=0)
+    height: float = Field(2.6, gt=0, le=100)
     locals().update(ranges("half_size"))
+    locals().update(within("half_size", gt=0, le=100))
 
 
 class Table(Strict):
     size_x: FloatRange = (0.9, 1.4)
     size_y: FloatRange = (0.6, 1.0)
-    height: float = Field(0.75, gt=0)
+    height: float = Field(0.75, gt=0, le=10)
     locals().update(ranges("size_x", "size_y"))
+    locals().update(within("size_x", "size_y", gt=0, le=100))
 
 
 class Background(Strict):
@@ -187,6 +233,12 @@ class Lighting(Strict):
     elevation_deg: FloatRange = (25.0, 85.0)
     azimuth_deg: FloatRange = (0.0, 360.0)
     locals().update(ranges("count", "intensity", "ambient", "kelvin", "elevation_deg", "azimuth_deg"))
+    locals().update(within("count", ge=1, le=64))
+    locals().update(within("intensity", ge=0, le=1000))
+    locals().update(within("ambient", ge=0, le=100))
+    locals().update(within("kelvin", ge=1000, le=40000))
+    locals().update(within("elevation_deg", ge=-90, le=90))
+    locals().update(within("azimuth_deg", ge=-360, le=720))
 
 
 class Materials(Strict):
@@ -195,6 +247,8 @@ class Materials(Strict):
     hue_jitter: float = Field(0.0, ge=0, le=0.5, description="max hue shift (turns)")
     value: FloatRange = (1.0, 1.0)
     locals().update(ranges("roughness", "specular", "value"))
+    locals().update(within("roughness", "specular", ge=0, le=1))
+    locals().update(within("value", gt=0, le=100))
 
 
 class Outputs(Strict):
@@ -218,7 +272,7 @@ class BlenderOptions(Strict):
     max_bounces: int = Field(2, ge=0, le=64)
     diffuse_bounces: int = Field(1, ge=0, le=64, description="capped by max_bounces")
     glossy_bounces: int = Field(1, ge=0, le=64, description="capped by max_bounces")
-    clamp_indirect: float = Field(10.0, ge=0, description="indirect sample clamp against fireflies (0 = off)")
+    clamp_indirect: float = Field(10.0, ge=0, le=1e6, description="indirect sample clamp against fireflies (0 = off)")
     light_tree: bool = Field(False, description="Cycles light tree (pays off with many lamps)")
     filter_width: float = Field(1.5, ge=0.01, le=10, description="beauty pixel filter width (px)")
     texture_limit: Literal["OFF", "128", "256", "512", "1024", "2048", "4096", "8192"] = Field(

@@ -1,0 +1,185 @@
+"""The bad-input corpus (issue 10): every kind of bad spec, model or image is refused before
+anything is written - exit 2, one line naming the file and the field, no traceback - by
+``synth validate`` and ``synth generate --frames 1`` alike, within 10 s and 1 GB; or, for the
+inputs that may proceed, a consistent dataset that ``synth check`` passes.
+
+Each case is one row of CASES: an id, the spec (overrides of a tiny base spec, or raw YAML
+text), an optional setup that writes files (models, images, libraries) into the case's folder,
+and the text the error line must hold. Both commands run in one process per case
+(tests/corpus_driver.py), so the table stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import pytest
+import yaml
+
+from conftest import REPO, merge
+
+TINY = {
+    "version": 1,
+    "dataset": {"name": "c", "scenes": 1, "frames_per_scene": 1, "seed": 1},
+    "camera": {"preset": "azure_kinect_720p", "resolution": [64, 36]},
+    "sensor": "ideal",
+    "backend": "raster",
+    "objects": [{"assets": ["mustard", "tomato_can"], "count": 1}],
+    "placement": {"mode": "tabletop", "spread": 0.2},
+    "camera_motion": {"mode": "random_views", "distance": [0.6, 0.9]},
+}
+
+MAX_SECONDS = 10.0
+MAX_MB = 1024.0
+
+
+@dataclass
+class Case:
+    id: str
+    spec: dict | str | Callable = field(default_factory=dict)   # overrides, YAML text, or f(folder) -> either
+    message: str = ""                                            # text the one error line holds
+    setup: Callable[[Path], None] | None = None
+    proceed: bool = False                                        # a consistent dataset instead of an error
+    args: tuple = ()                                             # extra generate arguments
+
+
+CASES: list[Case] = [
+    # --- values that validate today but make nonsense ---------------------------------------
+    Case("distance_zero", {"camera_motion": {"distance": [0, 0.9]}}, "camera_motion.distance: must lie in (0,"),
+    Case("distance_negative", {"camera_motion": {"distance": -1}}, "camera_motion.distance: must lie in (0,"),
+    Case("distance_beyond_zfar", {"camera_motion": {"distance": [0.6, 30]}},
+         "camera_motion.distance: 30.0 m is beyond the far plane"),
+    Case("distance_inside_znear", {"camera": {"znear": 0.7}}, "camera_motion.distance: 0.6 m is inside the near"),
+    Case("orbit_height_negative", {"camera_motion": {"mode": "orbit", "height": [-1, 0.5]}},
+         "camera_motion.height: must lie in [0,"),
+    Case("znear_ge_zfar", {"camera": {"znear": 5, "zfar": 2}}, "camera: znear (5.0) must be < zfar (2.0)"),
+    Case("znear_inf", {"camera": {"znear": float("inf")}}, "camera.znear: input should be a finite number"),
+    Case("zfar_huge", {"camera": {"zfar": 1e30}}, "camera.zfar: input should be less than or equal to 10000"),
+    Case("spread_inf", {"placement": {"spread": float("inf")}}, "placement.spread: input should be a finite number"),
+    Case("table_size_zero", {"background": {"table": {"size_x": 0}}}, "background.table.size_x: must lie in (0,"),
+    Case("table_size_nan", {"background": {"table": {"size_y": [0.5, float("nan")]}}},
+         "background.table.size_y[1]: input should be a finite number"),
+    Case("table_height_negative", {"background": {"table": {"height": -0.5}}},
+         "background.table.height: input should be greater than 0"),
+    Case("room_size_zero", {"background": {"room": {"half_size": 0}}}, "background.room.half_size: must lie in (0,"),
+    Case("room_nan", {"background": {"room": {"half_size": [1, float("nan")]}}},
+         "background.room.half_size[1]: input should be a finite number"),
+    Case("light_count_zero", {"lighting": {"count": 0}}, "lighting.count: must lie in [1, 64]"),
+    Case("light_count_huge", {"lighting": {"count": 100000}}, "lighting.count: must lie in [1, 64]"),
+    Case("intensity_negative", {"lighting": {"intensity": -1}}, "lighting.intensity: must lie in [0,"),
+    Case("intensity_inf", {"lighting": {"intensity": float("inf")}}, "lighting.intensity[0]: input should be a finite number, got inf"),
+    Case("ambient_negative", {"lighting": {"ambient": [-1, 0]}}, "lighting.ambient: must lie in [0,"),
+    Case("kelvin_zero", {"lighting": {"kelvin": 0}}, "lighting.kelvin: must lie in [1000, 40000]"),
+    Case("kelvin_nan", {"lighting": {"kelvin": [3000, float("nan")]}}, "lighting.kelvin[1]: input should be a finite"),
+    Case("light_elevation_nan", {"lighting": {"elevation_deg": float("nan")}},
+         "lighting.elevation_deg[0]: input should be a finite"),
+    Case("roughness_nan", {"materials": {"roughness": [0.2, float("nan")]}},
+         "materials.roughness[1]: input should be a finite"),
+    Case("roughness_above_1", {"materials": {"roughness": [0.2, 3]}}, "materials.roughness: must lie in [0, 1]"),
+    Case("value_nan", {"materials": {"value": float("nan")}}, "materials.value[0]: input should be a finite number, got nan"),
+    Case("value_zero", {"materials": {"value": 0}}, "materials.value: must lie in (0,"),
+    Case("distance_nan", {"camera_motion": {"distance": [0.6, float("nan")]}},
+         "camera_motion.distance[1]: input should be a finite number"),
+    Case("height_inf", {"camera_motion": {"height": float("inf")}}, "camera_motion.height[0]: input should be a finite number, got inf"),
+    Case("elevation_out_of_range", {"camera_motion": {"elevation_deg": [10, 200]}},
+         "camera_motion.elevation_deg: must lie in [-90, 90]"),
+    Case("fx_nan", {"camera": {"fx": float("nan")}}, "camera.fx: input should be a finite number"),
+    Case("cx_inf", {"camera": {"cx": float("inf")}}, "camera.cx: input should be a finite number"),
+    Case("distortion_nan", {"camera": {"distortion": [0.1, 0.0, 0.0, 0.0, float("nan")]}},
+         "camera.distortion[4]: input should be a finite number"),
+    Case("free_volume_behind_camera", {"placement": {"mode": "free", "volume": {"center": [0, 0, -1]}}},
+         "placement.volume: its depth span"),
+    Case("free_volume_nan", {"placement": {"mode": "free", "volume": {"extent": [0.1, float("nan"), 0.1]}}},
+         "placement.volume.extent[1]: input should be a finite number"),
+    Case("scale_inf", {"objects": [{"assets": ["mustard"], "scale": float("inf")}]},
+         "objects[0].scale: input should be a finite number"),
+    Case("mix_inf", {"placement": {"mode": "free", "mix": {"single": float("inf")}}},
+         "placement.mix.single: input should be a finite number"),
+    Case("sensor_param_nan", {"sensor": {"name": "azure_kinect_nfov_unbinned", "params": {"bias_mm": float("nan")}}},
+         "sensor.params.bias_mm: input should be a finite number"),
+    Case("sensor_param_misspelt", {"sensor": {"name": "azure_kinect_nfov_unbinned", "params": {"sigma_1m": 2}}},
+         "sensor.params.sigma_1m: unknown field (did you mean sigma_1m_mm?)"),
+    Case("sensor_param_out_of_range", {"sensor": {"name": "iphone_lidar", "params": {"max_range_m": -1}}},
+         "sensor.params.max_range_m: input should be greater than 0"),
+    Case("sensor_param_string_number", {"sensor": {"name": "iphone_lidar", "params": {"sigma_mm": "2"}}},
+         "sensor.params.sigma_mm: input should be a valid number"),
+    # --- counts ----------------------------------------------------------------------------
+    Case("scenes_1e12", {"dataset": {"scenes": 10 ** 12}}, "dataset.scenes: input should be less than or equal to"),
+    Case("frames_total_too_many", {"dataset": {"scenes": 100000, "frames_per_scene": 100}},
+         "dataset: scenes x frames_per_scene = 10000000 frames; at most 1000000"),
+    Case("group_count_huge", {"objects": [{"assets": "all", "count": [1, 10 ** 9]}]},
+         "objects[0].count: at most 1000 objects per group"),
+    # --- the same object twice ---------------------------------------------------------------
+    Case("same_asset_twice", {"objects": [{"assets": ["mustard", "mustard"], "count": 2}]},
+         "objects[0].assets[1]: 'mustard' is already assets[0] of this group"),
+    Case("same_asset_by_name_and_id", lambda d: {"objects": [{"assets": ["mustard", _asset_id("mustard")],
+                                                              "count": 1}]},
+         "objects[0].assets[1]: 'mustard' is already assets[0] of this group"),
+    Case("groups_share_assets", {"objects": [{"assets": ["mustard"], "count": 1},
+                                             {"assets": ["mustard", "tomato_can"], "count": 2}]},
+         "objects[1].count: earlier groups may take 1 of this group's 2 assets"),
+    # --- YAML itself -------------------------------------------------------------------------
+    Case("duplicate_key_top", "dataset: {name: a}\nobjects: [{assets: [mustard], count: 1}]\ndataset: {name: b}\n",
+         "line 3: duplicate key 'dataset' (first on line 1)"),
+    Case("duplicate_key_nested", "camera:\n  resolution: [64, 36]\n  znear: 0.1\n  znear: 0.2\n",
+         "line 4: duplicate key 'znear' (first on line 3)"),
+    Case("alias_bomb_in_sensor_params",
+         "a: &a [x, x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
+         "c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: &d [*c, *c, *c, *c, *c, *c, *c, *c, *c, *c]\n"
+         "e: &e [*d, *d, *d, *d, *d, *d, *d, *d, *d, *d]\nf: &f [*e, *e, *e, *e, *e, *e, *e, *e, *e, *e]\n"
+         "sensor: {name: azure_kinect_nfov_unbinned, params: {preset_gain: *f}}\n",
+         "the document expands to more than 100000 values"),
+    Case("alias_recursive", "camera: &c {resolution: [64, 36], extra: *c}\n", "an alias refers to the node"),
+]
+
+
+def _asset_id(name: str) -> int:
+    from synth.assets import AssetLibrary
+    return next(a.id for a in AssetLibrary.load(None) if a.name == name)
+
+
+def _write(case: Case, d: Path) -> Path:
+    if case.setup is not None:
+        case.setup(d)
+    spec = case.spec(d) if callable(case.spec) else case.spec
+    text = spec if isinstance(spec, str) else yaml.safe_dump(merge(TINY, spec), sort_keys=False)
+    path = d / "case.yaml"
+    path.write_text(text)
+    return path
+
+
+def _drive(cmds: list[list[str]], cwd: Path) -> list[dict]:
+    p = subprocess.run([sys.executable, str(REPO / "tests" / "corpus_driver.py"), json.dumps(cmds)], cwd=cwd,
+                       capture_output=True, text=True, timeout=300,
+                       env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
+    assert p.returncode == 0, p.stderr[-3000:]
+    return [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input_corpus(tmp_path, case):
+    spec = _write(case, tmp_path)
+    out = tmp_path / "out"
+    v, g = _drive([["validate", str(spec)],
+                   ["generate", str(spec), "--out", str(out), "--frames", "1", "--workers", "1", "--quiet",
+                    *case.args]], tmp_path)
+    for r in (v, g):
+        assert "Traceback" not in r["stderr"], r["stderr"]
+        assert r["seconds"] < MAX_SECONDS and r["rss_mb"] < MAX_MB, (r["argv"][0], r["seconds"], r["rss_mb"])
+    if case.proceed:
+        assert v["rc"] == 0 and g["rc"] == 0, (v["stderr"], g["stderr"])
+        c = _drive([["check", str(out), "--min-pixels", "20"]], tmp_path)[0]
+        assert c["rc"] == 0, c["stdout"] + c["stderr"]
+        return
+    lines = [r["stderr"].strip().splitlines() for r in (v, g)]
+    assert v["rc"] == 2 and g["rc"] == 2, (v["rc"], g["rc"], v["stderr"], g["stderr"])
+    assert len(lines[0]) == 1 and len(lines[1]) == 1, (v["stderr"], g["stderr"])
+    assert lines[0][0].startswith("synth: error: "), lines[0]
+    assert case.message in lines[0][0], lines[0][0]
+    assert lines[0] == lines[1], "validate and generate disagree"     # the same line from both
+    assert not out.exists(), sorted(p.name for p in out.rglob("*"))
