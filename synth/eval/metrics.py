@@ -32,7 +32,7 @@ def add(pts: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, R_est: np.ndarray, 
     out = np.empty(len(R_gt))
     for s in _chunks(len(R_gt), chunk):
         dR = R_gt[s] - R_est[s]
-        diff = np.einsum("nij,pj->npi", dR, pts) + (t_gt[s] - t_est[s])[:, None, :]
+        diff = np.matmul(pts[None], dR.transpose(0, 2, 1)) + (t_gt[s] - t_est[s])[:, None, :]
         out[s] = np.sqrt((diff * diff).sum(-1)).mean(1)
     return out
 
@@ -45,8 +45,8 @@ def adds(pts: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, R_est: np.ndarray,
     out = np.empty(len(R_gt))
     for s in _chunks(len(R_gt), chunk):
         # q = R_est^T (R_gt p + t_gt - t_est): the true points seen in the estimated model frame
-        cam = np.einsum("nij,pj->npi", R_gt[s], pts) + (t_gt[s] - t_est[s])[:, None, :]
-        q = np.einsum("nji,npj->npi", R_est[s], cam)
+        cam = np.matmul(pts[None], R_gt[s].transpose(0, 2, 1)) + (t_gt[s] - t_est[s])[:, None, :]
+        q = np.matmul(cam, R_est[s])                  # rows: (R_est^T c)^T = c^T R_est
         d, _ = tree.query(q.reshape(-1, 3), k=1, workers=1)
         out[s] = d.reshape(q.shape[:2]).mean(1)
     return out
