@@ -248,14 +248,21 @@ class ExportSummary:
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
-    ys, xs = np.nonzero(mask)
-    if not len(xs):
-        return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+    return [int(x), int(y), int(w), int(h)] if w > 0 else [-1, -1, -1, -1]
+
+
+def _hull_points(pts: np.ndarray) -> np.ndarray:
+    """The points' convex hull vertices: a pinhole projection's extremes are among them."""
+    from scipy.spatial import ConvexHull
+    try:
+        return pts[ConvexHull(pts).vertices]
+    except Exception:  # flat point sets
+        return pts
 
 
 def _bbox_points(uv: np.ndarray) -> list[int]:
-    """BOP's bbox_obj: the box of the projected model, not clipped to the image."""
+    """BOP's bbox_obj: the box of the projected model (points.xyz's hull), not clipped to the image."""
     if not len(uv) or not np.all(np.isfinite(uv)):
         return [-1, -1, -1, -1]
     x0, y0 = np.floor(uv.min(0) + 0.5).astype(int)
@@ -400,7 +407,7 @@ def export_bop(src: str | Path, out: str | Path, *, split: str = "train_pbr", ch
                 vis = label == oid
                 am = amodal[oid].astype(bool)
                 if oid not in pts_cache:
-                    pts_cache[oid] = points(src, table[oid])
+                    pts_cache[oid] = _hull_points(points(src, table[oid]))
                 uv = project_points(pts_cache[oid], T, K, dist if (keep_distortion and distorted) else [])
                 n_all, n_vis = int(np.count_nonzero(am)), int(np.count_nonzero(vis))
                 info_list.append({"bbox_obj": _bbox_points(uv), "bbox_visib": _bbox(vis),
