@@ -17,12 +17,16 @@ import argparse
 import hashlib
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFilter, ImageFont
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from synth.assets.mesh import sample_surface  # noqa: E402
+from synth.assets.model_info import compute_model_info  # noqa: E402
 TEX = 1024
 
 # name, kind, geometry (metres), label colours, brand text. Order = classes.txt = ids 1..10.
@@ -183,17 +187,6 @@ def build_object(name, kind, dims, colours, text, rng):
     return V, UV, F, tex
 
 
-def area_sample(V, F, n, rng):
-    tri = V[F]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    idx = rng.choice(len(F), n, p=area / area.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    a, b, c = 1 - s, s * (1 - r2), s * r2
-    t = tri[idx]
-    return a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]
-
-
 def write_obj(path: Path, name: str, V, UV, F):
     lines = [f"# synth procedural object {name}", f"mtllib {name}.mtl", f"o {name}"]
     lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in V]
@@ -205,25 +198,7 @@ def write_obj(path: Path, name: str, V, UV, F):
         f"newmtl {name}\nKa 1 1 1\nKd 1 1 1\nKs 0.2 0.2 0.2\nNs 40\nmap_Kd {name}.png\n")
 
 
-def model_info(name, V, F, kind):
-    import trimesh
-    mesh = trimesh.Trimesh(V, F, process=True)  # merged copy for topology-dependent metrics
-    hull = mesh.convex_hull.vertices
-    d = np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max()
-    ext = V.max(0) - V.min(0)
-    poses, probs = trimesh.poses.compute_stable_poses(mesh, n_samples=1, threshold=0.0)
-    keep = [(p, float(q)) for p, q in zip(poses, probs) if q > 0.02][:8]
-    symmetry = {"box": "box", "can": "cylinder", "marker": "cylinder", "tin": "box"}.get(kind, "none")
-    return {
-        "name": name,
-        "diameter": round(float(d), 6),
-        "extents": [round(float(e), 6) for e in ext],
-        "min": [round(float(e), 6) for e in V.min(0)],
-        "max": [round(float(e), 6) for e in V.max(0)],
-        "faces": int(len(F)),
-        "symmetry": symmetry,
-        "stable_poses": [{"T": np.round(p, 6).tolist(), "probability": round(q, 4)} for p, q in keep],
-    }
+SYMMETRY = {"box": "box", "can": "cylinder", "marker": "cylinder", "tin": "box"}
 
 
 # --- backgrounds ---------------------------------------------------------------------
@@ -288,12 +263,12 @@ def main():
         d.mkdir(exist_ok=True)
         write_obj(d / f"{name}.obj", name, V, UV, F)
         tex.save(d / f"{name}.png", optimize=False, compress_level=6)
-        pts = area_sample(V, F, args.points, np.random.default_rng(seed + 1))
+        pts = sample_surface(V, F, args.points, np.random.default_rng(seed + 1))[0]
         np.savetxt(d / "points.xyz", pts, fmt="%.6f")
-        info = model_info(name, V, F, kind)
-        info["id"] = oid
-        (d / "model_info.json").write_text(json.dumps(info, indent=1) + "\n")
-        print(f"{oid:2d} {name:18s} {len(F):6d} faces  extents {info['extents']}")
+        info = compute_model_info(V, F, name=name, symmetry=SYMMETRY.get(kind, "none"), digits=6)
+        info = info.with_(extra={"id": oid})
+        (d / "model_info.json").write_text(json.dumps(info.to_json(), indent=1) + "\n")
+        print(f"{oid:2d} {name:18s} {len(F):6d} faces  extents {list(info.extents)}")
     (out / "classes.txt").write_text("".join(o[0] + "\n" for o in OBJECTS))
 
     tdir = out / "textures"

@@ -62,28 +62,29 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> MeshData:
     return MeshData(V.astype(np.float32), normals, uv, F, texture, colour)
 
 
-def sample_surface(mesh: MeshData, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Uniform area-weighted surface samples (n, 3)."""
-    tri = mesh.vertices.astype(np.float64)[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    idx = rng.choice(len(tri), n, p=area / area.sum())
-    s, r2 = np.sqrt(rng.random(n)), rng.random(n)
-    w = np.stack([1 - s, s * (1 - r2), s * r2], -1)
-    return np.einsum("nk,nkd->nd", w, tri[idx])
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area-uniform surface samples: (points (n, 3), face index (n,), barycentrics (n, 3)).
+
+    The one surface sampler (``points.xyz``, mesh repair's metrics and symmetry tests)."""
+    tri = np.asarray(vertices, np.float64)[faces]
+    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = areas.sum()
+    if total <= 0:
+        raise ValueError("mesh has no area")
+    face_idx = rng.choice(len(tri), size=n, p=areas / total)
+    r1 = np.sqrt(rng.random(n))
+    r2 = rng.random(n)
+    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+    return np.einsum("ij,ijk->ik", bary, tri[face_idx]), face_idx, bary
 
 
-def compute_model_info(mesh: MeshData) -> dict:
-    import trimesh
-    V = mesh.vertices.astype(np.float64)
-    tm = trimesh.Trimesh(V, mesh.faces, process=True)
-    hull = tm.convex_hull.vertices
-    diam = float(np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max())
-    info = {"diameter": diam, "extents": (V.max(0) - V.min(0)).tolist(),
-            "min": V.min(0).tolist(), "max": V.max(0).tolist(), "faces": int(len(mesh.faces))}
-    try:
-        poses, probs = trimesh.poses.compute_stable_poses(tm, n_samples=1, threshold=0.0)
-        info["stable_poses"] = [{"T": p.tolist(), "probability": float(q)}
-                                for p, q in zip(poses, probs) if q > 0.02][:8]
-    except Exception:
-        info["stable_poses"] = []
-    return info
+def surface_points(mesh: MeshData, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` area-uniform samples (n, 3) of a loaded model's surface."""
+    return sample_surface(mesh.vertices, mesh.faces, n, rng)[0]
+
+
+def compute_model_info(mesh: MeshData) -> "ModelInfo":
+    """The :class:`~synth.assets.model_info.ModelInfo` of a loaded model (full precision)."""
+    from synth.assets.model_info import compute_model_info as compute
+    return compute(mesh.vertices.astype(np.float64), mesh.faces)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from synth.assets.model_info import ModelInfo
 from synth.errors import SynthError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -28,32 +29,35 @@ class Asset:
     name: str
     mesh_path: Path
     points_path: Path | None
-    info: dict = field(hash=False, compare=False)
+    info: ModelInfo = field(hash=False, compare=False)    # of the model as stored (unscaled)
     scale: float = 1.0
 
     @property
     def diameter(self) -> float:
-        return float(self.info["diameter"]) * self.scale
+        return float(self.info.diameter) * self.scale
 
     @property
     def extents(self) -> np.ndarray:
-        return np.asarray(self.info["extents"], float) * self.scale
+        return np.asarray(self.info.extents, float) * self.scale
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(min, max) corners of the scaled model's bounding box."""
+        return np.asarray(self.info.min, float) * self.scale, np.asarray(self.info.max, float) * self.scale
 
     def points(self) -> np.ndarray:
         if self.points_path is not None and self.points_path.is_file():
             return np.loadtxt(self.points_path, dtype=np.float64).reshape(-1, 3) * self.scale
-        from synth.assets.mesh import load_mesh, sample_surface
-        return sample_surface(load_mesh(self.mesh_path, self.scale), 50000, np.random.default_rng(0))
+        from synth.assets.mesh import load_mesh, surface_points
+        return surface_points(load_mesh(self.mesh_path, self.scale), 50000, np.random.default_rng(0))
 
     def stable_poses(self) -> list[tuple[np.ndarray, float]]:
         """Resting poses (T_support_obj with the support plane at z=0) and their probabilities."""
         out = []
-        for p in self.info.get("stable_poses", []):
-            T = np.asarray(p["T"], float)
-            U, _, Vt = np.linalg.svd(T[:3, :3])     # stored rounded: make it a rotation again
-            T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        for p in self.info.stable_poses:
+            T = p.rigid()                           # stored rounded: make it a rotation again
             T[:3, 3] *= self.scale
-            out.append((T, float(p["probability"])))
+            out.append((T, float(p.probability)))
         return out
 
 
@@ -76,15 +80,13 @@ class AssetLibrary:
 
     @classmethod
     def load(cls, root: str | Path | None = None) -> "AssetLibrary":
+        from synth.dataset.layout import read_classes
         root = Path(root) if root is not None else BUNDLED
         classes = root / "classes.txt"
         if not classes.is_file():
             raise SynthError(f"{classes}: asset library has no classes.txt")
         assets = []
-        for i, line in enumerate(classes.read_text().splitlines(), start=1):
-            name = line.strip()
-            if not name:
-                continue
+        for i, name in enumerate(read_classes(root), start=1):
             folder = root / "objects" / name
             if not folder.is_dir():
                 raise SynthError(f"{classes}: line {i}: object '{name}' has no folder {folder}")
@@ -92,8 +94,9 @@ class AssetLibrary:
             if mesh is None:
                 raise SynthError(f"{folder}: no model file ({', '.join(MODEL_SUFFIXES)})")
             info_path = folder / "model_info.json"
-            info = json.loads(info_path.read_text()) if info_path.is_file() else None
-            if info is None:
+            if info_path.is_file():
+                info = ModelInfo.from_json(json.loads(info_path.read_text()))
+            else:
                 from synth.assets.mesh import compute_model_info, load_mesh
                 info = compute_model_info(load_mesh(mesh))
             pts = folder / "points.xyz"

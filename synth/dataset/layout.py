@@ -27,7 +27,7 @@ import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -36,6 +36,9 @@ import yaml
 from synth.dataset.io import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
                               temporary_owner_alive)
 from synth.errors import SynthError
+
+if TYPE_CHECKING:  # the assets package reads classes.txt through this module
+    from synth.assets.model_info import ModelInfo
 
 CAM_SCALE = 0.001
 DTTD_KEYS = ("objects", "object_poses", "intrinsic", "distortion")
@@ -83,6 +86,27 @@ def _input_path(key: str) -> str:
         from synth.assets.registry import BUNDLED
         return str(BUNDLED / key[len("bundled:"):])
     return key
+
+
+def read_classes(root: str | Path, required: bool = True) -> list[str]:
+    """The object names of a library or dataset, in ``classes.txt`` order: id = line number
+    (1-based). The one reader of the class list; a blank line inside the list is an error (it
+    would shift every later id), trailing blank lines are ignored. ``required=False``: a folder
+    without the file has no classes yet."""
+    path = Path(root) / "classes.txt"
+    if not path.is_file():
+        if required:
+            raise SynthError(f"{Path(root)}: not a library or dataset in the unified layout (no classes.txt)")
+        return []
+    lines = path.read_text().splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    names = []
+    for i, line in enumerate(lines, start=1):
+        if not line.strip():
+            raise SynthError(f"{path}: line {i}: empty object name (ids are line numbers)")
+        names.append(line.strip())
+    return names
 
 
 def frame_stem(frame: int) -> str:
@@ -238,9 +262,10 @@ class DTTDWriter:
         atomic_write_text(self.root / "objects" / "objectids.csv",
                           "id,name\n" + "".join(f"{int(i)},{ids[i]}\n" for i in sorted(ids)))
 
-    def write_object(self, name: str, mesh_path: Path, points_path: Path | None, info: dict | None,
+    def write_object(self, name: str, mesh_path: Path, points_path: Path | None, info: "ModelInfo | dict | None",
                      scale: float = 1.0) -> None:
-        """Copy a model (with its .mtl and textures) into objects/<name>/, plus points and info.
+        """Copy a model (with its .mtl and textures) into objects/<name>/, plus points and info
+        (scaled by ``scale``).
 
         Without a points file, 50,000 surface samples are drawn (seeded) from the model.
         """
@@ -268,16 +293,15 @@ class DTTDWriter:
             if points_path is not None and scale == 1.0:
                 atomic_copy(Path(points_path), d / "points.xyz")
             else:
-                from synth.assets.mesh import load_mesh, sample_surface
+                from synth.assets.mesh import load_mesh, surface_points
                 pts = (np.loadtxt(points_path).reshape(-1, 3) * scale if points_path is not None else
-                       sample_surface(load_mesh(src, scale), 50000, np.random.default_rng(0)))
+                       surface_points(load_mesh(src, scale), 50000, np.random.default_rng(0)))
                 atomic_write_text(d / "points.xyz", "\n".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in pts) + "\n")
-        if info is not None and scale != 1.0:
-            info = dict(info, scale_applied=scale, **{k: [v * scale for v in info[k]] for k in ("extents", "min", "max")
-                                                     if k in info})
-            info["diameter"] = info.get("diameter", 0.0) * scale
         if info is not None and not (d / "model_info.json").exists():
-            atomic_write_text(d / "model_info.json", json.dumps(info, indent=1, allow_nan=False) + "\n")
+            if isinstance(info, dict):
+                from synth.assets.model_info import ModelInfo
+                info = ModelInfo.from_json(info)
+            atomic_write_text(d / "model_info.json", json.dumps(info.scaled(scale).to_json(), indent=1, allow_nan=False) + "\n")
 
     def write_camera(self, name: str, K: np.ndarray, distortion: list[float]) -> None:
         d = self.root / "cameras" / name
@@ -336,7 +360,7 @@ class DTTDReader:
         self.root = Path(root)
         if not (self.root / "classes.txt").is_file():
             raise SynthError(f"{self.root}: not a dataset in the unified layout (no classes.txt)")
-        self.classes = [n.strip() for n in (self.root / "classes.txt").read_text().splitlines() if n.strip()]
+        self.classes = read_classes(self.root)
         from synth.dataset.objects import object_table
         self.object_ids = object_table(self.root)     # objects/objectids.csv, else classes.txt line numbers
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from synth.assets.model_info import diameter  # noqa: F401  (one implementation; re-exported)
 from synth.errors import SynthError
 
 
@@ -38,11 +39,10 @@ def object_table(root: str | Path) -> dict[int, str]:
                 raise SynthError(f"{csv_path}: line {n}: id {i} is {'repeated' if i in out else 'outside 1..65535'}")
             out[i] = row[1].strip()
         return out
-    classes = root / "classes.txt"
-    if not classes.is_file():
+    from synth.dataset.layout import read_classes
+    if not (root / "classes.txt").is_file():
         raise SynthError(f"{root}: not a dataset in the unified layout (no classes.txt or objects/objectids.csv)")
-    names = [n.strip() for n in classes.read_text().splitlines()]
-    return {i: n for i, n in enumerate(names, start=1) if n}
+    return dict(enumerate(read_classes(root), start=1))
 
 
 def model_file(root: str | Path, name: str) -> Path | None:
@@ -74,21 +74,6 @@ def points(root: str | Path, name: str) -> np.ndarray:
     if not len(pts):
         raise SynthError(f"{p}: no points")
     return pts
-
-
-def diameter(pts: np.ndarray) -> float:
-    """Largest distance between two points (over the convex hull's vertices)."""
-    from scipy.spatial import ConvexHull
-    pts = np.asarray(pts, np.float64)
-    try:
-        hv = pts[ConvexHull(pts).vertices]
-    except Exception:  # flat or degenerate point sets
-        hv = pts
-    best = 0.0
-    for i in range(0, len(hv), 512):            # blocks keep memory small for big hulls
-        d = ((hv[i:i + 512, None, :] - hv[None, :, :]) ** 2).sum(-1)
-        best = max(best, float(d.max()))
-    return float(np.sqrt(best))
 
 
 def _rot180(axis: int) -> np.ndarray:

@@ -19,6 +19,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from synth.dataset.layout import read_classes as _read_classes
 from synth.errors import SynthError
 
 REQUIRED = ("points.xyz", "model_info.json")
@@ -26,10 +27,8 @@ NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789
 
 
 def read_classes(library: Path) -> list[str]:
-    path = library / "classes.txt"
-    if not path.exists():
-        return []
-    return [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    """The library's class list (none yet without a classes.txt)."""
+    return _read_classes(library, required=False)
 
 
 def _object_name(src: Path) -> str:

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from synth.assets.mesh import sample_surface  # noqa: F401  (the one sampler; re-exported for the repair steps)
+
 
 @dataclass
 class ScanMesh:
@@ -190,23 +192,6 @@ def boundary_loops(faces: np.ndarray) -> int:
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     tri = vertices[faces]
     return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
-
-
-def sample_surface(
-    vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area-uniform surface samples: (points (n,3), face index (n,), barycentrics (n,3))."""
-    areas = face_areas(vertices, faces)
-    total = areas.sum()
-    if total <= 0:
-        raise ValueError("mesh has no area")
-    face_idx = rng.choice(len(faces), size=n, p=areas / total)
-    r1 = np.sqrt(rng.random(n))
-    r2 = rng.random(n)
-    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
-    tri = vertices[faces[face_idx]]
-    points = np.einsum("ij,ijk->ik", bary, tri)
-    return points, face_idx, bary
 
 
 def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:

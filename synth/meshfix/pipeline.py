@@ -551,40 +551,22 @@ def texture_error(reference: ScanMesh, result: ScanMesh, points: np.ndarray, fac
 
 
 def model_info(mesh: ScanMesh, metrics: MeshMetrics, rng: np.random.Generator) -> dict[str, Any]:
-    from scipy.spatial import ConvexHull
+    """The repaired model's ``model_info.json``: :func:`synth.assets.model_info.compute_model_info`
+    (extents, diameter, resting poses - as for every model) plus the repair's own figures and the
+    suggested symmetry."""
+    from synth.assets.model_info import compute_model_info
 
     v = mesh.vertices[np.unique(mesh.faces)]
-    hull = v[ConvexHull(v).vertices]
-    diameter = 0.0
-    for i in range(0, len(hull), 512):
-        d = np.linalg.norm(hull[i:i + 512, None] - hull[None], axis=-1)
-        diameter = max(diameter, float(d.max()))
     lo, hi = v.min(0), v.max(0)
-    info: dict[str, Any] = {
-        "units": "m", "frame": "Z up, origin at the bounding-box centre",
-        "diameter": diameter, "extents": (hi - lo).tolist(), "centre": ((lo + hi) / 2).tolist(),
-        "min": lo.tolist(), "max": hi.tolist(),
-        "faces": metrics.faces, "vertices": metrics.vertices,
-        "area": metrics.area, "volume": metrics.volume,
-    }
-    info.update(suggest_symmetry(mesh, rng))
-    info["symmetry"] = info["suggested_symmetry"]  # the key the asset registry reads
-    info["stable_poses"] = stable_poses(mesh)
-    return info
-
-
-def stable_poses(mesh: ScanMesh, min_probability: float = 0.02) -> list[dict[str, Any]]:
-    """Resting poses on a plane (T_support_obj, plane at z = 0) with probabilities, in
-    the asset registry's format."""
-    import trimesh
-
-    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-    try:
-        poses, probs = trimesh.poses.compute_stable_poses(tm, n_samples=1, threshold=0.0)
-    except Exception:  # degenerate hulls: no poses rather than no model
-        return []
-    return [{"T": np.round(p, 6).tolist(), "probability": float(q)}
-            for p, q in zip(poses, probs) if q > min_probability][:8]
+    sym = suggest_symmetry(mesh, rng)
+    info = compute_model_info(mesh.vertices, mesh.faces, symmetry=sym["suggested_symmetry"])
+    info = info.with_(symmetries_continuous=sym.get("symmetries_continuous"),
+                      symmetries_discrete=sym.get("symmetries_discrete"),
+                      extra={"units": "m", "frame": "Z up, origin at the bounding-box centre",
+                             "centre": ((lo + hi) / 2).tolist(), "vertices": metrics.vertices,
+                             "area": metrics.area, "volume": metrics.volume,
+                             "suggested_symmetry": sym["suggested_symmetry"]})
+    return info.to_json()
 
 
 def suggest_symmetry(mesh: ScanMesh, rng: np.random.Generator, samples: int = 6000,

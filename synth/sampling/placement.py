@@ -25,8 +25,7 @@ class Placed:
 
 
 def _box(asset: Asset, T: np.ndarray):
-    lo = np.asarray(asset.info["min"], float) * asset.scale
-    hi = np.asarray(asset.info["max"], float) * asset.scale
+    lo, hi = asset.bounds
     return T[:3, :3] @ ((lo + hi) / 2) + T[:3, 3], T[:3, :3], (hi - lo) / 2
 
 
