@@ -1,6 +1,7 @@
 """Benchmark of `synth eval`: 10,000 pose estimates of 500-point models (target < 10 s, one core).
 
     taskset -c 0 python scripts/bench_eval.py [--n 10000] [--points 500] [--repeats 3]
+    python scripts/bench_eval.py --gt out/dttd1000     # end to end on a generated dataset's ground truth
 
 Ground truth: 1,000 images x the 10 bundled objects (500 points each from their points.xyz,
 symmetry from their model info); estimates: ground truth perturbed by ~1 cm / ~5 degrees,
@@ -34,7 +35,10 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--points", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--gt", help="time loading this dataset's ground truth + CSV + metrics instead")
     a = ap.parse_args()
+    if a.gt:
+        return end_to_end(a)
     rng = np.random.default_rng(0)
     table = object_table(BUNDLED)
     models = {}
@@ -75,6 +79,29 @@ def main() -> None:
                       "metrics_wall_s_all": [round(x, 3) for x in compute],
                       "metrics_cpu_s_median": round(float(np.median(cpu)), 3),
                       "csv_plus_metrics_s_median": round(float(np.median(total)), 3),
+                      "ADD(S)_auc_all": round(rep.all["ADD(S)"]["auc"], 2)}, indent=1))
+
+
+def end_to_end(a) -> None:
+    from synth.eval.evaluate import load_ground_truth
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    gt = load_ground_truth(a.gt, n_points=a.points)
+    t1 = time.perf_counter()
+    n = len(gt.keys)
+    dR = Rotation.from_rotvec(rng.normal(size=(n, 3)) * np.radians(5)).as_matrix()
+    R_est = gt.poses[:, :3, :3] @ dR
+    t_est = gt.poses[:, :3, 3] + rng.normal(size=(n, 3)) * 0.01
+    with tempfile.TemporaryDirectory() as tmp:
+        csv = Path(tmp) / "est.csv"
+        lines = ["scene_id,im_id,obj_id,score,R,t,time"]
+        lines += [f"{k[0]},{k[1]},{k[2]},1.0,{' '.join(f'{v:.9f}' for v in R.ravel())},"
+                  f"{' '.join(f'{v:.6f}' for v in t * 1000)},-1" for k, R, t in zip(gt.keys, R_est, t_est)]
+        csv.write_text("\n".join(lines) + "\n")
+        t2 = time.perf_counter()
+        rep = evaluate(gt, load_estimates(csv))
+        t3 = time.perf_counter()
+    print(json.dumps({"gt": a.gt, "instances": n, "load_gt_s": round(t1 - t0, 2), "csv_plus_metrics_s": round(t3 - t2, 2),
                       "ADD(S)_auc_all": round(rep.all["ADD(S)"]["auc"], 2)}, indent=1))
 
 

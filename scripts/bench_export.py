@@ -3,7 +3,8 @@
     synth generate scene_specs/dttd_synthetic.yaml --out out/dttd1000 --frames 1000
     python scripts/bench_export.py out/dttd1000 --work out/bench_export [--keep-distortion] [--coco]
 
-Prints the wall time, the per-stage split, and the size of the export (and of the source).
+Prints the wall and CPU time (the process's own; on a shared machine wall time includes waiting
+for the cores), the per-stage split, and the size of the export (and of the source).
 """
 
 from __future__ import annotations
@@ -36,15 +37,19 @@ def main() -> None:
     out = work / ("bop_keep" if a.keep_distortion else "bop")
     shutil.rmtree(out, ignore_errors=True)
     res = {"machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d")}
+    c0 = time.process_time()
     s = export_bop(a.src, out, keep_distortion=a.keep_distortion, frames=a.frames)
+    cpu = time.process_time() - c0
     res["bop"] = {"images": s.images, "instances": s.instances, "seconds": round(s.seconds, 1),
-                  "ms_per_image": round(1000 * s.seconds / s.images, 1), "bytes": s.bytes,
+                  "cpu_seconds": round(cpu, 1), "ms_per_image": round(1000 * s.seconds / s.images, 1), "bytes": s.bytes,
                   "source_bytes": size(Path(a.src)), "amodal_rendered": s.rendered_amodal,
                   "undistorted": s.undistorted,
                   "stage_ms_per_image": {k: round(1000 * v / s.images, 1) for k, v in s.stage_s.items()}}
     if a.coco:
+        c0 = time.process_time()
         c = export_coco(a.src, work / "coco.json", frames=a.frames)
         res["coco"] = {"images": c.images, "annotations": c.annotations, "seconds": round(c.seconds, 1),
+                       "cpu_seconds": round(time.process_time() - c0, 1),
                        "bytes": size(c.out)}
     print(json.dumps(res, indent=1))
 

@@ -113,6 +113,10 @@ def test_adds_is_the_nearest_point_mean(tmp_path):
         assert adds <= add
     assert rep["per_object"]["1"]["symmetric"] is True
     assert rep["per_object"]["1"]["ADD(S)"] == rep["per_object"]["1"]["ADD-S"]
+    # --symmetric overrides the model info's marks
+    rep = run_eval(tmp_path / "p.csv", gt, tmp_path / "rep2", "--points", "0", "--symmetric", "none")
+    assert rep["per_object"]["1"]["symmetric"] is False
+    assert rep["per_object"]["1"]["ADD(S)"] == rep["per_object"]["1"]["ADD"]
 
 
 # --- perturbed ground truth of a generated dataset ----------------------------------------------

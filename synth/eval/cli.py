@@ -20,9 +20,18 @@ def cmd_eval(args) -> int:
                            frames=args.frames)
     if not len(gt.keys):
         raise SynthError(f"{args.gt}: no ground-truth instances to evaluate")
+    if args.symmetric is not None:          # the user's list replaces the model info's marks
+        try:
+            ids = {int(x) for x in args.symmetric.split(",") if x.strip() and x.strip() != "none"}
+        except ValueError:
+            raise SynthError(f"--symmetric: expected comma-separated object ids or 'none', got {args.symmetric!r}") \
+                from None
+        for oid, m in gt.models.items():
+            m.symmetric = oid in ids
     est = load_estimates(Path(args.predictions))
     rep = evaluate(gt, est, {"predictions": str(args.predictions), "gt": str(args.gt), "points": args.points,
-                             "chunk": args.chunk, "frames": args.frames})
+                             "chunk": args.chunk, "frames": args.frames,
+                             "symmetric": sorted(o for o, m in gt.models.items() if m.symmetric)})
     print(table(rep))
     c = rep.counts
     print(f"synth: evaluated {c['gt_instances']} ground-truth instances ({c['matched']} estimated, {c['missing']} "
@@ -49,4 +58,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", help="BOP ground truth: the split folder (when it has several)")
     p.add_argument("--frames", choices=("all", "train", "test"), default="all",
                    help="layout ground truth: every frame, or the train/test list's frames")
+    p.add_argument("--symmetric", help="object ids scored with ADD-S in ADD(S), comma-separated, or 'none' "
+                                       "(default: those whose model info declares a symmetry)")
     p.set_defaults(func=cmd_eval)
