@@ -28,8 +28,9 @@ def spec_yaml(over: dict | None = None) -> str:
 
 
 class Server:
-    def __init__(self, root: Path, *extra: str):
+    def __init__(self, root: Path, *extra: str, env: dict | None = None):
         self.root = Path(root)
+        self.env = env
         self.extra = [str(e) for e in extra]
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -40,7 +41,7 @@ class Server:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "synth.cli", "serve", "--root", str(self.root), "--port", str(self.port),
              "--workers", "1", *self.extra], cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
-            start_new_session=True)
+            start_new_session=True, env={**os.environ, **(self.env or {})})
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

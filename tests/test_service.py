@@ -257,3 +257,21 @@ def test_sigkill_and_restart_resumes(tmp_path):
         assert len(r.list_file("train")) + len(r.list_file("test")) == 24
     finally:
         srv.stop()
+
+
+def test_failures_from_the_farm_ledger(tmp_path):
+    """--executor passes through to generate; a task that always fails is quarantined by the farm
+    and the job ends failed, listing it, while the other frames are complete."""
+    srv = Server(tmp_path / "root", "--executor", "local", env={"SYNTH_INJECT_FAULT": "1:1"}).start()
+    try:
+        c = srv.client()
+        jid = c.submit(spec_yaml())                                     # 2 scenes x 3 frames
+        st = c.wait(jid, timeout=300)
+        assert st["state"] == "failed" and st["frames_done"] == 5 and len(st["failures"]) == 1, st
+        assert st["executor"] == "local"
+        assert any(f.startswith("quarantined t_00001 frames") and "after 3 attempt(s)" in f and "injected fault" in f
+                   for f in st["failures"]), st["failures"]
+        ids = sorted(e["id"] for e in c.frames(jid)["frames"])
+        assert ids == [f"t_{s:05d}/{f:05d}" for s in range(2) for f in range(3) if (s, f) != (1, 1)]
+    finally:
+        srv.stop()

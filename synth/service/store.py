@@ -94,6 +94,8 @@ class Job:
         self.exited = threading.Event()
         self.cancel_requested = False
         self._log_fh = None
+        self.ledger: dict | None = None        # render_farm's view of the job (synth status), when present
+        self._ledger_read = 0.0
 
     @property
     def settled(self) -> bool:
@@ -180,6 +182,36 @@ class Job:
                 n += 1
         return n
 
+    def read_ledger(self, every_s: float = 1.0) -> None:
+        """Refresh the farm ledger's status (failed/quarantined tasks, workers, hosts), at most
+        every ``every_s`` seconds; frames themselves are counted from the disk."""
+        now = time.time()
+        if now - self._ledger_read < every_s:
+            return
+        self._ledger_read = now
+        try:
+            from render_farm.ledger import LEDGER_FILE
+            from render_farm.status import read_status
+        except ImportError:
+            return
+        if not (self.dataset / LEDGER_FILE).is_file():
+            return
+        try:
+            self.ledger = read_status(self.dataset)
+        except Exception:                      # a ledger being created; next time
+            pass
+
+    def failures(self) -> list[str]:
+        out, errors = [], []
+        for t in (self.ledger or {}).get("failures", []):
+            fr = t.get("frames") or [0]
+            out.append(f"{t['state']} {t['scene_name']} frames {fr[0]}-{fr[-1]} after {t['attempts']} "
+                       f"attempt(s): {t['error']}")
+            errors.append(str(t["error"]))
+        if self.rec.error and not any(e in self.rec.error for e in errors):   # not the same failure again
+            out.append(self.rec.error)
+        return out
+
     # --- what the API shows -----------------------------------------------------------------
     def to_json(self) -> dict:
         r = self.rec
@@ -194,12 +226,16 @@ class Job:
                 eta = max(r.total - done, 0) / fps
         elif r.state in TERMINAL and r.started and r.finished and r.finished > r.started and done:
             fps = done / (r.finished - r.started)
-        failures = [r.error] if r.error else []
+        failures = self.failures()
+        led = self.ledger or {}
+        workers = [{"id": w["id"], "host": w["host"], "state": w["state"], "frames": w["frames"]}
+                   for w in led.get("workers", []) if w.get("state") in ("idle", "busy", "starting")]
         return {"id": r.id, "spec": r.spec_name, "state": r.state, "frames_done": done, "frames_total": r.total,
                 "frames_per_second": round(fps, 3) if fps is not None else None,
                 "eta_seconds": round(eta, 1) if eta is not None else None, "failures": failures,
                 "error": r.error, "created": r.created, "started": r.started, "finished": r.finished,
                 "options": r.options, "resumed": max(r.launches - 1, 0),
+                "executor": led.get("executor"), "workers": workers, "hosts": led.get("hosts", []),
                 "contact_sheet": "contact_sheet.png" if (self.folder / "contact_sheet.png").is_file() else None}
 
 
@@ -241,7 +277,12 @@ class JobStore:
 
     # --- durability -------------------------------------------------------------------------
     def _load(self) -> None:
+        import shutil
+        for d in self.jobs_dir.glob(".*.tmp"):     # a submission cut short: never visible, removed
+            shutil.rmtree(d, ignore_errors=True)
         for d in sorted(self.jobs_dir.iterdir()):
+            if d.name.startswith("."):
+                continue
             p = d / "job.json"
             if not p.is_file():
                 continue                      # a submission that never finished writing
@@ -252,10 +293,16 @@ class JobStore:
             job = Job(d, rec)
             job.load_frames_log()
             job.scan()
+            job.read_ledger(every_s=0)
             if rec.state == "running":
                 self._kill_leftover(job)
                 rec.state = "queued"          # started again first (oldest first): it resumes
                 rec.pgid = None
+                job.save()
+            elif rec.pgid:                    # cancelled while the server died: make sure it stopped
+                self._kill_leftover(job)
+                rec.pgid = None
+                rec.finished = rec.finished or time.time()
                 job.save()
             self.jobs[rec.id] = job
 
@@ -322,10 +369,18 @@ class JobStore:
             proc = job.proc
         if proc is None:
             return
-        self._signal_group(proc.pid, signal.SIGINT)
-        if not job.exited.wait(grace_s):
-            self._signal_group(proc.pid, signal.SIGKILL)
-            job.exited.wait(10)
+        pgid = proc.pid
+        deadline = time.time() + grace_s
+        self._signal_group(pgid, signal.SIGINT)
+        job.exited.wait(grace_s)
+        while _group_alive(pgid) and time.time() < deadline:     # the workers follow their coordinator
+            time.sleep(0.05)
+        if _group_alive(pgid):
+            self._signal_group(pgid, signal.SIGKILL)
+            end = time.time() + 10
+            while _group_alive(pgid) and time.time() < end:
+                time.sleep(0.05)
+        job.exited.wait(10)
 
     @staticmethod
     def _signal_group(pgid: int, sig: int) -> None:
@@ -374,10 +429,12 @@ class JobStore:
             running = [j for j in self.jobs.values() if j.proc is not None]
         for j in running:
             j.scan()
+            j.read_ledger()
             rc = j.proc.poll()
             if rc is None:
                 continue
             j.scan()
+            j.read_ledger(every_s=0)
             self._finished(j, rc)
         with self.lock:
             n_running = sum(1 for j in self.jobs.values() if j.proc is not None)
