@@ -275,3 +275,14 @@ def test_failures_from_the_farm_ledger(tmp_path):
         assert ids == [f"t_{s:05d}/{f:05d}" for s in range(2) for f in range(3) if (s, f) != (1, 1)]
     finally:
         srv.stop()
+
+
+def test_yaml_body_checked_like_validate(server):
+    c = server.client()
+    r = c.http.post("/v1/jobs", content=b"dataset:\n  scenes: 1\ndataset:\n  scenes: 2\n",
+                    headers={"content-type": "application/yaml"})
+    assert r.status_code == 422 and "dataset" in r.json()["error"] and "line" in r.json()["error"]
+    bomb = "a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"{chr(98 + i)}: &{chr(98 + i)} [" + ", ".join([f"*{chr(97 + i)}"] * 10) + "]\n" for i in range(6))
+    r = c.http.post("/v1/jobs", content=bomb.encode(), headers={"content-type": "application/yaml"})
+    assert r.status_code == 422 and "alias" in r.json()["error"]

@@ -148,19 +148,13 @@ def _parse_body(body: bytes, content_type: str, query: dict) -> tuple[object, di
     return data, options, name
 
 
-MAX_ALIASES = 100
-
-
 def _load_yaml(text: str, name: str):
+    """The loader behind `synth validate` (safe types, no duplicate keys, bounded aliases)."""
+    from synth.spec.load import read_yaml
     try:
-        aliases = sum(1 for ev in yaml.parse(text) if isinstance(ev, yaml.AliasEvent))
-        if aliases > MAX_ALIASES:
-            raise ApiError(422, f"{name}: <root>: more than {MAX_ALIASES} YAML aliases", "<root>")
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        raise ApiError(422, f"{name}: {where}{getattr(exc, 'problem', None) or 'invalid YAML'}", "<root>") from None
+        return read_yaml(text, name)
+    except SynthError as exc:
+        raise _spec_error(exc) from None
 
 
 _INT_OPTS = ("frames", "scenes", "seed")
