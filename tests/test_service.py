@@ -286,3 +286,20 @@ def test_yaml_body_checked_like_validate(server):
         f"{chr(98 + i)}: &{chr(98 + i)} [" + ", ".join([f"*{chr(97 + i)}"] * 10) + "]\n" for i in range(6))
     r = c.http.post("/v1/jobs", content=bomb.encode(), headers={"content-type": "application/yaml"})
     assert r.status_code == 422 and "alias" in r.json()["error"]
+
+
+def test_queue_limit_is_429(tmp_path):
+    srv = Server(tmp_path / "root", "--max-queued", "1").start()
+    try:
+        c = srv.client()
+        running = c.submit(spec_yaml({"dataset": {"scenes": 40}}))
+        wait_for(lambda: c.status(running)["state"] == "running", 60, "the first job to start")
+        queued = c.submit(spec_yaml({"dataset": {"scenes": 1}}))
+        with pytest.raises(ServiceError) as e:
+            c.submit(spec_yaml({"dataset": {"scenes": 1}}))
+        assert e.value.status == 429 and "queue full" in e.value.message
+        assert [j["state"] for j in c.jobs()] == ["running", "queued"]
+        assert c.cancel(queued)["state"] == "cancelled" and c.cancel(running)["state"] == "cancelled"
+        assert c.submit(spec_yaml({"dataset": {"scenes": 1}}))             # room again
+    finally:
+        srv.stop()

@@ -273,6 +273,7 @@ class JobStore:
         self.jobs: dict[str, Job] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._sheets: dict[str, tuple] = {}     # job id -> (time, frames, thread) of its last contact sheet
         self._load()
 
     # --- durability -------------------------------------------------------------------------
@@ -432,6 +433,7 @@ class JobStore:
             j.read_ledger()
             rc = j.proc.poll()
             if rc is None:
+                self._maybe_sheet(j, last_sheet)
                 continue
             j.scan()
             j.read_ledger(every_s=0)
@@ -442,6 +444,20 @@ class JobStore:
                             key=lambda j: (j.rec.created, j.rec.id))
             for j in queued[: max(self.max_running - n_running, 0)]:
                 self._launch(j)
+
+    SHEET_EVERY_S = 30.0
+
+    def _maybe_sheet(self, job: Job, last: dict | None = None) -> None:
+        """While a job runs, its contact sheet is redone every 30 s when new frames came (in a
+        thread of its own: the scheduler keeps polling)."""
+        last = self._sheets
+        n = len(job.frames)
+        prev_t, prev_n, worker = last.get(job.rec.id, (0.0, 0, None))
+        if not n or n == prev_n or time.time() - prev_t < self.SHEET_EVERY_S or (worker and worker.is_alive()):
+            return
+        t = threading.Thread(target=_contact_sheet, args=(job,), name="synth-sheet", daemon=True)
+        last[job.rec.id] = (time.time(), n, t)
+        t.start()
 
     def _command(self, job: Job) -> list[str]:
         cmd = [sys.executable, "-m", "synth.cli", "generate", str(job.folder / "spec.yaml"),
@@ -489,6 +505,9 @@ class JobStore:
                     f"generate exited with status {rc} after {done} of {r.total} frames")
             job.save()
         if done:
+            prev = self._sheets.get(job.rec.id)
+            if prev and prev[2] and prev[2].is_alive():
+                prev[2].join(60)                # a periodic sheet must not land after the final one
             _contact_sheet(job)
         job.exited.set()
 
