@@ -157,17 +157,16 @@ def finalise(root: str | Path, spec, ledger: Ledger | None = None) -> tuple[int,
     from 00000 without a gap. Objects come from the ledger, else from each frame's meta.
     Returns (scenes, frames) indexed."""
     from synth.dataset.layout import DTTDWriter
-    from synth.pipeline import camera_name, is_test_scene
+    from synth.pipeline import camera_name, is_test_scene, scene_index
     writer = DTTDWriter(root)
     known = ledger.frame_objects() if ledger is not None else {}
-    prefix = spec.dataset.name + "_"
     data = Path(root) / "data"
     train, test = [], []
     n_frames = n_scenes = 0
     scenes = sorted(p.name for p in data.iterdir() if p.is_dir()) if data.is_dir() else []
     for sc in scenes:
-        tail = sc[len(prefix):]
-        if not (sc.startswith(prefix) and len(tail) == 5 and tail.isdigit()):
+        s_index = scene_index(spec, sc)
+        if s_index is None:
             continue
         fdir = writer.frame_dir(sc)
         complete = sorted(int(p.name[:5]) for p in fdir.glob("[0-9][0-9][0-9][0-9][0-9]_meta.json"))
@@ -183,7 +182,7 @@ def finalise(root: str | Path, spec, ledger: Ledger | None = None) -> tuple[int,
         while n < len(complete) and complete[n] == n:
             n += 1
         writer.write_scene_meta(sc, camera_name(spec), n, sorted(objs))
-        (test if is_test_scene(spec, int(tail)) else train).extend(f"{sc}/data/{f:05d}" for f in complete)
+        (test if is_test_scene(spec, s_index) else train).extend(f"{sc}/data/{f:05d}" for f in complete)
         n_scenes += 1
         n_frames += len(complete)
     writer.write_lists(train, test)
@@ -212,7 +211,7 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
             memory_limit_mb: float | None = None,
             progress: Callable[[Progress], None] | None = None) -> RunSummary:
     from synth.dataset.io import HOST
-    from synth.dataset.layout import DTTDWriter
+    from synth.dataset.layout import DTTDWriter, write_object_table
     from synth.pipeline import STAGES, camera_name, check_spec, scene_name
     from synth.sampling.placement import asset_scales
     out = Path(out)
@@ -225,7 +224,7 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
     with writer.lock():
         writer.claim(fingerprint)
         writer.remove_stale_temporaries()       # only those whose writer is gone
-        writer.write_classes(library.names)
+        write_object_table(writer, {a.id: a.name for a in library})   # classes.txt + objects/objectids.csv
         scales = asset_scales(sampler.groups)
         for a in library:
             writer.write_object(a.name, a.mesh_path, a.points_path, a.info, scale=scales.get(a.id, 1.0))

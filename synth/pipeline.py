@@ -42,7 +42,18 @@ def load_library(spec: Spec, name: str) -> AssetLibrary:
 
 
 def scene_name(spec: Spec, s: int) -> str:
-    return f"{spec.dataset.name}_{s:05d}"
+    """``<dataset.name>_synthetic_<NNNNN>``: DTTD's loaders route frames whose list line contains
+    "synthetic" to synthetic-only augmentation (real backgrounds pasted behind the label mask), so
+    every generated scene carries the word (once: a dataset name that has it is used as it is)."""
+    name = spec.dataset.name
+    return f"{name}_{s:05d}" if "synthetic" in name.lower() else f"{name}_synthetic_{s:05d}"
+
+
+def scene_index(spec: Spec, folder: str) -> int | None:
+    """The scene number of a scene folder named by :func:`scene_name` (None for any other name)."""
+    prefix = scene_name(spec, 0)[:-5]
+    tail = folder[len(prefix):]
+    return int(tail) if folder.startswith(prefix) and len(tail) == 5 and tail.isdigit() else None
 
 
 def is_test_scene(spec: Spec, s: int) -> bool:
@@ -172,6 +183,9 @@ def check_spec(spec: Spec, name: str) -> tuple[AssetLibrary, FrameSampler]:
     from synth.render.base import BACKENDS
     from synth.sensors import SENSORS
     library = load_library(spec, name)
+    if library.missing:                 # one line; the spec may select the rest
+        print(f"synth: note: {library.root}: {len(library.missing)} object(s) of the id table have no mesh file and "
+              f"are left out: {', '.join(sorted(library.missing))}", file=sys.stderr)
     sampler = FrameSampler(spec, library, name)
     if spec.backend not in BACKENDS:
         raise SynthError(f"{name}: backend: unknown renderer {spec.backend!r} (choose from {', '.join(BACKENDS)})")

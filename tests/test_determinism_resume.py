@@ -52,8 +52,8 @@ def test_frames_cap_is_a_prefix_of_the_full_run(tmp_path, small_spec):
     assert all(full[k] == v for k, v in cap.items())
     # the first scene is complete, the second holds frame 0 only
     lists = (tmp_path / "cap" / "train_data_list.txt").read_text() + (tmp_path / "cap" / "test_data_list.txt").read_text()
-    assert sorted(lists.split()) == ["t_00000/data/00000", "t_00000/data/00001", "t_00000/data/00002",
-                                     "t_00001/data/00000"]
+    assert sorted(lists.split()) == ["t_synthetic_00000/data/00000", "t_synthetic_00000/data/00001", "t_synthetic_00000/data/00002",
+                                     "t_synthetic_00001/data/00000"]
 
 
 def test_resume_after_kill_loses_nothing(tmp_path):
@@ -69,7 +69,7 @@ def test_resume_after_kill_loses_nothing(tmp_path):
     proc.wait()
     done_before = len(list(out.rglob("*_meta.json")))
     assert 5 <= done_before < 24
-    (out / "data" / "t_00000" / "data" / ".00000_color.jpg.tmp999999").write_bytes(b"half a fil")  # as if cut
+    (out / "data" / "t_synthetic_00000" / "data" / ".00000_color.jpg.tmp999999").write_bytes(b"half a fil")  # as if cut
     p = synth("generate", spec, "--out", out, "--quiet")
     assert f"({done_before} already complete)" in p.stdout
     assert not list(out.rglob(".*.tmp*"))                       # no debris of the killed run

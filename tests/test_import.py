@@ -293,7 +293,7 @@ def test_capture_import_recovers_offset_and_poses(tmp_path):
     def T_world_cam(f: float) -> np.ndarray:
         return orbit_view(spec.camera_motion, target, f, 8, scene_rng(spec.dataset.seed, 0, "camera"))
 
-    metas = [json.loads((gen / f"data/orb_00000/data/{f:05d}_meta.json").read_text()) for f in range(8)]
+    metas = [json.loads((gen / f"data/orb_synthetic_00000/data/{f:05d}_meta.json").read_text()) for f in range(8)]
     assert np.allclose(T_world_cam(3), metas[3]["camera_pose"], atol=1e-12)      # the continuous path
     T_world_obj = {}
     for m in metas:
@@ -306,8 +306,8 @@ def test_capture_import_recovers_offset_and_poses(tmp_path):
     fps, rate, offset, t0 = 15.0, 120.0, 0.0237, 1.0
     rows = ["frame,timestamp_us"]
     for f in range(8):
-        shutil.copy(gen / f"data/orb_00000/data/{f:05d}_color.jpg", cap / "color" / f"{100 + f:06d}.jpg")
-        shutil.copy(gen / f"data/orb_00000/data/{f:05d}_depth.png", cap / "depth" / f"{100 + f:06d}.png")
+        shutil.copy(gen / f"data/orb_synthetic_00000/data/{f:05d}_color.jpg", cap / "color" / f"{100 + f:06d}.jpg")
+        shutil.copy(gen / f"data/orb_synthetic_00000/data/{f:05d}_depth.png", cap / "depth" / f"{100 + f:06d}.png")
         rows.append(f"{100 + f},{round((t0 + f / fps) * 1e6)}")
     (cap / "frames.csv").write_text("\n".join(rows) + "\n")
     T_rig_cam = np.eye(4)

@@ -28,7 +28,7 @@ def test_root_files(demo):
     train = (demo / "train_data_list.txt").read_text().split()
     test = (demo / "test_data_list.txt").read_text().split()
     assert len(train) == 9 and len(test) == 3                      # split by scene: 1 of 4 scenes
-    assert {x.split("/")[0] for x in test} == {"t_00003"}
+    assert {x.split("/")[0] for x in test} == {"t_synthetic_00003"}
     assert all(x.count("/") == 2 and x.split("/")[1] == "data" and len(x.split("/")[2]) == 5 for x in train + test)
     for name in classes:
         d = demo / "objects" / name

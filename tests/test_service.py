@@ -140,7 +140,7 @@ def test_job_events_frames_download(server, tmp_path):
     st = c.status(jid)
     assert st["state"] == "done" and st["frames_done"] == st["frames_total"] == 6, st
     assert st["frames_per_second"] > 0 and time.monotonic() - t0 < 300
-    want = [f"t_{s:05d}/{f:05d}" for s in range(2) for f in range(3)]
+    want = [f"t_synthetic_{s:05d}/{f:05d}" for s in range(2) for f in range(3)]
     assert sorted(frame_events) == want and len(frame_events) == 6          # each exactly once
     assert progress == sorted(progress) and progress[-1] == 6
     page = c.frames(jid, after=0)
@@ -157,12 +157,12 @@ def test_job_events_frames_download(server, tmp_path):
     out = c.download(jid, "dataset", tmp_path / "ds")
     r = DTTDReader(out)
     assert len(r.list_file("train")) + len(r.list_file("test")) == 6
-    fr = r.read("t_00001", 2)
+    fr = r.read("t_synthetic_00001", 2)
     assert fr["depth"].dtype == np.uint16 and (fr["label"] > 0).sum() > 100
     # the same spec rendered by `synth generate` gives the same bytes
     (tmp_path / "s.yaml").write_text(spec_yaml())
     synth("generate", tmp_path / "s.yaml", "--out", tmp_path / "ref", "--quiet", "--workers", "1")
-    for rel in ("data/t_00001/data/00002_depth.png", "data/t_00000/data/00000_meta.json", "train_data_list.txt"):
+    for rel in ("data/t_synthetic_00001/data/00002_depth.png", "data/t_synthetic_00000/data/00000_meta.json", "train_data_list.txt"):
         assert (out / rel).read_bytes() == (tmp_path / "ref" / rel).read_bytes(), rel
     # the contact sheet of the finished job (synth.preview)
     wait_for(lambda: c.status(jid)["contact_sheet"], 30, "the contact sheet")

@@ -61,6 +61,38 @@ class Asset:
         return out
 
 
+def cache_dir() -> Path:
+    """Where computed model data is cached (never inside a user's library): ``$SYNTH_CACHE_DIR``,
+    else ``$XDG_CACHE_HOME/synth``, else ``~/.cache/synth``."""
+    import os
+    if os.environ.get("SYNTH_CACHE_DIR"):
+        return Path(os.environ["SYNTH_CACHE_DIR"])
+    base = Path(os.environ["XDG_CACHE_HOME"]) if os.environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
+    return base / "synth"
+
+
+def cached_model_info(mesh: Path) -> ModelInfo:
+    """Model info of a mesh without a ``model_info.json`` (DTTD's objects/ folder): computed once,
+    cached under :func:`cache_dir` by the mesh file's content hash (a changed file is recomputed)."""
+    import hashlib
+    from synth.assets.mesh import compute_model_info, load_mesh
+    h = hashlib.sha256(Path(mesh).read_bytes()).hexdigest()[:32]
+    path = cache_dir() / "model_info" / f"{h}.json"
+    if path.is_file():
+        try:
+            return ModelInfo.from_json(json.loads(path.read_text()))
+        except (OSError, ValueError, KeyError, TypeError):
+            pass                                # a damaged cache entry is recomputed
+    info = compute_model_info(load_mesh(mesh))
+    try:
+        from synth.dataset.io import atomic_write_text, ensure_dir
+        ensure_dir(path.parent)
+        atomic_write_text(path, json.dumps(info.to_json()) + "\n")
+    except SynthError:
+        pass                                    # an unwritable cache only costs the recomputation
+    return info
+
+
 def _find_model(folder: Path, name: str) -> Path | None:
     for suf in MODEL_SUFFIXES:
         p = folder / f"{name}{suf}"
@@ -75,33 +107,54 @@ class AssetLibrary:
 
     def __init__(self, assets: list[Asset], root: Path | None = None):
         self.root = root
+        self.missing: dict[str, str] = {}        # name -> why it was left out (no mesh file)
         self._by_id = {a.id: a for a in assets}
         self._by_name = {a.name: a for a in assets}
 
     @classmethod
     def load(cls, root: str | Path | None = None) -> "AssetLibrary":
+        """A library folder: ``classes.txt`` + ``objects/`` (ids = line numbers), or one with an id
+        table ``objects/objectids.csv`` (its ids, consecutive or not), or DTTD's own ``objects/``
+        folder as it is (``objectids.csv`` beside the ``NAME/`` folders, no model info: computed once
+        and cached outside the folder, see :func:`cached_model_info`). Objects of an id table whose
+        mesh file is missing are left out and listed in :attr:`missing`."""
         from synth.dataset.layout import read_classes
+        from synth.dataset.objects import read_object_ids
         root = Path(root) if root is not None else BUNDLED
         classes = root / "classes.txt"
-        if not classes.is_file():
-            raise SynthError(f"{classes}: asset library has no classes.txt")
+        missing: dict[str, str] = {}
+        if (root / "objects" / "objectids.csv").is_file() or (root / "objectids.csv").is_file():
+            table_file = root / "objects" / "objectids.csv"
+            objects_dir = root / "objects"
+            if not table_file.is_file():
+                table_file, objects_dir = root / "objectids.csv", root
+            entries = sorted(read_object_ids(table_file).items())
+        else:
+            if not classes.is_file():
+                raise SynthError(f"{classes}: asset library has no classes.txt (nor objects/objectids.csv)")
+            table_file, objects_dir = None, root / "objects"
+            entries = list(enumerate(read_classes(root), start=1))
         assets = []
-        for i, name in enumerate(read_classes(root), start=1):
-            folder = root / "objects" / name
+        for i, name in entries:
+            folder = objects_dir / name
+            mesh = _find_model(folder, name) if folder.is_dir() else None
+            if table_file is not None and mesh is None:     # an id table may list objects not scanned yet
+                missing[name] = f"id {i}: no mesh file in {folder}"
+                continue
             if not folder.is_dir():
                 raise SynthError(f"{classes}: line {i}: object '{name}' has no folder {folder}")
-            mesh = _find_model(folder, name)
             if mesh is None:
                 raise SynthError(f"{folder}: no model file ({', '.join(MODEL_SUFFIXES)})")
             info_path = folder / "model_info.json"
-            if info_path.is_file():
-                info = ModelInfo.from_json(json.loads(info_path.read_text()))
-            else:
-                from synth.assets.mesh import compute_model_info, load_mesh
-                info = compute_model_info(load_mesh(mesh))
+            info = ModelInfo.from_json(json.loads(info_path.read_text())) if info_path.is_file() \
+                else cached_model_info(mesh)
             pts = folder / "points.xyz"
             assets.append(Asset(i, name, mesh, pts if pts.is_file() else None, info))
-        return cls(assets, root)
+        if not assets:
+            raise SynthError(f"{table_file or classes}: no object of the library has a mesh file")
+        lib = cls(assets, root)
+        lib.missing = missing
+        return lib
 
     def add_folder(self, folder: str | Path) -> "AssetLibrary":
         """A new library with every model under ``folder`` appended (ids continue)."""
@@ -122,13 +175,18 @@ class AssetLibrary:
             pts = f.parent / "points.xyz"
             assets.append(Asset(next_id, name, f, pts if pts.is_file() else None, info))
             next_id += 1
-        return AssetLibrary(assets, self.root)
+        lib = AssetLibrary(assets, self.root)
+        lib.missing = dict(self.missing)
+        return lib
 
     def with_scale(self, asset: Asset, scale: float) -> Asset:
         return Asset(asset.id, asset.name, asset.mesh_path, asset.points_path, asset.info, scale)
 
     def resolve(self, ref: str | int, where: str) -> Asset:
         a = self._by_id.get(ref) if isinstance(ref, int) else self._by_name.get(ref)
+        if a is None and ref in self.missing:
+            raise SynthError(f"{where}: asset {ref!r} is in the library's id table but has no mesh file "
+                             f"({self.missing[ref]})")
         if a is None:
             known = ", ".join(self._by_name)
             raise SynthError(f"{where}: unknown asset {ref!r} (known: {known})")

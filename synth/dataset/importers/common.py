@@ -373,19 +373,10 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
     return quality
 
 
-def _model_info(m: SourceModel) -> dict:
-    """Extents and diameter in the model file's units (the writer scales them to metres)."""
-    from synth.assets.mesh import load_mesh
-    V = load_mesh(m.mesh_path).vertices.astype(np.float64)
-    from scipy.spatial import ConvexHull
-    try:
-        hull = V[ConvexHull(V).vertices]
-    except Exception:
-        hull = V
-    diam = float(np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max()) if len(hull) < 4000 else \
-        float(np.linalg.norm(V.max(0) - V.min(0)))
-    return {"diameter": diam, "extents": (V.max(0) - V.min(0)).tolist(), "min": V.min(0).tolist(),
-            "max": V.max(0).tolist(), "source": "import"}
+def _model_info(m: SourceModel):
+    """The model's ModelInfo in the file's units (the writer scales it to metres)."""
+    from synth.assets.mesh import compute_model_info, load_mesh
+    return compute_model_info(load_mesh(m.mesh_path))
 
 
 # --- the closing table ----------------------------------------------------------------------------
