@@ -269,10 +269,10 @@ def test_failures_from_the_farm_ledger(tmp_path):
         st = c.wait(jid, timeout=300)
         assert st["state"] == "failed" and st["frames_done"] == 5 and len(st["failures"]) == 1, st
         assert st["executor"] == "local"
-        assert any(f.startswith("quarantined t_00001 frames") and "after 3 attempt(s)" in f and "injected fault" in f
+        assert any(f.startswith("quarantined t_synthetic_00001 frames") and "after 3 attempt(s)" in f and "injected fault" in f
                    for f in st["failures"]), st["failures"]
         ids = sorted(e["id"] for e in c.frames(jid)["frames"])
-        assert ids == [f"t_{s:05d}/{f:05d}" for s in range(2) for f in range(3) if (s, f) != (1, 1)]
+        assert ids == [f"t_synthetic_{s:05d}/{f:05d}" for s in range(2) for f in range(3) if (s, f) != (1, 1)]
     finally:
         srv.stop()
 
