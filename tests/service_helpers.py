@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,12 +13,6 @@ from pathlib import Path
 import httpx
 
 from conftest import REPO, SMALL, merge
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def spec_yaml(over: dict | None = None) -> str:
@@ -32,30 +25,39 @@ class Server:
         self.root = Path(root)
         self.env = env
         self.extra = [str(e) for e in extra]
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+        self.port = 0
+        self.url = ""
         self.proc: subprocess.Popen | None = None
+        self.starts = 0
 
     def start(self, timeout: float = 60) -> "Server":
-        self.log = open(self.root.parent / f"serve-{self.port}.log", "ab")
+        """Start on a free loopback port (--port 0: the server binds it and prints which)."""
+        import re
+        self.starts += 1
+        self.log_path = self.root.parent / f"serve-{self.root.name}-{self.starts}.log"
+        self.log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "synth.cli", "serve", "--root", str(self.root), "--port", str(self.port),
+            [sys.executable, "-m", "synth.cli", "serve", "--root", str(self.root), "--port", "0",
              "--workers", "1", *self.extra], cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
             start_new_session=True, env={**os.environ, **(self.env or {})})
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise AssertionError(f"synth serve exited with {self.proc.returncode}: {self.read_log()[-2000:]}")
-            try:
-                if httpx.get(self.url + "/v1/health", timeout=1).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
+            m = re.search(r"serving http://127\.0\.0\.1:(\d+) ", self.read_log())
+            if m:
+                self.port = int(m.group(1))
+                self.url = f"http://127.0.0.1:{self.port}"
+                try:
+                    if httpx.get(self.url + "/v1/health", timeout=1).status_code == 200:
+                        return self
+                except httpx.HTTPError:
+                    pass
             time.sleep(0.2)
         raise AssertionError("synth serve did not answer within the timeout")
 
     def read_log(self) -> str:
-        return (self.root.parent / f"serve-{self.port}.log").read_text(errors="replace")
+        return self.log_path.read_text(errors="replace")
 
     @property
     def token(self) -> str:

@@ -303,3 +303,18 @@ def test_queue_limit_is_429(tmp_path):
         assert c.submit(spec_yaml({"dataset": {"scenes": 1}}))             # room again
     finally:
         srv.stop()
+
+
+def test_serve_bad_input_is_one_line(tmp_path):
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        p = synth("serve", "--root", tmp_path / "r", "--port", port, check=False, timeout=60)
+    assert p.returncode == 2 and f"--port {port}: cannot listen" in p.stderr and "Traceback" not in p.stderr
+    (tmp_path / "file").write_text("x")
+    p = synth("serve", "--root", tmp_path / "r2", "--token-file", tmp_path / "missing", check=False, timeout=60)
+    assert p.returncode == 2 and "--token-file" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    p = synth("serve", "--root", tmp_path / "r3", "--assets-root", tmp_path / "file", check=False, timeout=60)
+    assert p.returncode == 2 and "--assets-root: not a folder" in p.stderr

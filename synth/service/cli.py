@@ -81,11 +81,23 @@ def cmd_serve(args) -> int:
     cfg = ServiceConfig(root=root, token=token, assets_roots=roots,
                         limits=Limits(args.max_body_bytes, args.max_frames, args.max_queued),
                         max_running=args.max_running, workers=args.workers, generate_args=gen_args)
+    import socket
+    try:                                       # bound here: a busy port is one line, and --port 0 works
+        info = socket.getaddrinfo(args.host, args.port, type=socket.SOCK_STREAM)[0]
+        sock = socket.socket(info[0], socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(info[4])
+    except OSError as exc:
+        raise SynthError(f"--host {args.host} --port {args.port}: cannot listen ({exc.strerror or exc})") from None
+    port = sock.getsockname()[1]
     app = create_app(cfg)
-    print(f"synth: serving http://{args.host}:{args.port} (jobs under {root / 'jobs'}); token in {token_path}",
+    print(f"synth: serving http://{args.host}:{port} (jobs under {root / 'jobs'}); token in {token_path}",
           flush=True)
-    uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port, log_level=args.log_level,
-                                  access_log=False, timeout_graceful_shutdown=5)).run()
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print("synth: warning: plain HTTP beyond loopback - put a TLS proxy in front; the token travels in "
+              "every request", flush=True)
+    uvicorn.Server(uvicorn.Config(app, log_level=args.log_level, access_log=False,
+                                  timeout_graceful_shutdown=5)).run(sockets=[sock])
     return 0
 
 
@@ -135,7 +147,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="the rendering service: HTTP API, status page, job queue")
     p.add_argument("--root", required=True, help="folder for the jobs (one sub-folder each) and the token")
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--port", type=int, default=8000, help="0: any free port (printed)")
     p.add_argument("--executor", choices=("local", "ray"), help="passed to each job's `synth generate`")
     p.add_argument("--address", help="Ray cluster address, passed to `synth generate`")
     p.add_argument("--token-file", help="use this token instead of creating ROOT/token")
