@@ -249,6 +249,11 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
             finally:
                 try:
                     finalise(out, spec, ledger)
+                except SynthError:
+                    if state == "interrupted":   # the run's own error is on its way: report that one
+                        pass                     # (e.g. a full disk names the frame, not the list after it)
+                    else:
+                        raise
                 finally:
                     ledger.finish_run(run, state, status)
         finally:

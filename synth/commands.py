@@ -44,7 +44,13 @@ def cmd_schema(args) -> int:
     else:
         text = json.dumps(Spec.model_json_schema(), indent=1)
     if args.out:
-        Path(args.out).write_text(text + "\n")
+        out = Path(args.out)
+        if out.is_dir():
+            raise SynthError(f"--out: {out} is a folder; give the path of a file to write")
+        if not out.parent.is_dir():
+            raise SynthError(f"--out: folder {out.parent} does not exist")
+        from synth.dataset.io import atomic_write_text
+        atomic_write_text(out, text + "\n")
     else:
         print(text)
     return 0

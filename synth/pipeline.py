@@ -11,6 +11,7 @@ frames; a folder holding other content, or whose inputs changed, is refused.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -196,7 +197,61 @@ def check_spec(spec: Spec, name: str) -> tuple[AssetLibrary, FrameSampler]:
         create_sensor(spec.sensor.name, spec.sensor.params)
     except SynthError as exc:
         raise SynthError(f"{name}: {exc}") from None
+    from synth.sampling.background import check_background_images
+    check_background_images(spec, sampler, name)
+    workers_that_fit(spec, name, sampler.camera)
     return library, sampler
+
+
+# Peak memory of one worker (measured on the raster backend: ~320 MB at 512x512, ~1060 MB at
+# 2048x2048 with four objects): a fixed part plus ~190 bytes per colour pixel (render buffers,
+# distortion maps, sensor images, encoders), plus the depth camera's fixed-size buffers.
+WORKER_BASE_MB = {"ideal": 350.0}
+WORKER_BASE_MB_SENSOR = 550.0
+WORKER_BYTES_PER_PIXEL = 200.0
+MEMORY_ENV = "SYNTH_MEMORY_MB"       # memory synth may plan with (default: the machine's MemAvailable)
+
+
+def worker_memory_mb(spec: Spec, camera) -> float:
+    base = WORKER_BASE_MB.get(spec.sensor.name, WORKER_BASE_MB_SENSOR)
+    objects = sum(g.count[1] for g in spec.objects)
+    per_px = WORKER_BYTES_PER_PIXEL + (2.0 * objects if (spec.outputs.visibility or spec.outputs.amodal_masks) else 0)
+    return base + per_px * camera.width * camera.height / 1e6
+
+
+def available_memory_mb() -> float | None:
+    import os
+    env = os.environ.get(MEMORY_ENV)
+    if env:
+        try:
+            return float(env)
+        except ValueError:
+            raise SynthError(f"{MEMORY_ENV}: expected a number of MB, got {env!r}") from None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def workers_that_fit(spec: Spec, name: str, camera, wanted: int | None = None) -> int:
+    """How many workers the machine's memory holds at the spec's resolution (at least one, else
+    a one-line refusal naming camera.resolution and what fits)."""
+    import os
+    wanted = wanted or os.cpu_count() or 1
+    avail = available_memory_mb()
+    if avail is None:
+        return wanted
+    need = worker_memory_mb(spec, camera)
+    fit = int(0.9 * avail // need)
+    if fit < 1:
+        mp = max(0.0, (0.9 * avail - (need - WORKER_BYTES_PER_PIXEL * camera.width * camera.height / 1e6))
+                 / WORKER_BYTES_PER_PIXEL)
+        raise SynthError(f"{name}: camera.resolution: {camera.width}x{camera.height} needs about {need / 1024:.1f} GB "
+                         f"per worker, {avail / 1024:.1f} GB is available (about {mp:.1f} megapixels fit)")
+    return min(wanted, fit)
 
 
 def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
@@ -207,6 +262,14 @@ def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
     False/None. ``options``: batch, max_attempts, backoff_s, recycle_frames, memory_limit_mb
     (see :func:`render_farm.job.run_job`). Quarantined tasks are in the summary (not raised)."""
     from render_farm.job import run_job
+    if executor == "local":        # local workers share this machine's memory
+        from synth.sampling.frame import camera_from_spec
+        cam = camera_from_spec(spec.camera)
+        fit = workers_that_fit(spec, name, cam, workers)
+        if fit < (workers or os.cpu_count() or 1):
+            print(f"synth: note: {cam.width}x{cam.height} needs about {worker_memory_mb(spec, cam) / 1024:.1f} GB per "
+                  f"worker; running {fit} worker(s) ({available_memory_mb() / 1024:.1f} GB available)", file=sys.stderr)
+            workers = fit
     callback = progress if callable(progress) else (_ProgressBar() if progress else None)
     try:
         return run_job(spec, name, out, frames=frames, workers=workers, executor=executor, address=address,

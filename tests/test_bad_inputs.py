@@ -12,6 +12,7 @@ and the text the error line must hold. Both commands run in one process per case
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -46,6 +47,7 @@ class Case:
     setup: Callable[[Path], None] | None = None
     proceed: bool = False                                        # a consistent dataset instead of an error
     args: tuple = ()                                             # extra generate arguments
+    env: dict = field(default_factory=dict)                      # extra environment
 
 
 CASES: list[Case] = [
@@ -138,6 +140,38 @@ CASES: list[Case] = [
 ]
 
 
+def _broken_png(d: Path, name: str = "tex/broken.png") -> Path:
+    p = d / name
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_bytes((REPO / "assets" / "textures" / "floor_0.png").read_bytes()[:3000])   # truncated
+    return p
+
+
+def _junk(d: Path, name: str, n: int = 600) -> Path:
+    p = d / name
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_bytes(bytes((i * 7919) % 251 for i in range(n)))
+    return p
+
+
+CASES += [
+    # --- images validate must decode as generate does ----------------------------------------
+    Case("background_texture_truncated", lambda d: {"background": {"textures": [str(d / "tex")]}},
+         "background.textures[0]: ", setup=lambda d: _broken_png(d)),
+    Case("background_texture_not_an_image", lambda d: {"background": {"textures": [str(d / "ok"), str(d / "tex")]}},
+         "background.textures[1]: ", setup=lambda d: (_junk(d, "tex/noise.jpg"), _broken_png(d, "ok/x.txt"))),
+    Case("environment_exr_corrupt", lambda d: {"background": {"environment": [str(d / "env.exr")]}},
+         "background.environment[0]: ", setup=lambda d: _junk(d, "env.exr")),
+    Case("environment_png_corrupt", lambda d: {"background": {"environment": ["studio", str(d / "envs")]}},
+         "background.environment[1]: ", setup=lambda d: _broken_png(d, "envs/sky.png")),
+    # --- memory -------------------------------------------------------------------------------
+    Case("resolution_needs_more_memory_than_there_is", {"camera": {"resolution": [8192, 8192]}},
+         "camera.resolution: 8192x8192 needs about 13.", env={"SYNTH_MEMORY_MB": "4000"}),
+    Case("workers_capped_to_what_fits", {"camera": {"resolution": [512, 512]}}, proceed=True,
+         args=("--workers", "2"), env={"SYNTH_MEMORY_MB": "700"}),
+]
+
+
 def _asset_id(name: str) -> int:
     from synth.assets import AssetLibrary
     return next(a.id for a in AssetLibrary.load(None) if a.name == name)
@@ -153,10 +187,10 @@ def _write(case: Case, d: Path) -> Path:
     return path
 
 
-def _drive(cmds: list[list[str]], cwd: Path) -> list[dict]:
+def _drive(cmds: list[list[str]], cwd: Path, env: dict | None = None) -> list[dict]:
     p = subprocess.run([sys.executable, str(REPO / "tests" / "corpus_driver.py"), json.dumps(cmds)], cwd=cwd,
                        capture_output=True, text=True, timeout=300,
-                       env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
+                       env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
     assert p.returncode == 0, p.stderr[-3000:]
     return [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
 
@@ -167,12 +201,14 @@ def test_bad_input_corpus(tmp_path, case):
     out = tmp_path / "out"
     v, g = _drive([["validate", str(spec)],
                    ["generate", str(spec), "--out", str(out), "--frames", "1", "--workers", "1", "--quiet",
-                    *case.args]], tmp_path)
+                    *case.args]], tmp_path, case.env)
     for r in (v, g):
         assert "Traceback" not in r["stderr"], r["stderr"]
         assert r["seconds"] < MAX_SECONDS and r["rss_mb"] < MAX_MB, (r["argv"][0], r["seconds"], r["rss_mb"])
     if case.proceed:
         assert v["rc"] == 0 and g["rc"] == 0, (v["stderr"], g["stderr"])
+        if case.id == "workers_capped_to_what_fits":
+            assert "running 1 worker(s)" in g["stderr"], g["stderr"]
         c = _drive([["check", str(out), "--min-pixels", "20"]], tmp_path)[0]
         assert c["rc"] == 0, c["stdout"] + c["stderr"]
         return
@@ -183,3 +219,60 @@ def test_bad_input_corpus(tmp_path, case):
     assert case.message in lines[0][0], lines[0][0]
     assert lines[0] == lines[1], "validate and generate disagree"     # the same line from both
     assert not out.exists(), sorted(p.name for p in out.rglob("*"))
+
+
+# --- command-line inputs (no spec field involved): one line, exit 2, no traceback -----------------
+def _run_record(content: bytes):
+    def setup(d: Path) -> None:
+        (d / "out").mkdir()
+        (d / "out" / "synth_run.json").write_bytes(content)
+    return setup
+
+
+CLI_CASES = [
+    ("run_record_is_a_list", _run_record(b"[1, 2]\n"), ["generate", "{spec}", "--out", "{d}/out"],
+     "synth_run.json: unreadable run record"),
+    ("run_record_is_binary", _run_record(bytes(range(256))), ["generate", "{spec}", "--out", "{d}/out"],
+     "synth_run.json: unreadable run record"),
+    ("out_is_a_file", lambda d: (d / "out").write_text("x"), ["generate", "{spec}", "--out", "{d}/out"],
+     "output path exists and is not a folder"),
+    ("out_on_a_read_only_filesystem", None, ["generate", "{spec}", "--out", "/sys/synth-corpus-out"],
+     "/sys/synth-corpus-out: cannot write"),
+    ("schema_out_is_a_folder", lambda d: (d / "out").mkdir(), ["schema", "--out", "{d}/out"],
+     "--out: {d}/out is a folder"),
+    ("schema_out_in_a_missing_folder", None, ["schema", "--out", "{d}/nope/schema.json"],
+     "--out: folder {d}/nope does not exist"),
+]
+
+
+@pytest.mark.parametrize("cid,setup,argv,message", CLI_CASES, ids=[c[0] for c in CLI_CASES])
+def test_bad_cli_input(tmp_path, cid, setup, argv, message):
+    spec = _write(Case(cid), tmp_path)
+    if setup is not None:
+        setup(tmp_path)
+    before = sorted((p.relative_to(tmp_path), p.stat().st_size) for p in tmp_path.rglob("*"))
+    r = _drive([[a.format(spec=spec, d=tmp_path) for a in argv + (["--quiet"] if argv[0] == "generate" else [])]],
+               tmp_path)[0]
+    assert r["rc"] == 2 and "Traceback" not in r["stderr"], r["stderr"]
+    lines = r["stderr"].strip().splitlines()
+    assert len(lines) == 1 and message.format(d=tmp_path) in lines[0], lines
+    assert sorted((p.relative_to(tmp_path), p.stat().st_size) for p in tmp_path.rglob("*")) == before
+
+
+def test_a_failed_start_leaves_a_reusable_folder(tmp_path):
+    """A run that wrote no frame (here every frame fails) leaves only its start; a corrected,
+    different spec then takes the folder over instead of refusing it as another spec's output."""
+    first = _write(Case("first", {"dataset": {"seed": 1}}), tmp_path)
+    out = tmp_path / "out"
+    r = _drive([["generate", str(first), "--out", str(out), "--quiet", "--workers", "1", "--max-attempts", "1"]],
+               tmp_path, {"SYNTH_INJECT_FAULT": "0:0"})[0]
+    assert r["rc"] != 0 and not list(out.rglob("*_meta.json")) and (out / "synth_run.json").is_file(), r
+    second = tmp_path / "second.yaml"
+    second.write_text(yaml.safe_dump(merge(TINY, {"dataset": {"seed": 2}})))
+    r = _drive([["generate", str(second), "--out", str(out), "--quiet", "--workers", "1"]], tmp_path)[0]
+    assert r["rc"] == 0, r["stderr"]
+    assert json.loads((out / "synth_run.json").read_text())["spec_json"]["dataset"]["seed"] == 2
+    assert len(list(out.rglob("*_meta.json"))) == 1
+    (out / "extra.txt").write_text("a user's file")            # a folder with frames is never taken over
+    r = _drive([["generate", str(first), "--out", str(out), "--quiet", "--workers", "1"]], tmp_path)[0]
+    assert r["rc"] == 2 and "holds the output of a different spec" in r["stderr"], r["stderr"]

@@ -217,8 +217,15 @@ class DTTDWriter:
         if run.is_file():
             try:
                 old = json.loads(run.read_text())
-            except json.JSONDecodeError:
-                raise SynthError(f"{run}: unreadable run record; remove the folder or choose another --out") from None
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                old = None
+            if not isinstance(old, dict):
+                raise SynthError(f"{run}: unreadable run record (not a JSON object written by synth); remove the "
+                                 f"folder or choose another --out")
+            if old.get("content") != fingerprint.get("content") and self._only_a_start():
+                # Only a start that failed before any frame (a bad backend, a crash): nothing to keep.
+                self._clear_start()
+                return self.claim(fingerprint)
             if old.get("content") != fingerprint.get("content"):
                 raise SynthError(f"{self.root}: holds the output of a different spec "
                                  f"({old.get('spec', '?')}, content {old.get('content')}); choose another --out")
@@ -241,6 +248,31 @@ class DTTDWriter:
         ensure_dir(self.root)
         atomic_write_text(run, json.dumps(fingerprint, indent=1, sort_keys=True, allow_nan=False) + "\n")
         return False
+
+    def has_frames(self) -> bool:
+        """Whether any frame is complete in the folder (its meta, written last, is there)."""
+        return next(iter((self.root / "data").glob("*/data/*_meta.json")), None) is not None
+
+    # What a run writes before its first frame; a folder holding only these is a failed start.
+    START_FILES = ("classes.txt", "objects", "cameras", "data", "train_data_list.txt", "test_data_list.txt",
+                   "synth_ledger.sqlite", "synth_ledger.sqlite-wal", "synth_ledger.sqlite-shm",
+                   "synth_ledger.sqlite-journal")
+
+    def _only_a_start(self) -> bool:
+        return not self.has_frames() and all(p.name in self.START_FILES + (self.RUN_FILE,)
+                                             for p in self.root.iterdir())
+
+    def _clear_start(self) -> None:
+        """Remove a failed start (see START_FILES) - called holding the lock, only when
+        :meth:`_only_a_start` holds, so no frame and nothing else is ever removed."""
+        import shutil
+        for name in self.START_FILES:
+            p = self.root / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+        (self.root / self.RUN_FILE).unlink(missing_ok=True)
 
     def remove_stale_temporaries(self, live: set[tuple[str, int]] = frozenset()) -> int:
         """Delete the hidden temporary files of writes that never finished (a killed run) - only

@@ -67,6 +67,30 @@ def environment_maps(bg: Background, name: str) -> list[Path]:
     return out
 
 
+def check_background_images(spec, sampler, name: str) -> None:
+    """Decode every user texture and environment image once (as the renderers will), so a
+    corrupt or unreadable file is refused by ``validate`` as by ``generate``, naming the field."""
+    from synth.assets.images import environment_ldr, load_hdr, load_texture
+    bg = spec.background
+    folders = [Path(f).resolve() for f in bg.textures]
+    for p in sorted({p for pool in sampler.pools.values() for p in pool}) if bg.textures else []:
+        i = next((k for k, f in enumerate(folders) if Path(p).resolve().is_relative_to(f)), 0)
+        try:
+            load_texture(Path(p))
+        except SynthError as exc:
+            raise SynthError(f"{name}: background.textures[{i}]: {exc}") from None
+    if isinstance(bg.environment, list):
+        for p in sampler.envs:
+            if Path(p).is_relative_to(BUNDLED):
+                continue
+            i = next((k for k, n in enumerate(bg.environment)
+                      if Path(p).resolve() == Path(n).resolve() or Path(p).resolve().is_relative_to(Path(n).resolve())), 0)
+            try:
+                load_hdr(Path(p)) if Path(p).suffix.lower() in HDR_SUFFIXES else environment_ldr(Path(p))
+            except SynthError as exc:
+                raise SynthError(f"{name}: background.environment[{i}]: {exc}") from None
+
+
 def _pick(rng, pool):
     return pool[int(rng.integers(len(pool)))] if pool else None
 
