@@ -362,3 +362,63 @@ def test_capture_import_recovers_offset_and_poses(tmp_path):
     m = json.loads((out / "data/kitchen_0001/data/00003_meta.json").read_text())
     assert m["source"]["format"] == "capture" and m["source"]["file"] == "color/000103.jpg"
     assert synth("check", out, check=False).returncode == 0
+
+
+def test_round_trip_through_the_bop_exporter(gen, tmp_path):
+    """A generated set exported by `synth export bop` and imported back: the same poses (1e-6 m)
+    and labels (IoU >= 0.99), depth to the millimetre."""
+    bop = tmp_path / "bop"
+    synth("export", "bop", gen, "--out", bop, "--quiet")
+    out = tmp_path / "back"
+    synth("import", "bop", bop / "train_pbr", "--out", out)
+    truth = list(gen_frames(gen))
+    got = list(read_dataset(out))
+    assert len(got) == len(truth) == 2 and all(f["synthetic"] for f in got)
+    for (meta, _, depth, label), fr in zip(truth, got):
+        assert (fr["depth"] == depth).all()
+        assert sorted(o["id"] for o in fr["objects"]) == meta["objects"]
+        for o in fr["objects"]:
+            T = np.array(meta["object_poses"][str(o["id"])])
+            assert np.abs(o["t"] - T[:3, 3]).max() < 1e-6 and np.abs(o["R"] - T[:3, :3]).max() < 1e-6
+            assert label_iou(fr["label"], label, o["id"]) >= 0.99
+    m = json.loads(next((out / "data").glob("*/data/00000_meta.json")).read_text())
+    assert all(q["mask_iou"] >= 0.99 for q in m["quality"].values())   # the exporter's mask_visib
+    assert synth("check", out, check=False).returncode == 0
+
+
+def test_outlier_frame_is_flagged(gen, tmp_path):
+    """An annotation 4 cm off in one frame stands out in the closing table."""
+    poses = {(k, oid): np.array(meta["object_poses"][str(oid)]) for k, (meta, *_r) in enumerate(gen_frames(gen))
+             for oid in meta["objects"]}
+    k, oid = sorted(poses)[-1]
+    poses[(k, oid)] = poses[(k, oid)].copy()
+    poses[(k, oid)][:3, 3] += [0.04, 0.0, 0.0]
+    src = make_bop(gen, tmp_path / "bop", poses=poses)
+    res = synth("import", "bop", src, "--out", tmp_path / "o")
+    flags = [line for line in res.stdout.splitlines() if "FLAG" in line]
+    assert len(flags) == 1 and f"/{k:05d} object {oid}:" in flags[0], res.stdout
+
+
+def test_capture_manifest_errors_are_one_line(tmp_path):
+    cap = tmp_path / "cap"
+    cap.mkdir()
+    (cap / "capture.yaml").write_text("version: 1\ncamera: {intrinsic: [[1, 0], [0, 1]]}\n")
+    r = synth("import", "capture", cap, "--out", tmp_path / "o", check=False)
+    assert r.returncode == 2 and "capture.yaml: camera.intrinsic: must be a 3x3 matrix" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+def test_import_resumes_and_refuses_other_content(gen, tmp_path):
+    src = make_bop(gen, tmp_path / "bop")
+    out = tmp_path / "o"
+    synth("import", "bop", src, "--out", out)
+    meta = out / "data/bop_synthetic_000002/data/00001_meta.json"
+    first = meta.read_bytes()
+    meta.unlink()                                    # as if killed before the last frame completed
+    m0 = (out / "data/bop_synthetic_000002/data/00000_meta.json").stat().st_mtime_ns
+    res = synth("import", "bop", src, "--out", out)
+    assert meta.read_bytes() == first                # redone identically
+    assert (out / "data/bop_synthetic_000002/data/00000_meta.json").stat().st_mtime_ns == m0   # kept
+    assert "imported 2 frames" in res.stdout and "resid med" in res.stdout
+    r = synth("import", "bop", src, "--out", out, "--visib-delta", "30", check=False)
+    assert r.returncode == 2 and "different" in r.stderr

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.dataset.layout import DTTDWriter, FrameRecord
+from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord
 from synth.errors import SynthError
 
 
@@ -306,6 +306,15 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
                                  f"and depth {W}x{H} differ (the layout needs depth aligned to colour)")
             cam = camera_model(sf.K, sf.distortion, W, H)
             first_cam = first_cam or (sf.K, sf.distortion)
+            if writer.is_complete(sf.scene, n):         # a rerun resumes: complete frames are kept
+                done = DTTDReader(out).meta(sf.scene, n) if (out / "classes.txt").is_file() else \
+                    json.loads((writer.frame_dir(sf.scene) / f"{n:05d}_meta.json").read_text())
+                q = FrameQuality(sf.scene, n, {int(k): v for k, v in done.get("quality", {}).items()})
+                scene_objects.setdefault(sf.scene, set()).update(int(i) for i in done["objects"])
+                quality.append(q)
+                if progress:
+                    progress(q)
+                continue
             poses = {i: np.asarray(T, float) for i, T in sf.poses.items() if i in models}
             unknown = sorted(set(sf.poses) - set(models))
             if unknown:
@@ -384,13 +393,16 @@ def _model_info(m: SourceModel):
 def summarise(quality: list[FrameQuality], names: dict[int, str], factor: float = 3.0, floor_mm: float = 5.0):
     """Per-object table rows and the frames whose residual is far above the rest.
 
-    A frame is flagged when an object's median residual exceeds ``factor`` x the median of that
-    object's medians over all frames plus ``floor_mm`` (so clean sets flag nothing)."""
+    An object in a frame is flagged when its residual median exceeds ``factor`` x the median of
+    every (frame, object) residual median of the import plus ``floor_mm`` (so clean sets flag
+    nothing, and one bad annotation stands out however few frames there are)."""
     rows, flagged = [], []
     by_obj: dict[int, list[tuple[FrameQuality, dict]]] = {}
     for q in quality:
         for oid, fig in q.objects.items():
             by_obj.setdefault(oid, []).append((q, fig))
+    all_med = [f["residual_median_mm"] for q in quality for f in q.objects.values() if "residual_median_mm" in f]
+    limit = factor * float(np.median(all_med)) + floor_mm if all_med else None
     for oid in sorted(by_obj):
         items = by_obj[oid]
         med = [f["residual_median_mm"] for _, f in items if "residual_median_mm" in f]
@@ -406,12 +418,10 @@ def summarise(quality: list[FrameQuality], names: dict[int, str], factor: float 
                if any("translation_mm" in c for c in icps) else None,
                "icp_rejected": sum(1 for c in icps if not c.get("applied"))}
         rows.append(row)
-        if med:
-            limit = factor * float(np.median(med)) + floor_mm
-            for q, f in items:
-                if f.get("residual_median_mm", 0.0) > limit:
-                    flagged.append((q.scene, q.frame, oid, f["residual_median_mm"], limit))
-    return rows, flagged
+        for q, f in items:
+            if limit is not None and f.get("residual_median_mm", 0.0) > limit:
+                flagged.append((q.scene, q.frame, oid, f["residual_median_mm"], limit))
+    return rows, sorted(flagged)
 
 
 def format_table(rows, flagged) -> str:
