@@ -18,6 +18,20 @@ if TYPE_CHECKING:  # the camera module's package imports this one
     from synth.sensors.camera import CameraModel
 
 
+# 850 nm reflectivity of a material without ``reflectivity_ir``: a compressed curve of its mean
+# linear visible albedo, ``IR_FLOOR + (IR_CEILING - IR_FLOOR) * albedo ** IR_GAMMA``. Most printed
+# inks and dyes are transparent or bright in the near infrared, so a visibly black print or dyed
+# plastic still returns a good part of the signal (black 0.02 -> 0.30, mid grey 0.21 -> 0.52, white
+# 0.8 -> 0.83). Carbon-black materials that really are dark at 850 nm need an explicit value
+# (``reflectivity_ir`` in the asset's model_info.json, in the spec's object groups or background).
+IR_FLOOR, IR_CEILING, IR_GAMMA = 0.2, 0.9, 0.5
+
+
+def ir_from_albedo(albedo):
+    """Default 850 nm reflectivity of a mean linear visible albedo (see IR_FLOOR)."""
+    return IR_FLOOR + (IR_CEILING - IR_FLOOR) * albedo ** IR_GAMMA
+
+
 @dataclass(frozen=True)
 class Material:
     """Surface appearance shared by all backends (domain randomisation lands here)."""

@@ -101,9 +101,21 @@ def test_nfov_field_of_view_matches_published(device):
     assert horiz == pytest.approx(75, abs=3)
     assert vert == pytest.approx(65, abs=2)
     m = g.mask
-    assert m[H // 2, 1] and m[H // 2, W - 2] and m[0, W // 2] and m[H - 1, W // 2]    # hexagon reaches the borders
+    # The illuminated hexagon (flat top/bottom, centred on the principal point in ray space, as the
+    # WFOV circle is on the real frames) is wider than the image: the left and right borders clip it,
+    # so part of each side column is lit; the four corners are cut off diagonally.
+    cy = int(round(cam.cy))
+    assert m[cy, 0] and m[cy, W - 1] and m[0, W // 2] and m[H - 1, W // 2]
+    assert 0.25 < m[:, 0].mean() < 0.75 and 0.25 < m[:, W - 1].mean() < 0.75
     assert not m[0, 0] and not m[0, W - 1] and not m[H - 1, 0] and not m[H - 1, W - 1]  # corners cut
-    assert 0.70 < m.mean() < 0.80
+    assert 0.85 < m.mean() < 0.95
+    # its vertices lie beyond the side borders: tan(44 deg) > the borders' tan at the principal row
+    x = g.rays[cy, :, 0]
+    assert np.tan(np.radians(88.0 / 2)) > max(-x[0], x[-1])
+    # symmetric about the principal point in ray space: mirrored rays have the same mask value
+    from synth.sensors.tof import hexagon_mask
+    xs, ys = g.rays[..., 0][g.mask], g.rays[..., 1][g.mask]
+    assert hexagon_mask(-xs, -ys, 88.0, 80.0, 0.5).all()
 
 
 @need_data

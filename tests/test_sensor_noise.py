@@ -71,8 +71,10 @@ def test_published_envelope(report, d, r):
         assert p["valid_fraction"] >= 0.99, p
 
 
-def test_out_of_range_dark_target_is_invalid(report):
-    assert plane(report, 4.5, 0.15)["valid_fraction"] <= 0.01
+def test_beyond_the_range_a_dark_target_fades_out(report):
+    # soft validity threshold: a 15 % target is valid in range and fades out beyond it
+    assert plane(report, 3.5, 0.15)["valid_fraction"] >= 0.95
+    assert 0.05 < plane(report, 4.5, 0.15)["valid_fraction"] < 0.9
 
 
 def test_noise_grows_with_distance_and_darkness(report):
@@ -96,8 +98,13 @@ def test_edges(report):
         # big gaps: mixed pixels are dropped; a wall close behind: the edge is kept and each kept
         # pixel reads its dominant surface (the depth engine's filter), so no flying pixels either way
         assert image(far)["flying_fraction"] < 0.01, far
-        assert image(near)["flying_fraction"] < 0.01, near
         assert image(near)["band_pixels"] >= 50 and image(far)["band_pixels"] >= 50
+    # in the depth camera's image the kept edge pixels read a surface; in the colour-aligned depth the
+    # SDK's triangles may interpolate across the kept 5 cm step (whether the 1-px colour band lands on
+    # that ramp depends on the sub-pixel position of the edge), never beyond the two surfaces
+    assert near["depth_camera_image"]["flying_fraction"] < 0.01, near
+    prof = np.array(near["profile"]["mean_mm"], float)
+    assert np.nanmin(prof) > 1000 - 10 and np.nanmax(prof) < 1050 * 1.01 + 10
 
 
 def test_phase_mixed_edges_fly(renderer):
@@ -126,7 +133,7 @@ def test_grazing_far_dark_surface_loses_signal(renderer):
     centre = view.Z[g.camera.height // 2 - 20:g.camera.height // 2 + 20, g.camera.width // 2 - 20:g.camera.width // 2 + 20]
     valid = tof.depth_m[g.camera.height // 2 - 20:g.camera.height // 2 + 20, g.camera.width // 2 - 20:g.camera.width // 2 + 20] > 0
     assert (centre > 0).all()
-    assert head_on > 0.9 and valid.mean() < 0.2
+    assert head_on > 0.9 and valid.mean() < 0.5       # soft threshold: fading, most of it lost
 
 
 def test_multipath_in_a_concave_corner(renderer):
@@ -168,7 +175,8 @@ def test_deterministic_from_generators_and_switches(renderer):
     assert not np.array_equal(o1.depth_mm, o3.depth_mm) and not np.array_equal(o1.rgb, o3.rgb)
     json.dumps(o1.extra)                                    # goes into meta.json
     quiet = create_sensor("azure_kinect_nfov_unbinned", temporal_noise=False, edge_filter=False, multipath=False,
-                          bias_mm=0.0, wiggle_mm=0.0, rgb_effects=False, amplitude_noise=0.0)
+                          bias_mm=0.0, wiggle_mm=0.0, rgb_effects=False, amplitude_noise=0.0,
+                          validity_spread=0.0)
     q1, q2 = run(quiet, 1, 2), run(quiet, 5, 6)
     assert np.array_equal(q1.depth_mm, q2.depth_mm) and np.array_equal(q1.rgb, clean.rgb)
 

@@ -80,7 +80,7 @@ def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
     r = create_renderer("raster")
     try:
         valid = {}
-        for refl in (0.01, 0.9):
+        for refl in (0.003, 0.9):
             spec = load_spec(write_spec(tmp_path / f"r{refl}.yaml", base | {"objects": [
                 {"assets": ["cheez-it_box", "cereal_box"], "count": 2, "reflectivity_ir": refl}]}))
             scene = FrameSampler(spec, lib, "r.yaml").frame(0, 0)
@@ -90,7 +90,7 @@ def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
             obj = cv2.erode((clean.ids > 0).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
             assert obj.sum() > 500
             valid[refl] = float((out.depth_mm[obj] > 0).mean())
-        assert valid[0.01] < 0.05 and valid[0.9] > 0.9, valid
+        assert valid[0.003] < 0.05 and valid[0.9] > 0.9, valid
     finally:
         r.close()
     bad = write_spec(tmp_path / "bad.yaml", base | {"objects": [{"assets": "all", "count": 1, "reflectivity_ir": 1.5}]})
@@ -101,3 +101,57 @@ def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
         {"assets": ["mustard", "spam_can"], "count": 1, "reflectivity_ir": 0.8}]})
     p = synth("validate", two, check=False)
     assert p.returncode == 2 and "objects[1].reflectivity_ir: asset 'mustard' already has [0.2, 0.2]" in p.stderr, p.stderr
+
+
+def test_asset_and_background_reflectivity_reach_the_depth_sensor(tmp_path):
+    """An asset's own 850 nm value (``reflectivity_ir`` in its model_info.json) and the spec's
+    ``background.reflectivity_ir`` (table / floor / walls) set what the ToF model sees."""
+    import shutil
+
+    import cv2
+
+    from synth.assets import AssetLibrary
+    from synth.assets.registry import BUNDLED
+    from synth.errors import SynthError
+    from synth.render import create_renderer
+    from synth.render.base import render_views
+    from synth.sampling.frame import FrameSampler
+    from synth.sensors import create_sensor
+    from synth.sensors.report import clean_frame
+    from synth.spec.load import load_spec
+    root = tmp_path / "lib"
+    (root / "objects").mkdir(parents=True)
+    (root / "classes.txt").write_text("cereal_box\n")
+    shutil.copytree(BUNDLED / "objects" / "cereal_box", root / "objects" / "cereal_box")
+    info_path = root / "objects" / "cereal_box" / "model_info.json"
+    info = json.loads(info_path.read_text())
+    base = {"camera": {"resolution": [640, 360]}, "dataset": {"scenes": 1, "frames_per_scene": 1},
+            "placement": {"mode": "tabletop"}, "objects": [{"assets": ["cereal_box"], "count": 1}],
+            "camera_motion": {"mode": "random_views", "distance": [1.0, 1.0], "elevation_deg": [40, 40]}}
+    sensor = create_sensor("azure_kinect_nfov_unbinned")
+    r = create_renderer("raster")
+    try:
+        def run(refl_obj, bg):
+            info_path.write_text(json.dumps(info | {"reflectivity_ir": refl_obj}))
+            spec = load_spec(write_spec(tmp_path / "s.yaml", base | {"background": {
+                "walls_probability": 0.0, "reflectivity_ir": {"table": bg, "floor": bg}}}))
+            scene = FrameSampler(spec, AssetLibrary.load(root), "s.yaml").frame(0, 0)
+            assert {o.material.reflectivity_ir for o in scene.objects} == {refl_obj}
+            assert {sf.material.reflectivity_ir for sf in scene.surfaces} == {bg}
+            clean = clean_frame(scene, r)
+            out = sensor.simulate(scene, clean, render_views(r, scene, sensor.views(scene)), np.random.default_rng(0),
+                                  np.random.default_rng(1))
+            obj = cv2.erode((clean.ids > 0).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+            table = cv2.erode(((clean.ids == 0) & (clean.depth > 0)).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+            assert obj.sum() > 300 and table.sum() > 3000
+            return float((out.depth_mm[obj] > 0).mean()), float((out.depth_mm[table] > 0).mean())
+        dark_obj, bright_bg = run(0.003, 0.9)
+        bright_obj, dark_bg = run(0.9, 0.003)
+        # (background pixels include the SDK transform's occlusion shadows and grazing far table)
+        assert dark_obj < 0.05 and bright_obj > 0.9 and dark_bg < 0.05 and bright_bg > 0.6
+        info_path.write_text(json.dumps(info | {"reflectivity_ir": 1.7}))
+        spec = load_spec(write_spec(tmp_path / "s.yaml", base))
+        with pytest.raises(SynthError, match=r"model_info.json: reflectivity_ir: must be a number in \[0, 1\]"):
+            FrameSampler(spec, AssetLibrary.load(root), "s.yaml")
+    finally:
+        r.close()

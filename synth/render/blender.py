@@ -39,7 +39,7 @@ from synth.assets.mesh import MeshData, load_mesh
 from synth.errors import SynthError
 from synth.geometry import invert
 from synth.render.base import RenderOutput, check_passes, hue_matrix, object_bbox_pixels
-from synth.scene import COLOUR, FrameScene, Material, Pass
+from synth.scene import COLOUR, IR_CEILING, IR_FLOOR, IR_GAMMA, FrameScene, Material, Pass
 from synth.sensors.camera import CameraModel
 
 # OpenCV camera axes (x right, y down, z forward) -> Blender camera axes (x right, y up, -z forward)
@@ -343,15 +343,25 @@ class BlenderRenderer:
         nt.links.new(gam.outputs["Color"], bsdf.inputs["Base Color"])
         out = N("ShaderNodeOutputMaterial")
         nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
-        # IR reflectivity AOV: mean linear albedo, or the material's override
+        # IR reflectivity AOV: the curve of the mean linear albedo, or the material's override
         mean = N("ShaderNodeVectorMath")
         mean.operation = "DOT_PRODUCT"
         mean.inputs[1].default_value = (1 / 3, 1 / 3, 1 / 3)
         nt.links.new(gam.outputs["Color"], mean.inputs[0])
+        # the compressed visible-albedo -> 850 nm curve (synth.scene.IR_FLOOR)
+        powr = N("ShaderNodeMath")
+        powr.operation = "POWER"
+        powr.inputs[1].default_value = IR_GAMMA
+        nt.links.new(mean.outputs["Value"], powr.inputs[0])
+        curve = N("ShaderNodeMath")
+        curve.operation = "MULTIPLY_ADD"
+        curve.inputs[1].default_value = IR_CEILING - IR_FLOOR
+        curve.inputs[2].default_value = IR_FLOOR
+        nt.links.new(powr.outputs["Value"], curve.inputs[0])
         ir = N("ShaderNodeMath")
         ir.operation = "MULTIPLY_ADD"
         ir.name = "ir"
-        nt.links.new(mean.outputs["Value"], ir.inputs[0])
+        nt.links.new(curve.outputs["Value"], ir.inputs[0])
         aov = N("ShaderNodeOutputAOV")
         aov.aov_name = "ir"
         nt.links.new(ir.outputs["Value"], aov.inputs["Value"])

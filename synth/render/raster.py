@@ -21,7 +21,7 @@ from synth.assets.images import environment_ldr, load_texture
 from synth.assets.mesh import MeshData, load_mesh
 from synth.geometry import invert
 from synth.render.base import RenderOutput, check_passes, hue_matrix, object_bbox_pixels, opengl_projection
-from synth.scene import COLOUR, FrameScene, Pass
+from synth.scene import COLOUR, IR_CEILING, IR_FLOOR, IR_GAMMA, FrameScene, Pass
 from synth.sensors.camera import CameraModel
 
 MAX_LIGHTS = 4
@@ -44,6 +44,7 @@ void main() {
 
 FRAG = """
 #version 330
+const float IR_FLOOR = %r, IR_CEILING = %r, IR_GAMMA = %r;
 uniform sampler2D tex;
 uniform bool use_tex;
 uniform vec3 base_colour;
@@ -82,10 +83,12 @@ void main() {
     f_col = vec4(sqrt(clamp(c * exposure, 0.0, 1.0)), 1.0);   // linear -> sRGB (gamma 2)
     f_depth = v_pos.z;
     f_id = obj_id;
-    float refl = ir_reflectivity >= 0.0 ? ir_reflectivity : dot(albedo, vec3(0.3333));
+    // 850 nm: the material's value, else the compressed curve of the visible albedo (synth.scene.IR_FLOOR)
+    float refl = ir_reflectivity >= 0.0 ? ir_reflectivity
+                 : IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(albedo, vec3(0.3333)), IR_GAMMA);
     f_aux = vec4(n, refl);
 }
-""" % (MAX_LIGHTS, MAX_LIGHTS)
+""" % (IR_FLOOR, IR_CEILING, IR_GAMMA, MAX_LIGHTS, MAX_LIGHTS)
 
 ENV_VERT = """
 #version 330

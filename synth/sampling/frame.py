@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from synth.assets import AssetLibrary
+from synth.errors import SynthError
 from synth.geometry import invert, look_at, transform_points
 from synth.sampling.background import environment_maps, sample_background, texture_pools
 from synth.sampling.lights import sample_lights
@@ -56,6 +57,15 @@ class SceneSetup:
     T_world_ref: np.ndarray             # free mode's reference (fixed) camera
 
 
+def asset_reflectivity(asset) -> float:
+    """An asset's 850 nm reflectivity from its model_info.json (``reflectivity_ir``, 0..1)."""
+    v = asset.info.get("reflectivity_ir")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+        where = asset.mesh_path.parent / "model_info.json"
+        raise SynthError(f"{where}: reflectivity_ir: must be a number in [0, 1], got {v!r}")
+    return float(v)
+
+
 class FrameSampler:
     """Deterministic ``(scene, frame) -> FrameScene`` for one spec."""
 
@@ -66,6 +76,9 @@ class FrameSampler:
         self.camera = camera_from_spec(spec.camera)
         self.groups = resolve_groups(spec, library, name)
         self.reflectivity = reflectivity_overrides(spec, self.groups, name)
+        for a in library:
+            if a.info.get("reflectivity_ir") is not None:
+                asset_reflectivity(a)                        # a bad model_info value fails at load
         self.pools = texture_pools(spec.background, name)
         self.envs = environment_maps(spec.background, name)
         self._cache: tuple[int, SceneSetup] | None = None
@@ -96,6 +109,17 @@ class FrameSampler:
                                        value_scale=uniform(r_render, m.value))
         for aid, refl in sorted(self.reflectivity.items()):       # drawn after the rest: specs without it are unchanged
             materials[aid] = dataclasses.replace(materials[aid], reflectivity_ir=uniform(r_render, refl))
+        for a in self.library:          # the asset's own 850 nm value (model_info.json), unless a group sets one
+            if a.id not in self.reflectivity and a.info.get("reflectivity_ir") is not None:
+                materials[a.id] = dataclasses.replace(materials[a.id], reflectivity_ir=asset_reflectivity(a))
+        bg_refl = spec.background.reflectivity_ir      # drawn last: specs without it are unchanged
+        if any(getattr(bg_refl, k) is not None for k in ("table", "floor", "walls")):
+            values = {k: uniform(r_render, getattr(bg_refl, k)) for k in ("table", "floor", "walls")
+                      if getattr(bg_refl, k) is not None}
+            surfaces = tuple(
+                dataclasses.replace(sf, material=dataclasses.replace(sf.material, reflectivity_ir=values[kind]))
+                if (kind := "walls" if sf.name.startswith("wall") else sf.name) in values else sf
+                for sf in surfaces)
         placed: tuple[Placed, ...] = ()
         target = centre
         if tabletop:

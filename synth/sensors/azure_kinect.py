@@ -70,8 +70,12 @@ class AzureKinectParams(ToFParams, RGBParams):
         default=None, min_length=3, max_length=3, description="depth -> colour rotation (3x3; null: calibration)")
     t_colour_depth: Optional[list[Finite]] = lax(default=None, min_length=3, max_length=3,
                                                  description="depth -> colour translation (m, 3; null: calibration)")
-    hexagon_top_fraction: float = Field(0.5, ge=0, le=1, description="NFOV: width of the hexagon mask's flat "
-                                        "top/bottom edges relative to the image width")
+    hexagon_h_fov_deg: float = Field(88.0, gt=0, lt=170, description="NFOV: angle between the illumination "
+                                     "hexagon's pointed left/right vertices, about the optical axis (deg)")
+    hexagon_v_fov_deg: float = Field(80.0, gt=0, lt=170, description="NFOV: angle between the hexagon's flat "
+                                     "top and bottom edges, about the optical axis (deg)")
+    hexagon_top_fraction: float = Field(0.5, ge=0, le=1, description="NFOV: width of the hexagon's flat "
+                                        "top/bottom edges relative to its vertex-to-vertex width (0.5: regular)")
     fov_half_angle_deg: float = Field(60.0, gt=0, le=90, description="WFOV: half angle of the circular mask (deg)")
     render_scale: float = Field(1.0, gt=0, le=4, description="focal of the depth camera's pinhole render relative "
                                 "to the depth camera's (capped to 1600 px)")
@@ -139,7 +143,8 @@ class AzureKinect:
             p = self.params
             self._geom = depth_geometry(self.depth_camera, MODES[self.mode]["mask"],
                                         half_angle_deg=p.fov_half_angle_deg, top_fraction=p.hexagon_top_fraction,
-                                        metric_radius=self.metric_radius, render_scale=p.render_scale)
+                                        metric_radius=self.metric_radius, render_scale=p.render_scale,
+                                        hexagon_fov_deg=(p.hexagon_h_fov_deg, p.hexagon_v_fov_deg))
         return self._geom
 
     def transform_for(self, colour: CameraModel, gl_context=None):
@@ -238,7 +243,7 @@ def _mode_params(mode: str) -> type[AzureKinectParams]:
     return with_defaults(AzureKinectParams, "AzureKinect" + "".join(w.upper() if w == "nfov" or w == "wfov" else
                                                                      w.capitalize() for w in mode.split("_")) + "Params",
                          doc=f"Azure Kinect DK, depth mode {mode}.",
-                         min_range_m=m["min_range_m"], range_max_m=m["range_max_m"],
+                         range_max_m=m["range_max_m"],      # min_range_m stays off: saturation limits the near end
                          multipath_window=7 if mode.endswith("unbinned") else 4)
 
 

@@ -97,7 +97,8 @@ class _Repeater:
         rows, cols = np.nonzero(hit)
         if len(rows) == 0:
             rows, cols = np.array([0, 1]), np.array([0, 1])
-        pad = int(sensor.tof.multipath_window) + 3
+        pad = max(int(sensor.tof.multipath_window) + 3,
+                  int(sensor.tof.multipath_window) * int(sensor.tof.multipath_scale_ratio) // 2 + 4)
         H, W = g.camera.height, g.camera.width
         self.r0, self.r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, H)
         self.c0, self.c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, W)

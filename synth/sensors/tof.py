@@ -45,23 +45,23 @@ class DepthGeometry:
     cache: dict = field(default_factory=dict, repr=False)   # derived per-pixel constants
 
 
-def hexagon_mask(w: int, h: int, top_fraction: float) -> np.ndarray:
-    """NFOV's illuminated hexagon: points at mid-height of the left/right image borders, flat
-    top and bottom edges along the image's top/bottom rows of width ``top_fraction * w``."""
-    a = (1.0 - top_fraction) / 2.0
-    pts = np.array([[0, 0.5], [a, 0], [1 - a, 0], [1, 0.5], [1 - a, 1], [a, 1]], np.float64)
-    pts = pts * [w, h] - 0.5
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    inside = np.ones((h, w), bool)
-    for i in range(6):
-        p, q = pts[i], pts[(i + 1) % 6]
-        cross = (q[0] - p[0]) * (v - p[1]) - (q[1] - p[1]) * (u - p[0])
-        inside &= cross >= -1e-9
-    return inside
+def hexagon_mask(x: np.ndarray, y: np.ndarray, h_fov_deg: float, v_fov_deg: float,
+                 top_fraction: float) -> np.ndarray:
+    """NFOV's illuminated hexagon, in undistorted ray space (x = X/Z, y = Y/Z) centred on the
+    optical axis (the principal point), as the WFOV circle is: pointed vertices at
+    +-tan(h_fov / 2) on the horizontal axis, flat top and bottom edges at +-tan(v_fov / 2) of
+    width ``top_fraction`` x the vertex-to-vertex width. With the published 75 x 65 deg it is
+    wider than the 640x576 crop (73 deg across), so the image's left and right borders clip it."""
+    xv = np.tan(np.radians(h_fov_deg) / 2)
+    yt = np.tan(np.radians(v_fov_deg) / 2)
+    xt = top_fraction * xv
+    ax = np.abs(x)
+    return (np.abs(y) <= yt) & (ax <= xv) & (np.abs(y) * (xv - xt) <= yt * (xv - ax) + 1e-12)
 
 
 def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float, top_fraction: float,
-                   metric_radius: float, render_scale: float = 1.0, max_render: int = 1600) -> DepthGeometry:
+                   metric_radius: float, render_scale: float = 1.0, max_render: int = 1600,
+                   hexagon_fov_deg: tuple[float, float] = (88.0, 80.0)) -> DepthGeometry:
     W, H = camera.width, camera.height
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     xd, yd = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
@@ -78,7 +78,7 @@ def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float
     rn = np.sqrt(x * x + y * y + 1.0)
     ang = np.degrees(np.arccos(1.0 / rn))
     if mask_kind == "hexagon":
-        mask = hexagon_mask(W, H, top_fraction)
+        mask = hexagon_mask(x, y, hexagon_fov_deg[0], hexagon_fov_deg[1], top_fraction)
     else:
         mask = ang <= half_angle_deg
     mask &= inside_model
@@ -120,30 +120,40 @@ ANCHOR_RANGE_MAX_M = 3.86
 class ToFParams(SensorParams):
     """Time-of-flight noise and invalidation in the depth camera (``simulate_tof``)."""
 
-    sigma_1m_mm: float = Field(1.5, gt=0, le=1000, description="radial temporal std at 1 m, 50 % reflectivity, "
-                               "head-on, on axis, NFOV unbinned (mm); fixes k of sigma = k sqrt(S + B) / S")
+    sigma_1m_mm: float = Field(1.0, gt=0, le=1000, description="radial temporal std at 1 m, 50 % reflectivity, "
+                               "head-on, on axis, NFOV unbinned, in the depth image (mm); the noise anchor")
+    noise_exponent: float = Field(0.5, gt=0, le=4, description="sigma = sigma_1m_mm (q / q_ref)^noise_exponent, "
+                                  "q = sqrt(S + B) / S (1: pure shot noise; the depth engine's filtering makes it "
+                                  "grow more slowly)")
+    noise_correlation_px: float = Field(1.0, ge=0, le=20, description="Gaussian correlation length of the depth "
+                                        "noise (kernel sigma, px; 0: white); the per-pixel std is kept")
     ambient_ir: float = Field(0.2, ge=0, le=1e4, description="ambient IR + read noise B (units of the threshold "
                               "signal)")
     amplitude_noise: float = Field(0.08, ge=0, le=10, description="amplitude noise sigma_S = amplitude_noise "
                                    "sqrt(S + B): a soft range limit")
-    saturation: float = Field(1500.0, gt=0, le=1e9, description="signal above this saturates and reads 0 "
-                              "(threshold units)")
+    saturation: float = Field(550.0, gt=0, le=1e9, description="signal above this saturates and reads 0 "
+                              "(units of the signal of reference_reflectivity at range_max_m)")
+    validity_threshold: float = Field(0.58, gt=0, le=1e6, description="median of the per-pixel validity threshold "
+                                      "on the measured signal (same units); below it a pixel reads 0")
+    validity_spread: float = Field(0.33, ge=0, le=5, description="log-std of the per-pixel validity threshold: "
+                                   "the valid share rises from 5 % to 95 % over exp(3.29 x spread) in signal")
     vignetting: float = Field(2.0, ge=0, le=20, description="exponent of the cos(ray angle) illumination falloff")
     reference_reflectivity: float = Field(REFERENCE_REFLECTIVITY, gt=0, le=1, description="reflectivity that is "
                                           "exactly at threshold at range_max_m")
-    min_range_m: float = Field(0.5, ge=0, le=100, description="radial distances below this read 0 (m)")
+    min_range_m: float = Field(0.0, ge=0, le=100, description="optional hard cut: radial distances below this "
+                               "read 0 (m; 0: off - saturation limits the near range)")
     range_max_m: float = Field(3.86, gt=0, le=100, description="published range end; sets the signal gain "
                                "G = range_max_m^2 / reference_reflectivity (m)")
     max_range_m: Optional[float] = Field(None, gt=0, le=1000, description="optional hard cut beyond which depth "
                                          "reads 0 (m; null: only the signal limits the range)")
     bias_mm: float = Field(1.0, ge=-1000, le=1000, description="constant depth offset (mm)")
-    wiggle_mm: float = Field(1.5, ge=0, le=1000, description="AMCW periodic (wiggling) error amplitude (mm)")
+    wiggle_mm: float = Field(0.3, ge=0, le=1000, description="AMCW periodic (wiggling) error amplitude (mm)")
     wiggle_period_m: float = Field(0.1875, gt=0, le=100, description="period of the wiggling error in distance (m)")
     edge_rel_threshold: float = Field(0.02, gt=0, le=10, description="discontinuity test: |second difference of "
                                       "1/Z| above this share of 1/Z")
-    edge_gap_m: float = Field(0.15, gt=0, le=100, description="gap that invalidates a mixed pixel with probability "
+    edge_gap_m: float = Field(0.2, gt=0, le=100, description="gap that invalidates a mixed pixel with probability "
                               "1 - 1/e, at 1 m (m)")
-    edge_distance_exponent: float = Field(1.0, ge=-10, le=10, description="edge gap scale ~ (1 m / d)^exponent")
+    edge_distance_exponent: float = Field(0.5, ge=-10, le=10, description="edge gap scale ~ (1 m / d)^exponent")
     edge_gap_power: float = Field(4.0, gt=0, le=100, description="steepness of the edge-drop probability in the gap")
     mixed_depth: Literal["dominant", "phase_mix"] = Field("dominant", description="what a kept mixed edge pixel "
                                                           "reads: its dominant surface, or the raw phase mix")
@@ -152,6 +162,11 @@ class ToFParams(SensorParams):
                                      "corner (mm, scaled by its strength)")
     multipath_invalid: float = Field(0.6, ge=0, le=1, description="concavity strength above which a pixel is "
                                      "invalid")
+    multipath_scale_ratio: int = Field(3, ge=1, le=20, description="the concavity must also hold over this many "
+                                       "times the window (strong inter-reflection needs two large faces; 1: off)")
+    emitter_baseline_m: float = Field(0.01, ge=-0.2, le=0.2, description="IR emitter's offset along the depth "
+                                      "camera's x axis (m); sets the illuminator shadow beside foreground edges")
+    shadow: bool = Field(True, description="illuminator shadow on")
     temporal_noise: bool = Field(True, description="temporal depth noise on")
     edge_filter: bool = Field(True, description="mixed-pixel invalidation on")
     multipath: bool = Field(True, description="multipath bias and invalidation on")
@@ -162,10 +177,15 @@ class ToFParams(SensorParams):
         return self.range_max_m ** 2 / self.reference_reflectivity
 
     @property
-    def k_mm(self) -> float:
-        """k of sigma = k sqrt(S + B) / S, from the sigma_1m_mm anchor (NFOV unbinned, 1 m, 50 %)."""
+    def k_ref(self) -> float:
+        """q_ref = sqrt(S_ref + B) / S_ref at the sigma_1m_mm anchor (NFOV unbinned, 1 m, 50 %)."""
         s_ref = ANCHOR_RANGE_MAX_M ** 2 / REFERENCE_REFLECTIVITY * 0.5
-        return self.sigma_1m_mm * s_ref / float(np.sqrt(s_ref + self.ambient_ir))
+        return float(np.sqrt(s_ref + self.ambient_ir)) / s_ref
+
+    @property
+    def k_mm(self) -> float:
+        """k of sigma = k q_ref (q / q_ref)^noise_exponent (q = sqrt(S + B) / S), from the sigma_1m_mm anchor."""
+        return self.sigma_1m_mm / self.k_ref
 
     @property
     def ambient(self) -> float:
@@ -202,6 +222,48 @@ def normals_from(rng: np.random.Generator, shape) -> np.ndarray:
     return (pool[off:off + n] * sign).reshape(shape)
 
 
+def illuminator_shadow(geom: DepthGeometry, iz: np.ndarray, baseline_m: float) -> np.ndarray:
+    """Pixels the IR emitter cannot light: the emitter sits ``baseline_m`` along the depth camera's
+    x axis, so it sees each surface point at ``x_e = X/Z - b/Z`` (undistorted ray space; rows
+    are its epipolar lines). Scanning a row away from the emitter, a point is occluded when a
+    point beyond it (towards the emitter) projects past it. A foreground edge thereby shadows a
+    band of the background on its side away from the emitter, ``f * b * (1/z_fg - 1/z_bg)`` px wide."""
+    if baseline_m == 0:
+        return np.zeros(iz.shape, bool)
+    x = geom.rays[..., 0]
+    q = x - np.float32(baseline_m) * iz                    # emitter-side ray coordinate (iz = 0: nothing there)
+    tol = np.float32(0.05 / geom.camera.fx)
+    if baseline_m > 0:                  # emitter at +x: occluders lie to the right (larger u)
+        rq = q[:, ::-1]
+        m = np.minimum.accumulate(rq, axis=1)[:, ::-1]
+        beyond = np.empty_like(q)
+        beyond[:, :-1] = m[:, 1:]
+        beyond[:, -1] = np.inf
+        return beyond < q - tol
+    m = np.maximum.accumulate(q, axis=1)
+    before = np.empty_like(q)
+    before[:, 1:] = m[:, :-1]
+    before[:, 0] = -np.inf
+    return before > q + tol
+
+
+def _gauss_kernel(sigma_px: float):
+    k = int(np.ceil(3 * sigma_px)) * 2 + 1
+    g = cv2.getGaussianKernel(k, sigma_px).astype(np.float32)
+    return k, g, np.float32(1.0 / float(np.sum(g * g)))     # 2-D kernel energy = (sum g^2)^2 -> unit variance
+
+
+def correlated(noise: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Unit-variance Gaussian field with a Gaussian autocorrelation: white noise filtered by a
+    Gaussian of ``sigma_px`` (correlation rho(l) = exp(-l^2 / (4 sigma^2))), rescaled to std 1."""
+    if sigma_px <= 0:
+        return noise
+    k, g, norm = _gauss_kernel(sigma_px)
+    out = cv2.sepFilter2D(noise, -1, g, g, borderType=cv2.BORDER_REFLECT)
+    out *= norm
+    return out
+
+
 _K2H = np.array([[1.0, -2.0, 1.0]], np.float32)
 _K2V = _K2H.T.copy()
 _KDX = np.array([[-0.5, 0.0, 0.5]], np.float32)
@@ -227,6 +289,9 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
     S *= iz
     S *= iz
     S *= sgeom
+    shadow = illuminator_shadow(geom, iz, p.emitter_baseline_m) & present if p.shadow else None
+    if shadow is not None:
+        S[shadow] = 0.0                                     # no illumination: ambient only
 
     # --- mixed pixels at depth discontinuities (1/Z is affine on planes: its 2nd difference flags edges)
     edge_invalid = None
@@ -284,22 +349,38 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
         k = int(p.multipath_window)
         conc = cv2.boxFilter(div, -1, (k, k), normalize=True, borderType=cv2.BORDER_REPLICATE)
         conc *= np.float32(-k / np.sqrt(2.0))
+        # Strong inter-reflection needs two large faces: the same concavity must hold over 3x the
+        # window. A small bump (concave rim around a convex top) cancels out at the larger scale.
+        if p.multipath_scale_ratio > 1:
+            K = int(p.multipath_scale_ratio) * k
+            big = cv2.boxFilter(div, -1, (K, K), normalize=True, borderType=cv2.BORDER_REPLICATE)
+            big *= np.float32(-K / np.sqrt(2.0))
+            np.minimum(conc, big, out=conc)
         np.clip(conc, 0.0, 1.0, out=conc)
         bias = bias + np.float32(p.multipath_bias_mm) * conc
         mp_invalid = conc > p.multipath_invalid
 
     # --- temporal noise and the measured amplitude
-    noise = normals_from(rng, (2, H, W))
+    noise = normals_from(rng, (3, H, W))
     SB = np.sqrt(S + np.float32(p.ambient))
     Sm = S + (np.float32(p.amplitude_noise) * SB) * noise[1]
     if p.temporal_noise:
-        sigma_mm = np.float32(p.k_mm) * SB / np.maximum(S, 1e-6)
-        err = bias + sigma_mm * noise[0]
+        rel = SB / np.maximum(S, 1e-6)
+        if p.noise_exponent != 1.0:
+            rel = np.float32(p.k_ref) * (rel * np.float32(1.0 / p.k_ref)) ** np.float32(p.noise_exponent)
+        sigma_mm = np.float32(p.k_mm) * rel
+        err = bias + sigma_mm * correlated(np.ascontiguousarray(noise[0]), p.noise_correlation_px)
     else:
         err = bias + np.zeros_like(d)
     Zn = (d_out + err * np.float32(1e-3)) * geom.cos_ray
 
-    low = Sm < 1.0
+    # soft validity: a per-pixel threshold, log-normal about its median
+    if p.validity_spread > 0:
+        thr = np.exp(np.float32(p.validity_spread) * noise[2])
+        thr *= np.float32(p.validity_threshold)
+    else:
+        thr = np.float32(p.validity_threshold)
+    low = Sm < thr
     sat = Sm > p.saturation
     bad = ~present | low | sat
     rng_bad = d < p.min_range_m - 1e-4
@@ -315,7 +396,9 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
     if edge_invalid is not None:
         out.ravel()[edge_invalid] = 0
     reasons = {"outside_mask_or_empty": int(H * W - np.count_nonzero(present)),
-               "low_signal": int(np.count_nonzero(low & present)), "saturated": int(np.count_nonzero(sat & present)),
+               "low_signal": int(np.count_nonzero(low & present & ~shadow)) if shadow is not None else
+               int(np.count_nonzero(low & present)), "saturated": int(np.count_nonzero(sat & present)),
+               "shadow": int(np.count_nonzero(shadow)) if shadow is not None else 0,
                "range": int(np.count_nonzero(rng_bad & present)),
                "mixed_pixel": int(len(edge_invalid)) if edge_invalid is not None else 0, "edge_pixels": int(n_edge),
                "multipath": int(np.count_nonzero(mp_invalid & present)) if mp_invalid is not None else 0}

@@ -212,7 +212,26 @@ class Table(Strict):
     locals().update(within("size_x", "size_y", gt=0, le=100))
 
 
+def _unit_range(v):
+    if v is not None and not (0.0 <= v[0] and v[1] <= 1.0):
+        raise ValueError("must lie in [0, 1]")
+    return v
+
+
+class BackgroundReflectivity(Strict):
+    """850 nm reflectivity of the background surfaces for the depth sensor (a number or [low, high]
+    drawn per scene); unset: the compressed curve of the texture's visible albedo."""
+
+    table: Optional[FloatRange] = Field(None, description="table top, 0..1")
+    floor: Optional[FloatRange] = Field(None, description="floor, 0..1")
+    walls: Optional[FloatRange] = Field(None, description="walls, 0..1")
+    locals().update(ranges("table", "floor", "walls"))
+    _unit = field_validator("table", "floor", "walls")(lambda cls, v: _unit_range(v))
+
+
 class Background(Strict):
+    reflectivity_ir: BackgroundReflectivity = Field(
+        BackgroundReflectivity(), description="850 nm reflectivity of table, floor and walls (depth sensor)")
     table: Table | None = Table()
     walls_probability: float = Field(0.85, ge=0, le=1)
     room: Room = Room()
