@@ -59,7 +59,7 @@ class SceneSetup:
 
 def asset_reflectivity(asset) -> float:
     """An asset's 850 nm reflectivity from its model_info.json (``reflectivity_ir``, 0..1)."""
-    v = asset.info.get("reflectivity_ir")
+    v = asset.info.extra.get("reflectivity_ir")
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
         where = asset.mesh_path.parent / "model_info.json"
         raise SynthError(f"{where}: reflectivity_ir: must be a number in [0, 1], got {v!r}")
@@ -77,7 +77,7 @@ class FrameSampler:
         self.groups = resolve_groups(spec, library, name)
         self.reflectivity = reflectivity_overrides(spec, self.groups, name)
         for a in library:
-            if a.info.get("reflectivity_ir") is not None:
+            if a.info.extra.get("reflectivity_ir") is not None:
                 asset_reflectivity(a)                        # a bad model_info value fails at load
         self.pools = texture_pools(spec.background, name)
         self.envs = environment_maps(spec.background, name)
@@ -110,7 +110,7 @@ class FrameSampler:
         for aid, refl in sorted(self.reflectivity.items()):       # drawn after the rest: specs without it are unchanged
             materials[aid] = dataclasses.replace(materials[aid], reflectivity_ir=uniform(r_render, refl))
         for a in self.library:          # the asset's own 850 nm value (model_info.json), unless a group sets one
-            if a.id not in self.reflectivity and a.info.get("reflectivity_ir") is not None:
+            if a.id not in self.reflectivity and a.info.extra.get("reflectivity_ir") is not None:
                 materials[a.id] = dataclasses.replace(materials[a.id], reflectivity_ir=asset_reflectivity(a))
         bg_refl = spec.background.reflectivity_ir      # drawn last: specs without it are unchanged
         if any(getattr(bg_refl, k) is not None for k in ("table", "floor", "walls")):
