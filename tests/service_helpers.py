@@ -72,6 +72,12 @@ class Server:
         os.kill(self.proc.pid, signal.SIGKILL)
         self.proc.wait(10)
 
+    def terminate(self, timeout: float = 30) -> None:
+        """A graceful stop (SIGTERM), as a service manager does it."""
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout)
+        self.log.close()
+
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)

@@ -248,8 +248,16 @@ def test_sigkill_and_restart_resumes(tmp_path):
         assert jobs[done_id]["state"] == "done" and jobs[done_id]["frames_done"] == 3
         assert (srv.root / "jobs" / done_id / "dataset" / "train_data_list.txt").read_bytes() == before
         assert jobs[jid]["frames_done"] >= 2 and jobs[jid]["state"] in ("queued", "running")
+        # and a graceful stop (SIGTERM) while it renders again: its processes stop, it resumes once more
+        n = jobs[jid]["frames_done"]
+        wait_for(lambda: c.status(jid)["frames_done"] > n, 300, "the resumed job to render")
+        pgid = json.loads((srv.root / "jobs" / jid / "job.json").read_text())["pgid"]
+        srv.terminate()
+        assert not group_alive(pgid)
+        srv.start()
+        c = srv.client()
         st = c.wait(jid, timeout=400)
-        assert st["state"] == "done" and st["frames_done"] == 24 and st["resumed"] == 1, st
+        assert st["state"] == "done" and st["frames_done"] == 24 and st["resumed"] == 2, st
         ids = [e["id"] for e in c.frames(jid)["frames"]]
         assert sorted(ids) == sorted(set(ids)) and len(ids) == 24          # no frame lost or doubled
         assert c.wait(queued, timeout=300)["state"] == "done"

@@ -407,10 +407,15 @@ class JobStore:
             self._signal_group(j.proc.pid, signal.SIGINT)
         deadline = time.time() + timeout
         for j in running:
+            pgid = j.proc.pid
             try:
                 j.proc.wait(max(0.1, deadline - time.time()))
             except subprocess.TimeoutExpired:
-                self._signal_group(j.proc.pid, signal.SIGKILL)
+                pass
+            while _group_alive(pgid) and time.time() < deadline:     # its workers follow it
+                time.sleep(0.05)
+            if _group_alive(pgid):
+                self._signal_group(pgid, signal.SIGKILL)
                 j.proc.wait(5)
             j.scan()
             if j._log_fh:
