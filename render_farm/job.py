@@ -156,7 +156,7 @@ def finalise(root: str | Path, spec, ledger: Ledger | None = None) -> tuple[int,
     run): lists name every complete frame; a scene's ``num_frames`` counts its complete frames
     from 00000 without a gap. Objects come from the ledger, else from each frame's meta.
     Returns (scenes, frames) indexed."""
-    from synth.dataset.layout import DTTDWriter
+    from synth.dataset.layout import DTTDWriter, list_line
     from synth.pipeline import camera_name, is_test_scene, scene_index
     writer = DTTDWriter(root)
     known = ledger.frame_objects() if ledger is not None else {}
@@ -182,7 +182,7 @@ def finalise(root: str | Path, spec, ledger: Ledger | None = None) -> tuple[int,
         while n < len(complete) and complete[n] == n:
             n += 1
         writer.write_scene_meta(sc, camera_name(spec), n, sorted(objs))
-        (test if is_test_scene(spec, s_index) else train).extend(f"{sc}/data/{f:05d}" for f in complete)
+        (test if is_test_scene(spec, s_index) else train).extend(list_line(sc, f) for f in complete)
         n_scenes += 1
         n_frames += len(complete)
     writer.write_lists(train, test)

@@ -21,7 +21,8 @@ import cv2
 import numpy as np
 
 from synth.assets import AssetLibrary
-from synth.dataset.layout import FrameRecord
+from synth.dataset import layout
+from synth.dataset.layout import FrameRecord, FrameTruth, Visibility
 from synth.render import create_renderer
 from synth.render.base import render_views
 from synth.sampling.frame import FrameSampler
@@ -58,10 +59,8 @@ def scene_index(spec: Spec, folder: str) -> int | None:
 
 
 def is_test_scene(spec: Spec, s: int) -> bool:
-    """The split is by scene (scenes are independent random draws, so every k-th is as good as
-    any): exactly ``test_fraction`` of any prefix of scenes, stable when a set is extended."""
-    f = spec.dataset.test_fraction
-    return int(np.floor((s + 1) * f + 1e-9)) > int(np.floor(s * f + 1e-9))
+    """Whether scene ``s`` is in the test list (the layout's split rule)."""
+    return layout.is_test_scene(s, spec.dataset.test_fraction)
 
 
 def camera_name(spec: Spec) -> str:
@@ -116,40 +115,32 @@ class FrameProducer:
         poses = {o.class_id: scene.T_cam_obj(o) for o in scene.objects}
         counts = count_ids(ids, n_inst)
         present = [int(lut[i]) for i in range(1, n_inst + 1) if counts[i] > 0]
-        extra: dict = {}
+        truth = None
         if spec.outputs.extra_meta:
             vis, boxes, names = {}, {}, {}
             slices = find_objects(ids.astype(np.uint8) if n_inst < 255 else ids, max_label=n_inst)
             for o in scene.objects:
                 n = int(counts[o.instance_id])
-                names[str(o.class_id)] = o.name
+                names[o.class_id] = o.name
                 if n == 0:
                     continue
                 sy, sx = slices[o.instance_id - 1]
-                boxes[str(o.class_id)] = [sx.start, sy.start, sx.stop - sx.start, sy.stop - sy.start]
-                entry = {"visible_pixels": n}
-                if o.instance_id in fractions:
-                    entry["visible_fraction"] = fractions[o.instance_id]
-                vis[str(o.class_id)] = entry
-            extra = {
-                "camera_pose": scene.T_world_cam.tolist(),
-                "object_names": names,
-                "visibility": vis,
-                "bbox_visible": boxes,
-                "seed": {"spec_seed": scene.seed, "scene": scene.scene_index, "frame": scene.frame_index},
-                "lighting": {"preset": scene.lighting_preset,
-                             "lights": [{"direction": list(L.direction), "colour": list(L.colour),
-                                         "intensity": L.intensity, "kelvin": L.kelvin} for L in scene.lights],
-                             "ambient": scene.environment.ambient,
-                             "environment": scene.environment.image.stem if scene.environment.image else None},
-            }
-            if sensor_extra:
-                extra["sensor"] = sensor_extra
+                boxes[o.class_id] = (sx.start, sy.start, sx.stop - sx.start, sy.stop - sy.start)
+                vis[o.class_id] = Visibility(n, fractions.get(o.instance_id))
+            truth = FrameTruth(
+                camera_pose=scene.T_world_cam, object_names=names, visibility=vis, bbox_visible=boxes,
+                seed={"spec_seed": scene.seed, "scene": scene.scene_index, "frame": scene.frame_index},
+                lighting={"preset": scene.lighting_preset,
+                          "lights": [{"direction": list(L.direction), "colour": list(L.colour),
+                                      "intensity": L.intensity, "kelvin": L.kelvin} for L in scene.lights],
+                          "ambient": scene.environment.ambient,
+                          "environment": scene.environment.image.stem if scene.environment.image else None},
+                sensor=sensor_extra or None)
         amodal_cls = {lut[i]: m for i, m in amodal.items()} if spec.outputs.amodal_masks else {}
         cam = self.sampler.camera
         return FrameRecord(scene_name(spec, scene.scene_index), scene.frame_index, rgb, depth_mm, label, poses,
-                           cam.K, list(cam.distortion), extra, amodal_cls, spec.outputs.jpeg_quality,
-                           present=sorted(present))
+                           cam.K, list(cam.distortion), {}, amodal_cls, spec.outputs.jpeg_quality,
+                           present=sorted(present), truth=truth)
 
     def close(self):
         self.renderer.close()

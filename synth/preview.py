@@ -9,13 +9,14 @@ import numpy as np
 
 from synth.dataset.checks import project_points
 from synth.dataset.io import atomic_write_bytes
+from synth.dataset.layout import FrameMeta
 from synth.spec import Spec
 
 PALETTE = np.array([[0, 0, 0]] + [[int(c) for c in cv2.cvtColor(np.uint8([[[h, 220, 255]]]), cv2.COLOR_HSV2RGB)[0, 0]]
                                   for h in range(0, 180, 13)], np.uint8)
 
 
-def annotate(rgb: np.ndarray, label: np.ndarray, meta: dict, axis_len: float = 0.05) -> np.ndarray:
+def annotate(rgb: np.ndarray, label: np.ndarray, meta: FrameMeta, axis_len: float = 0.05) -> np.ndarray:
     img = rgb.copy()
     lab = label.astype(int)
     colours = PALETTE[np.where(lab > 0, 1 + (lab - 1) % (len(PALETTE) - 1), 0)]
@@ -23,19 +24,19 @@ def annotate(rgb: np.ndarray, label: np.ndarray, meta: dict, axis_len: float = 0
     img[m] = (0.55 * img[m] + 0.45 * colours[m]).astype(np.uint8)
     edges = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
     img[edges] = 255
-    for oid in meta["objects"]:
-        T = np.asarray(meta["object_poses"][str(oid)])
+    for oid in meta.objects:
+        T = meta.object_poses[oid]
         pts = np.array([[0, 0, 0], [axis_len, 0, 0], [0, axis_len, 0], [0, 0, axis_len]], float)
-        uv = project_points(pts, T, meta["intrinsic"], meta["distortion"]).astype(int)
+        uv = project_points(pts, T, meta.intrinsic, meta.distortion).astype(int)
         for k, col in zip(range(1, 4), ((255, 0, 0), (0, 255, 0), (0, 80, 255))):
             cv2.line(img, tuple(uv[0]), tuple(uv[k]), col, 2, cv2.LINE_AA)
-        name = meta.get("object_names", {}).get(str(oid), str(oid))
+        name = meta.name(oid)
         cv2.putText(img, name, tuple(uv[0] + [4, -4]), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
                     cv2.LINE_AA)
     return img
 
 
-def _tile(rgb: np.ndarray, label: np.ndarray, depth_mm: np.ndarray, meta: dict, caption: str,
+def _tile(rgb: np.ndarray, label: np.ndarray, depth_mm: np.ndarray, meta: FrameMeta, caption: str,
           tile_w: int) -> np.ndarray:
     """One contact-sheet tile: label overlay and pose axes, depth inset bottom right."""
     img = annotate(rgb, label, meta)
@@ -75,7 +76,7 @@ def contact_sheet(spec: Spec, name: str, out: Path, n: int = 6, cols: int = 3, t
     for i in idx:
         s, f = tasks[i]
         rec = prod.produce(s, f)
-        tiles.append(_tile(rec.color, rec.label, rec.depth_mm, rec.meta(), f"scene {s} frame {f}", tile_w))
+        tiles.append(_tile(rec.color, rec.label, rec.depth_mm, rec.frame_meta(), f"scene {s} frame {f}", tile_w))
     prod.close()
     _write_sheet(tiles, out, cols)
 
@@ -99,5 +100,5 @@ def dataset_contact_sheet(root: Path, out: Path, frames: list[tuple[str, int]] |
         rgb = cv2.imread(str(dd / f"{f:05d}_color.jpg"), cv2.IMREAD_COLOR)[:, :, ::-1]
         depth = cv2.imread(str(dd / f"{f:05d}_depth.png"), cv2.IMREAD_UNCHANGED)
         label = cv2.imread(str(dd / f"{f:05d}_label.png"), cv2.IMREAD_UNCHANGED)
-        tiles.append(_tile(rgb, label, depth, r.meta(sc, f), f"{sc} {f}", tile_w))
+        tiles.append(_tile(rgb, label, depth, r.frame_meta(sc, f), f"{sc} {f}", tile_w))
     _write_sheet(tiles, Path(out), cols)

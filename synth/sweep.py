@@ -8,7 +8,6 @@ anything is written, and a rerun resumes every variant.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -68,13 +67,13 @@ def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
         return result
     for _, _, v in variants:      # every variant is checked before anything is written
         check_spec(v, name)
-    from synth.dataset.io import atomic_write_text, ensure_dir
-    if (out / "synth_run.json").exists() or (out.is_dir() and not (out / "sweep.json").exists()
-                                             and any(out.iterdir())):
+    from synth.dataset.io import ensure_dir
+    from synth.dataset.layout import holds_run, holds_sweep, write_sweep_index
+    if holds_run(out) or (out.is_dir() and not holds_sweep(out) and any(out.iterdir())):
         raise SynthError(f"{out}: holds other output; a sweep needs an empty folder or its own earlier sweep")
     ensure_dir(out)
     index = [{"variant": label, "values": values, "folder": label} for label, values, _ in variants]
-    atomic_write_text(out / "sweep.json", json.dumps({"spec": name, "variants": index}, indent=1) + "\n")
+    write_sweep_index(out, name, index)
     for label, values, v in variants:
         if on_variant:
             on_variant(label, values)

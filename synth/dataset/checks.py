@@ -73,15 +73,15 @@ def check_frame(reader: DTTDReader, scene: str, frame: int, models: dict | None 
                 exact_surface: bool = True) -> dict:
     """Per-object coverage and back-projection error (median, mm) for one frame."""
     fr = reader.read(scene, frame)
-    meta, label, depth = fr["meta"], fr["label"], fr["depth"]
+    meta, label, depth = reader.frame_meta(scene, frame), fr["label"], fr["depth"]
     cam_scale = fr["scene_meta"]["cam_scale"]
     out = {}
-    for oid in meta["objects"]:
+    for oid in meta.objects:
         name = reader.name_of(oid)
         pts = models[name] if models and name in models else reader.points(name)
-        T = meta["object_poses"][str(oid)]
-        uv = project_points(pts, T, meta["intrinsic"], meta["distortion"])
-        X = backproject(depth, label == oid, meta["intrinsic"], meta["distortion"], cam_scale)
+        T = meta.object_poses[oid]
+        uv = project_points(pts, T, meta.intrinsic, meta.distortion)
+        X = backproject(depth, label == oid, meta.intrinsic, meta.distortion, cam_scale)
         mesh = load_model_mesh(reader.root, name) if exact_surface else None
         err = surface_errors(X, mesh if mesh is not None else pts, T) if len(X) else np.array([np.nan])
         out[oid] = {"coverage": coverage(label, oid, uv), "median_mm": float(np.median(err) * 1000),
@@ -100,10 +100,10 @@ def dataset_info(root: Path) -> dict:
         frames += len(fs)
         camera = r.scene_meta(sc).get("camera")
         for f in fs:
-            meta = r.meta(sc, f)
-            for i in meta["objects"]:
+            meta = r.frame_meta(sc, f)
+            for i in meta.objects:
                 present[i] = present.get(i, 0) + 1
-            dist = meta["distortion"]
+            dist = meta.distortion
         if fs and res == (0, 0):
             img = cv2.imread(str(root / "data" / sc / "data" / f"{fs[0]:05d}_label.png"), cv2.IMREAD_UNCHANGED)
             res = (int(img.shape[1]), int(img.shape[0]))

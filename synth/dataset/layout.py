@@ -45,6 +45,108 @@ DTTD_KEYS = ("objects", "object_poses", "intrinsic", "distortion")
 
 
 @dataclass
+class Visibility:
+    visible_pixels: int                       # labelled pixels
+    visible_fraction: float | None = None     # visible / unoccluded pixels (BOP's visib_fract)
+
+    def to_json(self) -> dict:
+        d: dict[str, Any] = {"visible_pixels": self.visible_pixels}
+        if self.visible_fraction is not None:
+            d["visible_fraction"] = self.visible_fraction
+        return d
+
+
+@dataclass
+class FrameTruth:
+    """Ground truth beyond DTTD's four keys (extra keys of ``NNNNN_meta.json`` that DTTD's
+    loaders ignore). Every field is optional: a real capture knows fewer of them."""
+
+    camera_pose: np.ndarray | None = None                 # T_world_cam (4x4)
+    object_names: dict[int, str] | None = None
+    visibility: dict[int, Visibility] | None = None       # objects with visible pixels
+    bbox_visible: dict[int, tuple[int, int, int, int]] | None = None   # x, y, w, h of the labels
+    seed: dict[str, int] | None = None                    # spec_seed, scene, frame
+    lighting: dict[str, Any] | None = None                # preset, lights, ambient, environment
+    sensor: dict[str, Any] | None = None                  # what the sensor model reports
+
+    KEYS = ("camera_pose", "object_names", "visibility", "bbox_visible", "seed", "lighting", "sensor")
+
+    def to_json(self) -> dict:
+        out: dict[str, Any] = {}
+        if self.camera_pose is not None:
+            out["camera_pose"] = np.asarray(self.camera_pose).tolist()
+        if self.object_names is not None:
+            out["object_names"] = {str(k): v for k, v in self.object_names.items()}
+        if self.visibility is not None:
+            out["visibility"] = {str(k): v.to_json() for k, v in self.visibility.items()}
+        if self.bbox_visible is not None:
+            out["bbox_visible"] = {str(k): list(v) for k, v in self.bbox_visible.items()}
+        for k in ("seed", "lighting", "sensor"):
+            if getattr(self, k) is not None:
+                out[k] = getattr(self, k)
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict) -> "FrameTruth | None":
+        if not any(k in d for k in cls.KEYS):
+            return None
+        ints = lambda m: {int(k): v for k, v in m.items()} if m is not None else None   # noqa: E731
+        vis = d.get("visibility")
+        return cls(camera_pose=np.asarray(d["camera_pose"], float) if "camera_pose" in d else None,
+                   object_names=ints(d.get("object_names")),
+                   visibility=None if vis is None else {int(k): Visibility(v["visible_pixels"], v.get("visible_fraction"))
+                                                        for k, v in vis.items()},
+                   bbox_visible={int(k): tuple(v) for k, v in d["bbox_visible"].items()} if "bbox_visible" in d else None,
+                   seed=d.get("seed"), lighting=d.get("lighting"), sensor=d.get("sensor"))
+
+
+@dataclass(eq=False)
+class FrameMeta:
+    """A frame's ``NNNNN_meta.json``, typed: DTTD's four keys with their exact meaning, the
+    synthetic ground truth (:class:`FrameTruth`) and any other keys a producer added (``extra``)."""
+
+    objects: list[int]                        # ids present in the label image
+    object_poses: dict[int, np.ndarray]       # id -> T_cam_obj (4x4, OpenCV, metres)
+    intrinsic: np.ndarray                     # 3x3
+    distortion: list[float]                   # OpenCV order, [] = pinhole
+    truth: FrameTruth | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        meta = {
+            "objects": [int(i) for i in self.objects],
+            "object_poses": {str(i): np.asarray(self.object_poses[i], float).tolist() for i in self.objects},
+            "intrinsic": np.asarray(self.intrinsic, float).tolist(),
+            "distortion": [float(d) for d in self.distortion],
+        }
+        if self.truth is not None:
+            meta.update(self.truth.to_json())
+        meta.update(self.extra)
+        return meta
+
+    def encode(self) -> bytes:
+        return (json.dumps(self.to_json(), indent=1, allow_nan=False) + "\n").encode()
+
+    @classmethod
+    def from_json(cls, d: dict, where: str = "meta") -> "FrameMeta":
+        missing = [k for k in DTTD_KEYS if k not in d]
+        if missing:
+            raise SynthError(f"{where}: missing {', '.join(missing)}")
+        return cls([int(i) for i in d["objects"]], {int(k): np.asarray(v, float) for k, v in d["object_poses"].items()},
+                   np.asarray(d["intrinsic"], float), [float(x) for x in d["distortion"]], FrameTruth.from_json(d),
+                   {k: v for k, v in d.items() if k not in DTTD_KEYS and k not in FrameTruth.KEYS})
+
+    def name(self, oid: int) -> str:
+        """The object's name where the frame records it, else its id as text."""
+        names = self.truth.object_names if self.truth is not None else None
+        names = names if names is not None else {int(k): v for k, v in self.extra.get("object_names", {}).items()}
+        return names.get(int(oid), str(oid))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, FrameMeta) and self.to_json() == other.to_json()
+
+
+@dataclass
 class FrameRecord:
     """One frame in the unified layout, independent of its source."""
 
@@ -56,10 +158,11 @@ class FrameRecord:
     poses: dict[int, np.ndarray]      # class id -> T_cam_obj (4x4, metres, OpenCV)
     intrinsic: np.ndarray             # 3x3
     distortion: list[float]           # OpenCV order, [] = pinhole
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)   # meta keys beyond DTTD's and the truth's
     amodal: dict[int, np.ndarray] = field(default_factory=dict)   # class id -> uint8 0/1 mask
     jpeg_quality: int = 90
     present: list[int] | None = None    # ids in the label image, when the producer already knows them
+    truth: FrameTruth | None = None     # synthetic ground truth beyond DTTD's keys
 
     def objects(self) -> list[int]:
         """Ids present in the label image (fully hidden objects are dropped, as in DTTD)."""
@@ -68,16 +171,14 @@ class FrameRecord:
             self.present = [int(i) for i in ids if i != 0 and int(i) in self.poses]
         return self.present
 
-    def meta(self) -> dict:
+    def frame_meta(self) -> FrameMeta:
         objs = self.objects()
-        meta = {
-            "objects": objs,
-            "object_poses": {str(i): np.asarray(self.poses[i], float).tolist() for i in objs},
-            "intrinsic": np.asarray(self.intrinsic, float).tolist(),
-            "distortion": [float(d) for d in self.distortion],
-        }
-        meta.update(self.extra)
-        return meta
+        return FrameMeta(objs, {i: self.poses[i] for i in objs}, self.intrinsic, list(self.distortion), self.truth,
+                         self.extra)
+
+    def meta(self) -> dict:
+        """The meta file's JSON."""
+        return self.frame_meta().to_json()
 
 
 def _input_path(key: str) -> str:
@@ -107,6 +208,47 @@ def read_classes(root: str | Path, required: bool = True) -> list[str]:
             raise SynthError(f"{path}: line {i}: empty object name (ids are line numbers)")
         names.append(line.strip())
     return names
+
+
+RUN_FILE = "synth_run.json"
+SWEEP_FILE = "sweep.json"
+
+
+def is_test_scene(index: int, test_fraction: float) -> bool:
+    """The train/test split, by scene (scenes are independent random draws, so every k-th is as
+    good as any): exactly ``test_fraction`` of any prefix of scenes, stable when a set is extended."""
+    return int(np.floor((index + 1) * test_fraction + 1e-9)) > int(np.floor(index * test_fraction + 1e-9))
+
+
+def list_line(scene: str, frame: int) -> str:
+    """A frame's line in ``train_data_list.txt`` / ``test_data_list.txt``."""
+    return f"{scene}/data/{frame_stem(frame)}"
+
+
+def parse_list_line(line: str) -> tuple[str, int]:
+    """(scene, frame) of a list-file line."""
+    scene, _, stem = line.strip().rpartition("/data/")
+    if not scene or not stem.isdigit():
+        raise SynthError(f"list line {line.strip()!r}: expected '<scene>/data/<NNNNN>'")
+    return scene, int(stem)
+
+
+def holds_run(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a dataset written by ``synth generate`` (its run record)."""
+    return (Path(folder) / RUN_FILE).is_file()
+
+
+def holds_sweep(folder: str | Path) -> bool:
+    return (Path(folder) / SWEEP_FILE).is_file()
+
+
+def write_sweep_index(folder: str | Path, spec_name: str, variants: list[dict]) -> None:
+    """``sweep.json``: the spec and each variant's label, swept values and sub-folder."""
+    atomic_write_text(Path(folder) / SWEEP_FILE, json.dumps({"spec": spec_name, "variants": variants}, indent=1) + "\n")
+
+
+def read_sweep_index(folder: str | Path) -> dict:
+    return json.loads((Path(folder) / SWEEP_FILE).read_text())
 
 
 def frame_stem(frame: int) -> str:
@@ -179,7 +321,7 @@ class DTTDWriter:
     """Writes the unified layout under ``root``. Safe to use from several processes at once:
     every file is written atomically, and each frame's files are written by one process."""
 
-    RUN_FILE = "synth_run.json"
+    RUN_FILE = RUN_FILE
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
@@ -369,7 +511,7 @@ class DTTDWriter:
         ]
         for cid, mask in sorted(rec.amodal.items()):
             files.append((f"{stem}_amodal_{cid}.png", encode_png((mask > 0).astype(np.uint8) * 255, sparse=True)))
-        files.append((f"{stem}_meta.json", (json.dumps(rec.meta(), indent=1, allow_nan=False) + "\n").encode()))
+        files.append((f"{stem}_meta.json", rec.frame_meta().encode()))
         return files
 
     def write_frame(self, rec: FrameRecord, encoded: list[tuple[str, bytes]] | None = None) -> None:
@@ -414,8 +556,12 @@ class DTTDReader:
         p = self.root / f"{split}_data_list.txt"
         return [x.strip() for x in p.read_text().splitlines() if x.strip()] if p.is_file() else []
 
+    def frame_meta(self, scene: str, frame: int) -> FrameMeta:
+        """A frame's ``NNNNN_meta.json``, typed."""
+        return FrameMeta.from_json(self.meta(scene, frame), f"{self.root}/data/{scene}/data/{frame_stem(frame)}_meta.json")
+
     def meta(self, scene: str, frame: int) -> dict:
-        """A frame's ``NNNNN_meta.json`` alone (no images)."""
+        """A frame's ``NNNNN_meta.json`` alone (no images), as JSON."""
         return json.loads((self.root / "data" / scene / "data" / f"{frame_stem(frame)}_meta.json").read_text())
 
     def read(self, scene: str, frame: int) -> dict:

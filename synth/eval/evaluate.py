@@ -69,7 +69,7 @@ def load_ground_truth(root: str | Path, *, n_points: int = 500, chunk: int = 100
 
 def _load_layout(root: Path, n_points: int, chunk: int, frames: str) -> GroundTruth:
     from synth.dataset.bop import bop_image_id, layout_frames
-    from synth.dataset.layout import DTTDReader
+    from synth.dataset.layout import DTTDReader, list_line
     from synth.dataset.objects import diameter, model_info, object_table, points, symmetries
     reader = DTTDReader(root)
     table = object_table(root)
@@ -80,7 +80,7 @@ def _load_layout(root: Path, n_points: int, chunk: int, frames: str) -> GroundTr
             raise SynthError(f"{root / (frames + '_data_list.txt')}: missing or empty list")
     keys, poses, used = [], [], set()
     for g, (scene, f) in enumerate(all_frames):
-        if frames in ("train", "test") and f"{scene}/data/{f:05d}" not in keep:
+        if frames in ("train", "test") and list_line(scene, f) not in keep:
             continue
         sid, im = bop_image_id(g, chunk)
         meta = reader.meta(scene, f)

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord
+from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord, is_test_scene, list_line
 from synth.errors import SynthError
 
 
@@ -375,9 +375,7 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
     train, test = [], []
     for k, sc in enumerate(sorted(counters)):
         writer.write_scene_meta(sc, opts.camera_name, counters[sc], sorted(scene_objects.get(sc, ())))
-        f = opts.test_fraction
-        is_test = int(np.floor((k + 1) * f + 1e-9)) > int(np.floor(k * f + 1e-9))
-        (test if is_test else train).extend(f"{sc}/data/{i:05d}" for i in range(counters[sc]))
+        (test if is_test_scene(k, opts.test_fraction) else train).extend(list_line(sc, i) for i in range(counters[sc]))
     writer.write_lists(train, test)
     return quality
 
