@@ -1,7 +1,7 @@
 """Benchmark of `synth export bop` / `synth export coco` on a generated dataset.
 
     synth generate scene_specs/dttd_synthetic.yaml --out out/dttd1000 --frames 1000
-    python scripts/bench_export.py out/dttd1000 --work out/bench_export [--keep-distortion] [--coco]
+    python scripts/bench_export.py out/dttd1000 --work out/bench_export [--keep-distortion] [--coco] [--workers N]
 
 Prints the wall and CPU time (the process's own; on a shared machine wall time includes waiting
 for the cores), the per-stage split, and the size of the export (and of the source).
@@ -31,14 +31,15 @@ def main() -> None:
     ap.add_argument("--keep-distortion", action="store_true")
     ap.add_argument("--coco", action="store_true", help="also time export coco")
     ap.add_argument("--frames", type=int)
+    ap.add_argument("--workers", type=int, default=1)
     a = ap.parse_args()
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     out = work / ("bop_keep" if a.keep_distortion else "bop")
     shutil.rmtree(out, ignore_errors=True)
-    res = {"machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d")}
+    res = {"workers": a.workers, "machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d")}
     c0 = time.process_time()
-    s = export_bop(a.src, out, keep_distortion=a.keep_distortion, frames=a.frames)
+    s = export_bop(a.src, out, keep_distortion=a.keep_distortion, frames=a.frames, workers=a.workers)
     cpu = time.process_time() - c0
     res["bop"] = {"images": s.images, "instances": s.instances, "seconds": round(s.seconds, 1),
                   "cpu_seconds": round(cpu, 1), "ms_per_image": round(1000 * s.seconds / s.images, 1), "bytes": s.bytes,

@@ -256,6 +256,18 @@ def test_bop_export_undistorted(dataset, tmp_path):
         assert (~valid).sum() > 0 and (img["rgb"][deep] <= 2).all()   # black (JPEG rings at the edge)
 
 
+def test_bop_export_workers_write_the_same_bytes(dataset, tmp_path):
+    synth("export", "bop", dataset, "--out", tmp_path / "one", "--chunk", "4", "--quiet")
+    synth("export", "bop", dataset, "--out", tmp_path / "two", "--chunk", "4", "--workers", "2", "--quiet")
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(tmp_path / "two") for p in (tmp_path / "two").rglob("*") if p.is_file())
+    assert len(files) > 60
+    for f in files:
+        if f.name == "synth_export.json" or f.name == "README.md":
+            continue
+        assert (tmp_path / "one" / f).read_bytes() == (tmp_path / "two" / f).read_bytes(), f
+
+
 def test_export_bad_input_is_one_line_and_leaves_nothing(dataset, tmp_path):
     p = synth("export", "bop", tmp_path / "nothing", "--out", tmp_path / "o", check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1

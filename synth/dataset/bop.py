@@ -279,22 +279,137 @@ def _dump(obj) -> str:
     return json.dumps(obj, indent=1) + "\n"
 
 
+class _FrameExporter:
+    """Writes one frame's BOP files (images, masks) and returns its JSON entries; one per worker."""
+
+    def __init__(self, src: Path, tmp: Path, split: str, table: dict[int, str], backend: str,
+                 keep_distortion: bool, jpeg_quality: int):
+        from synth.dataset.layout import DTTDReader
+        self.src, self.tmp, self.split, self.table = Path(src), Path(tmp), split, table
+        self.keep, self.jpeg_quality = keep_distortion, jpeg_quality
+        self.reader = DTTDReader(src)
+        self.amodal = AmodalSource(src, table, backend)
+        self.pts: dict[int, np.ndarray] = {}
+        self.undist: dict = {}
+
+    def undistorter(self, K, dist, W, H) -> Undistorter:
+        key = (tuple(np.asarray(K, float).ravel()), tuple(dist), W, H)
+        if key not in self.undist:
+            self.undist[key] = Undistorter(K, dist, W, H)
+        return self.undist[key]
+
+    def frame(self, scene: str, f: int, sid: int, im: int) -> dict:
+        from synth.dataset.checks import project_points
+        from synth.dataset.coco import annotation
+        from synth.dataset.layout import encode_png, frame_stem
+        from synth.dataset.objects import points
+        t0 = time.perf_counter()
+        sdir = self.tmp / self.split / f"{sid:06d}"
+        d = self.src / "data" / scene / "data"
+        stem = frame_stem(f)
+        meta = self.reader.meta(scene, f)
+        label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
+        depth = cv2.imread(str(d / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
+        if label is None or depth is None:
+            raise SynthError(f"{d}/{stem}: missing or unreadable label or depth image")
+        H, W = label.shape
+        K = np.asarray(meta["intrinsic"], float)
+        dist = [float(x) for x in meta.get("distortion") or []]
+        distorted = any(dist)
+        objs = sorted(int(i) for i in meta["objects"])
+        for oid in objs:
+            if oid not in self.table:
+                raise SynthError(f"{d / (stem + '_meta.json')}: objects: id {oid} is not in the object list")
+        t1 = time.perf_counter()
+        n_rendered = self.amodal.rendered
+        amodal = self.amodal.masks(scene, f, meta, W, H)
+        t2 = time.perf_counter()
+        color_bytes = (d / f"{stem}_color.jpg").read_bytes()
+        und = None
+        if distorted and not self.keep:
+            und = self.undistorter(K, dist, W, H)
+            color = cv2.imdecode(np.frombuffer(color_bytes, np.uint8), cv2.IMREAD_COLOR)
+            ok, buf = cv2.imencode(".jpg", und.colour(color), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+            color_bytes = buf.tobytes()
+            label, depth = und.nearest(label), und.nearest(depth)
+            amodal = {i: und.nearest(m) for i, m in amodal.items()}
+        t3 = time.perf_counter()
+        atomic_write_bytes(sdir / "rgb" / f"{im:06d}.jpg", color_bytes)
+        if und is None:
+            atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", (d / f"{stem}_depth.png").read_bytes())
+        else:
+            atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", encode_png(depth))
+        cam = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": DEPTH_SCALE}
+        if "camera_pose" in meta:
+            T_wc = np.asarray(meta["camera_pose"], float)
+            R_w2c = T_wc[:3, :3].T
+            cam["cam_R_w2c"] = [float(x) for x in R_w2c.ravel()]
+            cam["cam_t_w2c"] = [float(x) for x in (-R_w2c @ T_wc[:3, 3] * 1000.0)]
+        if self.keep and distorted:
+            cam["cam_dist_coeffs"] = dist
+        t4 = time.perf_counter()
+        gt_list, info_list, anns = [], [], []
+        for gt_id, oid in enumerate(objs):
+            T = np.asarray(meta["object_poses"][str(oid)], float)
+            gt_list.append({"cam_R_m2c": [float(x) for x in T[:3, :3].ravel()],
+                            "cam_t_m2c": [float(x) for x in T[:3, 3] * 1000.0], "obj_id": oid})
+            vis = label == oid
+            am = amodal[oid].astype(bool)
+            if oid not in self.pts:
+                self.pts[oid] = _hull_points(points(self.src, self.table[oid]))
+            uv = project_points(self.pts[oid], T, K, dist if (self.keep and distorted) else [])
+            n_all, n_vis = int(np.count_nonzero(am)), int(np.count_nonzero(vis))
+            info_list.append({"bbox_obj": _bbox_points(uv), "bbox_visib": _bbox(vis),
+                              "px_count_all": n_all, "px_count_valid": int(np.count_nonzero(am & (depth > 0))),
+                              "px_count_visib": n_vis, "visib_fract": float(n_vis / n_all) if n_all else 0.0})
+            atomic_write_bytes(sdir / "mask" / f"{im:06d}_{gt_id:06d}.png", _mask_png(am))
+            atomic_write_bytes(sdir / "mask_visib" / f"{im:06d}_{gt_id:06d}.png", _mask_png(vis))
+            anns.append(annotation(0, im, oid, vis))
+        t5 = time.perf_counter()
+        return {"sid": sid, "im": im, "cam": cam, "gt": gt_list, "info": info_list, "anns": anns,
+                "image": {"id": im, "file_name": f"rgb/{im:06d}.jpg", "width": int(W), "height": int(H)},
+                "source": f"{scene}/data/{stem}", "undistort": (K.tolist(), dist, W, H) if und is not None else None,
+                "camera": {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
+                           "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": int(H), "width": int(W),
+                           **({"dist_coeffs": dist} if self.keep and distorted else {})},
+                "rendered": self.amodal.rendered - n_rendered,
+                "stages": (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)}
+
+    def close(self) -> None:
+        self.amodal.close()
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(args: tuple) -> None:
+    os.environ["LP_NUM_THREADS"] = "1"          # llvmpipe: one thread per worker process
+    cv2.setNumThreads(1)
+    _WORKER["x"] = _FrameExporter(*args)
+
+
+def _work(task: tuple) -> dict:
+    return _WORKER["x"].frame(*task)
+
+
 def export_bop(src: str | Path, out: str | Path, *, split: str = "train_pbr", chunk: int = 1000,
                keep_distortion: bool = False, frames: int | None = None, backend: str = "raster",
-               jpeg_quality: int = 95, progress: bool = False) -> ExportSummary:
+               jpeg_quality: int = 95, workers: int = 1, progress: bool = False) -> ExportSummary:
     """Export the layout dataset ``src`` to a BOP dataset at ``out`` (a new folder).
 
     The export is built in a hidden sibling folder and renamed into place when complete, so an
-    error or an interruption leaves no half-written ``out``.
+    error or an interruption leaves no half-written ``out``. ``workers`` > 1 spreads the frames
+    over that many processes (each with its own renderer for missing amodal masks).
     """
-    from synth.dataset.checks import project_points
-    from synth.dataset.coco import annotation, categories
-    from synth.dataset.layout import DTTDReader, frame_stem
-    from synth.dataset.objects import object_table, points
+    from synth.dataset.coco import categories
+    from synth.dataset.layout import DTTDReader
+    from synth.dataset.objects import object_table
     src, out = Path(src), Path(out)
     t_start = time.perf_counter()
     if chunk < 1:
         raise SynthError("--chunk: must be >= 1")
+    if workers < 1:
+        raise SynthError("--workers: must be >= 1")
     if not split or "/" in split or split.startswith("."):
         raise SynthError(f"--split: {split!r} is not a folder name")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -310,139 +425,83 @@ def export_bop(src: str | Path, out: str | Path, *, split: str = "train_pbr", ch
     ensure_dir(tmp)
     summary = ExportSummary(out=out, undistorted=not keep_distortion)
     stages = {k: 0.0 for k in ("read", "amodal", "undistort", "write", "masks")}
-    amodal_src = AmodalSource(src, table, backend)
-    pts_cache: dict[int, np.ndarray] = {}
-    undist_cache: dict = {}
+    tasks = [(scene, f, *bop_image_id(g, chunk)) for g, (scene, f) in enumerate(todo)]
+    args = (src, tmp, split, table, backend, keep_distortion, jpeg_quality)
+    results: dict[int, dict[int, dict]] = {}
     try:
         infos = export_models(src, tmp / "models", table)
         summary.objects = len(infos)
-        camera_json = None
-        source_map: dict[str, dict[str, str]] = {}
-        state = None            # (scene_id, dicts) of the chunk being written
-        bar = _bar(len(todo), progress)
-
-        def flush(st):
-            sid, sdir, cams, gts, ginfos, coco_imgs, coco_anns, valid = st
-            atomic_write_text(sdir / "scene_camera.json", _dump(cams))
-            atomic_write_text(sdir / "scene_gt.json", _dump(gts))
-            atomic_write_text(sdir / "scene_gt_info.json", _dump(ginfos))
-            atomic_write_text(sdir / "scene_gt_coco.json", json.dumps(
-                {"info": {"description": f"BOP scene {sid:06d} (synth export bop)"}, "images": coco_imgs,
-                 "annotations": coco_anns, "categories": categories(table)}) + "\n")
-            if valid is not None:
-                atomic_write_bytes(sdir / "valid_region.png", _mask_png(valid))
-
-        for g, (scene, f) in enumerate(todo):
-            sid, im = bop_image_id(g, chunk)
-            if state is None or state[0] != sid:
-                if state is not None:
-                    flush(state)
-                sdir = tmp / split / f"{sid:06d}"
-                for sub in ("rgb", "depth", "mask", "mask_visib"):
-                    ensure_dir(sdir / sub)
-                state = [sid, sdir, {}, {}, {}, [], [], None]
-                summary.scenes += 1
-            _, sdir, cams, gts, ginfos, coco_imgs, coco_anns, _ = state
-            t0 = time.perf_counter()
-            d = src / "data" / scene / "data"
-            stem = frame_stem(f)
-            meta = reader.meta(scene, f)
-            label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
-            depth = cv2.imread(str(d / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
-            if label is None or depth is None:
-                raise SynthError(f"{d}/{stem}: missing or unreadable label or depth image")
-            H, W = label.shape
-            K = np.asarray(meta["intrinsic"], float)
-            dist = [float(x) for x in meta.get("distortion") or []]
-            distorted = any(dist)
-            objs = sorted(int(i) for i in meta["objects"])
-            for oid in objs:
-                if oid not in table:
-                    raise SynthError(f"{d / (stem + '_meta.json')}: objects: id {oid} is not in the object list")
-            t1 = time.perf_counter()
-            amodal = amodal_src.masks(scene, f, meta, W, H)
-            t2 = time.perf_counter()
-            color_bytes = (d / f"{stem}_color.jpg").read_bytes()
-            und = None
-            if distorted and not keep_distortion:
-                key = (tuple(K.ravel()), tuple(dist), W, H)
-                und = undist_cache.get(key)
-                if und is None:
-                    und = undist_cache[key] = Undistorter(K, dist, W, H)
-                color = cv2.imdecode(np.frombuffer(color_bytes, np.uint8), cv2.IMREAD_COLOR)
-                ok, buf = cv2.imencode(".jpg", und.colour(color), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-                color_bytes = buf.tobytes()
-                label, depth = und.nearest(label), und.nearest(depth)
-                amodal = {i: und.nearest(m) for i, m in amodal.items()}
-                if state[7] is None:
-                    state[7] = und.valid
-            t3 = time.perf_counter()
-            from synth.dataset.layout import encode_png
-            atomic_write_bytes(sdir / "rgb" / f"{im:06d}.jpg", color_bytes)
-            if und is None:
-                atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", (d / f"{stem}_depth.png").read_bytes())
-            else:
-                atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", encode_png(depth))
-            cam = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": DEPTH_SCALE}
-            if "camera_pose" in meta:
-                T_wc = np.asarray(meta["camera_pose"], float)
-                R_w2c = T_wc[:3, :3].T
-                cam["cam_R_w2c"] = [float(x) for x in R_w2c.ravel()]
-                cam["cam_t_w2c"] = [float(x) for x in (-R_w2c @ T_wc[:3, 3] * 1000.0)]
-            if keep_distortion and distorted:
-                cam["cam_dist_coeffs"] = dist
-            cams[str(im)] = cam
-            if camera_json is None:
-                camera_json = {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
-                               "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": int(H), "width": int(W)}
-                if keep_distortion and distorted:
-                    camera_json["dist_coeffs"] = dist
-            coco_imgs.append({"id": im, "file_name": f"rgb/{im:06d}.jpg", "width": int(W), "height": int(H)})
-            gt_list, info_list = [], []
-            t4 = time.perf_counter()
-            for gt_id, oid in enumerate(objs):
-                T = np.asarray(meta["object_poses"][str(oid)], float)
-                gt_list.append({"cam_R_m2c": [float(x) for x in T[:3, :3].ravel()],
-                                "cam_t_m2c": [float(x) for x in T[:3, 3] * 1000.0], "obj_id": oid})
-                vis = label == oid
-                am = amodal[oid].astype(bool)
-                if oid not in pts_cache:
-                    pts_cache[oid] = _hull_points(points(src, table[oid]))
-                uv = project_points(pts_cache[oid], T, K, dist if (keep_distortion and distorted) else [])
-                n_all, n_vis = int(np.count_nonzero(am)), int(np.count_nonzero(vis))
-                info_list.append({"bbox_obj": _bbox_points(uv), "bbox_visib": _bbox(vis),
-                                  "px_count_all": n_all, "px_count_valid": int(np.count_nonzero(am & (depth > 0))),
-                                  "px_count_visib": n_vis,
-                                  "visib_fract": float(n_vis / n_all) if n_all else 0.0})
-                atomic_write_bytes(sdir / "mask" / f"{im:06d}_{gt_id:06d}.png", _mask_png(am))
-                atomic_write_bytes(sdir / "mask_visib" / f"{im:06d}_{gt_id:06d}.png", _mask_png(vis))
-                coco_anns.append(annotation(len(coco_anns) + 1, im, oid, vis))
-                summary.instances += 1
-            gts[str(im)] = gt_list
-            ginfos[str(im)] = info_list
-            source_map.setdefault(f"{sid:06d}", {})[str(im)] = f"{scene}/data/{stem}"
-            t5 = time.perf_counter()
-            for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
-                stages[k] += v
-            summary.images += 1
-            bar.update(1)
+        for sid in sorted({t[2] for t in tasks}):
+            for sub in ("rgb", "depth", "mask", "mask_visib"):
+                ensure_dir(tmp / split / f"{sid:06d}" / sub)
+        bar = _bar(len(tasks), progress)
+        workers = max(1, min(workers, len(tasks)))
+        if workers == 1:
+            x = _FrameExporter(*args)
+            try:
+                for t in tasks:
+                    r = x.frame(*t)
+                    results.setdefault(r["sid"], {})[r["im"]] = r
+                    bar.update(1)
+            finally:
+                x.close()
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+            from concurrent.futures.process import BrokenProcessPool
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                     initargs=(args,)) as pool:
+                try:
+                    for r in pool.map(_work, tasks, chunksize=4):
+                        results.setdefault(r["sid"], {})[r["im"]] = r
+                        bar.update(1)
+                except BrokenProcessPool:
+                    raise SynthError("export bop: a worker process died (out of memory?); nothing was kept") \
+                        from None
+                except BaseException:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
         bar.close()
-        if state is not None:
-            flush(state)
+        source_map: dict[str, dict[str, str]] = {}
+        camera_json = None
+        for sid in sorted(results):
+            sdir = tmp / split / f"{sid:06d}"
+            ims = [results[sid][im] for im in sorted(results[sid])]
+            anns = []
+            for r in ims:
+                for a in r["anns"]:
+                    anns.append(dict(a, id=len(anns) + 1))
+                summary.instances += len(r["gt"])
+                summary.rendered_amodal += r["rendered"]
+                for k, v in zip(stages, r["stages"]):
+                    stages[k] += v
+                source_map.setdefault(f"{sid:06d}", {})[str(r["im"])] = r["source"]
+                if camera_json is None:
+                    camera_json = r["camera"]
+            atomic_write_text(sdir / "scene_camera.json", _dump({str(r["im"]): r["cam"] for r in ims}))
+            atomic_write_text(sdir / "scene_gt.json", _dump({str(r["im"]): r["gt"] for r in ims}))
+            atomic_write_text(sdir / "scene_gt_info.json", _dump({str(r["im"]): r["info"] for r in ims}))
+            atomic_write_text(sdir / "scene_gt_coco.json", json.dumps(
+                {"info": {"description": f"BOP scene {sid:06d} (synth export bop)"},
+                 "images": [r["image"] for r in ims], "annotations": anns, "categories": categories(table)}) + "\n")
+            und = next((r["undistort"] for r in ims if r["undistort"] is not None), None)
+            if und is not None:
+                K, dist, W, H = und
+                atomic_write_bytes(sdir / "valid_region.png", _mask_png(Undistorter(np.asarray(K), dist, W, H).valid))
+            summary.scenes += 1
+            summary.images += len(ims)
         atomic_write_text(tmp / "camera.json", _dump(camera_json))
         atomic_write_text(tmp / "synth_export.json", _dump({
             "source": str(src.resolve()), "split": split, "chunk": chunk, "undistorted": bool(not keep_distortion),
             "images": summary.images, "frames": source_map}))
-        atomic_write_text(tmp / "README.md", _readme(src, split, chunk, keep_distortion, summary, amodal_src.rendered))
-        summary.rendered_amodal = amodal_src.rendered
+        atomic_write_text(tmp / "README.md", _readme(src, split, chunk, keep_distortion, summary,
+                                                     summary.rendered_amodal))
         if out.exists():
             out.rmdir()                 # empty (checked above)
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    finally:
-        amodal_src.close()
     summary.seconds = time.perf_counter() - t_start
     summary.bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     summary.stage_s = stages

@@ -10,7 +10,7 @@ def cmd_export_bop(args) -> int:
     from synth.dataset.bop import export_bop
     s = export_bop(Path(args.dir), Path(args.out), split=args.split, chunk=args.chunk,
                    keep_distortion=args.keep_distortion, frames=args.frames, backend=args.backend,
-                   jpeg_quality=args.jpeg_quality, progress=not args.quiet)
+                   jpeg_quality=args.jpeg_quality, workers=args.workers, progress=not args.quiet)
     print(f"synth: exported {s.images} images ({s.instances} object instances, {s.objects} models) in "
           f"{s.scenes} scene folders to {s.out} in {s.seconds:.1f} s, {s.bytes / 1e6:.1f} MB; "
           f"{'undistorted' if s.undistorted else 'distortion kept'}; amodal masks rendered for "
@@ -41,6 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--frames", type=int, help="export only the first N frames (layout order)")
     b.add_argument("--backend", default="raster", help="renderer for amodal masks the dataset lacks")
     b.add_argument("--jpeg-quality", type=int, default=95, help="quality of re-encoded (undistorted) colour")
+    b.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_export_bop)
 
