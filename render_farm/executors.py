@@ -37,6 +37,7 @@ class Event:
     host: str | None = None
     pid: int | None = None
     device: str | None = None
+    node: str | None = None         # with "ready": the Ray node id (host name for local workers)
     retired: str | None = None      # with "done": the worker was recycled (why)
     fatal: bool = False             # with "failed": a SynthError (bad input, full disk) ends the job
 
@@ -148,7 +149,7 @@ class LocalExecutor(Executor):
             raise SynthError(msg[1])
         if kind == "ready":
             self.ready.add(wid)
-            return Event("ready", wid, pid=msg[1], host=msg[2], device="cpu")
+            return Event("ready", wid, pid=msg[1], host=msg[2], device="cpu", node=msg[2])
         task = self.busy.pop(wid, None)
         if kind == "done":
             if msg[2]:
@@ -202,7 +203,7 @@ def _ray_actor_class():
                 self.error = str(exc) if isinstance(exc, SynthError) else f"{type(exc).__name__}: {exc}"
 
         def info(self):
-            return self.error, self.pid, self.host, self.device
+            return self.error, self.pid, self.host, self.device, ray.get_runtime_context().get_node_id()
 
         def run(self, task: TaskSpec) -> TaskResult:
             return self.worker.run(task)
@@ -216,6 +217,7 @@ class RayExecutor(Executor):
     def __init__(self, address: str | None = None):
         self.address = address
         self.started_ray = False
+        self.reaper = None
         self.actors: dict[str, object] = {}
         self.placement: dict[str, dict] = {}
         self.pending: dict = {}             # ObjectRef -> (kind, worker id, task id)
@@ -230,6 +232,8 @@ class RayExecutor(Executor):
                 ray.init(address=self.address, **kw)
             else:
                 # a Ray of our own, as big as the job asks (a cluster is joined with --address)
+                from render_farm.reaper import Reaper
+                self.reaper = Reaper()          # Ray's node agents outlive a killed driver otherwise
                 ray.init(num_cpus=workers or os.cpu_count() or 1, **kw)
                 self.started_ray = True
         self.Actor = _ray_actor_class()
@@ -306,10 +310,10 @@ class RayExecutor(Executor):
                 self.pending[ref] = (kind, wid, task)
                 continue
             if kind == "ready":
-                error, pid, host, device = value
+                error, pid, host, device, node = value
                 if error:
                     raise SynthError(error)
-                events.append(Event("ready", wid, pid=pid, host=host, device=device))
+                events.append(Event("ready", wid, pid=pid, host=host, device=device, node=node))
                 continue
             retire = _retire_reason(value.worker_frames, value.rss_mb, self.recycle, self.mem)
             events.append(Event("done", wid, task=task, result=value, retired=retire))
@@ -336,6 +340,8 @@ class RayExecutor(Executor):
         self.pending.clear()
         if self.started_ray:
             ray.shutdown()
+        if self.reaper is not None:
+            self.reaper.close()
 
 
 def create_executor(name: str, address: str | None = None) -> Executor:

@@ -318,7 +318,7 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, workers, batc
                 if ev.kind == "ready":
                     up[ev.worker] = ev
                     idle.append(ev.worker)
-                    ledger.worker_up(run, ev.worker, ex.name, ev.host, ev.pid, ev.device)
+                    ledger.worker_up(run, ev.worker, ex.name, ev.host, ev.node, ev.pid, ev.device)
                     if ev.host and ev.host not in summary.hosts:
                         summary.hosts.append(ev.host)
                     continue

@@ -29,9 +29,10 @@ started, finished, frames_done, error)``
 ``frames(scene, frame, run, task, worker, host, written, objects, files)``
     Every complete frame known to the ledger: ``objects`` the JSON list of ids in its label
     image, ``files`` JSON ``{file name: sha256}``.
-``workers(id, run, executor, host, pid, device, started, last_seen, frames, rss_mb, state,
+``workers(id, run, executor, host, node, pid, device, started, last_seen, frames, rss_mb, state,
 reason)``
-    ``state``: ``starting``, ``idle``, ``busy``, ``retired`` (recycled: ``reason`` says frames or
+    ``node``: the Ray node id (the host name for local workers); ``device``: ``cpu`` or
+    ``gpu<N>``. ``state``: ``starting``, ``idle``, ``busy``, ``retired`` (recycled: ``reason`` says frames or
     memory), ``lost`` (died; its task is retried) or ``stopped``.
 """
 
@@ -65,8 +66,8 @@ CREATE TABLE IF NOT EXISTS frames (
     scene TEXT NOT NULL, frame INTEGER NOT NULL, run INTEGER, task INTEGER, worker TEXT, host TEXT,
     written REAL, objects TEXT NOT NULL, files TEXT NOT NULL, PRIMARY KEY (scene, frame));
 CREATE TABLE IF NOT EXISTS workers (
-    id TEXT PRIMARY KEY, run INTEGER NOT NULL, executor TEXT NOT NULL, host TEXT, pid INTEGER, device TEXT,
-    started REAL NOT NULL, last_seen REAL NOT NULL, frames INTEGER NOT NULL DEFAULT 0, rss_mb REAL,
+    id TEXT PRIMARY KEY, run INTEGER NOT NULL, executor TEXT NOT NULL, host TEXT, node TEXT, pid INTEGER,
+    device TEXT, started REAL NOT NULL, last_seen REAL NOT NULL, frames INTEGER NOT NULL DEFAULT 0, rss_mb REAL,
     state TEXT NOT NULL, reason TEXT);
 """
 
@@ -90,11 +91,15 @@ class Ledger:
     @classmethod
     def open(cls, root: str | Path) -> "Ledger":
         path = Path(root) / LEDGER_FILE
-        conn = sqlite3.connect(path, timeout=30, isolation_level=None, check_same_thread=False)
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute("PRAGMA synchronous=NORMAL")
-        conn.executescript(_SCHEMA)
-        conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        try:
+            conn = sqlite3.connect(path, timeout=30, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=NORMAL")
+            conn.executescript(_SCHEMA)
+            conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        except sqlite3.Error as exc:
+            from synth.errors import SynthError
+            raise SynthError(f"{path}: ledger write failed ({exc})") from None
         return cls(path, conn)
 
     @classmethod
@@ -200,13 +205,13 @@ class Ledger:
             self.db.execute("UPDATE tasks SET state='pending', frames=? WHERE id=?", (json.dumps(frames), task.id))
         task.frames = list(frames)
 
-    def worker_up(self, run: int, worker: str, executor: str, host: str | None, pid: int | None,
+    def worker_up(self, run: int, worker: str, executor: str, host: str | None, node: str | None, pid: int | None,
                   device: str | None) -> None:
         now = time.time()
         with self._tx():
-            self.db.execute("INSERT OR REPLACE INTO workers (id, run, executor, host, pid, device, started, last_seen, "
-                            "state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'idle')",
-                            (worker, run, executor, host, pid, device, now, now))
+            self.db.execute("INSERT OR REPLACE INTO workers (id, run, executor, host, node, pid, device, started, "
+                            "last_seen, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'idle')",
+                            (worker, run, executor, host, node, pid, device, now, now))
 
     def worker_down(self, worker: str, state: str, reason: str) -> None:
         with self._tx():
@@ -235,5 +240,13 @@ class _Tx:
     def __enter__(self):
         self.db.execute("BEGIN IMMEDIATE")
 
-    def __exit__(self, exc_type, *_):
-        self.db.execute("ROLLBACK" if exc_type else "COMMIT")
+    def __exit__(self, exc_type, exc, _tb):
+        try:
+            self.db.execute("ROLLBACK" if exc_type else "COMMIT")
+        except sqlite3.Error as err:
+            exc_type, exc = type(err), err
+        if exc_type is not None and issubclass(exc_type, sqlite3.Error):
+            from synth.errors import SynthError
+            path = self.db.execute("PRAGMA database_list").fetchone()[2]
+            raise SynthError(f"{path}: ledger write failed ({exc})") from None
+        return False

@@ -46,7 +46,7 @@ def read_status(root: Path) -> dict:
         done = run["skipped"] + n_written
         left = max(0, run["planned"] - done)
         workers = [dict(r) for r in db.execute(
-            "SELECT id, host, pid, device, state, frames, rss_mb, reason FROM workers WHERE run=? ORDER BY started",
+            "SELECT id, host, node, pid, device, state, frames, rss_mb, reason FROM workers WHERE run=? ORDER BY started",
             (rid,))]
         running = [dict(r) for r in db.execute(
             "SELECT id, scene_name, frames, worker, host, started, attempts FROM tasks WHERE run=? AND state='running'",
@@ -64,9 +64,14 @@ def read_status(root: Path) -> dict:
             "left": left, "elapsed_s": round(elapsed, 2), "frames_per_s": round(rate, 3),
             "eta_s": round(left / rate, 1) if rate > 0 and left and state == "running" else None,
             "tasks": tasks, "workers": workers, "hosts": sorted({w["host"] for w in workers if w["host"]}),
+            "nodes": sorted({w["node"] for w in workers if w["node"]}),
             "running": running, "failures": failed, "frames_in_ledger": total_frames,
             "runs": db.execute("SELECT COUNT(*) FROM runs").fetchone()[0],
         }
+    except sqlite3.OperationalError as exc:
+        if "no such table" in str(exc):
+            raise SynthError(f"{root}: the job is starting (its ledger holds no run yet)") from None
+        raise SynthError(f"{root / LEDGER_FILE}: unreadable ledger ({exc})") from None
     except sqlite3.DatabaseError as exc:
         raise SynthError(f"{root / LEDGER_FILE}: unreadable ledger ({exc})") from None
     finally:
