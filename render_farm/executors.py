@@ -17,6 +17,7 @@ Both recycle a worker after ``recycle_frames`` frames or above ``memory_limit_mb
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import os
 import time
@@ -80,8 +81,10 @@ class LocalExecutor(Executor):
         self.closing = False
 
     def start(self, cfg, workers, recycle_frames, memory_limit_mb) -> int:
-        self.cfg, self.recycle, self.mem = cfg, recycle_frames, memory_limit_mb
         n = workers or os.cpu_count() or 1
+        # llvmpipe and OpenCV threads: the cores shared out (one worker gets them all)
+        cfg = dataclasses.replace(cfg, threads=max(1, (os.cpu_count() or 1) // n))
+        self.cfg, self.recycle, self.mem = cfg, recycle_frames, memory_limit_mb
         for _ in range(n):
             self._spawn()
         return n

@@ -59,6 +59,7 @@ class RunSummary:
     out: Path | None = None
     executor: str = "local"
     workers: int = 0
+    startup_s: float = 0.0        # until the first worker held a warm renderer (Ray start-up included)
     hosts: list[str] = field(default_factory=list)
     quarantined: list[dict] = field(default_factory=list)   # scene, frames, attempts, error
 
@@ -316,6 +317,8 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, workers, batc
             events = ex.poll(wait)
             for ev in events:
                 if ev.kind == "ready":
+                    if not summary.startup_s:
+                        summary.startup_s = time.perf_counter() - t_start
                     up[ev.worker] = ev
                     idle.append(ev.worker)
                     ledger.worker_up(run, ev.worker, ex.name, ev.host, ev.node, ev.pid, ev.device)

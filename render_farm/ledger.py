@@ -19,11 +19,11 @@ exit_status)``
     behind by a killed coordinator (``pid`` is no longer alive). ``planned``: frames this run
     asked for; ``skipped``: those already complete when it started. Times are Unix seconds.
 ``tasks(id, run, scene, scene_name, frames, state, attempts, not_before, worker, host, pid,
-started, finished, frames_done, error)``
+started, finished, frames_done, error, rss_mb)``
     ``frames``: JSON list of frame indices. ``state``: ``pending``, ``running`` (``worker``,
     ``host``, ``pid``, ``started``), ``done`` (``frames_done``), ``failed`` (``error``; retried at
     ``not_before``, exponential backoff) or ``quarantined`` (failed ``attempts`` times; the job
-    exits non-zero listing it).
+    exits non-zero listing it). ``rss_mb``: the worker's resident memory when it finished.
 ``attempts(task, attempt, worker, host, started, finished, error)``
     Every try of every task; ``error`` NULL for a success.
 ``frames(scene, frame, run, task, worker, host, written, objects, files)``
@@ -57,7 +57,7 @@ CREATE TABLE IF NOT EXISTS tasks (
     id INTEGER PRIMARY KEY, run INTEGER NOT NULL, scene INTEGER NOT NULL, scene_name TEXT NOT NULL,
     frames TEXT NOT NULL, state TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0,
     not_before REAL NOT NULL DEFAULT 0, worker TEXT, host TEXT, pid INTEGER, started REAL, finished REAL,
-    frames_done INTEGER NOT NULL DEFAULT 0, error TEXT);
+    frames_done INTEGER NOT NULL DEFAULT 0, error TEXT, rss_mb REAL);
 CREATE INDEX IF NOT EXISTS tasks_state ON tasks (run, state);
 CREATE TABLE IF NOT EXISTS attempts (
     task INTEGER NOT NULL, attempt INTEGER NOT NULL, worker TEXT, host TEXT, started REAL, finished REAL,
@@ -186,8 +186,8 @@ class Ledger:
     def task_done(self, task: TaskRow, frames_done: int, worker: str, rss_mb: float | None) -> None:
         now = time.time()
         with self._tx():
-            self.db.execute("UPDATE tasks SET state='done', finished=?, frames_done=? WHERE id=?",
-                            (now, frames_done, task.id))
+            self.db.execute("UPDATE tasks SET state='done', finished=?, frames_done=?, rss_mb=? WHERE id=?",
+                            (now, frames_done, rss_mb, task.id))
             self.db.execute("UPDATE attempts SET finished=? WHERE task=? AND attempt=?", (now, task.id, task.attempts))
             self.db.execute("UPDATE workers SET state='idle', last_seen=?, frames=frames+?, rss_mb=COALESCE(?, rss_mb) "
                             "WHERE id=?", (now, frames_done, rss_mb, worker))

@@ -80,8 +80,8 @@ def _report(s) -> int:
     import sys
     fps = s.written / s.seconds if s.seconds > 0 and s.written else 0.0
     stages = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items())
-    where = f" on {s.workers} {s.executor} workers" + (f" ({len(s.hosts)} hosts)" if len(s.hosts) > 1 else "") \
-        if s.workers else ""
+    where = (f" on {s.workers} {s.executor} workers" + (f" ({len(s.hosts)} hosts)" if len(s.hosts) > 1 else "")
+             + f", first up after {s.startup_s:.1f} s") if s.workers else ""
     print(f"synth: wrote {s.written} frames ({s.skipped} already complete) to {s.out} in {s.seconds:.1f} s"
           f" = {fps:.2f} frames/s{where}" + (f"; per frame ms: {stages}" if stages else ""))
     if s.quarantined:

@@ -1,0 +1,153 @@
+#!/usr/bin/env python
+"""Benchmark the render farm: ray vs local throughput, Ray start-up, per-worker memory.
+
+    .venv/bin/python scripts/bench_farm.py throughput [--frames 300] [--runs 3] [--workers 2]
+    .venv/bin/python scripts/bench_farm.py startup [--runs 3] [--workers 2]
+    .venv/bin/python scripts/bench_farm.py memory [--frames 10000] [--executor ray] [--resolution 320 180]
+
+throughput: `synth generate scene_specs/dttd_synthetic.yaml --frames N` with `--executor local`
+and `--executor ray` back to back (alternating, each into a fresh folder), wall clock of the
+whole command; prints the medians and their ratio.
+startup: the seconds from `ray.init` (a Ray started here) to every actor holding a warm
+renderer, and the same for the local pool; then `ray.shutdown`.
+memory: one long run; each worker's resident memory after each task, read from the job
+ledger (tasks.rss_mb); prints the series' warm-up value, final value and drift.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sqlite3
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+SPEC = "scene_specs/dttd_synthetic.yaml"
+
+
+def run(executor: str, frames: int, workers: int, extra: list[str] = ()) -> tuple[float, Path, float, float]:
+    """(wall s of the command, folder, job s after the checks, s until the first worker was up)"""
+    out = Path(tempfile.mkdtemp(prefix="synth-farm-bench-")) / "ds"
+    cmd = [sys.executable, "-m", "synth.cli", "generate", SPEC, "--out", str(out), "--frames", str(frames),
+           "--workers", str(workers), "--executor", executor, "--quiet", *extra]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise SystemExit(p.stderr)
+    import re
+    m = re.search(r"in ([\d.]+) s = .*first up after ([\d.]+) s", p.stdout)
+    return wall, out, float(m.group(1)), float(m.group(2))
+
+
+def throughput(a) -> None:
+    walls = {"local": [], "ray": []}
+    steady = {"local": [], "ray": []}
+    for i in range(a.runs):
+        for ex in (("local", "ray") if i % 2 == 0 else ("ray", "local")):
+            wall, out, job, up = run(ex, a.frames, a.workers)
+            shutil.rmtree(out.parent, ignore_errors=True)
+            walls[ex].append(wall)
+            steady[ex].append(a.frames / (job - up))
+            print(f"run {i + 1} {ex}: {wall:.1f} s wall = {a.frames / wall:.2f} frames/s; first worker up after "
+                  f"{up:.1f} s, then {a.frames / (job - up):.2f} frames/s", flush=True)
+    m = {k: statistics.median(v) for k, v in walls.items()}
+    st = {k: statistics.median(v) for k, v in steady.items()}
+    print(json.dumps({"frames": a.frames, "workers": a.workers, "wall_s": walls, "median_wall_s": m,
+                      "wall_fps": {k: a.frames / v for k, v in m.items()}, "ray_over_local_wall": m["local"] / m["ray"],
+                      "steady_fps": steady, "median_steady_fps": st,
+                      "ray_over_local_steady": st["ray"] / st["local"]}))
+
+
+def startup(a) -> None:
+    import ray
+    from render_farm.executors import LocalExecutor, RayExecutor
+    from render_farm.worker import WorkerConfig
+    from synth.spec import load_spec
+    spec = load_spec(ROOT / SPEC)
+    cfg = WorkerConfig(json.dumps(spec.model_dump(mode="json")), "dttd_synthetic.yaml", tempfile.mkdtemp())
+    res = {"ray_init": [], "ray_ready": [], "local_ready": []}
+    for _ in range(a.runs):
+        for name, ex in (("ray", RayExecutor()), ("local", LocalExecutor())):
+            t0 = time.perf_counter()
+            if name == "ray":
+                ray.init(num_cpus=a.workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+                res["ray_init"].append(time.perf_counter() - t0)
+            n, ready = ex.start(cfg, a.workers, None, None), 0
+            while ready < n:
+                ready += sum(e.kind == "ready" for e in ex.poll(1.0))
+            res[f"{name}_ready"].append(time.perf_counter() - t0)
+            ex.shutdown()
+            if name == "ray":
+                ray.shutdown()
+    print(json.dumps({"workers": a.workers, "seconds": res,
+                      "median_s": {k: statistics.median(v) for k, v in res.items()}}))
+
+
+def memory(a) -> None:
+    tmp = Path(tempfile.mkdtemp(prefix="synth-farm-mem-"))
+    import yaml
+    spec = yaml.safe_load((ROOT / SPEC).read_text())
+    spec["camera"]["resolution"] = list(a.resolution)
+    spec["sensor"] = a.sensor
+    (tmp / "mem.yaml").write_text(yaml.safe_dump(spec))
+    out = tmp / "ds"
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "synth.cli", "generate", str(tmp / "mem.yaml"), "--out", str(out),
+                        "--frames", str(a.frames), "--workers", str(a.workers), "--executor", a.executor, "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise SystemExit(p.stderr)
+    con = sqlite3.connect(out / "synth_ledger.sqlite")
+    rows = con.execute("SELECT worker, finished, frames_done, rss_mb FROM tasks WHERE state='done' "
+                       "ORDER BY finished").fetchall()
+    per: dict[str, list] = {}
+    for w, _, n, rss in rows:
+        per.setdefault(w, []).append((n, rss))
+    report = {}
+    for w, series in per.items():
+        frames, rss = 0, []
+        for n, r in series:
+            frames += n
+            rss.append((frames, r))
+        warm = [r for f, r in rss if f >= a.warmup]
+        report[w] = {"frames": frames, "rss_first": rss[0][1], "rss_after_warmup": warm[0] if warm else None,
+                     "rss_max_after_warmup": max(warm) if warm else None, "rss_last": rss[-1][1],
+                     "drift_after_warmup": (rss[-1][1] / warm[0] - 1) if warm else None,
+                     "series_every_10th": [(f, round(r, 1)) for f, r in rss[::10]]}
+    shutil.rmtree(tmp, ignore_errors=True)
+    print(json.dumps({"frames": a.frames, "executor": a.executor, "resolution": a.resolution, "wall_s": wall,
+                      "warmup_frames": a.warmup, "workers": report}, indent=1))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    t = sub.add_parser("throughput")
+    t.add_argument("--frames", type=int, default=300)
+    t.add_argument("--runs", type=int, default=3)
+    t.add_argument("--workers", type=int, default=2)
+    s = sub.add_parser("startup")
+    s.add_argument("--runs", type=int, default=3)
+    s.add_argument("--workers", type=int, default=2)
+    m = sub.add_parser("memory")
+    m.add_argument("--frames", type=int, default=10000)
+    m.add_argument("--workers", type=int, default=2)
+    m.add_argument("--executor", default="ray")
+    m.add_argument("--resolution", type=int, nargs=2, default=[320, 180])
+    m.add_argument("--sensor", default="ideal")
+    m.add_argument("--warmup", type=int, default=500, help="frames per worker counted as warm-up")
+    a = ap.parse_args()
+    {"throughput": throughput, "startup": startup, "memory": memory}[a.what](a)
+
+
+if __name__ == "__main__":
+    main()
