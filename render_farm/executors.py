@@ -237,7 +237,8 @@ class RayExecutor(Executor):
                 # a Ray of our own, as big as the job asks (a cluster is joined with --address)
                 from render_farm.reaper import Reaper
                 self.reaper = Reaper()          # Ray's node agents outlive a killed driver otherwise
-                ray.init(num_cpus=workers or os.cpu_count() or 1, **kw)
+                # address="local": always a new Ray, never one found running on this machine
+                ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, **kw)
                 self.started_ray = True
         self.Actor = _ray_actor_class()
         slots = self._slots(ray.nodes(), workers)

@@ -78,7 +78,7 @@ def startup(a) -> None:
         for name, ex in (("ray", RayExecutor()), ("local", LocalExecutor())):
             t0 = time.perf_counter()
             if name == "ray":
-                ray.init(num_cpus=a.workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+                ray.init(address="local", num_cpus=a.workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
                 res["ray_init"].append(time.perf_counter() - t0)
             n, ready = ex.start(cfg, a.workers, None, None), 0
             while ready < n:

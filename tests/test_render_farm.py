@@ -186,17 +186,17 @@ def test_always_failing_task_is_quarantined_rest_completes(farm_spec, reference,
     p = synth("generate", farm_spec, "--out", out, "--workers", "2", "--batch", "3", "--quiet", check=False,
               env={"SYNTH_INJECT_FAULT": "1:3"})
     assert p.returncode == 1, p.stderr
-    assert "1 task(s) quarantined" in p.stderr and "t_00001 frames 3-5 (3 attempts)" in p.stderr
+    assert "1 task(s) quarantined" in p.stderr and "t_synthetic_00001 frames 3-5 (3 attempts)" in p.stderr
     assert "injected fault at scene 1 frame 3" in p.stderr and "Traceback" not in p.stderr
     assert f"wrote {N - 3} frames" in p.stdout
     assert ledger(out, "SELECT state, attempts FROM tasks WHERE state != 'done'") == [("quarantined", 3)]
     assert len(ledger(out, "SELECT * FROM attempts WHERE error LIKE 'RuntimeError: injected%'")) == 3
     # the index lists every complete frame; the scene's num_frames stops at the gap
     lists = (out / "train_data_list.txt").read_text().split() + (out / "test_data_list.txt").read_text().split()
-    assert len(lists) == N - 3 and "t_00001/data/00003" not in lists and "t_00001/data/00006" in lists
-    assert "num_frames: 3" in (out / "data" / "t_00001" / "scene_meta.yaml").read_text()
+    assert len(lists) == N - 3 and "t_synthetic_00001/data/00003" not in lists and "t_synthetic_00001/data/00006" in lists
+    assert "num_frames: 3" in (out / "data" / "t_synthetic_00001" / "scene_meta.yaml").read_text()
     st = synth("status", out).stdout
-    assert "QUARANTINED t_00001 frames 3-5 after 3 attempt(s)" in st
+    assert "QUARANTINED t_synthetic_00001 frames 3-5 after 3 attempt(s)" in st
     p = synth("generate", farm_spec, "--out", out, "--workers", "2", "--quiet")   # the fault is gone
     assert "wrote 3 frames" in p.stdout
     assert_same(reference, out)
@@ -245,7 +245,7 @@ def test_fewer_frames_or_scenes_keep_the_whole_index(farm_spec, reference, tmp_p
     assert index_files(out) == index_files(reference)
     synth("generate", farm_spec, "--out", out, "--scenes", "1", "--quiet")
     assert index_files(out) == index_files(reference)
-    assert all(f"num_frames: 8" in (out / "data" / f"t_{s:05d}" / "scene_meta.yaml").read_text() for s in range(3))
+    assert all(f"num_frames: 8" in (out / "data" / f"t_synthetic_{s:05d}" / "scene_meta.yaml").read_text() for s in range(3))
 
 
 def test_concurrent_starts_one_writer(farm_spec, reference, tmp_path):
@@ -277,7 +277,7 @@ def test_only_temporaries_of_gone_writers_are_removed(farm_spec, reference, tmp_
     from synth.dataset.io import HOST
     out = tmp_path / "out"
     shutil.copytree(reference, out)
-    d = out / "data" / "t_00000" / "data"
+    d = out / "data" / "t_synthetic_00000" / "data"
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
