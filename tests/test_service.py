@@ -42,6 +42,11 @@ def server(tmp_path_factory, assets_root):
     srv.stop()
 
 
+def test_one_server_per_root(server):
+    p = synth("serve", "--root", server.root, "--port", "0", check=False, timeout=60)
+    assert p.returncode == 2 and f"served by another synth serve (pid {server.proc.pid})" in p.stderr
+
+
 def test_token_file_and_auth(server):
     st = (server.root / "token").stat()
     assert stat.S_IMODE(st.st_mode) == 0o600 and len(server.token) >= 32

@@ -77,6 +77,16 @@ def cmd_serve(args) -> int:
                     ("--max-queued", args.max_queued), ("--max-running", args.max_running)):
         if v < 1:
             raise SynthError(f"{name}: must be >= 1")
+    import fcntl
+    lock = open(root / ".serve.lock", "a+")     # one server per root: two would run each job twice
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.seek(0)
+        raise SynthError(f"{root}: --root is served by another synth serve (pid {lock.read().strip() or '?'})") from None
+    lock.truncate(0)
+    lock.write(f"{os.getpid()}\n")
+    lock.flush()
     token, token_path = ensure_token(root, args.token_file)
     cfg = ServiceConfig(root=root, token=token, assets_roots=roots,
                         limits=Limits(args.max_body_bytes, args.max_frames, args.max_queued),
