@@ -120,3 +120,28 @@ def test_info_command(demo):
     info = json.loads(synth("info", demo, "--json").stdout)
     assert info["resolution"] == [320, 180] and len(info["distortion"]) == 8
     assert sum(o["frames"] for o in info["objects"]) >= 12 * 3
+
+
+def test_scaled_model_keeps_vertex_colours_and_texture(tmp_path):
+    """objects/<name>/ of a scaled model: the same mesh scaled, per-vertex colours and the
+    texture (coordinates, material, image) kept; model info scaled with it, poses included."""
+    import trimesh
+    from synth.assets import AssetLibrary
+    from synth.assets.mesh import load_mesh
+    v = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0], [0, 0.1, 0.05]], float)
+    cols = np.array([[255, 0, 0, 255], [0, 255, 0, 255], [0, 0, 255, 255], [9, 90, 200, 255]], np.uint8)
+    trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]], vertex_colors=cols,
+                    process=False).export(tmp_path / "painted.obj")
+    w = DTTDWriter(tmp_path / "out")
+    w.write_object("painted", tmp_path / "painted.obj", None, None, scale=2.0)
+    back = trimesh.load(tmp_path / "out" / "objects" / "painted" / "painted.obj", process=False)
+    assert np.allclose(back.vertices, 2 * v) and np.array_equal(back.visual.vertex_colors, cols)
+    tin = AssetLibrary.load().resolve("tomato_can", "test")
+    w.write_object(tin.name, tin.mesh_path, tin.points_path, tin.info, scale=1.1)
+    d = tmp_path / "out" / "objects" / "tomato_can"
+    a, b = load_mesh(tin.mesh_path, 1.1), load_mesh(d / "tomato_can.obj")
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.uv, b.uv)
+    assert np.array_equal(a.texture, b.texture)
+    info = json.loads((d / "model_info.json").read_text())
+    assert info["scale_applied"] == 1.1 and info["extents"] == pytest.approx([e * 1.1 for e in tin.info.extents])
+    assert info["stable_poses"][0]["T"][2][3] == pytest.approx(tin.info.stable_poses[0].T[2, 3] * 1.1)

@@ -301,20 +301,20 @@ def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
     return buf.tobytes()
 
 
-def _scaled_model(path: Path, scale: float) -> bytes:
-    """The model file with its vertex positions scaled (poses in the layout stay rigid)."""
-    if path.suffix.lower() == ".obj":
-        out = []
-        for line in path.read_text(errors="replace").splitlines():
-            if line.startswith("v "):
-                xyz = [float(v) * scale for v in line.split()[1:4]]
-                line = "v " + " ".join(f"{v:.7g}" for v in xyz)
-            out.append(line)
-        return ("\n".join(out) + "\n").encode()
+def _scaled_model(path: Path, scale: float, name: str) -> dict[str, bytes]:
+    """The model scaled by ``scale`` (poses in the layout stay rigid), written by trimesh with
+    what it holds - texture coordinates, materials and their images, per-vertex colours,
+    normals: file name -> bytes (an OBJ comes with its .mtl and textures, named for ``name``)."""
     import trimesh
-    mesh = trimesh.load(path, force="mesh", process=False)
+    mesh = trimesh.load(path, force="mesh", process=False)     # as load_mesh reads it
     mesh.apply_scale(scale)
-    return mesh.export(file_type=path.suffix.lower().lstrip("."))
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        from trimesh.exchange.obj import export_obj
+        text, files = export_obj(mesh, include_color=True, include_texture=True, return_texture=True,
+                                 mtl_name=f"{name}.mtl")
+        return {f"{name}.obj": text.encode(), **files}
+    return {f"{name}{path.suffix}": mesh.export(file_type=suffix.lstrip("."))}
 
 
 class DTTDWriter:
@@ -447,7 +447,13 @@ class DTTDWriter:
         ensure_dir(d)
         src = Path(mesh_path)
         files = [src]
-        if src.suffix.lower() == ".obj":
+        if scale != 1.0:
+            if not (d / f"{name}{src.suffix}").exists():
+                model = _scaled_model(src, scale, name)
+                for fname in sorted(model, key=lambda n: n == f"{name}{src.suffix}"):
+                    atomic_write_bytes(d / fname, model[fname])   # the model last: it marks the object complete
+            files = []
+        elif src.suffix.lower() == ".obj":
             mtl = src.with_suffix(".mtl")
             if mtl.is_file():
                 files.append(mtl)
@@ -457,11 +463,7 @@ class DTTDWriter:
                         files.append(src.parent / parts[-1])
         for f in files:
             dst = d / (f"{name}{f.suffix}" if f == src else f.name)   # the .obj names its .mtl
-            if dst.exists():
-                continue
-            if f == src and scale != 1.0:
-                atomic_write_bytes(dst, _scaled_model(src, scale))
-            else:
+            if not dst.exists():
                 atomic_copy(f, dst)
         if not (d / "points.xyz").exists():
             if points_path is not None and scale == 1.0:

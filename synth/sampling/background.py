@@ -96,10 +96,11 @@ def _pick(rng, pool):
 
 
 def sample_background(bg: Background, pools, envs, table: bool, floor_z: float, centre_xy,
-                      rng: np.random.Generator) -> tuple[tuple[Surface, ...], Environment, tuple[float, float]]:
-    """Surfaces and environment for one scene. Returns (surfaces, environment, table size)."""
+                      rng: np.random.Generator) -> tuple[tuple[Surface, ...], Environment, tuple[float, float] | None]:
+    """Surfaces and environment for one scene. Returns (surfaces, environment, table size or
+    None without a table)."""
     surfaces = []
-    table_xy = (0.0, 0.0)
+    table_xy = None
     cx, cy = centre_xy
     if table and bg.table is not None:
         table_xy = (uniform(rng, bg.table.size_x), uniform(rng, bg.table.size_y))

@@ -91,30 +91,30 @@ class FrameSampler:
         if self._cache is not None and self._cache[0] == s:
             return self._cache[1]
         spec = self.spec
-        r_render = scene_rng(self.seed, s, "render")
-        preset, lights, ambient = sample_lights(spec.lighting, r_render)
+        r_look = scene_rng(self.seed, s, "appearance")
+        preset, lights, ambient = sample_lights(spec.lighting, r_look)
         tabletop = spec.placement.mode == "tabletop"
         floor_z = -(spec.background.table.height if spec.background.table else 0.75) if tabletop \
             else -FREE_CAMERA_HEIGHT
         T_ref = look_at(np.zeros(3), np.array([0.0, 1.0, 0.0]))
         centre = np.zeros(3) if tabletop else transform_points(T_ref, np.asarray(spec.placement.volume.center)[None])[0]
         surfaces, env, table_xy = sample_background(spec.background, self.pools, self.envs, tabletop, floor_z,
-                                                    centre[:2], r_render)
+                                                    centre[:2], r_look)
         env = Environment(env.image, env.rotation, env.strength, ambient)
         m = spec.materials
         materials = {}
         for a in self.library:
-            materials[a.id] = Material(roughness=uniform(r_render, m.roughness), specular=uniform(r_render, m.specular),
-                                       hue_shift=float(r_render.uniform(-m.hue_jitter, m.hue_jitter)),
-                                       value_scale=uniform(r_render, m.value))
+            materials[a.id] = Material(roughness=uniform(r_look, m.roughness), specular=uniform(r_look, m.specular),
+                                       hue_shift=float(r_look.uniform(-m.hue_jitter, m.hue_jitter)),
+                                       value_scale=uniform(r_look, m.value))
         for aid, refl in sorted(self.reflectivity.items()):       # drawn after the rest: specs without it are unchanged
-            materials[aid] = dataclasses.replace(materials[aid], reflectivity_ir=uniform(r_render, refl))
+            materials[aid] = dataclasses.replace(materials[aid], reflectivity_ir=uniform(r_look, refl))
         for a in self.library:          # the asset's own 850 nm value (model_info.json), unless a group sets one
             if a.id not in self.reflectivity and a.info.extra.get("reflectivity_ir") is not None:
                 materials[a.id] = dataclasses.replace(materials[a.id], reflectivity_ir=asset_reflectivity(a))
         bg_refl = spec.background.reflectivity_ir      # drawn last: specs without it are unchanged
         if any(getattr(bg_refl, k) is not None for k in ("table", "floor", "walls")):
-            values = {k: uniform(r_render, getattr(bg_refl, k)) for k in ("table", "floor", "walls")
+            values = {k: uniform(r_look, getattr(bg_refl, k)) for k in ("table", "floor", "walls")
                       if getattr(bg_refl, k) is not None}
             surfaces = tuple(
                 dataclasses.replace(sf, material=dataclasses.replace(sf.material, reflectivity_ir=values[kind]))
@@ -125,7 +125,7 @@ class FrameSampler:
         if tabletop:
             r_place = scene_rng(self.seed, s, "placement")
             assets = choose_assets(self.groups, r_place)
-            if table_xy == (0.0, 0.0):
+            if table_xy is None:          # no table: the objects stand on the floor
                 table_xy = (2.0, 2.0)
             placed = tuple(place_tabletop(assets, spec.placement, table_xy, r_place))
             if placed:

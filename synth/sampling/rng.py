@@ -10,7 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 _SCENE, _FRAME = 1, 2
-STREAMS = ("placement", "camera", "render", "sensor", "rgb")
+# A stream's position is part of its seed: new streams go at the end. "appearance" draws a
+# scene's lights, background (surfaces, textures, environment) and materials.
+STREAMS = ("placement", "camera", "appearance", "sensor", "rgb")
 
 
 def scene_rng(seed: int, scene: int, stream: str) -> np.random.Generator:
