@@ -244,7 +244,8 @@ def test_ply_vertex_colours_and_keep_support(tmp_path):
 def test_bunny10k_textured_real_scan(tmp_path):
     """PyMeshLab's textured bunny (10k faces, 5 holes, cm): default texture size."""
     src = sample_meshes() / "bunny10k_textured.obj"
-    rep = repair(src, tmp_path / "bunny", "--target-faces", "8000", "--name", "bunny")
+    # 25 file units: 25 cm in cm or 2.5 cm in mm - ambiguous, so the units are given
+    rep = repair(src, tmp_path / "bunny", "--target-faces", "8000", "--name", "bunny", "--units", "cm")
     check_report_topology(rep)
     welded = check_output_mesh(tmp_path / "bunny", "bunny")
     assert abs(welded.n_faces - 8000) <= 400
@@ -262,17 +263,37 @@ def test_bunny10k_textured_real_scan(tmp_path):
     assert names.index("decimate_texture") < names.index("close_holes") < names.index("parametrize_xatlas")
 
 
-def test_face000_range_scan(tmp_path):
-    """A real range scan: 166k faces, 22 components, non-manifold vertices, open surface."""
+def test_face000_open_range_scan_refused_in_seconds(tmp_path):
+    """A real single-view range scan is an open surface: one line naming the option,
+    exit 2, nothing written, in seconds (not a long repair ending in a failure)."""
+    import time
+
     src = sample_meshes() / "rangemaps" / "face000.ply"
-    rep = repair(src, tmp_path / "face", "--target-faces", "10000", "--texture-size", "256")
+    t0 = time.perf_counter()
+    proc = synth_cli("repair", src, "--out", tmp_path / "face", "--units", "mm")
+    seconds = time.perf_counter() - t0
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "face000.ply: surface: an open scan" in lines[0] and "--open-scan shell" in lines[0]
+    assert not (tmp_path / "face").exists()
+    assert seconds < 60, seconds  # load + weld + support search only (a few s on a quiet machine)
+
+
+def test_face000_range_scan_as_thin_shell(tmp_path):
+    """A real range scan: 166k faces, 22 components, non-manifold vertices, open surface;
+    --open-scan shell closes it into a thin shell that meets the acceptance."""
+    src = sample_meshes() / "rangemaps" / "face000.ply"
+    rep = repair(src, tmp_path / "face", "--target-faces", "10000", "--texture-size", "256",
+                 "--units", "mm", "--open-scan", "shell")
     assert rep["input"]["faces"] == 166259 and rep["input"]["non_manifold_vertices"] > 0
+    assert rep["open_surface"]["open"] and rep["repair_method"].startswith("thin closed shell")
     check_report_topology(rep)
     welded = check_output_mesh(tmp_path / "face", "face000")
     assert abs(welded.n_faces - 10000) <= 500
     assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
+    assert rep["deviation_output_to_input"]["p95_rel_diag"] <= 0.01
     assert rep["texture"]["psnr_db"] is None  # no colour in the input: constant texture
-    assert rep["unsupported_surface_area"] > 0  # closing an open surface invents area; reported
 
 
 # ------------------------------------------------------------------ bad input
@@ -299,6 +320,12 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
     (tmp / "notex.obj").write_text("mtllib notex.mtl\nv 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
                                    "usemtl m\nf 1/1 2/2 3/3\n")
     cases["missing_texture"] = (tmp / "notex.mtl", "map_Kd: texture '/Volumes/scan/missing_texture.jpg' not found")
+    (tmp / "one.obj").write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n")
+    cases["single_triangle"] = (tmp / "one.obj", "faces: only 1 face with area")
+    (tmp / "flat.obj").write_text("v 0 0 0\nv 0.05 0 0\nv 0.1 0 0\nv 0.15 0 0\nf 1 2 3\nf 2 3 4\n")
+    cases["all_degenerate"] = (tmp / "flat.obj", "faces: all 2 faces are degenerate")
+    (tmp / "amb.obj").write_text("v 0 0 0\nv 30 0 0\nv 0 30 0\nv 0 0 30\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    cases["ambiguous_units"] = (tmp / "amb.obj", "units: ambiguous")
     _ply_header_claiming(tmp / "huge.ply", 5_000_000)
     cases["five_million_faces"] = (tmp / "huge.ply", "5,000,000 faces")
     (tmp / "giant.obj").write_text("v 0 0 0\nv 1e6 0 0\nv 0 1e6 0\nf 1 2 3\n")
@@ -311,13 +338,15 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
 
 
 @pytest.mark.parametrize("case", ["missing", "empty", "not_a_mesh", "no_faces", "missing_texture",
+                                  "single_triangle", "all_degenerate", "ambiguous_units",
                                   "five_million_faces", "implausible_size", "unsupported", "bad_glb"])
 def test_bad_input_one_line_exit_2_nothing_written(tmp_path, case):
     named, expect = _bad_inputs(tmp_path)[case]
     src = tmp_path / "notex.obj" if case == "missing_texture" else named  # the error names the MTL
     out = tmp_path / "result"
     before = set(os.listdir(tmp_path))
-    proc = synth_cli("repair", src, "--out", out)
+    extra = ["--require-texture"] if case == "missing_texture" else []
+    proc = synth_cli("repair", src, "--out", out, *extra)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
@@ -424,8 +453,17 @@ def test_choose_units():
     from synth.meshfix.pipeline import choose_units
 
     assert choose_units(0.3, "obj", "auto", "a.obj")[0] == 1.0
-    assert choose_units(25.0, "obj", "auto", "a.obj")[0] == 0.01  # bunny: cm
-    assert choose_units(150.0, "obj", "auto", "a.obj")[0] == 0.001  # 15 cm in mm
+    assert choose_units(8.0, "obj", "auto", "a.obj")[0] == 0.01  # 8 cm in cm (8 mm is not plausible)
+    assert choose_units(150.0, "obj", "auto", "a.obj")[0] == 0.001  # 15 cm in mm (1.5 m is unusual)
+    assert choose_units(16.5, "obj", "auto", "a.obj")[0] == 0.01  # 16.5 cm in cm (16.5 mm is unusual)
+    assert choose_units(25.0, "obj", "cm", "a.obj")[0] == 0.01
+    # near the boundaries between guesses: a 2 cm object in mm, a 0.8 m object in cm,
+    # 1.2 (m or cm): both readings are plausible sizes - ask, never silently scale by 10
+    for diag, units in ((20.0, "--units cm or --units mm"), (80.0, "--units cm or --units mm"),
+                        (1.2, "--units m or --units cm")):
+        with pytest.raises(SynthError, match="units: ambiguous") as err:
+            choose_units(diag, "obj", "auto", "a.obj")
+        assert units in str(err.value) and "\n" not in str(err.value)
     with pytest.raises(SynthError, match="glTF is metric"):
         choose_units(150.0, "gltf", "auto", "a.glb")
     with pytest.raises(SynthError, match="implausible"):
@@ -522,3 +560,193 @@ def test_before_after_image_shows_both(can_scan):
     ink = lambda a: (a.sum(-1) < 700).mean()  # noqa: E731 - non-white fraction
     assert ink(top) > 0.05 and ink(bottom) > 0.02
     assert ink(top) > ink(bottom)  # the table is gone in the repaired row
+
+
+# ------------------------------------------- missing texture, exit status, progress
+
+
+def _box_obj(folder: Path, name: str, texture: np.ndarray | None, map_kd: str, n: int = 10) -> Path:
+    """A closed UV-split box as OBJ+MTL; the texture (if any) saved as ``map_kd``."""
+    from PIL import Image
+
+    v, uv, f, _ = box_mesh(n=n)
+    if texture is not None:
+        Image.fromarray(texture).save(folder / map_kd)
+    (folder / f"{name}.mtl").write_text(f"newmtl m\nKd 1 1 1\nmap_Kd {map_kd}\n")
+    ff = f + 1
+    (folder / f"{name}.obj").write_text(
+        f"mtllib {name}.mtl\n" + "".join(f"v {x} {y} {z}\n" for x, y, z in v)
+        + "".join(f"vt {a} {b}\n" for a, b in uv) + "usemtl m\n"
+        + "".join(f"f {a}/{a} {b}/{b} {c}/{c}\n" for a, b, c in ff))
+    return folder / f"{name}.obj"
+
+
+def test_missing_texture_repairs_untextured_with_one_warning(tmp_path):
+    src = _box_obj(tmp_path, "scan", None, "/Users/scanner/Polycam/texture_0.jpg")
+    out = tmp_path / "out"
+    proc = synth_cli("repair", src, "--out", out, "--target-faces", "1200", "--texture-size", "128")
+    assert proc.returncode == 0, proc.stderr
+    warnings = [ln for ln in proc.stderr.splitlines() if ln.startswith("synth: warning: ")]
+    assert len(warnings) == 1 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "scan.mtl: map_Kd: texture '/Users/scanner/Polycam/texture_0.jpg' not found" in warnings[0]
+    assert "--require-texture" in warnings[0]
+    rep = json.loads((out / "report.json").read_text())
+    check_report_topology(rep)
+    assert rep["warnings"] == [warnings[0][len("synth: warning: "):]]
+    assert rep["texture"]["psnr_db"] is None  # nothing to compare against
+    check_output_mesh(out, "scan")  # a consistent model: every face has UVs into the PNG
+    from synth.meshfix.mesh import sample_texture
+
+    model = load_obj(out / "scan.obj")
+    assert model.texture.shape == (128, 128, 3)
+    colour = sample_texture(model.texture, model.wedge_uv.mean(axis=1))  # at every face centre
+    assert np.abs(colour - 127.5).max() <= 2.0  # flat grey
+    assert (bbox_rel_error(rep) <= 0.005).all()
+    # --require-texture restores the refusal: one line, exit 2, nothing written
+    proc = synth_cli("repair", src, "--out", tmp_path / "strict", "--require-texture")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "map_Kd: texture '/Users/scanner/Polycam/texture_0.jpg' not found" in proc.stderr
+    assert not (tmp_path / "strict").exists()
+
+
+def test_unreadable_texture_is_a_warning_too(tmp_path):
+    src = _box_obj(tmp_path, "scan", None, "texture_0.png")
+    (tmp_path / "texture_0.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    proc = synth_cli("repair", src, "--out", tmp_path / "out", "--target-faces", "1200",
+                     "--texture-size", "128")
+    assert proc.returncode == 0, proc.stderr
+    assert "cannot read texture 'texture_0.png'" in proc.stderr and "--require-texture" in proc.stderr
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["texture"]["psnr_db"] is None
+
+
+def test_below_acceptance_exit_status_and_one_line(tmp_path):
+    """A result below its acceptance (here: a noise texture baked at 64x64 cannot reach
+    28 dB) is written and reported, the command names the failed criterion with its
+    figure and exits 3; --allow-below-acceptance exits 0 and still says so."""
+    noise = np.random.default_rng(0).integers(0, 256, (512, 512, 3), dtype=np.uint8)
+    src = _box_obj(tmp_path, "noisy", noise, "noisy.png")
+    out = tmp_path / "out"
+    proc = synth_cli("repair", src, "--out", out, "--target-faces", "1200", "--texture-size", "64")
+    assert proc.returncode == 3, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines()]
+    assert len(lines) == 1 and lines[0].startswith("synth: below acceptance: texture PSNR "), lines
+    rep = json.loads((out / "report.json").read_text())
+    psnr = rep["texture"]["psnr_db"]
+    assert psnr < 28 and f"texture PSNR {psnr:.1f} dB < 28 dB" in lines[0] and "exit 3" in lines[0]
+    assert rep["acceptance"]["texture_psnr_ge_28db"] is False
+    assert rep["acceptance_failed"] == [f"texture PSNR {psnr:.1f} dB < 28 dB"]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["acceptance"] == "failed" and summary["watertight"] is True
+    check_output_mesh(out, "noisy")  # every output is there
+    proc = synth_cli("repair", src, "--out", out, "--target-faces", "1200", "--texture-size", "64",
+                     "--allow-below-acceptance", "--progress")
+    assert proc.returncode == 0, proc.stderr
+    assert "synth: below acceptance: texture PSNR" in proc.stderr
+    # --progress: a line per stage, with the elapsed time
+    stages = [ln for ln in proc.stderr.splitlines() if ln.startswith("synth repair: [")]
+    assert len(stages) >= 8 and any("bake the texture" in ln for ln in stages), proc.stderr
+
+
+def test_summary_never_claims_watertight_with_self_intersections():
+    from synth.meshfix.pipeline import _acceptance, _Measures
+    from synth.meshfix.report import Deviation, MeshMetrics, TextureError
+
+    m = MeshMetrics(faces=1000, vertices=502, components=1, boundary_edges=0, holes=0, non_manifold_edges=0,
+                    non_manifold_vertices=0, self_intersecting_faces=2, two_manifold=True, watertight=True,
+                    consistently_oriented=True, genus=0, area=1.0, volume=0.1, bbox_min=[0, 0, 0],
+                    bbox_max=[1, 1, 1], extents=[1, 1, 1], diagonal=1.7)
+    dev = Deviation(0.0043, 0.01, 0.02, 100, 0.0043, 0.006, 0.012)
+    acc, failed = _acceptance(m, _Measures(dev, dev, dev, 0.0, TextureError(30.0, 1.0, 10)), 1000)
+    assert acc["closed_two_manifold"] is False and acc["mean_input_to_output_le_0.2pct_diag"] is False
+    assert failed == ["not a closed two-manifold single-component mesh (2 self-intersecting faces)",
+                      "mean deviation 0.430 % of the diagonal > 0.2 %"]
+
+
+# ------------------------------------------------------- object scanned on a table
+
+
+def _outline_area(length: float = 0.26) -> float:
+    from synth.meshfix.synthetic import shoe_outline
+
+    th = np.linspace(0, 2 * np.pi, 20001)
+    return float(0.5 * np.trapz(shoe_outline(th, length) ** 2, th))
+
+
+@pytest.fixture(scope="module")
+def shoe_scan(tmp_path_factory):
+    """Polycam-like GLB of a shoe on a table: 113k faces, 2048^2 texture, non-convex
+    footprint fused with the table plane, open underneath, scan noise, defects."""
+    from synth.meshfix.synthetic import make_shoe_scan
+
+    folder = tmp_path_factory.mktemp("shoe")
+    scan = make_shoe_scan(folder, np.random.default_rng(1))
+    out = folder / "out"
+    rep = repair(scan.path, out, "--target-faces", "25000", "--texture-size", "1024", "--points", "5000")
+    return scan, out, rep
+
+
+def test_table_scan_capped_in_the_support_plane(shoe_scan):
+    scan, out, rep = shoe_scan
+    assert rep["input"]["faces"] >= 100_000 and scan.faces >= 100_000
+    assert rep["support_removed"]["found"] and abs(rep["support_removed"]["normal"][2]) > 0.999
+    cap = rep["support_cap"]
+    assert cap["loops_capped"] == 1 and cap["loop_edges"][0] > 300 and not cap["skipped"]
+    # the cap covers the footprint (the table where the shoe stood), nothing more
+    assert abs(cap["new_area"] - _outline_area()) <= 0.05 * _outline_area()
+    assert "planar cap" in rep["repair_method"] and "wrap" not in rep["repair_method"]
+    check_report_topology(rep)  # closed, two-manifold, one component, no self-intersections
+    welded = check_output_mesh(out, "shoe")
+    assert abs(welded.n_faces - 25000) <= 0.05 * 25000
+    assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
+    assert rep["deviation_output_to_input"]["p95_rel_diag"] <= 0.01
+    # the cap is invented surface as far as the object alone is concerned: reported
+    assert rep["deviation_output_to_object"]["p95_rel_diag"] > 0.01
+    assert rep["texture"]["psnr_db"] >= 28
+    # object, not table: the shoe's own extents (Y-up GLB -> Z-up)
+    np.testing.assert_allclose(rep["output"]["extents"], scan.true_max - scan.true_min,
+                               atol=0.005 * np.linalg.norm(scan.true_max - scan.true_min))
+    # the underside is flat: output vertices at the bottom lie in one plane
+    v = welded.vertices
+    bottom = v[v[:, 2] < v[:, 2].min() + 0.002]
+    assert len(bottom) > 100 and np.ptp(bottom[:, 2]) < 0.0015
+
+
+def test_planar_cap_of_a_non_convex_loop_is_valid():
+    """Unit level: the cap of the shoe's open underside (non-convex footprint) closes
+    it with consistent winding, facing down, adding exactly the footprint's area."""
+    from synth.meshfix.cap import planar_caps
+    from synth.meshfix.synthetic import shoe_mesh
+
+    v, _, f, _ = shoe_mesh(n_theta=256, n_wall=16, n_top=12, support=False)
+    mesh, _ = weld(ScanMesh(v, f))
+    assert edge_stats(mesh.faces)["boundary_edges"] == 256
+    cap = planar_caps(mesh.vertices, mesh.faces, mesh.diagonal(), np.zeros(3), np.array([0, 0, 1.0]))
+    assert cap.loops_capped == 1 and len(cap.faces) == 254
+    closed = np.vstack([mesh.faces, cap.faces])
+    es = edge_stats(closed)
+    assert es["boundary_edges"] == 0 and es["non_manifold_edges"] == 0 and es["consistently_oriented"]
+    tri = mesh.vertices[cap.faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert (normals[:, 2] < 0).all()  # outward = down
+    assert abs(cap.area - _outline_area()) < 0.01 * _outline_area()  # polygonal footprint ~ outline
+    assert signed_volume(mesh.vertices, closed) > 0
+
+
+def test_open_surface_detection_on_generated_shapes():
+    from synth.meshfix.cap import open_surface
+    from synth.meshfix.synthetic import shoe_mesh
+
+    v, _, f, _ = shoe_mesh(n_theta=128, n_wall=12, n_top=10, support=False)
+    mesh, _ = weld(ScanMesh(v, f))
+    is_open, info = open_surface(mesh.faces, mesh.vertices, mesh.diagonal())
+    assert not is_open and info["longest_boundary_out_of_plane_rel"] < 0.01  # flat: capped
+    # one side of a sphere cut by a wavy line: an open sheet, like a range scan
+    th, ph = np.meshgrid(np.linspace(0, 2 * np.pi, 65)[:-1], np.linspace(0.05, 1.2, 20), indexing="ij")
+    ph = ph * (1 + 0.25 * np.sin(3 * th)) ** (ph / 1.2)
+    p = np.stack([np.sin(ph) * np.cos(th), np.sin(ph) * np.sin(th), np.cos(ph)], -1).reshape(-1, 3) * 0.1
+    i, j = np.mgrid[0:64, 0:19]
+    a, b, c, d = i * 20 + j, ((i + 1) % 64) * 20 + j, i * 20 + j + 1, ((i + 1) % 64) * 20 + j + 1
+    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    sheet = ScanMesh(p, faces)
+    is_open, info = open_surface(sheet.faces, sheet.vertices, sheet.diagonal())
+    assert is_open and info["vector_area_ratio"] > 0.4 and info["longest_boundary_out_of_plane_rel"] > 0.02

@@ -96,16 +96,19 @@ def check_input(path: Path, max_faces: int = DEFAULT_MAX_FACES) -> int | None:
     return count
 
 
-def load_scan(path: Path, max_faces: int = DEFAULT_MAX_FACES) -> tuple[ScanMesh, str]:
+def load_scan(path: Path, max_faces: int = DEFAULT_MAX_FACES,
+              require_texture: bool = True) -> tuple[ScanMesh, str]:
     """Load a scan. Returns the mesh and the source convention: 'obj', 'ply' or 'gltf'.
 
     glTF content is returned as stored (Y-up); axis conversion is the caller's job.
+    ``require_texture``: a missing or unreadable texture of an OBJ is an error; when
+    False the mesh is loaded without colour and ``mesh.texture_problem`` says why.
     """
     path = Path(path)
     check_input(path, max_faces)
     suffix = path.suffix.lower()
     if suffix == ".obj":
-        mesh, kind = load_obj(path), "obj"
+        mesh, kind = load_obj(path, require_texture), "obj"
     elif suffix in (".glb", ".gltf"):
         mesh, kind = _load_trimesh(path), "gltf"
     else:
@@ -145,8 +148,11 @@ def _resolve_texture(ref: str, mtl_path: Path, key: str) -> Path:
     )
 
 
-def _parse_mtl(mtl_path: Path, obj_name: str) -> dict[str, dict]:
-    """Materials of an MTL file: name -> {'map_Kd': Path | None, 'Kd': (r,g,b)}."""
+def _parse_mtl(mtl_path: Path, obj_name: str, problems: list[str] | None = None) -> dict[str, dict]:
+    """Materials of an MTL file: name -> {'map_Kd': Path | None, 'Kd': (r,g,b)}.
+
+    A texture that cannot be found raises, or, with ``problems`` given, is recorded
+    there and the material is left without ``map_Kd``."""
     if not mtl_path.is_file():
         raise SynthError(f"{obj_name}: mtllib: material file '{mtl_path.name}' not found")
     materials: dict[str, dict] = {}
@@ -172,14 +178,23 @@ def _parse_mtl(mtl_path: Path, obj_name: str) -> dict[str, dict]:
             while tokens and tokens[0].startswith("-") and len(tokens) > 1:
                 tokens = tokens[2:] if tokens[0] not in ("-s", "-o", "-t") else tokens[4:]
             ref = " ".join(tokens) if tokens else value
-            current["map_Kd"] = _resolve_texture(ref, mtl_path, "map_Kd")
+            try:
+                current["map_Kd"] = _resolve_texture(ref, mtl_path, "map_Kd")
+            except SynthError as exc:
+                if problems is None:
+                    raise
+                problems.append(str(exc))
         elif key.lower().startswith("map_") or key.lower() in ("bump", "norm", "disp", "refl"):
             current["ignored"].append(key)
     return materials
 
 
-def load_obj(path: Path) -> ScanMesh:
-    """A small, fast OBJ reader: v, vt, f (polygons fan-triangulated), mtllib, usemtl."""
+def load_obj(path: Path, require_texture: bool = True) -> ScanMesh:
+    """A small, fast OBJ reader: v, vt, f (polygons fan-triangulated), mtllib, usemtl.
+
+    ``require_texture=False``: a texture that is missing or unreadable is not an error:
+    the mesh comes without colour (no texture, no material colours) and
+    ``mesh.texture_problem`` holds the one-line reason."""
     try:
         text = path.read_text(errors="strict")
     except UnicodeDecodeError:
@@ -265,14 +280,15 @@ def load_obj(path: Path) -> ScanMesh:
     mesh = ScanMesh(vertices=vertices, faces=faces, vertex_colors=colors)
 
     materials: dict[str, dict] = {}
+    problems: list[str] | None = None if require_texture else []
     for lib in mtllibs:
-        materials.update(_parse_mtl(_resolve_mtl(lib, path), path.name))
+        materials.update(_parse_mtl(_resolve_mtl(lib, path), path.name, problems))
     for mat in materials.values():
         if mat["ignored"]:
             mesh.notes.append(f"ignored extra texture maps: {', '.join(sorted(set(mat['ignored'])))}")
     mat_of_face = np.array(tri_m, dtype=np.int64)
     textured = [n for n in mat_names if materials.get(n, {}).get("map_Kd")]
-    if has_uv and textured:
+    if has_uv and textured and not problems:
         ti_arr = np.array(tri_t, dtype=np.int64).reshape(-1, 3)
         missing = (ti_arr < 0) | (ti_arr >= nt)
         wedge = uvs[np.clip(ti_arr, 0, max(nt - 1, 0))]
@@ -281,15 +297,25 @@ def load_obj(path: Path) -> ScanMesh:
         for name in mat_names:
             m = materials.get(name, {})
             if m.get("map_Kd"):
-                images.append(_read_image(m["map_Kd"], f"{path.name}: map_Kd"))
+                try:
+                    images.append(_read_image(m["map_Kd"], f"{path.name}: map_Kd"))
+                except SynthError as exc:
+                    if problems is None:
+                        raise
+                    problems.append(str(exc))
             else:
                 kd = m.get("Kd") or (0.5, 0.5, 0.5)
                 images.append(np.full((8, 8, 3), np.round(np.array(kd) * 255), dtype=np.uint8))
-        texture, wedge = _tile_textures(images, wedge, mat_of_face)
-        mesh.wedge_uv = wedge
-        mesh.texture = texture
-        mesh.notes.append("texture: " + ", ".join(str(materials[n]["map_Kd"]) for n in textured))
-    elif mat_names and materials and colors is None:
+        if not problems:
+            texture, wedge = _tile_textures(images, wedge, mat_of_face)
+            mesh.wedge_uv = wedge
+            mesh.texture = texture
+            mesh.notes.append("texture: " + ", ".join(str(materials[n]["map_Kd"]) for n in textured))
+    if problems:
+        # one unusable texture makes the colour inconsistent: the model goes untextured
+        mesh.texture_problem = problems[0]
+        mesh.notes.append("texture unusable, repaired untextured: " + "; ".join(problems))
+    elif mat_names and materials and colors is None and not (has_uv and textured):
         # colour-only materials: bake Kd into vertex colours
         kd = np.array([materials.get(n, {}).get("Kd") or (0.5, 0.5, 0.5) for n in mat_names])
         fc = np.round(kd[np.maximum(mat_of_face, 0)] * 255).astype(np.uint8)

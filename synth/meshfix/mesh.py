@@ -36,6 +36,8 @@ class ScanMesh:
     texture: np.ndarray | None = None
     vertex_colors: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
+    #: why a texture the file names could not be used (loaded untextured), or None
+    texture_problem: str | None = None
 
     @property
     def n_faces(self) -> int:

@@ -86,6 +86,16 @@ class RepairReport:
     steps: list[Step]
     total_seconds: float
     notes: list[str]
+    #: the failed acceptance criteria, each with its figures (empty when all pass)
+    acceptance_failed: list[str] = field(default_factory=list)
+    #: problems worked around (e.g. a missing texture), one line each
+    warnings: list[str] = field(default_factory=list)
+    #: output -> input distances to the object alone (without the removed support)
+    deviation_output_to_object: Deviation | None = None
+    #: the flat cap in the support plane: loops capped, new faces and area, loops skipped
+    support_cap: dict[str, Any] = field(default_factory=dict)
+    #: the open-surface test (vector-area ratio, longest boundary) and its verdict
+    open_surface: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return _jsonable(asdict(self))

@@ -295,3 +295,99 @@ def make_box_scan(folder: Path, rng: np.random.Generator, name: str = "box",
     else:
         write_obj_scan(path, v, uv, f, texture_image(512))
     return Scan(path, np.array([-0.05, -0.035, 0.0]), np.array([0.05, 0.035, 0.05]), len(f), d)
+
+
+def shoe_outline(theta: np.ndarray, length: float = 0.26) -> np.ndarray:
+    """Radius of a shoe-like footprint: elongated along x, pinched at the waist (not
+    convex: the curvature changes sign near theta = +-90 degrees)."""
+    a = length / 2 / (1.4 * 1.12)
+    return a * (1 + 0.4 * np.cos(2 * theta)) * (1 + 0.12 * np.cos(theta))
+
+
+def shoe_mesh(n_theta: int = 256, n_wall: int = 48, n_top: int = 48, table_rings: int = 8,
+              support: bool = True, length: float = 0.26) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """A UV-split shoe-like solid open underneath, optionally fused with a table.
+
+    The footprint is non-convex (:func:`shoe_outline`), the walls bulge outwards and
+    the top is a dome rising towards the heel; rows of the wall grid start at the
+    footprint on z = 0, where the table's first ring shares their positions (the
+    object "stands" on the table, as in a phone scan of an object on a table)."""
+    bld = _Builder()
+    th = np.linspace(0, 2 * np.pi, n_theta + 1)  # seam column duplicated
+    r0 = shoe_outline(th, length)
+    height = 0.07 + 0.05 * (1 - np.cos(th)) / 2  # heel (theta = pi) higher than the toe
+
+    # walls: s in [0, 1] from the footprint to the rim of the top
+    s = np.linspace(0, 1, n_wall + 1)
+    T, S = np.meshgrid(th, s, indexing="ij")
+    R = np.repeat(r0[:, None], n_wall + 1, 1) * (1 + 0.06 * np.sin(np.pi * S))
+    Z = np.repeat(height[:, None], n_wall + 1, 1) * S
+    wall = np.stack([R * np.cos(T), R * np.sin(T), Z], -1).reshape(-1, 3)
+    wall_uv = np.stack([T / (2 * np.pi), 0.25 + 0.4 * S], -1).reshape(-1, 2)
+    bld.add(wall, wall_uv, _grid(n_theta, n_wall))
+
+    # top: rings shrinking from the wall rim to a small ring, then a fan to the centre
+    t = np.linspace(0, 1, n_top + 1)
+    T2, U = np.meshgrid(th[:-1], t, indexing="ij")
+    rho = np.cos(U * np.pi / 2 * 0.97)
+    R2 = np.repeat(r0[:-1, None], n_top + 1, 1) * rho
+    # heights blend from the rim (heel higher than toe) to one height at the centre
+    Z2 = (np.repeat(height[:-1, None], n_top + 1, 1) * (1 - U) + height.mean() * U
+          + 0.025 * np.sin(U * np.pi / 2))
+    top = np.stack([R2 * np.cos(T2), R2 * np.sin(T2), Z2], -1)  # (n_theta, n_top+1, 3)
+    centre = np.array([0.0, 0.0, top[:, -1, 2].mean() + 0.002])
+    pts = np.vstack([centre, top.transpose(1, 0, 2).reshape(-1, 3)])  # rings, each n_theta long
+    top_uv = np.stack([0.5 + 0.45 * pts[:, 0] / (length / 2), 0.82 + 0.17 * pts[:, 1] / (length / 3.2)], -1)
+    faces = [[0, 1 + n_top * n_theta + k, 1 + n_top * n_theta + (k + 1) % n_theta] for k in range(n_theta)]
+    for ring in range(n_top):
+        for k in range(n_theta):
+            a = 1 + ring * n_theta + k
+            b = 1 + ring * n_theta + (k + 1) % n_theta
+            c, d = a + n_theta, b + n_theta
+            faces += [[a, b, d], [a, d, c]]
+    bld.add(pts, top_uv, np.array(faces))
+    info = {"object_faces": sum(len(f) for f in bld.faces)}
+
+    if support:
+        q = np.linspace(0, 1.0, table_rings + 1)
+        T3, Q = np.meshgrid(th, q, indexing="ij")
+        R3 = np.repeat(r0[:, None], table_rings + 1, 1) * (1 + Q)
+        tab = np.stack([R3 * np.cos(T3), R3 * np.sin(T3), np.zeros_like(R3)], -1).reshape(-1, 3)
+        tab_uv = np.stack([0.02 + 0.96 * T3 / (2 * np.pi), 0.02 + 0.18 * Q], -1).reshape(-1, 2)
+        bld.add(tab, tab_uv, _grid(n_theta, table_rings)[:, ::-1])
+    v, uv, f = bld.arrays()
+    return v, uv, f, info
+
+
+def make_shoe_scan(folder: Path, rng: np.random.Generator, name: str = "shoe", fmt: str = "glb",
+                   defects: Defects | None = None, n_theta: int = 512, n_wall: int = 56, n_top: int = 46,
+                   noise: float = 1.5e-4, texture_size: int = 2048) -> Scan:
+    """A Polycam-like scan of a shoe on a table: non-convex footprint fused with the
+    table plane, open underneath, scan noise (``noise`` m, the same at every copy of a
+    UV-split position), ~110k faces at the defaults, a texture; GLB (Y-up, metres) or
+    OBJ (metres)."""
+    d = defects or Defects(small_holes=3, fragments=3, duplicate_faces=30, fins=2, bowties=2, needles=5,
+                           crossing_face=False)
+    v, uv, f, info = shoe_mesh(n_theta=n_theta, n_wall=n_wall, n_top=n_top, support=d.support)
+    if noise > 0:
+        # the same offset at every copy of a position; at most a fifth of the smallest
+        # triangle altitude around it (noise must not fold the mesh: a scan's own
+        # self-intersections are a separate defect)
+        _, inverse = np.unique(np.round(v, 9), axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        tri = v[f]
+        edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(1)
+        altitude = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) / edge
+        local = np.full(inverse.max() + 1, np.inf)
+        np.minimum.at(local, inverse[f.reshape(-1)], np.repeat(altitude, 3))
+        jitter = rng.normal(size=(inverse.max() + 1, 3)) * np.minimum(noise, 0.2 * local)[:, None]
+        v = v + jitter[inverse]
+    obj = v[f[: info["object_faces"]]].reshape(-1, 3)
+    lo, hi = obj.min(0), obj.max(0)
+    v, uv, f = add_defects(v, uv, f, d, rng, info["object_faces"], hole_region=(0.3, 0.6))
+    path = Path(folder) / f"{name}.{fmt}"
+    if fmt == "glb":
+        write_glb_scan(path, v, uv, f, texture_image(texture_size))
+    else:
+        write_obj_scan(path, v, uv, f, texture_image(texture_size), absolute_paths=False)
+    return Scan(path, lo, hi, len(f), d)

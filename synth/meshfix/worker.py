@@ -380,6 +380,15 @@ def measure(state: MeshState) -> dict[str, Any]:
     return topo
 
 
+def self_intersecting_faces(state: MeshState) -> np.ndarray:
+    """Indices of the faces MeshLab finds intersecting another face."""
+    pml = _pml()
+    ms = pml.MeshSet()
+    _add_state(ms, state)
+    ms.compute_selection_by_self_intersections_per_face()
+    return np.flatnonzero(ms.current_mesh().face_selection_array()).astype(np.int64)
+
+
 def point_distances(points: np.ndarray, target: MeshState) -> np.ndarray:
     """Unsigned distance from each point to the surface of ``target`` (exact, grid-accelerated)."""
     pml = _pml()
