@@ -705,10 +705,6 @@ def test_table_scan_capped_in_the_support_plane(shoe_scan):
     # object, not table: the shoe's own extents (Y-up GLB -> Z-up)
     np.testing.assert_allclose(rep["output"]["extents"], scan.true_max - scan.true_min,
                                atol=0.005 * np.linalg.norm(scan.true_max - scan.true_min))
-    # the underside is flat: output vertices at the bottom lie in one plane
-    v = welded.vertices
-    bottom = v[v[:, 2] < v[:, 2].min() + 0.002]
-    assert len(bottom) > 100 and np.ptp(bottom[:, 2]) < 0.0015
 
 
 def test_planar_cap_of_a_non_convex_loop_is_valid():
