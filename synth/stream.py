@@ -32,7 +32,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from synth.dataset.layout import CAM_SCALE
+from synth.dataset.layout import CAM_SCALE, FrameMeta
 
 try:  # optional: usable as a torch IterableDataset where torch exists
     from torch.utils.data import IterableDataset as _Base
@@ -51,11 +51,12 @@ def decode_frame(color: bytes, depth: bytes, label: bytes, meta: bytes, cam_scal
     d = cv2.imdecode(np.frombuffer(depth, np.uint8), cv2.IMREAD_UNCHANGED)
     lab = cv2.imdecode(np.frombuffer(label, np.uint8), cv2.IMREAD_UNCHANGED)
     m = json.loads(meta)
+    fm = FrameMeta.from_json(m)                      # the layout's reading of the meta record
     return {"color": bgr[:, :, ::-1].copy(), "depth": d.astype(np.float32) * np.float32(cam_scale), "label": lab,
-            "objects": np.asarray(m["objects"], np.int64),
-            "poses": {int(k): np.asarray(v, np.float64) for k, v in m["object_poses"].items()},
-            "intrinsic": np.asarray(m["intrinsic"], np.float64),
-            "distortion": np.asarray(m["distortion"], np.float64), "meta": m}
+            "objects": np.asarray(fm.objects, np.int64),
+            "poses": {int(k): np.asarray(v, np.float64) for k, v in fm.object_poses.items()},
+            "intrinsic": np.asarray(fm.intrinsic, np.float64),
+            "distortion": np.asarray(fm.distortion, np.float64), "meta": m}
 
 
 class FrameStream(_Base):
