@@ -37,9 +37,15 @@ STAGES = ("sampling", "render", "distortion", "sensor", "encode", "write")
 
 
 def load_library(spec: Spec, name: str) -> AssetLibrary:
-    lib = AssetLibrary.load(spec.asset_library)
-    for folder in spec.asset_folders:
-        lib = lib.add_folder(folder)
+    try:
+        lib = AssetLibrary.load(spec.asset_library)
+    except SynthError as exc:
+        raise SynthError(f"{name}: asset_library: {exc}" if spec.asset_library else str(exc)) from None
+    for i, folder in enumerate(spec.asset_folders):
+        try:
+            lib = lib.add_folder(folder)
+        except SynthError as exc:
+            raise SynthError(f"{name}: asset_folders[{i}]: {exc}") from None
     return lib
 
 
@@ -190,8 +196,27 @@ def check_spec(spec: Spec, name: str) -> tuple[AssetLibrary, FrameSampler]:
         raise SynthError(f"{name}: {exc}") from None
     from synth.sampling.background import check_background_images
     check_background_images(spec, sampler, name)
+    check_models(sampler, name)
     workers_that_fit(spec, name, sampler.camera)
     return library, sampler
+
+
+def check_models(sampler: FrameSampler, name: str) -> None:
+    """Load every model the spec can place once (textures decoded, geometry checked) - the
+    bundled library is checked by its own tests; models from user folders were checked as
+    they were added."""
+    from synth.assets.checks import check_model
+    from synth.assets.registry import BUNDLED
+    seen = set()
+    for gi, (pool, _) in enumerate(sampler.groups):
+        for a in pool:
+            if a.mesh_path in seen or Path(a.mesh_path).resolve().is_relative_to(BUNDLED.resolve()):
+                continue
+            seen.add(a.mesh_path)
+            try:
+                check_model(a.mesh_path)
+            except SynthError as exc:
+                raise SynthError(f"{name}: objects[{gi}]: asset '{a.name}': {exc}") from None
 
 
 # Peak memory of one worker (measured on the raster backend: ~320 MB at 512x512, ~1060 MB at

@@ -172,6 +172,99 @@ CASES += [
 ]
 
 
+def _cube(size: float = 0.1):
+    import trimesh
+    c = trimesh.creation.box((size, size, size))
+    return c.vertices.tolist(), c.faces.tolist()
+
+
+def _obj(d: Path, name: str, V, F, header: str = "", folder: str = "models") -> Path:
+    p = d / folder / name / f"{name}.obj"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(header + "".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in V)
+                 + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in F))
+    return p
+
+
+def _textured(d: Path, name: str, texture: bytes | None) -> Path:
+    V, F = _cube()
+    p = _obj(d, name, V, F, header=f"mtllib {name}.mtl\nusemtl m\n")
+    (p.parent / f"{name}.mtl").write_text(f"newmtl m\nKd 1 1 1\nmap_Kd {name}.png\n")
+    if texture is not None:
+        (p.parent / f"{name}.png").write_bytes(texture)
+    return p
+
+
+def _flat(d: Path) -> None:          # a plane of 8 triangles
+    V = [[x * 0.05, y * 0.05, 0.0] for y in range(3) for x in range(3)]
+    F = [[y * 3 + x, y * 3 + x + 1, y * 3 + x + 4] for y in range(2) for x in range(2)] + \
+        [[y * 3 + x, y * 3 + x + 4, y * 3 + x + 3] for y in range(2) for x in range(2)]
+    _obj(d, "plane", V, F)
+
+
+def _library(d: Path, classes: str, objects: dict[str, Callable[[Path], None]]) -> None:
+    (d / "lib" / "objects").mkdir(parents=True, exist_ok=True)
+    (d / "lib" / "classes.txt").write_text(classes)
+    for name, make in objects.items():
+        make(d / "lib" / "objects" / name)
+
+
+def _copy_mustard(dst: Path, corrupt_mesh: bool = False) -> None:
+    import shutil
+    shutil.copytree(REPO / "assets" / "objects" / "mustard", dst)
+    if corrupt_mesh:
+        for p in dst.glob("*.obj"):
+            p.rename(dst / "mustard.obj")
+        (dst / "mustard.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\nf 1 2 4\nf 2 3 4\n")
+
+
+def _uses(name: str, lib: bool = False):
+    return lambda d: {"asset_library": str(d / "lib")} | {"objects": [{"assets": [name], "count": 1}]} if lib else \
+        {"asset_folders": [str(d / "models")], "objects": [{"assets": [name], "count": 1}]}
+
+
+V_CUBE, F_CUBE = _cube()
+CASES += [
+    # --- models: degenerate, non-volumetric, absurd (hung validate and generate before) ------
+    Case("model_inward_wound", _uses("inward"), "inward.obj: model's faces are wound inwards",
+         setup=lambda d: _obj(d, "inward", V_CUBE, [f[::-1] for f in F_CUBE])),
+    Case("model_flat_plane", _uses("plane"), "plane.obj: model is flat (no volume)", setup=_flat),
+    Case("model_two_triangles", _uses("quad"), "quad.obj: model has 2 face(s); a solid needs at least 4",
+         setup=lambda d: _obj(d, "quad", [[0, 0, 0], [.1, 0, 0], [.1, .1, 0], [0, .1, 0]], [[0, 1, 2], [0, 2, 3]])),
+    Case("model_huge_coordinates", _uses("huge"), "huge.obj: model coordinates reach 5e+29",
+         setup=lambda d: _obj(d, "huge", [[c * 1e31 for c in v] for v in V_CUBE], F_CUBE)),
+    Case("model_zero_area", _uses("dot"), "dot.obj: model has no surface area",
+         setup=lambda d: _obj(d, "dot", [[0.01, 0.01, 0.01]] * 4, [[0, 1, 2], [0, 2, 3], [0, 1, 3], [1, 2, 3]])),
+    Case("model_nan_vertex", _uses("nanv"), "nanv.obj: model has non-finite vertex coordinates",
+         setup=lambda d: _obj(d, "nanv", V_CUBE[:-1] + [[float("nan"), 0, 0]], F_CUBE)),
+    Case("model_single_triangle", _uses("tri"), "tri.obj: model has 1 face(s)",
+         setup=lambda d: _obj(d, "tri", [[0, 0, 0], [.1, 0, 0], [0, .1, 0]], [[0, 1, 2]])),
+    Case("model_not_a_model", _uses("junk"), "junk.obj: model has no faces",
+         setup=lambda d: _junk(d, "models/junk/junk.obj")),
+    # --- textures --------------------------------------------------------------------------
+    Case("texture_missing", _uses("boxm"), "boxm.obj: texture boxm.png (map_Kd in boxm.mtl) is missing",
+         setup=lambda d: _textured(d, "boxm", None)),
+    Case("texture_corrupt", _uses("boxc"), "boxc.obj: texture boxc.png (map_Kd in boxc.mtl) cannot be read",
+         setup=lambda d: _textured(d, "boxc", b"\x89PNG\r\n\x1a\n" + bytes(200))),
+    Case("material_file_missing", _uses("nomtl"), "nomtl.obj: material file nomtl.mtl (mtllib) is missing",
+         setup=lambda d: _obj(d, "nomtl", V_CUBE, F_CUBE, header="mtllib nomtl.mtl\n")),
+    Case("library_model_corrupt_with_model_info", _uses("mustard", lib=True),
+         "asset 'mustard': ", setup=lambda d: _library(d, "mustard\n", {"mustard": lambda p: _copy_mustard(p, True)})),
+    Case("library_texture_missing", _uses("mustard", lib=True), "(map_Kd in mustard.mtl) is missing",
+         setup=lambda d: (_library(d, "mustard\n", {"mustard": _copy_mustard}),
+                          [p.unlink() for p in (d / "lib" / "objects" / "mustard").glob("*.png")])),
+    Case("user_textured_model_proceeds", _uses("boxok"), proceed=True,
+         setup=lambda d: _textured(d, "boxok", (REPO / "assets" / "textures" / "floor_0.png").read_bytes())),
+    # --- names that are paths -----------------------------------------------------------------
+    Case("class_name_is_a_path", _uses("mustard", lib=True), "line 2: invalid object name '../../evil'",
+         setup=lambda d: _library(d, "mustard\n../../evil\n", {"mustard": _copy_mustard})),
+    Case("class_name_with_control_character", _uses("mustard", lib=True), "invalid object name 'bad\\x07name'",
+         setup=lambda d: _library(d, "mustard\nbad\x07name\n", {"mustard": _copy_mustard})),
+    Case("model_file_name_hidden", _uses("x"), "invalid object name '.hidden'",
+         setup=lambda d: (_obj(d, "x", V_CUBE, F_CUBE), _obj(d, ".hidden", V_CUBE, F_CUBE))),
+]
+
+
 def _asset_id(name: str) -> int:
     from synth.assets import AssetLibrary
     return next(a.id for a in AssetLibrary.load(None) if a.name == name)

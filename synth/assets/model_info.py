@@ -138,11 +138,34 @@ def stable_poses(vertices: np.ndarray, faces: np.ndarray, min_probability: float
     """Resting poses on a plane (T_support_obj, plane z = 0) with their probabilities, most
     likely first (trimesh's quasi-static drop on the convex hull); none for degenerate hulls."""
     import trimesh
-    tm = trimesh.Trimesh(vertices, faces, process=True)   # merged copy: the hull needs topology
+    V = np.asarray(vertices, np.float64)
+    if not len(V) or not np.isfinite(V).all():
+        return []
+    tm = trimesh.Trimesh(V, faces, process=True)   # merged copy: the hull needs topology
+    # trimesh's drop loops without end on a degenerate hull or a centre of mass outside it
+    # (inward-wound, open or flat meshes): rest the convex hull on its own centre of mass, and
+    # give up (no poses; the sampler then rests the box) when the hull has no volume.
+    import warnings
+
     try:
-        poses, probs = trimesh.poses.compute_stable_poses(tm, n_samples=1, threshold=0.0)
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore")
+            return _rest(tm, V, trimesh, min_probability, most)
     except Exception:
         return []
+
+
+def _rest(tm, V, trimesh, min_probability, most):
+    hull = tm.convex_hull
+    size = float(np.linalg.norm(V.max(0) - V.min(0)))
+    if not (size > 0 and hull.volume > 1e-6 * size ** 3 and np.isfinite(hull.center_mass).all()):
+        return []
+    cm = tm.center_mass
+    if tm.volume > 0 and np.isfinite(cm).all() and hull.contains([cm])[0]:
+        poses, probs = trimesh.poses.compute_stable_poses(tm, n_samples=1, threshold=0.0)
+    else:
+        poses, probs = trimesh.poses.compute_stable_poses(hull, center_mass=hull.center_mass, n_samples=1,
+                                                          threshold=0.0)
     return [(p, float(q)) for p, q in zip(poses, probs) if q > min_probability][:most]
 
 

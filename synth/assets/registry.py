@@ -83,6 +83,8 @@ def cached_model_info(mesh: Path) -> ModelInfo:
             return ModelInfo.from_json(json.loads(path.read_text()))
         except (OSError, ValueError, KeyError, TypeError):
             pass                                # a damaged cache entry is recomputed
+    from synth.assets.checks import check_model
+    check_model(mesh)
     info = compute_model_info(load_mesh(mesh))
     try:
         from synth.dataset.io import atomic_write_text, ensure_dir
@@ -135,7 +137,9 @@ class AssetLibrary:
             table_file, objects_dir = None, root / "objects"
             entries = list(enumerate(read_classes(root), start=1))
         assets = []
+        from synth.assets.checks import check_name
         for i, name in entries:
+            check_name(name, f"{table_file or classes}: id {i}" if table_file else f"{classes}: line {i}")
             folder = objects_dir / name
             mesh = _find_model(folder, name) if folder.is_dir() else None
             if table_file is not None and mesh is None:     # an id table may list objects not scanned yet
@@ -167,10 +171,13 @@ class AssetLibrary:
             raise SynthError(f"{folder}: no OBJ/GLB/PLY models in asset folder")
         assets = list(self._by_id.values())
         next_id = max(self._by_id, default=0) + 1
+        from synth.assets.checks import check_model, check_name
         for f in files:
             name = f.stem if f.parent == folder else f.parent.name
+            check_name(name, str(f))
             if name in self._by_name or any(a.name == name for a in assets):
                 raise SynthError(f"{f}: asset name '{name}' is already in the library")
+            check_model(f)
             info = compute_model_info(load_mesh(f))
             pts = f.parent / "points.xyz"
             assets.append(Asset(next_id, name, f, pts if pts.is_file() else None, info))

@@ -444,6 +444,8 @@ class DTTDWriter:
         Without a points file, 50,000 surface samples are drawn (seeded) from the model.
         """
         d = self.root / "objects" / name
+        if d.resolve().parent != (self.root / "objects").resolve() or name in ("", ".", ".."):
+            raise SynthError(f"{name!r}: object name is not one folder name; nothing is written outside {self.root}")
         ensure_dir(d)
         src = Path(mesh_path)
         files = [src]

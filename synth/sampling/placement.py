@@ -152,7 +152,8 @@ def place_tabletop(assets: list[Asset], p: Placement, table_xy: tuple[float, flo
     placed: list[Placed] = []
     lim = np.array(table_xy) / 2
     for a in assets:
-        poses = a.stable_poses() or [(make_transform(), 1.0)]
+        # no resting poses (a degenerate hull): the model as it is, its lowest point on the table
+        poses = a.stable_poses() or [(make_transform(t=[0.0, 0.0, -float(a.bounds[0][2])]), 1.0)]
         probs = np.array([q for _, q in poses])
         for _ in range(p.max_tries):
             T_rest = poses[rng.choice(len(poses), p=probs / probs.sum())][0]
