@@ -85,7 +85,7 @@ def test_ground_truth_matches_raster(spec, renderers, s, f, shaded):
     else:
         assert b.normals is None and b.ir is None
         # the raw object-index pass holds exact integers, also on silhouette edges
-        from synth.render.blender import _channel
+        from synth.render.blender_readback import _channel
         blender._set_mode("truth")
         raw = _channel(blender._render_file(blender._out_gt, 1), "index", None)
         assert np.array_equal(raw, np.rint(raw))
@@ -131,7 +131,7 @@ def test_warm_worker_reuses_data(spec, renderers):
 def test_mesh_cache_evicts_with_its_images(spec, renderers, monkeypatch):
     import bpy
 
-    import synth.render.blender as mod
+    import synth.render.blender_scene as mod
     _, blender = renderers
     monkeypatch.setattr(mod, "MAX_MESHES", 1)
     sampler = FrameSampler(spec, AssetLibrary.load(), "bltest")
