@@ -75,6 +75,9 @@ def test_dttd_objects_folder_as_library_keeps_sparse_ids(tmp_path):
     assert set(meta["object_names"]) <= {"15", "17", "18"} and set(meta["object_poses"]) <= {"15", "17", "18"}
     chk = synth("check", out, check=False)
     assert chk.returncode == 0, chk.stdout
+    info = json.loads(synth("info", out, "--json").stdout)
+    assert [(o["id"], o["name"]) for o in info["objects"]] == [(i, n) for i, (_, n) in sorted(DTTD_LIB.items())]
+    assert sum(o["frames"] for o in info["objects"]) == sum(len(f["objects"]) for f in frames)
     # a second run reuses the cache (same three files), and selecting the missing object is one clear line
     bad = write_spec(tmp_path / "bad.yaml", {"asset_library": str(lib),
                                              "objects": [{"assets": ["pear", "pocky_white_modified"], "count": 1}]})
