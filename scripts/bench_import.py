@@ -83,7 +83,13 @@ def main() -> None:
         for kind, v in times.items():
             print(f"  import {kind:5s}: {np.median(v):.1f} s = {n / np.median(v):.2f} frames/s")
         print(f"  ICP from 1 cm / 3 deg: translation error median {np.median(errs[:, 0]):.3f} mm, max "
-              f"{errs[:, 0].max():.3f} mm; rotation median {np.median(errs[:, 1]):.4f} deg, max {errs[:, 1].max():.4f} deg")
+              f"{errs[:, 0].max():.3f} mm; rotation median {np.median(errs[:, 1]):.4f} deg, max {errs[:, 1].max():.4f} deg; "
+              f"{int(((errs[:, 0] < 2) & (errs[:, 1] < 0.5)).sum())}/{len(errs)} within 2 mm / 0.5 deg")
+        for (dt, dr), (k, oid) in zip(errs, [(k, o) for k, im in enumerate(ims) for o in json.loads(next(
+                (tmp / "icp0" / "data").glob(f"*/data/{k:05d}_meta.json")).read_text())["object_poses"]]):
+            if dt >= 2 or dr >= 0.5:
+                q = json.loads(next((tmp / "icp0" / "data").glob(f"*/data/{k:05d}_meta.json")).read_text())["quality"][oid]
+                print(f"    frame {k} object {oid}: {dt:.2f} mm {dr:.3f} deg, {q['labelled_pixels']} labelled px, icp {q.get('icp')}")
 
 
 if __name__ == "__main__":
