@@ -104,9 +104,19 @@ def cmd_status(args) -> int:
 
 def cmd_preview(args) -> int:
     from synth.preview import contact_sheet
+    from synth.pipeline import check_spec
+    if not 1 <= args.frames <= 100:
+        raise SynthError(f"--frames: must lie in 1..100, got {args.frames}")
+    out = Path(args.out)
+    if out.is_dir():
+        raise SynthError(f"--out: {out} is a folder; give the path of a PNG file")
+    if not out.parent.is_dir():
+        raise SynthError(f"--out: folder {out.parent} does not exist")
     spec = _load(args, seed=args.seed, backend=args.backend, sensor=args.sensor)
-    contact_sheet(spec, Path(args.spec).name, Path(args.out), n=args.frames)
-    print(f"synth: preview of {args.frames} frames -> {args.out}")
+    check_spec(spec, Path(args.spec).name)             # as validate and generate do, before rendering
+    n = min(args.frames, spec.dataset.scenes * spec.dataset.frames_per_scene)
+    contact_sheet(spec, Path(args.spec).name, out, n=n)
+    print(f"synth: preview of {n} frame{'s' if n > 1 else ''} -> {args.out}")
     return 0
 
 

@@ -335,6 +335,12 @@ CLI_CASES = [
      "--out: {d}/out is a folder"),
     ("schema_out_in_a_missing_folder", None, ["schema", "--out", "{d}/nope/schema.json"],
      "--out: folder {d}/nope does not exist"),
+    ("preview_zero_frames", None, ["preview", "{spec}", "--out", "{d}/p.png", "--frames", "0"],
+     "--frames: must lie in 1..100, got 0"),
+    ("preview_out_in_a_missing_folder", None, ["preview", "{spec}", "--out", "{d}/nope/p.png"],
+     "--out: folder {d}/nope does not exist"),
+    ("repair_a_single_triangle", lambda d: _obj(d, "tri", [[0, 0, 0], [.1, 0, 0], [0, .1, 0]], [[0, 1, 2]]),
+     ["repair", "{d}/models/tri/tri.obj", "--out", "{d}/repaired"], "tri.obj: faces: only 1 face"),
 ]
 
 
