@@ -21,6 +21,13 @@ uniformly. `synth validate SPEC` checks a spec, `synth schema` prints the JSON S
 bundled specs: `scene_specs/demo.yaml` (every feature, quick) and
 `scene_specs/dttd_synthetic.yaml` (DTTD-style 20k set).
 
+Every number is finite and bounded (the table gives each field's bounds where the schema sets
+them); duplicate keys are errors (naming the line), as are aliases that expand to more than
+100,000 values and specs over 1 MB. Checks across sections: `camera_motion.distance` lies between
+`camera.znear` and `camera.zfar`; `placement.volume` (free) lies in front of the near plane; a
+dataset holds at most 1,000,000 frames; an object appears at most once per group, and groups
+that share objects must leave each group its count.
+
 Sweeps: `sweep: {dotted.field: [values, ...], ...}` renders the Cartesian product of the values,
 each variant a dataset in its own sub-folder of `--out`, indexed in `sweep.json`
 (`synth/spec/sweeps.py`).
@@ -109,7 +116,10 @@ def _rows(model: type[BaseModel], prefix: str = ""):
         from pydantic import TypeAdapter
         default = TypeAdapter(ann).dump_python(f.get_default(call_default_factory=True), mode="json")
         text = json.dumps(default) if not isinstance(default, str) else default
-        desc = (NOTES.get(path) or f.description or "").replace("|", "/")
+        from synth.spec.schema import RANGE_BOUNDS
+        bounds = _bounds(f) or (f"in {RANGE_BOUNDS[model.__name__ + '.' + name]}"
+                                if model.__name__ + "." + name in RANGE_BOUNDS else "")
+        desc = ((NOTES.get(path) or f.description or "") + (f" [{bounds}]" if bounds else "")).replace("|", "/")
         yield f"| `{path}` | {_type(ann)} | `{text}` | {desc} |"
         from typing import get_args, get_origin
         item = get_args(ann)[0] if get_origin(ann) is list and get_args(ann) else None

@@ -40,6 +40,9 @@ def ranges(*names):
     }
 
 
+RANGE_BOUNDS: dict[str, str] = {}    # "Class.field" -> the span within() enforces (for the reference)
+
+
 def _interval(gt=None, ge=None, lt=None, le=None) -> str:
     lo = f"({gt:g}" if gt is not None else (f"[{ge:g}" if ge is not None else "(-inf")
     hi = f"{lt:g})" if lt is not None else (f"{le:g}]" if le is not None else "inf)")
@@ -48,7 +51,11 @@ def _interval(gt=None, ge=None, lt=None, le=None) -> str:
 
 def within(*names, gt=None, ge=None, lt=None, le=None):
     """Validators bounding every value of the named ranges (or numbers): physically meaningful spans."""
+    import sys
     span = _interval(gt, ge, lt, le)
+    owner = sys._getframe(1).f_locals.get("__qualname__", "")      # the class body calling us
+    for n in names:
+        RANGE_BOUNDS[f"{owner}.{n}"] = span
 
     def check(cls, v):
         if v is None:
