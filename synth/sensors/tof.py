@@ -196,6 +196,7 @@ class ToFParams(SensorParams):
 class ToFResult:
     depth_m: np.ndarray          # (H, W) float32 Z in the depth camera, quantised to mm, 0 = invalid
     reasons: dict[str, int]      # pixel counts per invalidation reason
+    amplitude: np.ndarray | None = None   # (H, W) float32 measured signal (threshold units): the IR image
 
 
 _POOL_SIZE = 1 << 23
@@ -232,7 +233,7 @@ def illuminator_shadow(geom: DepthGeometry, iz: np.ndarray, baseline_m: float) -
         return np.zeros(iz.shape, bool)
     x = geom.rays[..., 0]
     q = x - np.float32(baseline_m) * iz                    # emitter-side ray coordinate (iz = 0: nothing there)
-    tol = np.float32(0.05 / geom.camera.fx)
+    tol = np.float32(0.3 / geom.camera.fx)           # px: robust to mm-level depth noise (sensor-fit's twins)
     if baseline_m > 0:                  # emitter at +x: occluders lie to the right (larger u)
         rq = q[:, ::-1]
         m = np.minimum.accumulate(rq, axis=1)[:, ::-1]
@@ -402,7 +403,7 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
                "range": int(np.count_nonzero(rng_bad & present)),
                "mixed_pixel": int(len(edge_invalid)) if edge_invalid is not None else 0, "edge_pixels": int(n_edge),
                "multipath": int(np.count_nonzero(mp_invalid & present)) if mp_invalid is not None else 0}
-    return ToFResult(out, reasons)
+    return ToFResult(out, reasons, Sm)
 
 
 def _constants(geom: DepthGeometry, p: ToFParams):

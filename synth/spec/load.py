@@ -144,7 +144,39 @@ def load_spec(path: str | Path) -> Spec:
         raise SynthError(f"{name}: not a text file") from None
     except OSError as exc:
         raise SynthError(f"{name}: cannot read ({exc.strerror or exc})") from None
-    return parse_spec(read_yaml(text, name), name)
+    return parse_spec(inline_params_file(read_yaml(text, name), path), name)
+
+
+def inline_params_file(data, spec_path: Path):
+    """``sensor: {name, params_file: FILE}``: the parameters of FILE (``synth sensor-fit``'s params.yaml,
+    ``{name, params}`` or a plain mapping; relative to the spec's folder), under the spec's own
+    ``params``, are inlined so the spec (and its fingerprint) carries them."""
+    sensor = data.get("sensor") if isinstance(data, dict) else None
+    if not isinstance(sensor, dict) or "params_file" not in sensor:
+        return data
+    name = spec_path.name
+    ref = sensor["params_file"]
+    if not isinstance(ref, str) or not ref:
+        raise SynthError(f"{name}: sensor.params_file: expected a file path, got {ref!r}")
+    f = Path(ref) if Path(ref).is_absolute() else spec_path.parent / ref
+    if not f.is_file():
+        raise SynthError(f"{name}: sensor.params_file: {f} not found")
+    try:
+        loaded = read_yaml(f.read_text(), f"{name}: sensor.params_file {f.name}")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SynthError(f"{name}: sensor.params_file: cannot read {f} ({exc})") from None
+    if isinstance(loaded, dict) and "params" in loaded:
+        if loaded.get("name") not in (None, sensor.get("name")):
+            raise SynthError(f"{name}: sensor.params_file: {f.name} holds parameters of {loaded.get('name')!r}, "
+                             f"the spec's sensor is {sensor.get('name')!r}")
+        loaded = loaded["params"]
+    if not isinstance(loaded, dict):
+        raise SynthError(f"{name}: sensor.params_file: {f.name} must hold a mapping of parameters")
+    own = sensor.get("params") or {}
+    if not isinstance(own, dict):
+        return data                 # the schema reports the bad params
+    merged = {k: v for k, v in sensor.items() if k != "params_file"} | {"params": loaded | own}
+    return data | {"sensor": merged}
 
 
 def with_overrides(spec: Spec, name: str, **fields) -> Spec:
