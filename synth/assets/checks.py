@@ -96,15 +96,10 @@ def check_geometry(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
 def check_model(path: Path) -> None:
     """Read a model once (full precision, as the renderers' loader reads it) and check its
     textures and geometry."""
-    import trimesh
+    from synth.assets.mesh import read_model
     path = Path(path)
     if not path.is_file():
         raise SynthError(f"{path}: model file not found")
     check_textures(path)
-    try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for broken files
-        raise SynthError(f"{path}: cannot read model ({type(exc).__name__}: {exc})") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise SynthError(f"{path}: model has no faces")
+    mesh = read_model(path)
     check_geometry(path, mesh.vertices, mesh.faces)

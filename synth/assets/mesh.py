@@ -22,7 +22,9 @@ class MeshData:
     colour: tuple[float, float, float] = (0.7, 0.7, 0.7)  # when no texture
 
 
-def load_mesh(path: str | Path, scale: float = 1.0) -> MeshData:
+def read_model(path: str | Path):
+    """A model file as trimesh reads it (one mesh, unprocessed: the vertices as stored); a missing,
+    unreadable or faceless file is one SynthError naming it."""
     import trimesh
     path = Path(path)
     if not path.is_file():
@@ -33,6 +35,13 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> MeshData:
         raise SynthError(f"{path}: cannot read model ({type(exc).__name__}: {exc})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise SynthError(f"{path}: model has no faces")
+    return mesh
+
+
+def load_mesh(path: str | Path, scale: float = 1.0) -> MeshData:
+    import trimesh
+    path = Path(path)
+    mesh = read_model(path)
     V = np.asarray(mesh.vertices, np.float64) * scale
     F = np.asarray(mesh.faces, np.uint32)
     texture, uv, colour = None, np.zeros((len(V), 2), np.float32), (0.7, 0.7, 0.7)
