@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from synth.assets.mesh import sample_surface  # noqa: E402
 from synth.assets.model_info import compute_model_info  # noqa: E402
+from synth.dataset.layout import DTTDWriter  # noqa: E402
 TEX = 1024
 
 # name, kind, geometry (metres), label colours, brand text. Order = classes.txt = ids 1..10.
@@ -269,7 +270,7 @@ def main():
         info = info.with_(extra={"id": oid})
         (d / "model_info.json").write_text(json.dumps(info.to_json(), indent=1) + "\n")
         print(f"{oid:2d} {name:18s} {len(F):6d} faces  extents {list(info.extents)}")
-    (out / "classes.txt").write_text("".join(o[0] + "\n" for o in OBJECTS))
+    DTTDWriter(out).write_classes([o[0] for o in OBJECTS])
 
     tdir = out / "textures"
     tdir.mkdir(exist_ok=True)

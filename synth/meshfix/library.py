@@ -19,6 +19,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from synth.dataset.layout import DTTDWriter
 from synth.dataset.layout import read_classes as _read_classes
 from synth.errors import SynthError
 
@@ -88,10 +89,7 @@ def add_object(src: Path, library: Path, name: str | None = None) -> tuple[int, 
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         new_classes = classes + [name]
-        fd, tmp_classes = tempfile.mkstemp(prefix=".classes-", dir=library)
-        with os.fdopen(fd, "w") as fh:
-            fh.write("\n".join(new_classes) + "\n")
-        os.replace(tmp_classes, library / "classes.txt")
+        DTTDWriter(library).write_classes(new_classes)          # atomically, as every class list
     return len(new_classes), name
 
 
