@@ -367,7 +367,9 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
     Sm = S + (np.float32(p.amplitude_noise) * SB) * noise[1]
     if p.temporal_noise:
         rel = SB / np.maximum(S, 1e-6)
-        if p.noise_exponent != 1.0:
+        if p.noise_exponent == 0.5:         # the default: a square root is several times cheaper than pow
+            rel = np.sqrt(rel * np.float32(p.k_ref), out=rel)
+        elif p.noise_exponent != 1.0:
             rel = np.float32(p.k_ref) * (rel * np.float32(1.0 / p.k_ref)) ** np.float32(p.noise_exponent)
         sigma_mm = np.float32(p.k_mm) * rel
         err = bias + sigma_mm * correlated(np.ascontiguousarray(noise[0]), p.noise_correlation_px)
