@@ -343,6 +343,9 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
                     fig["mask_iou"] = round(iou(sf.masks[oid], rendered == oid), 5)
                 if oid in icp:
                     fig["icp"] = icp[oid]
+                m = label == oid
+                if m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any():
+                    fig["at_border"] = True     # cut by the image border: depth does not see its full extent
                 q.objects[oid] = fig
             extra = {"object_names": {str(i): models[i].name for i in sorted(poses)}, "source": sf.source,
                      "quality": {str(k): v for k, v in q.objects.items()}}
