@@ -178,6 +178,12 @@ def test_bop_visibility_rule_and_occluder(gen, tmp_path):
 
 def test_bop_bad_input_is_one_line(gen, tmp_path):
     src = make_bop(gen, tmp_path / "bop")
+    one = synth("import", "bop", src, "--out", tmp_path / "one", "--frames", "1:2")      # the second image only
+    assert "imported 1 frames" in one.stdout
+    m = json.loads((tmp_path / "one/data/bop_synthetic_000002/data/00000_meta.json").read_text())
+    assert m["source"]["im_id"] == 8
+    r = synth("import", "bop", src, "--out", tmp_path / "o", "--frames", "x", check=False)
+    assert r.returncode == 2 and "--frames" in r.stderr
     gt = src / "000002" / "scene_gt.json"
     gt.write_text(gt.read_text()[:-5])
     r = synth("import", "bop", src, "--out", tmp_path / "o", check=False)
