@@ -46,3 +46,79 @@ def test_bad_sweeps(tmp_path):
         p = synth("generate", spec, "--out", tmp_path / "o", check=False)
         assert p.returncode == 2 and msg in p.stderr and p.stderr.count("\n") == 1, p.stderr
         assert not (tmp_path / "o").exists()
+
+
+RANDOM = {"mode": "random", "variants": 6, "seed": 5,
+          "axes": {"lighting.intensity": [0.3, 3.0],
+                   "materials.hue_jitter": {"choices": [0, 0.02, 0.05]},
+                   "camera_motion.elevation_deg": {"choices": [[30, 40], [40, 50], [50, 60]]},
+                   "materials.roughness": {"log_uniform": [0.1, 0.9]}},
+          "zip": [["materials.hue_jitter", "camera_motion.elevation_deg"]]}
+
+
+def _files(root):
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and "/data/" in p.as_posix() and p.parent.name == "data"}
+
+
+def test_random_sweep_same_seed_same_frames(tmp_path):
+    from synth.spec import load_spec
+    from synth.spec.sweeps import expand
+    tiny = {"dataset": {"scenes": 1, "frames_per_scene": 1}, "camera": {"resolution": [96, 54]}, "sweep": RANDOM}
+    spec = write_spec(tmp_path / "r.yaml", tiny)
+    assert "sweep of 6 variants" in synth("validate", spec).stdout
+    variants = expand(load_spec(spec), "r.yaml")
+    vals = [v for _, v, _ in variants]
+    assert len(vals) == 6 and len({v["lighting.intensity"] for v in vals}) == 6
+    for v in vals:
+        assert 0.3 <= v["lighting.intensity"] <= 3.0 and 0.1 <= v["materials.roughness"] <= 0.9
+        # zipped: hue_jitter and elevation move together (the same draw picks the same index)
+        assert [0, 0.02, 0.05].index(v["materials.hue_jitter"]) == \
+            [[30, 40], [40, 50], [50, 60]].index(v["camera_motion.elevation_deg"])
+    assert vals == [v for _, v, _ in expand(load_spec(spec), "r.yaml")]      # same seed, same draws
+    other = write_spec(tmp_path / "o.yaml", {**tiny, "sweep": {**RANDOM, "seed": 6}})
+    assert [v for _, v, _ in expand(load_spec(other), "o.yaml")] != vals
+    for out in ("a", "b"):
+        synth("generate", spec, "--out", tmp_path / out, "--quiet", "--workers", "1")
+    index = json.loads((tmp_path / "a" / "sweep.json").read_text())["variants"]
+    assert [v["values"] for v in index] == vals
+    a, b = _files(tmp_path / "a"), _files(tmp_path / "b")
+    assert len(a) >= 6 * 4 and a == b                                   # byte-identical frames on rerun
+    colours = {k: v for k, v in a.items() if k.endswith("_color.jpg")}
+    assert len(set(colours.values())) == 6                              # and the variants differ
+
+
+def test_bad_random_axes(tmp_path):
+    base = {"dataset": {"scenes": 1, "frames_per_scene": 1}}
+    R0 = {"mode": "random", "variants": 6, "seed": 5}
+    for sweep, msg in (
+            ({**R0, "axes": {"materials.hue_jitter": [0.0, 0.9]}}, "materials.hue_jitter"),
+            ({**R0, "axes": {"materials.nope": [0, 1]}}, "sweep.materials.nope: no such field"),
+            ({**R0, "axes": {"lighting.intensity": [3, 1]}}, "sweep: axes.lighting.intensity: range [3, 1] has lo > hi"),
+            ({**R0, "axes": {"lighting.intensity": {"log_uniform": [0, 1]}}}, "log_uniform needs lo > 0"),
+            ({**RANDOM, "variants": 0}, "sweep: variants: must be an integer in 1..1000"),
+            ({**RANDOM, "zip": [["lighting.intensity", "nope.x"]]}, "sweep: zip: 'nope.x' is not one of the axes"),
+            ({"mode": "grid", "axes": {"lighting.preset": ["dim", "dark"], "materials.hue_jitter": [0]},
+              "zip": [["lighting.preset", "materials.hue_jitter"]]}, "need the same number of values")):
+        spec = write_spec(tmp_path / "b.yaml", {**base, "sweep": sweep})
+        p = synth("generate", spec, "--out", tmp_path / "o", check=False)
+        assert p.returncode == 2 and msg in p.stderr and p.stderr.count("\n") == 1, (msg, p.stderr)
+        assert not (tmp_path / "o").exists()
+    # the variant is named: hue_jitter 0.9 is out of bounds (le 0.5) in some variant
+    spec = write_spec(tmp_path / "b.yaml", {**base, "sweep": {**R0, "axes": {"materials.hue_jitter": [0.0, 0.9]}}})
+    p = synth("validate", spec, check=False)
+    assert p.returncode == 2 and "(in sweep variant " in p.stderr and ": materials.hue_jitter=" in p.stderr, p.stderr
+
+
+def test_zipped_grid(tmp_path):
+    from synth.spec import load_spec
+    from synth.spec.sweeps import expand
+    spec = write_spec(tmp_path / "z.yaml", {"sweep": {
+        "mode": "grid", "axes": {"lighting.preset": ["normal", "dim", "dark"], "materials.hue_jitter": [0, 0.02, 0.05],
+                                 "materials.roughness": [0.2, 0.8]},
+        "zip": [["lighting.preset", "materials.hue_jitter"]]}})
+    vals = [v for _, v, _ in expand(load_spec(spec), "z.yaml")]
+    assert vals[:3] == [{"lighting.preset": "normal", "materials.hue_jitter": 0, "materials.roughness": 0.2},
+                        {"lighting.preset": "normal", "materials.hue_jitter": 0, "materials.roughness": 0.8},
+                        {"lighting.preset": "dim", "materials.hue_jitter": 0.02, "materials.roughness": 0.2}]
+    assert len(vals) == 6

@@ -358,20 +358,16 @@ class Spec(Strict):
     lighting: Lighting = Lighting()
     materials: Materials = Materials()
     outputs: Outputs = Outputs()
-    sweep: dict[str, list[Any]] | None = Field(
-        None, description="domain-randomisation sweep: dotted field path -> values (Cartesian product)")
+    sweep: dict[str, Any] | None = Field(
+        None, description="domain-randomisation sweep: dotted field path -> values (Cartesian product), or "
+                          "{mode: grid|random, variants, seed, axes, zip} (see synth/spec/sweeps.py)")
 
     @field_validator("sweep")
     @classmethod
     def _sweep(cls, v):
         if v is not None:
-            if not v:
-                raise ValueError("needs at least one field")
-            for path, values in v.items():
-                if not values:
-                    raise ValueError(f"{path}: needs at least one value")
-                if path.split(".")[0] in ("sweep", "version"):
-                    raise ValueError(f"{path}: cannot be swept")
+            from synth.spec.sweeps import check_form
+            check_form(v)
         return v
 
     @field_validator("sensor", mode="before")
