@@ -101,6 +101,10 @@ def test_asset_paths_confined_to_roots(server, assets_root, tmp_path):
         ({"background": {"textures": ["escape"]}}, "background.textures[0]", "symlink"),
         ({"background": {"textures": [str(assets_root / "escape")]}}, "background.textures[0]", "symlink"),
         ({"background": {"environment": ["studio", "escape/secret.png"]}}, "background.environment[1]", "symlink"),
+        ({"sensor": {"name": "azure_kinect_nfov_unbinned", "params_file": "/etc/hostname"}}, "sensor.params_file",
+         "outside the asset roots"),
+        ({"sensor": {"name": "azure_kinect_nfov_unbinned", "params_file": "escape/p.yaml"}}, "sensor.params_file",
+         "symlink"),
     ]
     for over, field, why in refused:
         with pytest.raises(ServiceError) as e:
@@ -113,6 +117,13 @@ def test_asset_paths_confined_to_roots(server, assets_root, tmp_path):
     spec = yaml.safe_load(c.file(jid, "spec.yaml"))
     assert spec["background"]["textures"] == [str((assets_root / "textures").resolve())]
     assert c.wait(jid, timeout=300)["state"] == "done"
+    # a sensor parameter file inside the root is inlined into the job's spec, as `synth validate` does
+    (assets_root / "params.yaml").write_text("noise_exponent: 0.75\n")
+    jid2 = c.submit(spec_yaml({"dataset": {"scenes": 1, "frames_per_scene": 1},
+                               "sensor": {"name": "azure_kinect_nfov_unbinned", "params_file": "params.yaml"}}))
+    spec2 = yaml.safe_load(c.file(jid2, "spec.yaml"))
+    assert spec2["sensor"]["params"]["noise_exponent"] == 0.75 and "params_file" not in spec2["sensor"]
+    c.cancel(jid2)
     # the job's files are confined to its folder
     for bad in ("../../token", "dataset/../../../token", "%2e%2e/%2e%2e/token"):
         r = c.http.get(f"/v1/jobs/{jid}/files/{bad}")

@@ -188,6 +188,7 @@ def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
     from synth.pipeline import check_spec, plan_frames
     from synth.service.confine import confine_spec
     from synth.spec import parse_spec, with_overrides
+    from synth.spec.load import inline_params_file
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -195,6 +196,8 @@ def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
     opts = _options(options)
     try:
         data = confine_spec(data, cfg.assets_roots, name)
+        # sensor.params_file (already confined and absolute) is inlined as `synth validate` does
+        data = inline_params_file(data, Path(cfg.assets_roots[0] if cfg.assets_roots else cfg.root) / name)
         spec = parse_spec(data, name)
         spec = with_overrides(spec, name, scenes=opts.get("scenes"), seed=opts.get("seed"),
                               backend=opts.get("backend"), sensor=opts.get("sensor"))

@@ -1,7 +1,8 @@
 """Confinement of the paths a spec submitted over HTTP may name.
 
-A spec names folders and files in ``asset_library``, ``asset_folders``, ``background.textures``
-and ``background.environment`` (where an entry is not one of the bundled map names). Over HTTP
+A spec names folders and files in ``asset_library``, ``asset_folders``, ``background.textures``,
+``background.environment`` (where an entry is not one of the bundled map names) and
+``sensor.params_file``. Over HTTP
 each must lie inside one of the server's ``--assets-root`` folders: a relative path is taken
 relative to the first root; ``..`` is refused outright; an absolute path must be inside a root;
 and the path is resolved through symlinks before the check, so a link pointing out of a root is
@@ -59,6 +60,9 @@ def confine_spec(data: dict, roots: list[Path], name: str) -> dict:
     folders = data.get("asset_folders")
     if isinstance(folders, list):
         data["asset_folders"] = [confine_path(v, roots, name, f"asset_folders[{i}]") for i, v in enumerate(folders)]
+    sensor = data.get("sensor")
+    if isinstance(sensor, dict) and "params_file" in sensor:
+        data["sensor"]["params_file"] = confine_path(sensor["params_file"], roots, name, "sensor.params_file")
     bg = data.get("background")
     if isinstance(bg, dict):
         if isinstance(bg.get("textures"), list):
