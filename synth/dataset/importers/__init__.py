@@ -50,6 +50,8 @@ def run_import(fmt: str, source: Path, out: Path, models: Path | None = None, fr
     else:
         raise SynthError(f"import: unknown format {fmt!r} (choose from {', '.join(FORMATS)})")
     fp = dict(fp, visib_delta_mm=opts.visib_delta_mm, refine=opts.refine)
+    if callable(progress) and hasattr(progress, "start"):
+        progress.start(fp["frames"])
     quality = import_frames(it, mods, Path(out), opts, fp, progress)
     rows, flagged = summarise(quality, {m.id: m.name for m in mods.values()})
     return {"frames": len(quality), "objects": rows, "flagged": flagged, **extras}

@@ -16,8 +16,12 @@ def cmd_import(args) -> int:
     opts = ImportOptions(visib_delta_mm=args.visib_delta, refine=args.refine, backend=args.backend,
                          icp_max_translation_m=args.icp_max_mm / 1000.0, icp_max_rotation_deg=args.icp_max_deg,
                          test_fraction=args.test_fraction)
-    res = run_import(args.format, Path(args.source), Path(args.out), Path(args.models) if args.models else None,
-                     args.frames, opts)
+    bar = _Bar(not args.quiet)
+    try:
+        res = run_import(args.format, Path(args.source), Path(args.out), Path(args.models) if args.models else None,
+                         args.frames, opts, progress=bar)
+    finally:
+        bar.close()
     line = f"synth: imported {res['frames']} frames ({args.format}) into {args.out}"
     if "time_offset" in res:
         line += f"; time offset {res['time_offset'] * 1000:.2f} ms ({res['time_offset_from']})"
@@ -26,6 +30,27 @@ def cmd_import(args) -> int:
     if args.report:
         Path(args.report).write_text(json.dumps(res, indent=1, default=str) + "\n")
     return 0
+
+
+class _Bar:
+    """A progress bar on stderr over the frames of an import (tqdm), started once the count is known."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self._bar = enabled, None
+
+    def start(self, total: int) -> None:
+        if self.enabled:
+            import sys
+            from tqdm import tqdm
+            self._bar = tqdm(total=total, unit="frame", dynamic_ncols=True, file=sys.stderr)
+
+    def __call__(self, _quality) -> None:
+        if self._bar is not None:
+            self._bar.update(1)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
 
 
 def cmd_compare(args) -> int:
@@ -53,6 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", default="raster", help="renderer for labels and model depth")
     p.add_argument("--test-fraction", type=float, default=0.0, help="share of scenes in the test list")
     p.add_argument("--report", help="also write the closing table as JSON here")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("compare", help="sim-vs-real report: the same statistics on two datasets in the layout")
