@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "synth.service.cli",       # serve, submit, jobs
     "synth.dataset.importers.cli",   # import, compare
     "synth.eval.cli",          # eval
+    "synth.sweep_report",      # sweep-report
 )
 
 
