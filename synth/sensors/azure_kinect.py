@@ -218,16 +218,22 @@ def normals_from_depth(depth: np.ndarray, cam: CameraModel) -> np.ndarray:
     H, W = depth.shape
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
     P = np.dstack([(u - cam.cx) / cam.fx * depth, (v - cam.cy) / cam.fy * depth, depth]).astype(np.float32)
+    n = point_normals(P)
+    n[depth <= 0] = 0
+    return n.astype(np.float32)
+
+
+def point_normals(P: np.ndarray) -> np.ndarray:
+    """Unit normals facing the camera of an organised point image ``P`` (H, W, 3, camera frame):
+    cross product of the neighbours' central differences (0 on the border rows and columns)."""
     du = np.zeros_like(P)
     dv = np.zeros_like(P)
     du[:, 1:-1] = P[:, 2:] - P[:, :-2]
     dv[1:-1] = P[2:] - P[:-2]
     n = np.cross(dv, du)
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    flip = np.sum(n * P, -1) > 0                      # face the camera
-    n[flip] *= -1
-    n[depth <= 0] = 0
-    return n.astype(np.float32)
+    n[np.sum(n * P, -1) > 0] *= -1                    # face the camera
+    return n
 
 
 def _override_camera(cam: CameraModel, over: DepthCameraOverride) -> CameraModel:
@@ -247,24 +253,17 @@ def _mode_params(mode: str) -> type[AzureKinectParams]:
                          multipath_window=7 if mode.endswith("unbinned") else 4)
 
 
-class AzureKinectNFOVUnbinned(AzureKinect):
-    mode, name = "nfov_unbinned", "azure_kinect_nfov_unbinned"
-    Params = _mode_params(mode)
+def _mode_sensor(mode: str, cls_name: str) -> type[AzureKinect]:
+    """The sensor class of one depth mode (registered as ``azure_kinect_<mode>``)."""
+    return type(cls_name, (AzureKinect,), {"mode": mode, "name": f"azure_kinect_{mode}", "Params": _mode_params(mode),
+                                           "__module__": __name__, "__qualname__": cls_name,
+                                           "__doc__": f"Azure Kinect DK in depth mode {mode}."})
 
 
-class AzureKinectNFOVBinned(AzureKinect):
-    mode, name = "nfov_binned", "azure_kinect_nfov_binned"
-    Params = _mode_params(mode)
-
-
-class AzureKinectWFOVBinned(AzureKinect):
-    mode, name = "wfov_binned", "azure_kinect_wfov_binned"
-    Params = _mode_params(mode)
-
-
-class AzureKinectWFOVUnbinned(AzureKinect):
-    mode, name = "wfov_unbinned", "azure_kinect_wfov_unbinned"
-    Params = _mode_params(mode)
+AzureKinectNFOVUnbinned = _mode_sensor("nfov_unbinned", "AzureKinectNFOVUnbinned")
+AzureKinectNFOVBinned = _mode_sensor("nfov_binned", "AzureKinectNFOVBinned")
+AzureKinectWFOVBinned = _mode_sensor("wfov_binned", "AzureKinectWFOVBinned")
+AzureKinectWFOVUnbinned = _mode_sensor("wfov_unbinned", "AzureKinectWFOVUnbinned")
 
 
 class IPhoneLiDARParams(RGBParams):

@@ -37,6 +37,7 @@ import numpy as np
 import yaml
 
 from synth.errors import SynthError
+from synth.sensors.azure_kinect import point_normals
 from synth.sensors.base import create_sensor
 from synth.sensors.calibration import load_calibration
 from synth.sensors.tof import simulate_tof
@@ -247,14 +248,7 @@ def twin(sensor, depth: np.ndarray, ir: np.ndarray, counts: float):
         idx[lab[ys, xs]] = ys * Z.shape[1] + xs
         Z = Z.ravel()[idx[lab]].reshape(Z.shape)
     Z = np.where(g.mask, Z, 0).astype(np.float32)
-    P = g.rays * Z[..., None]
-    du = np.zeros_like(P)
-    dv = np.zeros_like(P)
-    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dv[1:-1] = P[2:] - P[:-2]
-    n = np.cross(dv, du)
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    n[np.sum(n * P, -1) > 0] *= -1
+    n = point_normals(g.rays * Z[..., None])
     n[Z <= 0] = 0
     n[~np.isfinite(n)] = 0
     tp = sensor.tof
