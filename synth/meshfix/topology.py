@@ -191,7 +191,7 @@ def finish_topology(runner: ChildRunner, timer: Timer, state: MeshState, target:
 
 
 def project_onto(runner: ChildRunner, state: MeshState, reference: ScanMesh, max_move: float,
-                 clearance: float = 1e-4, rounds: int = 4) -> tuple[MeshState, dict[str, Any]]:
+                 clearance: float = 1e-4, rounds: int = 8) -> tuple[MeshState, dict[str, Any]]:
     """Move the vertices of a clean (wrapped) mesh towards their closest points of the
     scanned surface, keeping the mesh free of self-intersections.
 
@@ -212,7 +212,35 @@ def project_onto(runner: ChildRunner, state: MeshState, reference: ScanMesh, max
     v = v0.copy()
     v[movable] = target[movable] + (v0[movable] - target[movable]) * (keep / d[movable])[:, None]
     reverted = 0
+    n0 = _unit_normals(v0, state.faces)
+
+    def revert(faces_idx: np.ndarray) -> int:
+        ring = np.isin(state.faces, np.unique(state.faces[faces_idx])).any(1)
+        back = np.unique(state.faces[ring])
+        count = int(movable[back].sum())
+        movable[back] = False
+        v[back] = v0[back]
+        return count
+
+    # vertices that land (almost) on the same point - a reference vertex or edge is the
+    # closest point of several - touch without sharing a vertex; MeshLab's float32
+    # copy then decides by rounding whether their faces intersect (measured: clean in
+    # one frame, 14 intersecting faces after recentring)
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(v).query_pairs(0.3 * keep, output_type="ndarray")
+    if len(pairs):
+        close = np.unique(pairs)
+        reverted += revert(np.flatnonzero(np.isin(state.faces, close).any(1)))
+
     for _ in range(rounds):
+        # fold-overs first: a face turned by more than 60 degrees, or degenerate, overlaps
+        # its neighbours in a way the intersection test may or may not see
+        n1 = _unit_normals(v, state.faces)
+        folded = np.flatnonzero(np.einsum("ij,ij->i", n0, n1) < 0.5)
+        if len(folded):
+            reverted += revert(folded)
+            continue
         m = mesh_metrics(runner, MeshState(v, state.faces))
         if is_clean(m):
             return MeshState(v, state.faces), {"moved": int(movable.sum()), "reverted": reverted,
@@ -220,12 +248,16 @@ def project_onto(runner: ChildRunner, state: MeshState, reference: ScanMesh, max
         bad = runner.call(worker.self_intersecting_faces, MeshState(v, state.faces))
         if len(bad) == 0:
             break
-        ring = np.isin(state.faces, np.unique(state.faces[bad])).any(1)
-        back = np.unique(state.faces[ring])
-        reverted += int(movable[back].sum())
-        movable[back] = False
-        v[back] = v0[back]
+        reverted += revert(bad)
     return state, {"moved": 0, "reverted": reverted, "note": "projection kept creating self-intersections"}
+
+
+def _unit_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Face normals scaled to unit length; zero for a degenerate face (so it counts as turned)."""
+    t = v[f]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)
 
 
 def _rename(r: worker.StepRecord, name: str) -> worker.StepRecord:
