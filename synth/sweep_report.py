@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synth.dataset.io import atomic_write_bytes, atomic_write_text, ensure_dir
+from synth.dataset.io import atomic_write_text, ensure_dir, save_figure
 from synth.errors import SynthError
 
 # name -> (how to read the scalar from compare's statistics, floor of the relative difference, unit)
@@ -167,12 +167,7 @@ def _plot(report: dict, path: Path) -> None:
     best = report["ranking"][0] if report["ranking"] else "-"
     fig.suptitle(f"sweep vs real: best {best}", fontsize=10)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=70)
-    plt.close(fig)
-    data = tmp.read_bytes()
-    tmp.unlink()
-    atomic_write_bytes(path, data)
+    save_figure(fig, path, dpi=70)
 
 
 def cmd_sweep_report(args) -> int:

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.dataset.io import atomic_write_bytes, atomic_write_text, ensure_dir
+from synth.dataset.io import atomic_write_text, ensure_dir, save_figure
 from synth.dataset.layout import DTTDReader
 from synth.errors import SynthError
 
@@ -220,12 +220,7 @@ def _plot(a: dict, b: dict, path: Path) -> None:
         axis.set_ylabel(yl)
         axis.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
-    data = tmp.read_bytes()
-    tmp.unlink()
-    atomic_write_bytes(path, data)
+    save_figure(fig, path, dpi=80)
 
 
 def compare(real: Path, synthetic: Path, out: Path, frames: int = 50) -> dict:
