@@ -746,3 +746,18 @@ def test_open_surface_detection_on_generated_shapes():
     sheet = ScanMesh(p, faces)
     is_open, info = open_surface(sheet.faces, sheet.vertices, sheet.diagonal())
     assert is_open and info["vector_area_ratio"] > 0.4 and info["longest_boundary_out_of_plane_rel"] > 0.02
+
+
+def test_table_scan_forced_alpha_wrap_meets_acceptance(shoe_scan, tmp_path):
+    """The fallback alone on the table scan: alpha wrap, projected back onto the
+    surface it wraps - closed, clean and within the deviation targets too."""
+    scan, _, _ = shoe_scan
+    rep = repair(scan.path, tmp_path / "w", "--target-faces", "25000", "--texture-size", "512",
+                 "--points", "2000", "--close-method", "wrap", "--name", "shoew")
+    assert rep["repair_method"].startswith("alpha wrap fallback") and "projected back" in rep["repair_method"]
+    steps = {s["name"]: s for s in rep["steps"]}
+    assert steps["project_wrap"]["info"]["moved"] > 1000
+    check_report_topology(rep)
+    check_output_mesh(tmp_path / "w", "shoew")
+    assert rep["deviation_input_to_output"]["mean_rel_diag"] <= 0.002
+    assert rep["deviation_output_to_input"]["p95_rel_diag"] <= 0.01

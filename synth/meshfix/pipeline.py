@@ -38,7 +38,9 @@ from synth.meshfix.normalise import axes_matrix, check_degenerate, choose_units 
 from synth.meshfix.report import Deviation, MeshMetrics, RepairReport, TextureError
 from synth.meshfix.support import SupportResult, remove_fragments, remove_support
 from synth.meshfix.texture import parametrize, texture_error  # noqa: F401 - re-exported
-from synth.meshfix.topology import Timer, add_records, finish_topology, is_clean, mesh_metrics, problems
+from synth.meshfix.topology import (
+    Timer, add_records, finish_topology, is_clean, mesh_metrics, problems, recentred,
+)
 from synth.meshfix.worker import MeshState
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -394,7 +396,7 @@ class _Repair:
         t_centre[:3, 3] = -centre
         texture = np.asarray(Image.open(self.tex_path).convert("RGB"))
         self._uv = (uv, uv_faces)
-        return t_centre, ScanMesh(verts - centre, faces, uv[uv_faces], texture)
+        return t_centre, ScanMesh(recentred(verts, faces), faces, uv[uv_faces], texture)
 
     def write(self, result: ScanMesh) -> MeshMetrics:
         self.timer.stage("write the model")

@@ -241,15 +241,24 @@ def project_onto(runner: ChildRunner, state: MeshState, reference: ScanMesh, max
         if len(folded):
             reverted += revert(folded)
             continue
-        m = mesh_metrics(runner, MeshState(v, state.faces))
+        # tested where the output will be: recentred at its bounding-box centre, the same
+        # arithmetic as the repair's recentring (the verdict on faces a hair apart depends on it)
+        here = MeshState(recentred(v, state.faces), state.faces)
+        m = mesh_metrics(runner, here)
         if is_clean(m):
             return MeshState(v, state.faces), {"moved": int(movable.sum()), "reverted": reverted,
                                                "mean_move": float(d[movable].mean()) if movable.any() else 0.0}
-        bad = runner.call(worker.self_intersecting_faces, MeshState(v, state.faces))
+        bad = runner.call(worker.self_intersecting_faces, here)
         if len(bad) == 0:
             break
         reverted += revert(bad)
     return state, {"moved": 0, "reverted": reverted, "note": "projection kept creating self-intersections"}
+
+
+def recentred(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """``v`` with the bounding-box centre of the used vertices at the origin."""
+    used = v[np.unique(f)]
+    return v - (used.min(0) + used.max(0)) / 2
 
 
 def _unit_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
