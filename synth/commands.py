@@ -97,6 +97,12 @@ def _report(s) -> int:
 
 def cmd_status(args) -> int:
     from render_farm.status import read_status, format_status
+    from synth.dataset.layout import holds_sweep
+    if holds_sweep(Path(args.dir)):              # a sweep: one line per variant
+        from synth.sweep import format_sweep_status, sweep_status
+        st = sweep_status(Path(args.dir))
+        print(json.dumps(st, indent=1) if args.json else format_sweep_status(st))
+        return 0
     st = read_status(Path(args.dir))
     print(json.dumps(st, indent=1) if args.json else format_status(st))
     return 0

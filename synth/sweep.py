@@ -2,12 +2,15 @@
 (the CLI and the service call it; it returns typed results and prints nothing).
 
 A spec without ``sweep:`` renders into ``out`` itself. A sweep renders each variant into its
-own sub-folder of ``out`` and indexes them in ``sweep.json``; every variant is validated before
-anything is written, and a rerun resumes every variant.
+own sub-folder of ``out`` and indexes them in ``sweep.json`` (per variant: values, folder, frame
+counts, timings, summary statistics, contact sheet); ``sheets/<variant>.png`` is each variant's
+contact sheet and ``overview.png`` has a row per variant labelled with its values. Every variant
+is validated before anything is written, and a rerun resumes every variant.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -46,11 +49,13 @@ class SpecRun:
 
 def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
              progress: bool | Callable = True, on_variant: Callable[[str, dict], None] | None = None,
-             on_run: Callable[[VariantRun], None] | None = None, **farm) -> SpecRun:
+             on_run: Callable[[VariantRun], None] | None = None, sheets: bool = True, **farm) -> SpecRun:
     """Render ``spec`` into ``out``; ``on_variant(label, values)`` is called before each sweep
     variant starts and ``on_run(run)`` after each dataset is written. ``progress``: True for the
     CLI bar or a callable receiving :class:`render_farm.job.Progress`; ``farm``: executor, address,
-    batch, recycle_frames, memory_limit_mb, max_attempts, backoff_s (see :func:`synth.pipeline.generate`)."""
+    batch, recycle_frames, memory_limit_mb, max_attempts, backoff_s (see :func:`synth.pipeline.generate`).
+    A sweep's ``sweep.json`` gets each variant's record (:func:`variant_record`) as it finishes;
+    ``sheets``: a contact sheet per variant (``sheets/``) and ``overview.png`` (a row per variant)."""
     if frames is not None and frames < 1:
         raise SynthError("--frames: must be >= 1")
     if workers is not None and workers < 1:
@@ -72,14 +77,139 @@ def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
     if holds_run(out) or (out.is_dir() and not holds_sweep(out) and any(out.iterdir())):
         raise SynthError(f"{out}: holds other output; a sweep needs an empty folder or its own earlier sweep")
     ensure_dir(out)
-    index = [{"variant": label, "values": values, "folder": label} for label, values, _ in variants]
-    write_sweep_index(out, name, index)
+    entries = {label: {"variant": label, "values": values, "folder": label} for label, values, _ in variants}
+    if holds_sweep(out):                          # a rerun keeps what the last run recorded until redone
+        from synth.dataset.layout import read_sweep_index
+        for e in read_sweep_index(out).get("variants", []):
+            if e.get("variant") in entries and e.get("values") == entries[e["variant"]]["values"]:
+                entries[e["variant"]] = e
+    write_sweep_index(out, name, list(entries.values()))
     for label, values, v in variants:
         if on_variant:
             on_variant(label, values)
+        t0 = time.time()
         run = VariantRun(label, values, generate(v, name, out / label, frames=frames, workers=workers,
                                                  progress=progress, **farm))
+        prev = entries[label]
+        entries[label] = variant_record(label, values, out / label, run.summary, time.time() - t0, sheets)
+        if not run.summary.written and "timing" in prev:      # a resume with nothing to do keeps the render's timings
+            entries[label]["timing"] = prev["timing"]
+            entries[label]["frames"]["written"] = prev["frames"]["written"]
+            entries[label]["frames"]["skipped"] = prev["frames"]["skipped"]
+        write_sweep_index(out, name, list(entries.values()))
         result.runs.append(run)
         if on_run:
             on_run(run)
+    if sheets:
+        overview_sheet(out, list(entries.values()), out / OVERVIEW)
     return result
+
+
+OVERVIEW = "overview.png"
+SHEETS = "sheets"
+
+
+def variant_record(label: str, values: dict, folder: Path, s: RunSummary, wall_s: float, sheets: bool = True,
+                   stat_frames: int = 20) -> dict:
+    """A variant's entry in ``sweep.json``: values, folder, frame counts, timings, summary statistics
+    (over up to ``stat_frames`` frames spread over the set, :func:`synth.dataset.compare.dataset_stats`)
+    and its contact sheet (``sheets/<label>.png``)."""
+    from synth.dataset.layout import DTTDReader
+    r = DTTDReader(folder)
+    complete = sum(len(r.frames(sc)) for sc in r.scenes())
+    rec = {"variant": label, "values": values, "folder": label,
+           "frames": {"complete": complete, "written": s.written, "skipped": s.skipped,
+                      "quarantined": sum(len(q["frames"]) for q in s.quarantined)},
+           "timing": {"wall_s": round(wall_s, 3), "render_s": round(s.seconds, 3),
+                      "frames_per_s": round(s.written / s.seconds, 4) if s.seconds > 0 and s.written else 0.0,
+                      "stage_ms": {k: round(v, 2) for k, v in s.stage_ms.items()}},
+           "summary": None, "sheet": None}
+    if complete:
+        from synth.dataset.compare import dataset_stats
+        st = dataset_stats(folder, stat_frames)
+        rec["summary"] = {
+            "frames": st["frames"],
+            "visibility": {k: st["visibility"][k] for k in ("instances", "visible_pixels_median",
+                                                            "visible_fraction_median")},
+            "depth_validity": st["depth_validity"]["overall"],
+            "plane_noise_mm": st["plane_noise"]["median_mm"],
+            "colour": {k: st["colour"][k] for k in ("objects_mean", "objects_std", "background_mean",
+                                                    "background_std")}}
+        if sheets:
+            from synth.preview import dataset_contact_sheet
+            dataset_contact_sheet(folder, folder.parent / SHEETS / f"{label}.png")
+            rec["sheet"] = f"{SHEETS}/{label}.png"
+    return rec
+
+
+def overview_sheet(out: Path, entries: list[dict], path: Path, per_row: int = 4, tile_w: int = 240) -> int:
+    """One PNG with a row per variant: its values, then ``per_row`` frames (the same scene/frame
+    positions in every variant) with labels and pose axes. Returns the number of rows drawn."""
+    import cv2
+    import numpy as np
+    from synth.dataset.io import atomic_write_bytes
+    from synth.dataset.layout import DTTDReader
+    from synth.preview import _tile
+    rows = []
+    for e in entries:
+        folder = out / e["folder"]
+        if not folder.is_dir():
+            continue
+        r = DTTDReader(folder)
+        frames = [(sc, f) for sc in r.scenes() for f in r.frames(sc)]
+        if not frames:
+            continue
+        idx = np.linspace(0, len(frames) - 1, min(per_row, len(frames))).round().astype(int)
+        tiles = []
+        for i in idx:
+            sc, f = frames[i]
+            fr = r.read(sc, f)
+            tiles.append(_tile(fr["color"], fr["label"], fr["depth"], r.frame_meta(sc, f), f"{sc} {f}", tile_w))
+        h = tiles[0].shape[0]
+        tiles = [t if t.shape[0] == h else cv2.resize(t, (tile_w, h)) for t in tiles]
+        while len(tiles) < per_row:
+            tiles.append(np.zeros_like(tiles[0]))
+        text = [e["variant"][:3]] + [f"{k.split('.')[-1]}={v}" for k, v in e["values"].items()]
+        panel = np.full((h, 300, 3), 32, np.uint8)
+        for j, line in enumerate(text):
+            cv2.putText(panel, line[:34], (8, 22 + 20 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                        cv2.LINE_AA)
+        row = np.hstack([panel] + tiles)
+        row[-2:] = 255                              # a white line between rows
+        rows.append(row)
+    if not rows:
+        return 0
+    width = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
+    ok, buf = cv2.imencode(".png", np.vstack(rows)[:, :, ::-1])
+    atomic_write_bytes(path, buf.tobytes())
+    return len(rows)
+
+
+def sweep_status(out: Path) -> dict:
+    """``synth status SWEEP_DIR``: each variant's job state read from its ledger (read-only)."""
+    from render_farm.status import read_status
+    from synth.dataset.layout import read_sweep_index
+    rows = []
+    for e in read_sweep_index(out)["variants"]:
+        folder = Path(out) / e["folder"]
+        try:
+            st = read_status(folder)
+        except SynthError:                        # not started yet (no folder or no ledger)
+            st = None
+        rows.append({"variant": e["variant"], "values": e["values"], "folder": e["folder"],
+                     "state": st["state"] if st else "pending", "done": st["done"] if st else 0,
+                     "planned": st["planned"] if st else None, "frames_per_s": st["frames_per_s"] if st else 0.0,
+                     "failures": len(st["failures"]) if st else 0})
+    finished = sum(r["state"] == "done" and r["done"] == r["planned"] for r in rows)
+    return {"folder": str(out), "variants": rows, "complete": finished, "total": len(rows)}
+
+
+def format_sweep_status(st: dict) -> str:
+    lines = [f"{st['folder']}: sweep of {st['total']} variants, {st['complete']} complete"]
+    for r in st["variants"]:
+        planned = "?" if r["planned"] is None else r["planned"]
+        lines.append(f"  {r['variant']}: {r['state']} {r['done']}/{planned} frames"
+                     + (f", {r['frames_per_s']:.2f} frames/s" if r["state"] == "running" else "")
+                     + (f", {r['failures']} failed task(s)" if r["failures"] else ""))
+    return "\n".join(lines)

@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import json
 
+import cv2
+import numpy as np
 
 from conftest import synth, write_spec
 from synth.dataset import DTTDReader
+
+
+def overview_rows(img) -> int:
+    """Rows of an overview sheet: each ends in a 2 px white line across its label panel."""
+    col = img[:, 2, :].min(axis=1) == 255
+    return int(col.sum()) // 2
 
 
 def test_sweep_renders_each_variant(tmp_path):
@@ -34,6 +42,20 @@ def test_sweep_renders_each_variant(tmp_path):
         else:                                    # same seed: the variants differ only in what is swept
             assert poses == first
     assert bright[("normal", 160)] > 2 * bright[("dark", 160)]
+    # the manifest: counts, timings, summary statistics per variant; a sheet per variant, one overview
+    for v in index:
+        assert v["frames"] == {"complete": 2, "written": 2, "skipped": 0, "quarantined": 0}
+        assert v["timing"]["render_s"] > 0 and v["timing"]["wall_s"] >= v["timing"]["render_s"]
+        sm = v["summary"]
+        assert sm["frames"] == 2 and sm["visibility"]["instances"] >= 2 and 0.9 < sm["depth_validity"] <= 1.0
+        assert len(sm["colour"]["objects_mean"]) == 3
+        sheet = cv2.imread(str(tmp_path / "out" / v["sheet"]))
+        assert sheet is not None and sheet.shape[1] == 3 * 320          # 2 frames on a 3-column sheet
+    dark = [v["summary"]["colour"]["background_mean"] for v in index if v["values"]["lighting.preset"] == "dark"]
+    normal = [v["summary"]["colour"]["background_mean"] for v in index if v["values"]["lighting.preset"] == "normal"]
+    assert np.mean(normal) > 2 * np.mean(dark)
+    ov = cv2.imread(str(tmp_path / "out" / "overview.png"))
+    assert overview_rows(ov) == 4
     # rerun resumes every variant
     assert synth("generate", spec, "--out", tmp_path / "out", "--quiet").stdout.count("(2 already complete)") == 4
 
@@ -86,6 +108,10 @@ def test_random_sweep_same_seed_same_frames(tmp_path):
     assert len(a) >= 6 * 4 and a == b                                   # byte-identical frames on rerun
     colours = {k: v for k, v in a.items() if k.endswith("_color.jpg")}
     assert len(set(colours.values())) == 6                              # and the variants differ
+    ov = cv2.imread(str(tmp_path / "a" / "overview.png"))
+    assert overview_rows(ov) == 6
+    assert (tmp_path / "a" / "overview.png").read_bytes() == (tmp_path / "b" / "overview.png").read_bytes()
+    assert len(list((tmp_path / "a" / "sheets").glob("*.png"))) == 6
 
 
 def test_bad_random_axes(tmp_path):
@@ -122,3 +148,39 @@ def test_zipped_grid(tmp_path):
                         {"lighting.preset": "normal", "materials.hue_jitter": 0, "materials.roughness": 0.8},
                         {"lighting.preset": "dim", "materials.hue_jitter": 0.02, "materials.roughness": 0.2}]
     assert len(vals) == 6
+
+
+def test_killed_sweep_resumes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from conftest import REPO
+    over = {"dataset": {"scenes": 1, "frames_per_scene": 3}, "camera": {"resolution": [96, 54]},
+            "sweep": {"mode": "random", "variants": 3, "seed": 2, "axes": {"lighting.intensity": [0.5, 2.0]}}}
+    spec = write_spec(tmp_path / "k.yaml", over)
+    synth("generate", spec, "--out", tmp_path / "ref", "--quiet", "--workers", "1")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "synth.cli", "generate", str(spec), "--out", str(out), "--quiet",
+                             "--workers", "1"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    end = time.time() + 300
+    while time.time() < end and not list(out.glob("001_*/data/*/data/*_meta.json")):
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)          # coordinator and workers, mid-variant 1
+    proc.wait()
+    st = json.loads(synth("status", out, "--json").stdout)
+    states = [v["state"] for v in st["variants"]]
+    assert states[0] == "done" and states[1] in ("killed", "running") and states[2] == "pending", states
+    assert st["complete"] == 1 and st["variants"][0]["done"] == 3
+    p = synth("generate", spec, "--out", out, "--quiet", "--workers", "1")
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("synth: wrote")]
+    assert len(lines) == 3 and "wrote 0 frames (3 already complete)" in lines[0]    # variant 0 kept
+    assert "(0 already complete)" in lines[2]                                       # variant 2 rendered now
+    assert _files(out) == _files(tmp_path / "ref") and len(_files(out)) >= 3 * 3 * 4
+    st = json.loads(synth("status", out, "--json").stdout)
+    assert st["complete"] == 3 and [v["done"] for v in st["variants"]] == [3, 3, 3]
+    index = json.loads((out / "sweep.json").read_text())["variants"]
+    assert [v["frames"]["complete"] for v in index] == [3, 3, 3]
+    assert overview_rows(cv2.imread(str(out / "overview.png"))) == 3
