@@ -23,7 +23,8 @@ started, finished, frames_done, error, rss_mb)``
     ``frames``: JSON list of frame indices. ``state``: ``pending``, ``running`` (``worker``,
     ``host``, ``pid``, ``started``), ``done`` (``frames_done``), ``failed`` (``error``; retried at
     ``not_before``, exponential backoff) or ``quarantined`` (failed ``attempts`` times; the job
-    exits non-zero listing it). ``rss_mb``: the worker's resident memory when it finished.
+    exits non-zero listing it); ``superseded``: left unfinished by an earlier run, whose
+    frames a later run planned again. ``rss_mb``: the worker's resident memory when it finished.
 ``attempts(task, attempt, worker, host, started, finished, error)``
     Every try of every task; ``error`` NULL for a success.
 ``frames(scene, frame, run, task, worker, host, written, objects, files)``
@@ -132,9 +133,9 @@ class Ledger:
 
     def start_run(self, executor: str, address: str | None, host: str, pid: int, planned: int, skipped: int) -> int:
         with self._tx():
-            # a task left 'running' by a coordinator that died is not running any more
-            self.db.execute("UPDATE tasks SET state='pending', worker=NULL, host=NULL, pid=NULL "
-                            "WHERE state IN ('running', 'pending', 'failed')")
+            # an earlier run's unfinished tasks (its coordinator died, or was stopped): this run
+            # plans their frames again from what is on disk
+            self.db.execute("UPDATE tasks SET state='superseded' WHERE state IN ('running', 'pending', 'failed')")
             self.db.execute("UPDATE workers SET state='stopped', reason='coordinator gone' "
                             "WHERE state IN ('starting', 'idle', 'busy')")
             self.db.execute("UPDATE runs SET state='interrupted' WHERE state='running'")

@@ -317,3 +317,17 @@ def test_status_while_running_and_memory_recycling(farm_spec, reference, tmp_pat
     retired = [w for w in st["workers"] if w["state"] == "retired"]
     assert len(retired) >= N // 2 - 2 and all("MB resident (limit 1 MB)" in w["reason"] for w in retired)
     assert_same(reference, out)
+
+
+def test_progress_reaches_a_callback(tmp_path):
+    from synth.pipeline import generate
+    from synth.spec import load_spec
+    spec = load_spec(write_spec(tmp_path / "p.yaml", FARM))
+    seen = []
+    s = generate(spec, "p.yaml", tmp_path / "out", frames=6, workers=2, progress=seen.append, batch=2)
+    assert s.written == 6 and s.ok and s.executor == "local" and s.workers == 2
+    assert seen and seen[0].done == 0 and seen[-1].done == seen[-1].total == 6
+    assert [p.done for p in seen] == sorted(p.done for p in seen) and seen[-1].rate > 0 and seen[-1].eta == 0
+    again = []
+    generate(spec, "p.yaml", tmp_path / "out", frames=6, progress=again.append)      # all complete: one report
+    assert [(p.done, p.skipped, p.written) for p in again] == [(6, 6, 0)]
