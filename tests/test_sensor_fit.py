@@ -25,7 +25,8 @@ if not DATA.is_dir():
     DATA = Path("/work/shared/data/azure_kinect")
 NAME = "azure_kinect_nfov_unbinned"
 TRUE = {"sigma_1m_mm": 1.6, "noise_correlation_px": 1.8, "validity_threshold": 0.9, "validity_spread": 0.5,
-        "saturation": 150.0}
+        "saturation": 150.0, "edge_gap_m": 0.3, "edge_distance_exponent": 1.0, "emitter_baseline_m": 0.02}
+STEP_DEPTHS = (0.6, 1.0, 0.7, 1.4, 1.1, 2.0, 1.8, 1.3, 1.5, 0.9, 0.5, 0.8)
 
 
 def strips_scene(sensor, n=48, z=0.3):
@@ -44,12 +45,28 @@ def strips_scene(sensor, n=48, z=0.3):
     return _scene(colour_camera(320), out)
 
 
-def write_capture(folder: Path, frames: int = 8):
+def steps_scene(sensor, depths=STEP_DEPTHS, t=0.55):
+    """Side-by-side vertical panels at 0.5-2 m, each covering the same angle: depth steps of 0.2-0.9 m
+    at every distance, half of them with the near panel on the emitter's side (a shadow beside it).
+    Reflectivity ~ z^2 keeps the signal alike on every panel, well above threshold, below saturation."""
+    n = len(depths)
+    w = 2 * t / n
+    out = []
+    for i, z in enumerate(depths):
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = ((-t + (i + 0.5) * w) * z, 0.0, z)
+        out.append(Surface(f"p{i}", sensor.T_colour_depth @ T, (w * z * 1.02, 2.0 * z), None,
+                           material=Material(specular=0.0, reflectivity_ir=float(0.12 * z * z))))
+    return _scene(colour_camera(320), out)
+
+
+def write_capture(folder: Path, frames: int = 8, scene=strips_scene):
     folder.mkdir(parents=True)
     s = create_sensor(NAME, **TRUE)
     r = create_renderer("raster")
     try:
-        view = s.render_view(strips_scene(s), r)
+        view = s.render_view(scene(s), r)
     finally:
         r.close()
     for i in range(frames):
@@ -64,6 +81,7 @@ def write_capture(folder: Path, frames: int = 8):
 def fitted(tmp_path_factory):
     d = tmp_path_factory.mktemp("fit")
     write_capture(d / "captures" / "strips")
+    write_capture(d / "captures" / "steps", scene=steps_scene)
     synth("sensor-fit", d / "captures", "--sensor", NAME, "--out", d / "out")
     return d
 
@@ -75,13 +93,22 @@ def test_model_frames_fit_back_within_15_percent(fitted):
     for key, true in TRUE.items():
         assert got[key] == pytest.approx(true, rel=0.15), (key, got[key], true)
     rep = json.loads((fitted / "out" / "report.json").read_text())
-    sc = rep["scenes"][0]
+    assert set(TRUE) <= set(rep["fitted"]) and set(rep["not_identifiable"]) == {"IR reflectivity curve"}
+    sc = next(s for s in rep["scenes"] if s["name"].startswith("strips"))
     assert sc["real"]["frames"] == 8
     # sim vs real: the fitted model reproduces the real statistics, the default one does not
     for key in ("valid_fraction", "sigma_1m_mm", "noise_correlation_px"):
         real, fit, dflt = sc["real"][key], sc["fitted"][key], sc["default"][key]
         assert abs(fit - real) < 0.15 * real and abs(dflt - real) > abs(fit - real), (key, real, fit, dflt)
-    for png in ("scene0_depth_and_masks.png", "validity_and_noise.png"):
+    # the steps scene: the shadow prediction lies on the unlit pixels; the edge profile of the fitted
+    # model follows the real one at the edge, the default's does not
+    st = next(s for s in rep["scenes"] if s["name"].startswith("steps"))
+    assert rep["edge_and_shadow"]["shadow"][0]["shadow_iou"] > 0.6
+    real, fit, dflt = (st[k]["edge_profile"]["invalid"][:2] for k in ("real", "fitted", "default"))
+    err = lambda a: sum(abs(x - y) for x, y in zip(a, real))
+    assert err(fit) < 0.05 and err(dflt) > 2 * err(fit), (real, fit, dflt)
+    assert st["real"]["causes"]["shadow"] > 0.01 and st["real"]["causes"]["edge"] > 0.005
+    for png in ("scene0_depth_and_masks.png", "validity_and_noise.png", "edge_profile.png", "invalid_causes.png"):
         assert (fitted / "out" / png).stat().st_size > 5000
 
 
@@ -109,6 +136,12 @@ def test_real_wfov_frames_end_to_end(tmp_path):
     assert 0.2 < real["valid_fraction"] < 0.6
     assert 50 < real["threshold_ir"] < 250 and 0.05 < real["validity_spread"] < 1.0
     assert "saturation_lower_bound" in real
+    # the board frames hold no shadow and no edge drop: those parameters are named as not identifiable
+    why = rep["not_identifiable"]
+    assert {"edge_gap_m", "edge_distance_exponent", "emitter_baseline_m", "IR reflectivity curve"} <= set(why)
+    assert "not identifiable" in why["emitter_baseline_m"] and "not identifiable" in why["edge_gap_m"]
+    assert set(real["causes"]) == {"shadow", "edge", "low_ir", "saturated", "other"}
+    assert (tmp_path / "o" / "edge_profile.png").stat().st_size > 5000
     params = yaml.safe_load((tmp_path / "o" / "params.yaml").read_text())["params"]
     create_sensor("azure_kinect_wfov_binned", **params)          # usable as is
     bad = synth("sensor-fit", DATA / "wfov_board", "--sensor", NAME, "--out", tmp_path / "x", check=False)

@@ -19,8 +19,14 @@ from the IR image (``S = IR / IR_COUNTS_PER_UNIT``). Statistics of the real fram
   by the model's shape ``(q / q_ref)^noise_exponent`` -> ``sigma_1m_mm``; the spatial
   autocorrelation of the residuals at 1..3 px fitted by ``exp(-l^2 / 4 c^2)`` -> ``noise_correlation_px``.
 
-The edge band, shadow and reflectivity-curve parameters are not fitted (kept at their defaults
-and reported as such). ``IR_COUNTS_PER_UNIT`` fixes the scale between IR counts and the model's
+Edge band (``edge_gap_m``, ``edge_distance_exponent``) and shadow (``emitter_baseline_m``):
+``fit_edges.py`` (maximum likelihood of the mixed-pixel drops against gap and distance; unlit row
+holes against the predicted shadow), read off the real frames directly (no filled twin value
+enters them). A parameter the frames cannot identify is
+kept at its default and named with the reason in report.json ``not_identifiable``. The
+reflectivity curve is not fitted (it is applied by the renderers, not the sensor model; see
+``REFLECTIVITY_NOTE``). Report extras: the edge profile and the invalid-pixel causes, real vs
+fitted vs default. ``IR_COUNTS_PER_UNIT`` fixes the scale between IR counts and the model's
 signal unit; it is set from the real WFOV frames of ``shared/data/azure_kinect`` (their 50 %
 validity point, ~120 counts, equals the default threshold 0.58) and is a parameter
 (``--ir-counts-per-unit``) for other devices or IR exports.
@@ -40,10 +46,17 @@ from synth.errors import SynthError
 from synth.sensors.azure_kinect import point_normals
 from synth.sensors.base import create_sensor
 from synth.sensors.calibration import load_calibration
+from synth.sensors.fit_edges import causes, edge_profile, geometry_fit, nearest_fill, scene_edges
 from synth.sensors.tof import simulate_tof
 
 IR_COUNTS_PER_UNIT = 207.0
 FITTED = ("sigma_1m_mm", "noise_correlation_px", "validity_threshold", "validity_spread", "saturation")
+GEOMETRY = ("edge_gap_m", "edge_distance_exponent", "emitter_baseline_m")
+REFLECTIVITY_NOTE = (
+    "not identifiable: the visible-albedo -> 850 nm curve (synth.scene.IR_FLOOR / IR_CEILING / IR_GAMMA) is applied by "
+    "the renderers, not by the sensor model, so params.yaml cannot carry it; from depth + IR alone a reflectivity "
+    "scale is the same as the IR scale (--ir-counts-per-unit), and its shape needs colour registered to the depth "
+    "camera under known light, which the captures do not give")
 
 
 # --- reading ---------------------------------------------------------------------------------------
@@ -300,22 +313,37 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
                 fitted[key] = float(np.median(vals))
     params = {k: round(v, 5) for k, v in fitted.items()}
     params["calibration_file"] = str(Path(scenes[0]["calibration"]).resolve())
-    try:
-        model = create_sensor(sensor_name, **params)
-    except SynthError as exc:
-        raise SynthError(f"sensor-fit: the fitted parameters are not valid ({exc})") from None
+    model = _make(sensor_name, params)
+    # edge band and shadow (fit_edges.py), read off the real frames directly
+    tp = model.tof
+    thr_ir, spread = tp.validity_threshold * counts, tp.validity_spread
+    sat_ir = tp.saturation * counts if "saturation" in fitted else None
+    geo = geometry_fit(model, [(sc["depth"], sc["ir"]) for sc in scenes], thr_ir, spread, sat_ir)
+    for k in GEOMETRY:
+        if k in geo:
+            fitted[k] = geo[k]
+            params[k] = round(geo[k], 6)
+    model = _make(sensor_name, params)
     # sim vs real: the same statistics of the fitted and the default model applied to each twin
     report = {"sensor": sensor_name, "captures": str(captures), "ir_counts_per_unit": counts,
-              "fitted": params, "not_fitted": sorted(set(FITTED) - set(fitted)) + [
-                  "edge_gap_m", "edge_distance_exponent", "emitter_baseline_m", "IR reflectivity curve"],
+              "fitted": params, "not_fitted": sorted(set(FITTED + GEOMETRY) - set(fitted)) + [
+                  "IR reflectivity curve"],
+              "not_identifiable": _why_not(geo, fitted), "edge_and_shadow": _json(geo),
               "scenes": []}
     sims = {}
     for sc, r in zip(scenes, real):
         entry = {"name": sc["name"], "real": r}
+        Zr = nearest_fill(base, sc["depth"])
+        em = scene_edges(base, Zr)
+        mask = base.geometry.mask
+        r["edge_profile"] = edge_profile(em, sc["depth"], mask)
+        r["causes"] = causes(base, sc["depth"], sc["ir"], Zr, thr_ir, sat_ir)
         for label, s in (("fitted", model), ("default", base)):
             Z, N, refl = twin(s, sc["depth"], sc["ir"], counts)
             D, I = model_frames(s, Z, N, refl, max(len(sc["depth"]), 2), seed, counts)
             entry[label] = scene_stats(D, I, s, counts)
+            entry[label]["edge_profile"] = edge_profile(em, D, mask)
+            entry[label]["causes"] = causes(s, D, I, Zr, thr_ir, sat_ir)
             sims[sc["name"], label] = D
         report["scenes"].append(entry)
     out.mkdir(parents=True, exist_ok=True)
@@ -323,7 +351,7 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
     tmp.write_text(yaml.safe_dump({"name": sensor_name, "params": params}, sort_keys=False))
     tmp.replace(out / "params.yaml")
     tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1, allow_nan=False, default=_nan))
+    tmp.write_text(json.dumps(_finite(report), indent=1, allow_nan=False, default=_nan))
     tmp.replace(out / "report.json")
     if plots:
         _plots(out, scenes, report, sims)
@@ -332,6 +360,41 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
 
 def _nan(x):
     return None
+
+
+def _finite(x):
+    """NaN / inf (a statistic without data) -> null in report.json."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def _make(sensor_name, params):
+    try:
+        return create_sensor(sensor_name, **params)
+    except SynthError as exc:
+        raise SynthError(f"sensor-fit: the fitted parameters are not valid ({exc})") from None
+
+
+def _json(geo: dict) -> dict:
+    return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in geo.items()}
+
+
+def _why_not(geo: dict, fitted: dict) -> dict:
+    why = {"IR reflectivity curve": REFLECTIVITY_NOTE}
+    for k in ("edge_gap_m", "edge_distance_exponent"):
+        if k not in fitted:
+            why[k] = geo.get("edge_note", "no edge pixels")
+    if "emitter_baseline_m" not in fitted:
+        notes = [s.get("shadow_note") for s in geo.get("shadow", []) if s.get("shadow_note")]
+        why["emitter_baseline_m"] = notes[0] if notes else "no scene shows a shadow"
+    return why
 
 
 def _plots(out: Path, scenes, report, sims) -> None:
@@ -371,6 +434,35 @@ def _plots(out: Path, scenes, report, sims) -> None:
     ax[1].legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(out / "validity_and_noise.png", dpi=90)
+    plt.close(fig)
+    # edge profiles: invalid share against the distance to a depth edge
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for entry in report["scenes"]:
+        for label, st in (("real", "-o"), ("fitted", "--s"), ("default", ":^")):
+            ep = entry[label]["edge_profile"]
+            ax.plot(ep["distance_px"], ep["invalid"], st, label=f"{entry['name']} {label}")
+    ax.set_xlabel("distance to the nearest depth edge (px)")
+    ax.set_ylabel("invalid share")
+    ax.set_title("edge profile (real / fitted / default)")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "edge_profile.png", dpi=90)
+    plt.close(fig)
+    # invalid-pixel causes, read off the frames the same way for all three
+    keys = ("shadow", "edge", "low_ir", "saturated", "other")
+    n = len(report["scenes"])
+    fig, ax = plt.subplots(1, n, figsize=(5 * n, 4), squeeze=False)
+    for a, entry in zip(ax[0], report["scenes"]):
+        x = np.arange(len(keys))
+        for j, label in enumerate(("real", "fitted", "default")):
+            c = entry[label]["causes"]
+            a.bar(x + (j - 1) * 0.27, [100 * c[k] for k in keys], 0.27, label=label)
+        a.set_xticks(x, keys)
+        a.set_ylabel("% of illuminated pixels")
+        a.set_title(f"invalid-pixel causes: {entry['name']}", fontsize=8)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "invalid_causes.png", dpi=90)
     plt.close(fig)
 
 
