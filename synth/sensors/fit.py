@@ -249,18 +249,7 @@ def _binned(d, s, n=8):
 def twin(sensor, depth: np.ndarray, ir: np.ndarray, counts: float):
     """Clean Z (m), normals and reflectivity of the scene from the real frames."""
     g = sensor.geometry
-    med = np.median(np.where(depth > 0, depth, np.nan), axis=0) if len(depth) > 1 else \
-        np.where(depth[0] > 0, depth[0], np.nan).astype(float)
-    have = np.isfinite(med)
-    Z = np.where(have, med, 0).astype(np.float32) / 1000.0
-    if (~have & g.mask).any() and have.any():               # fill holes from the nearest valid depth
-        _, lab = cv2.distanceTransformWithLabels((~have).astype(np.uint8), cv2.DIST_L2, 5,
-                                                 labelType=cv2.DIST_LABEL_PIXEL)
-        idx = np.zeros(lab.max() + 1, np.int64)
-        ys, xs = np.nonzero(have)
-        idx[lab[ys, xs]] = ys * Z.shape[1] + xs
-        Z = Z.ravel()[idx[lab]].reshape(Z.shape)
-    Z = np.where(g.mask, Z, 0).astype(np.float32)
+    Z = nearest_fill(sensor, depth, every_frame=True)       # median real depth, holes filled (fit_edges.py)
     n = point_normals(g.rays * Z[..., None])
     n[Z <= 0] = 0
     n[~np.isfinite(n)] = 0

@@ -38,19 +38,23 @@ _K2H = np.array([[1.0, -2.0, 1.0]], np.float32)
 _NB = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1))
 
 
-def _median_depth(depth: np.ndarray) -> np.ndarray:
+def _median_depth(depth: np.ndarray, every_frame: bool = False) -> np.ndarray:
+    """Per-pixel median of the valid depths (mm; NaN where none is valid, or, with every_frame,
+    where any frame is invalid)."""
     import warnings
+    if len(depth) == 1:
+        return np.where(depth[0] > 0, depth[0], np.nan).astype(float)
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(np.where(depth > 0, depth, np.nan), axis=0) if len(depth) > 1 else \
-            np.where(depth[0] > 0, depth[0], np.nan).astype(float)
+        med = (np.median if every_frame else np.nanmedian)(np.where(depth > 0, depth, np.nan), axis=0)
     return med
 
 
-def nearest_fill(sensor, depth: np.ndarray) -> np.ndarray:
-    """Z (m) of the scene: the median valid depth, holes filled from the nearest valid pixel (as the twin)."""
+def nearest_fill(sensor, depth: np.ndarray, every_frame: bool = False) -> np.ndarray:
+    """Z (m) of the scene: the median valid depth, holes filled from the nearest valid pixel
+    (the twin: ``every_frame``, a pixel invalid in any frame counts as a hole)."""
     g = sensor.geometry
-    med = _median_depth(depth)
+    med = _median_depth(depth, every_frame)
     have = np.isfinite(med)
     Z = np.where(have, med, 0).astype(np.float32) / 1000.0
     if (~have & g.mask).any() and have.any():
