@@ -92,13 +92,15 @@ def dataset_contact_sheet(root: Path, out: Path, frames: list[tuple[str, int]] |
         frames = sorted((p.parent.parent.name, int(p.name[:5])) for p in d.glob("*/data/[0-9]*_meta.json"))
     if not frames:
         return
+    _write_sheet(dataset_tiles(r, frames, n, tile_w), Path(out), cols)
+
+
+def dataset_tiles(reader, frames: list[tuple[str, int]], n: int, tile_w: int) -> list[np.ndarray]:
+    """Tiles of ``n`` frames spread evenly over ``frames`` ((scene, frame) pairs of ``reader``'s set)."""
     idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int)
     tiles = []
     for i in idx:
         sc, f = frames[i]
-        dd = Path(root) / "data" / sc / "data"
-        rgb = cv2.imread(str(dd / f"{f:05d}_color.jpg"), cv2.IMREAD_COLOR)[:, :, ::-1]
-        depth = cv2.imread(str(dd / f"{f:05d}_depth.png"), cv2.IMREAD_UNCHANGED)
-        label = cv2.imread(str(dd / f"{f:05d}_label.png"), cv2.IMREAD_UNCHANGED)
-        tiles.append(_tile(rgb, label, depth, r.frame_meta(sc, f), f"{sc} {f}", tile_w))
-    _write_sheet(tiles, Path(out), cols)
+        fr = reader.read(sc, f)
+        tiles.append(_tile(fr["color"], fr["label"], fr["depth"], reader.frame_meta(sc, f), f"{sc} {f}", tile_w))
+    return tiles

@@ -149,7 +149,7 @@ def overview_sheet(out: Path, entries: list[dict], path: Path, per_row: int = 4,
     import numpy as np
     from synth.dataset.io import atomic_write_bytes
     from synth.dataset.layout import DTTDReader
-    from synth.preview import _tile
+    from synth.preview import dataset_tiles
     rows = []
     for e in entries:
         folder = out / e["folder"]
@@ -159,12 +159,7 @@ def overview_sheet(out: Path, entries: list[dict], path: Path, per_row: int = 4,
         frames = [(sc, f) for sc in r.scenes() for f in r.frames(sc)]
         if not frames:
             continue
-        idx = np.linspace(0, len(frames) - 1, min(per_row, len(frames))).round().astype(int)
-        tiles = []
-        for i in idx:
-            sc, f = frames[i]
-            fr = r.read(sc, f)
-            tiles.append(_tile(fr["color"], fr["label"], fr["depth"], r.frame_meta(sc, f), f"{sc} {f}", tile_w))
+        tiles = dataset_tiles(r, frames, per_row, tile_w)
         h = tiles[0].shape[0]
         tiles = [t if t.shape[0] == h else cv2.resize(t, (tile_w, h)) for t in tiles]
         while len(tiles) < per_row:
