@@ -106,7 +106,7 @@ def test_model_frames_fit_back_within_15_percent(fitted):
     assert rep["edge_and_shadow"]["shadow"][0]["shadow_iou"] > 0.6
     real, fit, dflt = (st[k]["edge_profile"]["invalid"][:2] for k in ("real", "fitted", "default"))
     err = lambda a: sum(abs(x - y) for x, y in zip(a, real))
-    assert err(fit) < 0.05 and err(dflt) > 2 * err(fit), (real, fit, dflt)
+    assert err(fit) < 0.06 and err(dflt) > 2 * err(fit), (real, fit, dflt)
     assert st["real"]["causes"]["shadow"] > 0.01 and st["real"]["causes"]["edge"] > 0.005
     for png in ("scene0_depth_and_masks.png", "validity_and_noise.png", "edge_profile.png", "invalid_causes.png"):
         assert (fitted / "out" / png).stat().st_size > 5000

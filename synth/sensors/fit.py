@@ -46,7 +46,7 @@ from synth.errors import SynthError
 from synth.sensors.azure_kinect import point_normals
 from synth.sensors.base import create_sensor
 from synth.sensors.calibration import load_calibration
-from synth.sensors.fit_edges import causes, edge_profile, geometry_fit, nearest_fill, scene_edges
+from synth.sensors.fit_edges import causes, edge_profile, geometry_fit, nearest_fill, scene_edges, unshadow
 from synth.sensors.tof import simulate_tof
 
 IR_COUNTS_PER_UNIT = 207.0
@@ -247,9 +247,12 @@ def _binned(d, s, n=8):
 
 # --- the twin ----------------------------------------------------------------------------------------
 def twin(sensor, depth: np.ndarray, ir: np.ndarray, counts: float):
-    """Clean Z (m), normals and reflectivity of the scene from the real frames."""
+    """Clean Z (m), normals and reflectivity of the scene from the real frames (unlit pixels: the
+    background's depth and the signal of the lit surface beyond them, fit_edges.unshadow)."""
     g = sensor.geometry
     Z = nearest_fill(sensor, depth, every_frame=True)       # median real depth, holes filled (fit_edges.py)
+    S = ir.mean(axis=0) / counts
+    Z, S = unshadow(sensor, depth, ir, Z, S, sensor.tof.validity_threshold * counts, counts)
     n = point_normals(g.rays * Z[..., None])
     n[Z <= 0] = 0
     n[~np.isfinite(n)] = 0
@@ -257,7 +260,6 @@ def twin(sensor, depth: np.ndarray, ir: np.ndarray, counts: float):
     cosi = np.abs(np.sum(n * g.unit, -1))
     iz = np.where(Z > 0, 1.0 / np.maximum(Z, 1e-6), 0)
     sgeom = tp.gain * g.cos_ray ** 2 * g.cos_ray ** tp.vignetting
-    S = ir.mean(axis=0) / counts
     refl = S / np.maximum(np.maximum(cosi, 0.05) * iz * iz * sgeom, 1e-9)
     return Z, n.astype(np.float32), np.where(Z > 0, refl, 0).astype(np.float32)
 

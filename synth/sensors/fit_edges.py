@@ -176,12 +176,19 @@ def shadow_observation(sensor, depth, ir, thr_ir: float):
         step = np.abs(zl - zr) > 0.02                   # a depth step across the hole, surfaces on both sides
     eligible = hole & step & (np.nan_to_num(ib) > 4 * thr_ir)
     unlit = eligible & (irm < 0.25 * np.nan_to_num(ib))
-    return Zb, unlit, eligible
+    return Zb, unlit, eligible, np.nan_to_num(ib)
+
+
+def unshadow(sensor, depth, ir, Z, S, thr_ir: float, counts: float):
+    """The twin without the real shadow: unlit pixels get the background's depth and the signal
+    of the lit surface beyond them (the model casts its own shadow on the twin)."""
+    Zb, unlit, _, ib = shadow_observation(sensor, depth, ir, thr_ir)
+    return np.where(unlit, Zb, Z).astype(np.float32), np.where(unlit, ib / counts, S)
 
 
 def fit_shadow(sensor, depth, ir, thr_ir: float, b_max: float = 0.1) -> dict:
     g = sensor.geometry
-    Zb, unlit, eligible = shadow_observation(sensor, depth, ir, thr_ir)
+    Zb, unlit, eligible, _ = shadow_observation(sensor, depth, ir, thr_ir)
     iz = np.where(Zb > 0, 1.0 / np.maximum(Zb, 1e-6), 0).astype(np.float32)
     n_obs = int(unlit.sum())
     out = {"unlit_pixels": n_obs}
@@ -241,7 +248,7 @@ def causes(sensor, depth, ir, Z, thr_ir: float, sat_ir: float | None) -> dict:
     low IR, bright (saturated), other."""
     g = sensor.geometry
     mask = g.mask
-    _, unlit, _ = shadow_observation(sensor, depth, ir, thr_ir)
+    _, unlit, _, _ = shadow_observation(sensor, depth, ir, thr_ir)
     near = cv2.dilate(scene_edges(sensor, Z).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     out = {k: 0.0 for k in ("shadow", "edge", "low_ir", "saturated", "other")}
     n = mask.sum() * len(depth)
