@@ -460,8 +460,10 @@ def _plots(out: Path, scenes, report, sims) -> None:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "sensor-fit", help="fit a ToF sensor model's parameters to real frames of static scenes",
-        description="Fit noise scale and correlation, validity threshold and spread and saturation to real "
-                    "depth + IR frames; write DIR/params.yaml (sensor: {name, params_file}), report.json and PNGs.")
+        description="Fit noise scale and correlation, validity threshold and spread, saturation, the edge band "
+                    "(edge_gap_m, edge_distance_exponent) and the emitter baseline to real depth + IR frames; write "
+                    "DIR/params.yaml (sensor: {name, params_file}), report.json (with the parameters the frames "
+                    "cannot identify and why) and PNGs.")
     p.add_argument("captures", help="folder of scenes: *depth*.png (uint16 mm), *ir*.png, calibration JSON")
     p.add_argument("--sensor", required=True, help="sensor model (the depth mode of the captures)")
     p.add_argument("--out", required=True, metavar="DIR")
