@@ -126,11 +126,52 @@ def run_fingerprint(spec, name: str, library, sampler) -> dict:
 
 # --- planning --------------------------------------------------------------------------------
 
-def plan_frames(spec, frames: int | None) -> list[tuple[int, int]]:
+class FramePlan:
+    """The frames a run covers, in order: the first ``n`` of the set, (scene, frame) by
+    arithmetic - a sequence (``len``, indexing, iteration) that is never built as a list, so a
+    plan of a million frames costs no more memory than one of two."""
+
+    def __init__(self, frames_per_scene: int, n: int):
+        self.F, self.n = frames_per_scene, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, g: int) -> tuple[int, int]:
+        if g < 0:
+            g += self.n
+        if not 0 <= g < self.n:
+            raise IndexError(g)
+        return g // self.F, g % self.F
+
+    def __iter__(self):
+        return (divmod(g, self.F) for g in range(self.n))
+
+
+def plan_frames(spec, frames: int | None) -> FramePlan:
     F = spec.dataset.frames_per_scene
     total = spec.dataset.scenes * F
     n = total if frames is None else min(frames, total)
-    return [(g // F, g % F) for g in range(n)]
+    return FramePlan(F, n)
+
+
+def complete_in_plan(root: str | Path, spec, plan: FramePlan) -> int:
+    """How many frames of ``plan`` are complete on disk: one pass over the scene folders that
+    exist (cost scales with what is on disk, not with the plan)."""
+    from synth.pipeline import scene_index
+    data = Path(root) / "data"
+    if not data.is_dir():
+        return 0
+    n = 0
+    for d in data.iterdir():
+        s = scene_index(spec, d.name) if d.is_dir() else None
+        if s is None or s * plan.F >= plan.n:
+            continue
+        for p in (d / "data").glob("[0-9][0-9][0-9][0-9][0-9]_meta.json"):
+            f = int(p.name[:5])
+            if f < plan.F and s * plan.F + f < plan.n:
+                n += 1
+    return n
 
 
 def default_batch(spec, todo: int, workers: int) -> int:
@@ -140,14 +181,19 @@ def default_batch(spec, todo: int, workers: int) -> int:
     return max(1, min(spec.dataset.frames_per_scene, per_worker, 32))
 
 
-def plan_tasks(todo: list[tuple[int, int]], batch: int) -> list[tuple[int, list[int]]]:
-    tasks: list[tuple[int, list[int]]] = []
+def plan_tasks(todo, batch: int):
+    """Tasks (scene, frames) of up to ``batch`` consecutive frames of one scene, yielded as the
+    (lazy) ``todo`` of (scene, frame) is consumed."""
+    cur: tuple[int, list[int]] | None = None
     for s, f in todo:
-        if tasks and tasks[-1][0] == s and len(tasks[-1][1]) < batch:
-            tasks[-1][1].append(f)
+        if cur is not None and cur[0] == s and len(cur[1]) < batch:
+            cur[1].append(f)
         else:
-            tasks.append((s, [f]))
-    return tasks
+            if cur is not None:
+                yield cur
+            cur = (s, [f])
+    if cur is not None:
+        yield cur
 
 
 # --- finalising from disk --------------------------------------------------------------------
@@ -233,16 +279,19 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
         writer.write_camera(camera_name(spec), cam.K, list(cam.distortion))
 
         planned = plan_frames(spec, frames)
-        todo = [t for t in planned if not writer.is_complete(scene_name(spec, t[0]), t[1])]
-        summary = RunSummary(skipped=len(planned) - len(todo), out=out, executor=executor)
+        skipped = complete_in_plan(out, spec, planned)
+        # The frames left, lazily: a fresh folder needs no look at the disk per frame.
+        todo = (t for t in planned if not (skipped and writer.is_complete(scene_name(spec, t[0]), t[1])))
+        summary = RunSummary(skipped=skipped, out=out, executor=executor)
         ledger = Ledger.open(out)
         try:
             ledger.set_meta(fingerprint=json.dumps(fingerprint, sort_keys=True), spec=name, out=str(out.resolve()))
             run = ledger.start_run(executor, address, HOST, os.getpid(), len(planned), summary.skipped)
             state, status = "interrupted", 130
             try:
-                _dispatch(spec, name, out, ex, ledger, run, todo, workers, batch, max_attempts, backoff_s,
-                          recycle_frames, memory_limit_mb, progress, summary, len(planned))
+                _dispatch(spec, name, out, ex, ledger, run, todo, len(planned) - skipped, workers, batch,
+                          max_attempts, backoff_s, recycle_frames, memory_limit_mb, progress, summary,
+                          len(planned))
                 state, status = ("done", 0) if summary.ok else ("failed", 1)
             except SynthError:
                 state, status = "interrupted", 2
@@ -264,8 +313,12 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
     return summary
 
 
-def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, workers, batch, max_attempts, backoff_s,
-              recycle_frames, memory_limit_mb, progress, summary: RunSummary, total: int) -> None:
+# Tasks enter the ledger in chunks of this many as the queue runs low (never the whole plan).
+TASK_CHUNK = 256
+
+
+def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, workers, batch, max_attempts,
+              backoff_s, recycle_frames, memory_limit_mb, progress, summary: RunSummary, total: int) -> None:
     from synth.dataset.layout import DTTDWriter
     from synth.pipeline import scene_name
     writer = DTTDWriter(out)
@@ -283,17 +336,39 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, workers, batc
         progress(Progress(total, summary.skipped + summary.written, summary.skipped, summary.written, failed,
                           n_quarantined, n_workers, el, rate, left / rate if rate > 0 else None))
 
-    if not todo:
+    if n_todo <= 0:
         report(0, 0)
         summary.seconds = 0.0
         return
     cfg = WorkerConfig(json.dumps(spec.model_dump(mode="json")), name, str(out),
                        faults=parse_faults(os.environ.get(FAULT_ENV)))
-    want = max(1, min(workers or os.cpu_count() or 1, len(todo)))
-    b = batch or default_batch(spec, len(todo), want)
-    rows = ledger.add_tasks(run, [(s, scene_name(spec, s), fs) for s, fs in plan_tasks(todo, b)])
-    tasks = {t.id: t for t in rows}
-    queue: deque[TaskRow] = deque(rows)
+    want = max(1, min(workers or os.cpu_count() or 1, n_todo))
+    b = batch or default_batch(spec, n_todo, want)
+    pending = plan_tasks(todo, b)        # lazy: tasks are made and recorded as the queue needs them
+    tasks: dict[int, TaskRow] = {}       # tasks in the queue, in flight or waiting for a retry
+    queue: deque[TaskRow] = deque()
+
+    def refill() -> bool:
+        """Top the queue up from the plan; False once the plan is used up."""
+        nonlocal pending
+        if pending is None:
+            return False
+        if len(queue) >= 2 * want:
+            return True
+        chunk = []
+        for s, fs in pending:
+            chunk.append((s, scene_name(spec, s), fs))
+            if len(chunk) >= TASK_CHUNK:
+                break
+        if chunk:
+            rows = ledger.add_tasks(run, chunk)
+            tasks.update((t.id, t) for t in rows)
+            queue.extend(rows)
+        if len(chunk) < TASK_CHUNK:
+            pending = None
+        return bool(chunk) or pending is not None
+
+    refill()
     retry: list[tuple[float, TaskRow]] = []
     idle: list[str] = []
     up: dict[str, Event] = {}
@@ -303,7 +378,8 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, workers, batc
         ledger.set_run_workers(run, n)
         summary.workers = n
         report(0, 0)
-        while queue or retry or in_flight:
+        while queue or retry or in_flight or refill():
+            refill()
             now = time.time()
             for item in [r for r in retry if r[0] <= now]:
                 retry.remove(item)
@@ -332,6 +408,7 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, workers, batc
                     res = ev.result
                     ledger.frames_written(run, task.id, ev.worker, res.host, res.frames)
                     ledger.task_done(task, len(res.frames), ev.worker, res.rss_mb)
+                    tasks.pop(task.id, None)
                     summary.written += len(res.frames)
                     for t in res.timings:
                         for k, v in t.items():
@@ -362,9 +439,11 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, workers, batc
                     ledger.task_pending(task, [f for f in task.frames if f not in done_f])
                 if not task.frames:
                     ledger.task_done(task, len(kept), ev.worker, None)
+                    tasks.pop(task.id, None)
                     continue
                 if task.attempts >= max_attempts:
                     ledger.task_failed(task, ev.error, True, 0)
+                    tasks.pop(task.id, None)
                     n_quarantined += 1
                 else:
                     at = time.time() + backoff_s * 2 ** (task.attempts - 1)

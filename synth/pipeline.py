@@ -61,7 +61,9 @@ def scene_index(spec: Spec, folder: str) -> int | None:
     """The scene number of a scene folder named by :func:`scene_name` (None for any other name)."""
     prefix = scene_name(spec, 0)[:-5]
     tail = folder[len(prefix):]
-    return int(tail) if folder.startswith(prefix) and len(tail) == 5 and tail.isdigit() else None
+    # five digits, more from scene 100000 on (``{s:05d}``), never a padded longer number
+    ok = folder.startswith(prefix) and tail.isdigit() and (len(tail) == 5 or (len(tail) > 5 and tail[0] != "0"))
+    return int(tail) if ok else None
 
 
 def is_test_scene(spec: Spec, s: int) -> bool:

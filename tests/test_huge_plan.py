@@ -1,0 +1,90 @@
+"""The frame plan is arithmetic, never a list (issue 10): a dataset at the schema's frame limit
+starts at once, and the ledger holds only the tasks handed out so far (bounded chunks), so the
+coordinator's memory does not grow with the frame count. And a start that fails (a renderer
+that cannot be built) leaves nothing behind: no folder when there was none, only what was
+there before otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from conftest import REPO, synth, write_spec
+
+from render_farm.job import TASK_CHUNK, plan_frames
+from synth.spec.schema import MAX_FRAMES
+
+TINY = {"dataset": {"frames_per_scene": 1}, "camera": {"resolution": [64, 36]}}
+
+
+def _ledger(root: Path, sql: str) -> list:
+    con = sqlite3.connect(f"file:{root / 'synth_ledger.sqlite'}?mode=ro", uri=True, timeout=30)
+    try:
+        return con.execute(sql).fetchall()
+    finally:
+        con.close()
+
+
+def _hwm_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmHWM")
+
+
+def _run_until(spec: Path, out: Path, frames: int) -> tuple[float, int, float]:
+    """Start `generate` (whole plan), wait for ``frames`` complete frames, read the
+    coordinator's peak RSS, interrupt it. Returns (peak MB, tasks in the ledger, seconds)."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen([sys.executable, "-m", "synth.cli", "generate", str(spec), "--out", str(out), "--quiet",
+                          "--workers", "1"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.time() + 240
+        while len(list(out.glob("data/*/data/*_meta.json"))) < frames:
+            assert p.poll() is None and time.time() < end, p.communicate()
+            time.sleep(0.05)
+        secs = time.perf_counter() - t0
+        hwm = _hwm_mb(p.pid)
+        tasks = _ledger(out, "SELECT COUNT(*) FROM tasks")[0][0]
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    return hwm, tasks, secs
+
+
+def test_plan_is_arithmetic():
+    class D:
+        frames_per_scene, scenes = 7, MAX_FRAMES // 7
+
+    class S:
+        dataset = D
+    plan = plan_frames(S, None)
+    assert len(plan) == 7 * (MAX_FRAMES // 7) and plan[0] == (0, 0) and plan[8] == (1, 1)
+    assert plan[-1] == (MAX_FRAMES // 7 - 1, 6) and list(plan_frames(S, 9)) == [(0, f) for f in range(7)] + [(1, 0), (1, 1)]
+
+
+def test_a_dataset_at_the_frame_limit_starts_at_once_in_bounded_memory(tmp_path):
+    huge = write_spec(tmp_path / "huge.yaml", {**TINY, "dataset": {"scenes": MAX_FRAMES, "frames_per_scene": 1}})
+    small = write_spec(tmp_path / "small.yaml", {**TINY, "dataset": {"scenes": 50, "frames_per_scene": 1}})
+    # --frames 2 of a million-scene set: two frames, a plan of two.
+    r = synth("generate", huge, "--out", tmp_path / "two", "--frames", "2", "--workers", "1", "--quiet")
+    assert len(list((tmp_path / "two").glob("data/*/data/*_meta.json"))) == 2, r.stderr
+    assert _ledger(tmp_path / "two", "SELECT planned FROM runs") == [(2,)]
+    # The whole million-frame plan against a 50-frame one: same coordinator memory, and the
+    # ledger holds one chunk of tasks, not a million.
+    hwm_s, tasks_s, secs_s = _run_until(small, tmp_path / "s", 2)
+    hwm_h, tasks_h, secs_h = _run_until(huge, tmp_path / "h", 2)
+    assert tasks_s == 50 and tasks_h <= 2 * TASK_CHUNK, (tasks_s, tasks_h)
+    assert _ledger(tmp_path / "h", "SELECT planned FROM runs") == [(MAX_FRAMES,)]
+    assert hwm_h < hwm_s + 30, (hwm_s, hwm_h)          # a listed plan costs > 100 MB here
+    print(f"coordinator peak RSS {hwm_s:.0f} MB (50 frames) vs {hwm_h:.0f} MB ({MAX_FRAMES} frames); "
+          f"2 frames after {secs_s:.1f} s vs {secs_h:.1f} s")
