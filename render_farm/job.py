@@ -21,6 +21,7 @@ import os
 import socket
 import time
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -268,7 +269,8 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
     ex = create_executor(executor, address)      # an unknown executor is refused before writing too
     writer = DTTDWriter(out)
     fingerprint = run_fingerprint(spec, name, library, sampler)
-    with writer.lock():
+    before = _start_snapshot(out)                # taken before the lock creates the folder
+    with writer.lock(), _undone_if_start_fails(writer, out, before):
         writer.claim(fingerprint)
         writer.remove_stale_temporaries()       # only those whose writer is gone
         write_object_table(writer, {a.id: a.name for a in library})   # classes.txt + objects/objectids.csv
@@ -315,6 +317,47 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
 
 # Tasks enter the ledger in chunks of this many as the queue runs low (never the whole plan).
 TASK_CHUNK = 256
+
+
+def _start_snapshot(out: Path) -> tuple[Path | None, set[str]]:
+    """(the topmost folder of ``out``'s path that does not exist yet, or None; the names in
+    ``out`` when it exists)."""
+    p, top = out.absolute(), None
+    while not p.exists() and p != p.parent:
+        p, top = p.parent, p
+    return top, (set(os.listdir(out)) if top is None and out.is_dir() else set())
+
+
+@contextmanager
+def _undone_if_start_fails(writer, out: Path, snapshot: tuple[Path | None, set[str]]):
+    """A start that fails (a renderer that cannot be built, a worker that dies starting, a full
+    disk before the first frame) leaves the folder as it was: no folder when there was none,
+    only what was there before otherwise. A folder holding any complete frame is kept whole.
+    Entered holding the folder's lock; ``snapshot``: :func:`_start_snapshot` before it."""
+    created, before = snapshot
+    try:
+        yield
+    except Exception:
+        if not writer.has_frames():
+            _undo_start(out, created, before)
+        raise
+
+
+def _undo_start(out: Path, created: Path | None, before: set[str]) -> None:
+    """Remove what a failed start wrote (best effort: the run's own error is what gets reported)."""
+    import shutil
+    try:
+        if created is not None:
+            shutil.rmtree(created, ignore_errors=True)
+            return
+        for name in set(os.listdir(out)) - before:
+            p = out / name
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, workers, batch, max_attempts,

@@ -88,3 +88,38 @@ def test_a_dataset_at_the_frame_limit_starts_at_once_in_bounded_memory(tmp_path)
     assert hwm_h < hwm_s + 30, (hwm_s, hwm_h)          # a listed plan costs > 100 MB here
     print(f"coordinator peak RSS {hwm_s:.0f} MB (50 frames) vs {hwm_h:.0f} MB ({MAX_FRAMES} frames); "
           f"2 frames after {secs_s:.1f} s vs {secs_h:.1f} s")
+
+
+# glvnd finds no EGL vendor: the raster backend cannot create its context in the worker (a real
+# failed start; validation in the coordinator does not need a GL context and passes).
+NO_EGL = {"__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/egl_vendor.json"}
+
+
+def _listing(root: Path) -> dict[str, bytes | None]:
+    return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None) for p in sorted(root.rglob("*"))}
+
+
+def test_a_failed_renderer_start_leaves_nothing_behind(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml", TINY)
+    # a folder that did not exist (nor its parent): none afterwards
+    out = tmp_path / "new" / "out"
+    r = synth("generate", spec, "--out", out, "--workers", "1", "--quiet", check=False, env=NO_EGL)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "failed to start in a worker" in lines[0], r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "new").exists()
+    # an empty folder that existed: still there, still empty; the corrected run then uses it
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = synth("generate", spec, "--out", empty, "--workers", "1", "--quiet", check=False, env=NO_EGL)
+    assert r.returncode == 2 and list(empty.iterdir()) == [], r.stderr
+    synth("generate", spec, "--out", empty, "--workers", "1", "--quiet")
+    assert len(list(empty.glob("data/*/data/*_meta.json"))) == 2      # SMALL: 2 scenes x 1 frame
+    # a folder holding frames is kept whole by a failed start (resume with more frames)
+    more = write_spec(tmp_path / "more.yaml", {**TINY, "dataset": {"scenes": 2, "frames_per_scene": 1}})
+    done = tmp_path / "done"
+    synth("generate", more, "--out", done, "--frames", "1", "--workers", "1", "--quiet")
+    frames_before = {k: v for k, v in _listing(done).items() if k.startswith("data/") and v is not None}
+    r = synth("generate", more, "--out", done, "--workers", "1", "--quiet", check=False, env=NO_EGL)
+    assert r.returncode == 2, r.stderr
+    after = _listing(done)
+    assert all(after.get(k) == v for k, v in frames_before.items()) and (done / "synth_run.json").is_file()
