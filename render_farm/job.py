@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import operator
 import os
 import socket
 import time
@@ -139,6 +140,7 @@ class FramePlan:
         return self.n
 
     def __getitem__(self, g: int) -> tuple[int, int]:
+        g = operator.index(g)            # numpy integers too (the contact sheet indexes with them)
         if g < 0:
             g += self.n
         if not 0 <= g < self.n:

@@ -2,7 +2,7 @@
 starts at once, and the ledger holds only the tasks handed out so far (bounded chunks), so the
 coordinator's memory does not grow with the frame count. And a start that fails (a renderer
 that cannot be built) leaves nothing behind: no folder when there was none, only what was
-there before otherwise.
+there before otherwise. And a full disk is reported at the write that failed first.
 """
 
 from __future__ import annotations
@@ -123,3 +123,22 @@ def test_a_failed_renderer_start_leaves_nothing_behind(tmp_path):
     assert r.returncode == 2, r.stderr
     after = _listing(done)
     assert all(after.get(k) == v for k, v in frames_before.items()) and (done / "synth_run.json").is_file()
+
+
+def test_a_full_disk_names_the_frame_not_the_lists_written_after_it(tmp_path):
+    """The disk fills at frame 1 (SYNTH_INJECT_DISK_FULL: writes of these names fail with
+    ENOSPC); finalising then fails writing the lists too. The one line names the frame's file -
+    the first failure - not train_data_list.txt; the frame before it is kept and a rerun
+    with space resumes to the full set."""
+    spec = write_spec(tmp_path / "s.yaml", {**TINY, "dataset": {"scenes": 1, "frames_per_scene": 3}})
+    out = tmp_path / "out"
+    r = synth("generate", spec, "--out", out, "--workers", "1", "--quiet", check=False,
+              env={"SYNTH_INJECT_DISK_FULL": "00001_depth.png,*_data_list.txt"})
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "00001_depth.png: no space left on device" in lines[0] and "data_list" not in lines[0], lines
+    assert [p.name for p in out.glob("data/*/data/*_meta.json")] == ["00000_meta.json"]
+    assert not list(out.rglob(".*.tmp*"))                    # no temporary left behind
+    synth("generate", spec, "--out", out, "--workers", "1", "--quiet")
+    assert len((out / "train_data_list.txt").read_text().splitlines()) == 3
+    synth("check", out)

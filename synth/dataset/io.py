@@ -76,10 +76,25 @@ def temporary_owner_alive(path: Path, live: set[tuple[str, int]] = frozenset()) 
         return False
 
 
+# Test hook (like render_farm's SYNTH_INJECT_FAULT): comma-separated file-name patterns
+# (fnmatch) whose atomic writes fail as on a full disk (ENOSPC), in every process of a run.
+DISK_FULL_ENV = "SYNTH_INJECT_DISK_FULL"
+
+
+def _injected_disk_full(path: Path) -> bool:
+    pats = os.environ.get(DISK_FULL_ENV)
+    if not pats:
+        return False
+    from fnmatch import fnmatch
+    return any(p and fnmatch(path.name, p) for p in pats.split(","))
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = _tmp(path)
     try:
         with open(tmp, "wb") as f:
+            if _injected_disk_full(path):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp))
             f.write(data)
         os.replace(tmp, path)
     except OSError as exc:

@@ -69,7 +69,7 @@ def within(*names, gt=None, ge=None, lt=None, le=None):
     return {f"_within_{'_'.join(names)}": field_validator(*names)(check)}
 
 
-MAX_FRAMES = 1_000_000       # frames in one dataset (the run plans every frame up front)
+MAX_FRAMES = 1_000_000       # frames in one dataset (the plan is arithmetic; this bounds lists and ledger)
 
 
 class Dataset(Strict):
