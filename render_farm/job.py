@@ -319,6 +319,8 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
 
 # Tasks enter the ledger in chunks of this many as the queue runs low (never the whole plan).
 TASK_CHUNK = 256
+# Stage timings (the summary's medians) are kept for this many most recent frames.
+STAGE_SAMPLES = 10_000
 
 
 def _start_snapshot(out: Path) -> tuple[Path | None, set[str]]:
@@ -368,7 +370,7 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, 
     from synth.pipeline import scene_name
     writer = DTTDWriter(out)
     t_start = time.perf_counter()
-    stage_times: dict[str, list[float]] = {}
+    stage_times: dict[str, deque[float]] = {}     # the last STAGE_SAMPLES frames' (bounded memory)
     summary._stage_times = stage_times
     n_quarantined = 0
 
@@ -457,7 +459,7 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, 
                     summary.written += len(res.frames)
                     for t in res.timings:
                         for k, v in t.items():
-                            stage_times.setdefault(k, []).append(v)
+                            stage_times.setdefault(k, deque(maxlen=STAGE_SAMPLES)).append(v)
                     if ev.retired:
                         ledger.worker_down(ev.worker, "retired", ev.retired)
                         up.pop(ev.worker, None)
