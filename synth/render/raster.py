@@ -43,7 +43,7 @@ void main() {
 """
 
 FRAG = """
-#version 330
+#version 400
 const float IR_FLOOR = %r, IR_CEILING = %r, IR_GAMMA = %r;
 uniform sampler2D tex;
 uniform bool use_tex;
@@ -65,8 +65,8 @@ layout(location = 1) out float f_depth;
 layout(location = 2) out uint f_id;
 layout(location = 3) out vec4 f_aux;    // normal (xyz) and IR reflectivity (w), when bound
 void main() {
-    vec3 albedo = use_tex ? texture(tex, v_uv).rgb : base_colour;
-    albedo = clamp(hue * albedo * value_scale, 0.0, 1.0);
+    vec3 tex_rgb = use_tex ? texture(tex, v_uv).rgb : base_colour;
+    vec3 albedo = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
     albedo = albedo * albedo;                      // sRGB -> linear (gamma 2)
     vec3 n = normalize(v_nrm);
     vec3 v = normalize(-v_pos);
@@ -83,12 +83,46 @@ void main() {
     f_col = vec4(sqrt(clamp(c * exposure, 0.0, 1.0)), 1.0);   // linear -> sRGB (gamma 2)
     f_depth = v_pos.z;
     f_id = obj_id;
-    // 850 nm: the material's value, else the compressed curve of the visible albedo (synth.scene.IR_FLOOR)
-    float refl = ir_reflectivity >= 0.0 ? ir_reflectivity
-                 : IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(albedo, vec3(0.3333)), IR_GAMMA);
+    // 850 nm: the material's value, else the compressed curve of the visible albedo (synth.scene.IR_FLOOR);
+    // 'precise' (no contraction into fused multiply-adds) makes it bit-identical to DEPTH_FRAG's
+    precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
+    a_ir = a_ir * a_ir;
+    precise float refl = ir_reflectivity >= 0.0 ? ir_reflectivity
+                         : IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(a_ir, vec3(0.3333)), IR_GAMMA);
     f_aux = vec4(n, refl);
 }
 """ % (IR_FLOOR, IR_CEILING, IR_GAMMA, MAX_LIGHTS, MAX_LIGHTS)
+
+DEPTH_FRAG = """
+#version 400
+// A sensor's depth-camera view: FRAG without the lighting and the colour target (Z, id and,
+// when bound, the normal and 850 nm reflectivity, computed by the same statements as in FRAG).
+const float IR_FLOOR = %r, IR_CEILING = %r, IR_GAMMA = %r;
+uniform sampler2D tex;
+uniform bool use_tex;
+uniform vec3 base_colour;
+uniform uint obj_id;
+uniform float value_scale;
+uniform mat3 hue;
+uniform float ir_reflectivity;
+in vec3 v_pos; in vec3 v_nrm; in vec2 v_uv;
+layout(location = 0) out float f_depth;
+layout(location = 1) out uint f_id;
+layout(location = 2) out vec4 f_aux;
+void main() {
+    vec3 tex_rgb = use_tex ? texture(tex, v_uv).rgb : base_colour;
+    vec3 n = normalize(v_nrm);
+    vec3 v = normalize(-v_pos);
+    if (dot(n, v) < 0.0) n = -n;
+    f_depth = v_pos.z;
+    f_id = obj_id;
+    precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
+    a_ir = a_ir * a_ir;
+    precise float refl = ir_reflectivity >= 0.0 ? ir_reflectivity
+                         : IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(a_ir, vec3(0.3333)), IR_GAMMA);
+    f_aux = vec4(n, refl);
+}
+""" % (IR_FLOOR, IR_CEILING, IR_GAMMA)
 
 ENV_VERT = """
 #version 330
@@ -152,6 +186,7 @@ class RasterRenderer:
         self.prog = ctx.program(vertex_shader=VERT, fragment_shader=FRAG)
         self.env_prog = ctx.program(vertex_shader=ENV_VERT, fragment_shader=ENV_FRAG)
         self.mask_prog = ctx.program(vertex_shader=VERT, fragment_shader=MASK_FRAG)
+        self.depth_prog = ctx.program(vertex_shader=VERT, fragment_shader=DEPTH_FRAG)
         tri = np.array([-1, -1, 3, -1, -1, 3], np.float32)
         self.env_vao = ctx.vertex_array(self.env_prog, [(ctx.buffer(tri.tobytes()), "2f", "in_xy")])
         quad = MeshData(
@@ -175,10 +210,11 @@ class RasterRenderer:
         vao = ctx.vertex_array(self.prog, fmt, index_buffer=ibo, index_element_size=4)
         mvao = ctx.vertex_array(self.mask_prog, [(vbo, "3f 20x", "in_pos")], index_buffer=ibo,
                                 index_element_size=4)
+        dvao = ctx.vertex_array(self.depth_prog, fmt, index_buffer=ibo, index_element_size=4)
         tex = self._texture_from(m.texture) if m.texture is not None else None
         lo, hi = m.vertices.min(0), m.vertices.max(0)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        return vao, mvao, tex, m.colour, corners
+        return vao, mvao, tex, m.colour, corners, dvao
 
     def _texture_from(self, img: np.ndarray, repeat: bool = False):
         import moderngl
@@ -243,6 +279,8 @@ class RasterRenderer:
         ctx.__enter__()          # current again, should a private context (a consumer's) have been made current
         W, H = camera.width, camera.height
         aux = Pass.NORMALS in passes or Pass.IR in passes
+        if Pass.RGB not in passes and Pass.AMODAL not in passes:
+            return self._render_depth_view(scene, camera, T_world_cam, aux, t0)
         self._framebuffers(W, H, aux)
         T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
         T_cw = invert(T_wc)
@@ -275,7 +313,7 @@ class RasterRenderer:
         # objects first, then the table, floor and walls: the depth test then rejects hidden
         # background fragments before they are shaded (most of the frame is background)
         for o in scene.objects:
-            vao, _, tex, colour, _ = self._mesh(o.mesh_path)
+            vao, _, tex, colour, _, dvao = self._mesh(o.mesh_path)
             self._draw(vao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), tex, colour,
                        o.instance_id, o.material)
         for s in scene.surfaces:
@@ -301,6 +339,67 @@ class RasterRenderer:
         out.timings = {"draw": t1 - t0, "readback": time.perf_counter() - t1}
         return out
 
+    def _depth_targets(self, w: int, h: int, aux: bool) -> dict:
+        """A depth-camera view's own lean targets: Z (float32), ids and, when asked, the normal +
+        IR target - no colour buffer, no amodal targets (kept per size, like the colour view's)."""
+        sets = self.__dict__.setdefault("_depth_fb_sets", {})
+        key = (w, h, aux)
+        if key not in sets:
+            ctx = self.ctx
+            fb = {"dep": ctx.texture((w, h), 1, dtype="f4"), "ids": ctx.texture((w, h), 1, dtype="u2"),
+                  "zbuf": ctx.depth_renderbuffer((w, h))}
+            targets = [fb["dep"], fb["ids"]]
+            if aux:
+                fb["aux"] = ctx.texture((w, h), 4, dtype="f4")
+                targets.append(fb["aux"])
+            fb["fbo"] = ctx.framebuffer(color_attachments=targets, depth_attachment=fb["zbuf"])
+            if len(sets) >= 4:
+                for o in sets.pop(next(iter(sets))).values():
+                    o.release()
+            sets[key] = fb
+        return sets[key]
+
+    def _render_depth_view(self, scene: FrameScene, camera: CameraModel, T_world_cam, aux: bool,
+                           t0: float) -> RenderOutput:
+        """A view without colour (a sensor's depth camera): the depth-only program (no lighting,
+        no colour target, no environment pass), read straight into fresh arrays (no copies)."""
+        import moderngl
+        ctx = self.ctx
+        W, H = camera.width, camera.height
+        fb = self._depth_targets(W, H, aux)
+        T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
+        T_cw = invert(T_wc)
+        P = opengl_projection(camera, self.znear, self.zfar)
+        prog = self.depth_prog
+        prog["P"].write(P.T.astype("f4").tobytes())
+        fb["fbo"].use()
+        ctx.viewport = (0, 0, W, H)
+        fb["fbo"].clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.depth_func = "<"
+        for o in scene.objects:
+            _, _, tex, colour, _, dvao = self._mesh(o.mesh_path)
+            self._draw(dvao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), tex, colour,
+                       o.instance_id, o.material, prog=prog)
+        for s in scene.surfaces:
+            S = np.diag([s.size[0], s.size[1], 1.0, 1.0])
+            self._draw(self._quad[5], T_cw @ s.T_world_surface @ S,
+                       self._surface_texture(s.texture) if s.texture else None, (0.6, 0.6, 0.6), 0, s.material,
+                       uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m), prog=prog)
+        t1 = time.perf_counter()
+        depth = np.empty((H, W), np.float32)
+        fb["dep"].read_into(depth)
+        ids = np.empty((H, W), np.uint16)
+        fb["ids"].read_into(ids)
+        out = RenderOutput(None, depth, ids)
+        if aux:
+            a = np.empty((H, W, 4), np.float32)
+            fb["aux"].read_into(a)
+            out.normals, out.ir = a[..., :3], a[..., 3]       # views of one read-back (float32, writable)
+        out.timings = {"draw": t1 - t0, "readback": time.perf_counter() - t1}
+        return out
+
     def _environment(self, camera, T_wc, scene, env_tex):
         import moderngl
         ctx = self.ctx
@@ -320,8 +419,8 @@ class RasterRenderer:
         self.env_vao.render(moderngl.TRIANGLES)
         ctx.depth_mask = True
 
-    def _draw(self, vao, M, tex, colour, obj_id, material, uv_scale=(1.0, 1.0)):
-        p = self.prog
+    def _draw(self, vao, M, tex, colour, obj_id, material, uv_scale=(1.0, 1.0), prog=None):
+        p = self.prog if prog is None else prog
         p["M"].write(M.T.astype("f4").tobytes())
         p["uv_scale"].value = uv_scale
         p["use_tex"].value = tex is not None
@@ -330,8 +429,9 @@ class RasterRenderer:
             p["tex"].value = 0
         p["base_colour"].value = tuple(colour)
         p["obj_id"].value = obj_id
-        p["spec_strength"].value = material.specular
-        p["shininess"].value = 2.0 / max(material.roughness ** 4, 1e-3) - 2.0 + 1.0
+        if p is self.prog:                      # lighting: the colour program only
+            p["spec_strength"].value = material.specular
+            p["shininess"].value = 2.0 / max(material.roughness ** 4, 1e-3) - 2.0 + 1.0
         p["value_scale"].value = material.value_scale
         p["hue"].write(hue_matrix(material.hue_shift).T.astype("f4").tobytes())
         p["ir_reflectivity"].value = -1.0 if material.reflectivity_ir is None else material.reflectivity_ir
@@ -350,7 +450,7 @@ class RasterRenderer:
         out: dict[int, np.ndarray] = {}
         items = []
         for o in scene.objects:
-            _, mvao, _, _, corners = self._mesh(o.mesh_path)
+            _, mvao, _, _, corners, _ = self._mesh(o.mesh_path)
             M = T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
             box = object_bbox_pixels(corners @ M[:3, :3].T + M[:3, 3], camera)
             if box is None:
