@@ -28,6 +28,10 @@ from synth.sensors.calibration import DEPTH_MODE_INFO, default_calibration, load
 from synth.sensors.camera import CameraModel
 from synth.sensors.params import SensorParams, lax, validate_params, with_defaults
 from synth.sensors.rgb import RGBParams, apply_rgb
+try:  # compiled single-pass depth view (synth.sensors._fused)
+    from synth.sensors import _fused
+except ImportError:  # pragma: no cover - numba is a pinned dependency
+    _fused = None
 from synth.sensors.tof import ANCHOR_RANGE_MAX_M, DepthGeometry, ToFParams, depth_geometry, resample, simulate_tof
 
 # Published per-mode figures (Microsoft hardware specification; shared/reference/azure-kinect.md).
@@ -170,6 +174,8 @@ class AzureKinect:
     def depth_view(self, out) -> DepthView:
         """The depth camera's clean view from the render of :meth:`views` (a ``RenderOutput``)."""
         g = self.geometry
+        if _fused is not None:
+            return self._depth_view_fused(out)
         Zr = resample(g, out.depth)
         normals = out.normals if out.normals is not None else normals_from_depth(out.depth, g.render_camera)
         N = resample(g, np.ascontiguousarray(normals, np.float32))
@@ -186,6 +192,30 @@ class AzureKinect:
         corr = np.where(ok, num / np.where(ok, den, 1.0), 1.0)
         Z = np.where(ok & (np.abs(corr - 1) < 0.05), Zr * corr, Zr).astype(np.float32)
         Z[~g.mask] = 0
+        return DepthView(Z, N, ir)
+
+    def _depth_view_fused(self, out) -> DepthView:
+        """:meth:`depth_view` in one compiled pass (same operations; no per-step temporaries)."""
+        g = self.geometry
+        c = g.cache.get("depth_view")
+        if c is None:
+            rc = g.render_camera
+            ir_, ic_ = np.rint(g.map_y).astype(np.int32), np.rint(g.map_x).astype(np.int32)
+            inside = (ir_ >= 0) & (ir_ < rc.height) & (ic_ >= 0) & (ic_ < rc.width)
+            ir_[~inside], ic_[~inside] = -1, -1
+            c = g.cache["depth_view"] = (ir_, ic_, (g.map_x - rc.cx) / rc.fx, (g.map_y - rc.cy) / rc.fy,
+                                         np.ascontiguousarray(g.mask))
+        idx_r, idx_c, xr, yr, mask = c
+        depth = np.asarray(out.depth, np.float32)
+        normals = np.asarray(out.normals if out.normals is not None else
+                             normals_from_depth(out.depth, g.render_camera), np.float32)
+        have_ir = out.ir is not None
+        ir_in = np.asarray(out.ir, np.float32) if have_ir else depth
+        H, W = idx_r.shape
+        Z = np.empty((H, W), np.float32)
+        N = np.empty((H, W, 3), np.float32)
+        ir = np.empty((H, W), np.float32)
+        _fused.depth_view(depth, normals, ir_in, have_ir, idx_r, idx_c, xr, yr, g.rays, mask, Z, N, ir)
         return DepthView(Z, N, ir)
 
     def noisy_depth(self, view: DepthView, rng_depth: np.random.Generator):

@@ -62,6 +62,13 @@ def sense(sensor: Sensor, scene: FrameScene, clean: CleanFrame, renderer, rng_de
 
 def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     """Metres -> uint16 millimetres, rounded; 0 stays 0, beyond 65.535 m becomes 0."""
+    if depth_m.ndim == 2 and depth_m.dtype == np.float32:
+        try:
+            from synth.sensors import _fused        # one compiled pass, same float32 arithmetic
+        except ImportError:  # pragma: no cover - numba is a pinned dependency
+            pass
+        else:
+            return _fused.depth_mm(depth_m, np.empty(depth_m.shape, np.uint16))
     mm = np.rint(depth_m * 1000.0)
     mm[(mm > 65535) | ~np.isfinite(mm)] = 0
     return mm.astype(np.uint16)

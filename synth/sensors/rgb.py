@@ -20,6 +20,13 @@ from synth.scene import FrameScene
 from synth.sensors.camera import CameraModel, undistorted_grid
 from synth.sensors.params import SensorParams
 
+try:  # compiled single-pass colour noise (synth.sensors._fused)
+    from synth.sensors import _fused
+except ImportError:  # pragma: no cover - numba is a pinned dependency
+    _fused = None
+
+_IDENTITY_LUT = np.repeat(np.arange(256, dtype=np.uint8)[:, None], 3, axis=1)
+
 
 class RGBParams(SensorParams):
     """Colour sensor effects (every sensor except ``ideal``)."""
@@ -126,7 +133,7 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
     8-bit image needs one table lookup per step instead of full-precision arithmetic."""
     if not p.enabled:
         return rgb, {}
-    from synth.sensors.tof import normals_from
+    from synth.sensors.tof import normals_from, pool_draw
     gain = analogue_gain(scene, p)
     expo = float(np.exp(rng.normal(0.0, p.exposure_jitter))) if p.exposure_jitter else 1.0
     wb = np.exp(rng.normal(0.0, p.wb_jitter, 3)) if p.wb_jitter else np.ones(3)
@@ -136,7 +143,11 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
     v = np.arange(256, dtype=np.float64) / 255.0
     lin = v[:, None] ** 2 * (expo * wb)[None, :]                   # (256, 3) linear light per channel
     lut = np.rint(np.sqrt(np.clip(lin, 0, 1)) * 255).astype(np.uint8).reshape(256, 1, 3)
-    img = cv2.LUT(np.ascontiguousarray(rgb), lut)
+    fused = _fused is not None and rgb.ndim == 3 and rgb.shape[2] == 3 and rgb.dtype == np.uint8
+    blur = (p.motion_blur_shutter > 0 and scene.T_cam_next is not None and depth is not None) or \
+        bool(p.motion_blur_px and p.motion_blur_px > 0)
+    # Without blur the exposure table is applied inside the fused noise kernel (one pass).
+    img = cv2.LUT(np.ascontiguousarray(rgb), lut) if (blur or not fused) else np.ascontiguousarray(rgb)
     if p.motion_blur_shutter > 0 and scene.T_cam_next is not None and depth is not None:
         img, extra["motion_blur"] = camera_motion_blur(img, depth, scene.camera, scene.T_cam_next,
                                                        p.motion_blur_shutter)
@@ -160,12 +171,22 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
     sig_lin = np.sqrt(l2 * fw + p.read_noise_e ** 2) / fw
     sig8 = np.minimum(sig_lin / (2 * np.maximum(np.maximum(v, 0.5 * np.sqrt(sig_lin)), 1e-6)), 1.0) * 255.0
     sig_lut = sig8.astype(np.float32).reshape(256, 1)
-    sd = cv2.LUT(img, sig_lut)
-    noise = normals_from(rng, img.shape)
-    out = img + sd * noise
-    out += 0.5
-    np.clip(out, 0, 255, out=out)
-    out = out.astype(np.uint8)
+    draw = pool_draw(rng, img.size) if fused else None
+    if draw is not None:
+        # one compiled pass: table, noise, rounding offset, clip, uint8 (the numpy steps below, fused)
+        tab = _IDENTITY_LUT if blur else np.ascontiguousarray(lut.reshape(256, 3))
+        pool, off, sign = draw
+        out = _fused.rgb_noise(np.ascontiguousarray(img), tab, sig_lut.reshape(256), pool, off, sign,
+                               np.empty(img.shape, np.uint8))
+    else:
+        if fused:                                # pool too small for the image: fresh normals
+            img = img if blur else cv2.LUT(img, lut)
+        sd = cv2.LUT(img, sig_lut)
+        noise = rng.standard_normal(img.shape, dtype=np.float32) if fused else normals_from(rng, img.shape)
+        out = img + sd * noise
+        out += 0.5
+        np.clip(out, 0, 255, out=out)
+        out = out.astype(np.uint8)
     if p.jpeg_quality:
         ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(p.jpeg_quality)])
         out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])

@@ -26,6 +26,11 @@ from pydantic import Field
 from synth.sensors.camera import CameraModel
 from synth.sensors.params import SensorParams
 
+try:  # compiled single-pass kernels (synth.sensors._fused)
+    from synth.sensors import _fused
+except ImportError:  # pragma: no cover - numba is a pinned dependency
+    _fused = None
+
 REFERENCE_REFLECTIVITY = 0.15     # the published ranges hold for 15-95 % reflectivity
 
 
@@ -213,13 +218,23 @@ def _normal_pool() -> np.ndarray:
     return _POOL
 
 
-def normals_from(rng: np.random.Generator, shape) -> np.ndarray:
-    n = int(np.prod(shape))
+def pool_draw(rng: np.random.Generator, n: int) -> tuple[np.ndarray, int, np.float32] | None:
+    """The pool, offset and sign of ``n`` normals (what :func:`normals_from` multiplies out), for
+    compiled kernels that read the pool directly; None when ``n`` is too large for the pool."""
     pool = _normal_pool()
     if n > pool.size // 2:
-        return rng.standard_normal(shape, dtype=np.float32)
+        return None
     off = int(rng.integers(0, pool.size - n))
     sign = np.float32(1.0 if rng.random() < 0.5 else -1.0)
+    return pool, off, sign
+
+
+def normals_from(rng: np.random.Generator, shape) -> np.ndarray:
+    n = int(np.prod(shape))
+    d = pool_draw(rng, n)
+    if d is None:
+        return rng.standard_normal(shape, dtype=np.float32)
+    pool, off, sign = d
     return (pool[off:off + n] * sign).reshape(shape)
 
 
@@ -273,7 +288,150 @@ _KDY = _KDX.T.copy()
 
 def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: np.ndarray, p: ToFParams,
                  rng: np.random.Generator) -> ToFResult:
-    """Clean depth-camera Z (m), normals, 850 nm reflectivity -> noisy quantised Z (m)."""
+    """Clean depth-camera Z (m), normals, 850 nm reflectivity -> noisy quantised Z (m).
+
+    The per-pixel passes run as compiled kernels (:mod:`synth.sensors._fused`) where numba is
+    present and the noise exponent is the default 0.5 (or 1); :func:`simulate_tof_numpy` is the
+    same model in numpy (the reference; the tests check that both give the same bytes)."""
+    if _fused is not None and p.noise_exponent in (0.5, 1.0) and Z.ndim == 2 and Z.size * 3 <= _POOL_SIZE // 2:
+        return _simulate_tof_fused(geom, Z, normals, refl, p, rng)
+    return simulate_tof_numpy(geom, Z, normals, refl, p, rng)
+
+
+def _edges(Z, d, iz, S, present, p: ToFParams, rng):
+    """Mixed pixels at depth discontinuities (1/Z is affine on planes: its 2nd difference flags
+    edges): the edge mask, its count, the invalidated flat indices and (phase_mix) the new d."""
+    H, W = Z.shape
+    h2 = cv2.filter2D(iz, -1, _K2H, borderType=cv2.BORDER_REPLICATE)
+    v2 = cv2.filter2D(iz, -1, _K2V, borderType=cv2.BORDER_REPLICATE)
+    edge = np.empty((H, W), bool)
+    n_edge = _fused.tof_edge_mask(h2, v2, iz, np.float32(p.edge_rel_threshold), present, edge)
+    e = np.flatnonzero(edge) if n_edge else np.zeros(0, np.intp)
+    d_out = d
+    edge_invalid = None
+    if n_edge:
+        r, c = np.divmod(e, W)
+        zf = Z.ravel()
+        z0 = zf[e]
+        best = np.zeros(n_edge, np.float32)     # signed gap to the most different 8-neighbour
+        for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)):
+            rr = np.clip(r + dr, 0, H - 1)
+            cc = np.clip(c + dc, 0, W - 1)
+            zn = zf[rr * W + cc]
+            gap = np.where(zn > 0, zn - z0, np.inf)      # nothing behind: infinitely far, no return
+            take = np.abs(gap) > np.abs(best)
+            best = np.where(take, gap, best)
+        other_empty = ~np.isfinite(best)
+        de = d.ravel()[e]
+        Se = S.ravel()[e]
+        ratio = np.where(other_empty, 1.0, (z0 + np.where(other_empty, 0, best)) / z0)
+        d_other = de * ratio
+        A_o = np.where(other_empty, 0.0, Se / (ratio * ratio))
+        f = rng.uniform(0.5, 1.0, n_edge).astype(np.float32)      # footprint share of the pixel's own surface
+        if p.mixed_depth == "phase_mix":        # raw AMCW phasor mix: a flying pixel between the surfaces
+            w = (1 - f) * A_o / (f * Se + (1 - f) * A_o + 1e-12)
+            d_out = d.copy()
+            d_out.ravel()[e] = de + w * (d_other - de)
+        S.ravel()[e] = f * Se + (1 - f) * A_o
+        gapm = np.where(other_empty, 0.0, np.abs(best))
+        dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
+        p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
+        edge_invalid = e[rng.random(n_edge) < p_inv]
+    return edge, n_edge, edge_invalid, d_out
+
+
+def _concavity(nx, ny, present, edge, n_edge, p: ToFParams):
+    """Multipath in concave corners: converging normals (negative divergence), box-filtered over
+    the window and, for strong inter-reflection, over ``multipath_scale_ratio`` x the window:
+    the two box filters and their scales; the measurement kernel takes the min and clips."""
+    div = cv2.filter2D(nx, -1, _KDX, borderType=cv2.BORDER_REPLICATE)
+    div += cv2.filter2D(ny, -1, _KDY, borderType=cv2.BORDER_REPLICATE)
+    ok = cv2.erode(present.view(np.uint8), np.ones((3, 3), np.uint8))
+    if edge is not None and n_edge:
+        ok &= ~cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)) & 1
+    div *= ok
+    k = int(p.multipath_window)
+    conc = cv2.boxFilter(div, -1, (k, k), normalize=True, borderType=cv2.BORDER_REPLICATE)
+    big, K = conc, k
+    if p.multipath_scale_ratio > 1:
+        K = int(p.multipath_scale_ratio) * k
+        big = cv2.boxFilter(div, -1, (K, K), normalize=True, borderType=cv2.BORDER_REPLICATE)
+    return conc, np.float32(-k / np.sqrt(2.0)), big, np.float32(-K / np.sqrt(2.0)), p.multipath_scale_ratio > 1
+
+
+def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: np.ndarray, p: ToFParams,
+                        rng: np.random.Generator) -> ToFResult:
+    """:func:`simulate_tof_numpy` with its per-pixel passes in three compiled kernels (signal,
+    shadow scan, measurement); the filters (cv2) and the sparse edge step (numpy) are shared."""
+    H, W = Z.shape
+    Z = np.ascontiguousarray(Z, np.float32)
+    ux, uy, uz, sgeom = _constants(geom, p)
+    mask = geom.cache.get("mask_c")
+    if mask is None or mask.shape != Z.shape:
+        mask = geom.cache["mask_c"] = np.ascontiguousarray(geom.mask)
+    present = np.empty((H, W), bool)
+    d = np.empty((H, W), np.float32)
+    iz = np.empty((H, W), np.float32)
+    S = np.empty((H, W), np.float32)
+    nx = np.empty((H, W), np.float32)
+    ny = np.empty((H, W), np.float32)
+    _fused.tof_signal(Z, np.asarray(normals, np.float32), np.asarray(refl, np.float32), mask, geom.ray_norm,
+                      ux, uy, uz, sgeom, present, d, iz, S, nx, ny)
+    shadow = None
+    n_shadow = 0
+    if p.shadow and p.emitter_baseline_m != 0:
+        shadow = np.empty((H, W), bool)
+        x = geom.cache.get("ray_x")
+        if x is None or x.shape != Z.shape:
+            x = geom.cache["ray_x"] = np.ascontiguousarray(geom.rays[..., 0])
+        n_shadow = _fused.tof_shadow(x, iz, p.emitter_baseline_m, np.float32(0.3 / geom.camera.fx), present, S,
+                                     shadow)
+    elif p.shadow:
+        shadow = np.zeros((H, W), bool)
+    edge, n_edge, edge_invalid, d_out = (_edges(Z, d, iz, S, present, p, rng) if p.edge_filter
+                                         else (None, 0, None, d))
+    have_wiggle = bool(p.wiggle_mm)
+    sinw = np.sin(np.float32(2 * np.pi / p.wiggle_period_m) * d) if have_wiggle else d
+    have_mp = bool(p.multipath and p.multipath_window > 1)
+    conc, conc_k, big, big_k, have_big = (_concavity(nx, ny, present, edge, n_edge, p) if have_mp
+                                          else (d, np.float32(1), d, np.float32(1), False))
+    n = H * W
+    pool, off, sign = pool_draw(rng, 3 * n)
+    have_corr = bool(p.temporal_noise and p.noise_correlation_px > 0)
+    if have_corr:
+        k, g, norm = _gauss_kernel(p.noise_correlation_px)
+        cn = cv2.sepFilter2D(pool[off:off + n].reshape(H, W), -1, g, g, borderType=cv2.BORDER_REFLECT)
+    else:
+        cn, norm = d, np.float32(1.0)
+    have_thr = p.validity_spread > 0
+    if have_thr:                    # the per-pixel threshold, log-normal about its median
+        thr = np.exp(np.float32(p.validity_spread) * sign * pool[off + 2 * n:off + 3 * n].reshape(H, W))
+        thr *= np.float32(p.validity_threshold)
+    else:
+        thr = d
+    out = np.empty((H, W), np.float32)
+    amp = np.empty((H, W), np.float32)
+    counts = np.zeros(5, np.int64)
+    f32 = np.float32
+    _fused.tof_measure(S, d, np.ascontiguousarray(d_out, np.float32), geom.cos_ray, present,
+                       shadow if shadow is not None else present, shadow is not None, f32(p.bias_mm),
+                       f32(p.wiggle_mm), sinw, have_wiggle, f32(p.multipath_bias_mm), conc, conc_k, big, big_k, have_big, have_mp,
+                       f32(p.multipath_invalid), cn, f32(norm), have_corr, pool, off, sign, n, f32(p.ambient),
+                       f32(p.amplitude_noise), bool(p.temporal_noise), p.noise_exponent == 0.5, f32(p.k_ref),
+                       f32(p.k_mm), thr, have_thr, f32(p.validity_threshold), f32(p.saturation),
+                       f32(p.min_range_m - 1e-4), f32(p.max_range_m or 0.0), bool(p.max_range_m), out, amp, counts)
+    if edge_invalid is not None:
+        out.ravel()[edge_invalid] = 0
+    reasons = {"outside_mask_or_empty": int(n - counts[0]), "low_signal": int(counts[1]),
+               "saturated": int(counts[2]), "shadow": int(n_shadow), "range": int(counts[3]),
+               "mixed_pixel": int(len(edge_invalid)) if edge_invalid is not None else 0, "edge_pixels": int(n_edge),
+               "multipath": int(counts[4])}
+    return ToFResult(out, reasons, amp)
+
+
+def simulate_tof_numpy(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: np.ndarray, p: ToFParams,
+                       rng: np.random.Generator) -> ToFResult:
+    """The time-of-flight model in numpy (the reference formulation of :func:`simulate_tof`)."""
     H, W = Z.shape
     Z = np.ascontiguousarray(Z, np.float32)
     present = (Z > 0) & geom.mask
