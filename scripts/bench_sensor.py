@@ -48,7 +48,11 @@ def main(argv=None) -> int:
     ap.add_argument("--sensor", default="azure_kinect_nfov_unbinned")
     ap.add_argument("--runs", type=int, default=15)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--check", action="store_true", help="only check that the compiled kernels give the same "
+                    "bytes as the numpy formulations (ToF with three parameter sets, depth view, colour noise, mm)")
     a = ap.parse_args(argv)
+    if a.check:
+        return check(a.sensor)
     cv2.setNumThreads(1)
     sensor = create_sensor(a.sensor)
     renderer = create_renderer("raster")
@@ -85,6 +89,72 @@ def main(argv=None) -> int:
             json.dump(res, f, indent=1)
     renderer.close()
     return 0
+
+
+def check(sensor_name: str) -> int:
+    """Compiled kernels (synth.sensors._fused) against the numpy formulations, byte for byte."""
+    import synth.sensors.azure_kinect as ak
+    import synth.sensors.rgb as rgbm
+    from synth.sensors import _fused
+    from synth.sensors.base import depth_to_mm
+    from synth.sensors.tof import simulate_tof_numpy
+    sensor = create_sensor(sensor_name)
+    renderer = create_renderer("raster")
+    cam = colour_camera(1280)
+    bad = []
+    p0 = sensor.tof
+    variants = [p0, p0.model_copy(update=dict(mixed_depth="phase_mix", emitter_baseline_m=-0.02, noise_exponent=1.0,
+                                              max_range_m=2.0, min_range_m=0.8, saturation=149.3)),
+                p0.model_copy(update=dict(temporal_noise=False, validity_spread=0.0, wiggle_mm=0.0, shadow=False,
+                                          noise_correlation_px=0.0, multipath=False, edge_filter=False))]
+    for near, far in ((0.35, 1.2), (1.0, 3.0)):
+        scene, _, _, _ = edge_target(cam, sensor.T_colour_depth, near, far)
+        clean = clean_frame(scene, renderer)
+        out = render_views_of(sensor, scene, renderer)
+        v1 = sensor.depth_view(out)
+        ak._fused = None
+        try:
+            v2 = sensor.depth_view(out)
+        finally:
+            ak._fused = _fused
+        for x, y, what in ((v1.Z, v2.Z, "Z"), (v1.normals, v2.normals, "normals"), (v1.ir, v2.ir, "ir")):
+            if not np.array_equal(x, y):
+                bad.append(f"depth view {what} at {near}/{far} m")
+        for k, p in enumerate(variants):
+            a = simulate_tof(sensor.geometry, v1.Z, v1.normals, v1.ir, p, np.random.default_rng(k))
+            b = simulate_tof_numpy(sensor.geometry, v1.Z, v1.normals, v1.ir, p, np.random.default_rng(k))
+            if not (np.array_equal(a.depth_m, b.depth_m) and np.array_equal(a.amplitude, b.amplitude)
+                    and a.reasons == b.reasons):
+                bad.append(f"tof variant {k} at {near}/{far} m")
+            if not np.array_equal(depth_to_mm(a.depth_m), _mm_numpy(a.depth_m)):
+                bad.append(f"depth_to_mm at {near}/{far} m")
+        x, _ = apply_rgb(scene, clean.rgb, sensor.rgb, np.random.default_rng(7))
+        rgbm._fused = None
+        try:
+            y, _ = apply_rgb(scene, clean.rgb, sensor.rgb, np.random.default_rng(7))
+        finally:
+            rgbm._fused = _fused
+        if not np.array_equal(x, y):
+            bad.append(f"colour noise at {near}/{far} m")
+    renderer.close()
+    print("compiled kernels == numpy: " + ("OK" if not bad else "DIFFER: " + "; ".join(bad)))
+    return 1 if bad else 0
+
+
+def render_views_of(sensor, scene, renderer):
+    from synth.render.base import render_views
+    return render_views(renderer, scene, sensor.views(scene))[ak_view()]
+
+
+def ak_view() -> str:
+    from synth.sensors.azure_kinect import DEPTH_VIEW
+    return DEPTH_VIEW
+
+
+def _mm_numpy(depth_m):
+    mm = np.rint(depth_m * 1000.0)
+    mm[(mm > 65535) | ~np.isfinite(mm)] = 0
+    return mm.astype(np.uint16)
 
 
 if __name__ == "__main__":
