@@ -50,7 +50,10 @@ def run_once(spec: str, frames: int, workers: int, backend: str | None, extra: l
     shutil.rmtree(out, ignore_errors=True)
     if p.returncode != 0:
         raise SystemExit(p.stderr)
-    m = re.search(r"in ([\d.]+) s = ([\d.]+) frames/s; per frame ms: (.*)", p.stdout)
+    # "... in 7.7 s = 1.30 frames/s on 2 local workers, first up after 3.6 s; per frame ms: ..."
+    m = re.search(r"in ([\d.]+) s = ([\d.]+) frames/s[^;]*; per frame ms: (.*)", p.stdout)
+    if m is None:
+        raise SystemExit(f"bench_generate: no summary line in the CLI's output: {p.stdout.strip()[-300:]!r}")
     stages = {k: float(v) for k, v in (x.strip().rsplit(" ", 1) for x in m.group(3).split(","))}
     return {"wall": wall, "loop_fps": float(m.group(2)), "wall_fps": frames / wall, "stages": stages,
             "bytes_per_frame": size / frames}
