@@ -59,6 +59,7 @@ uniform float value_scale;
 uniform mat3 hue;
 uniform float exposure;
 uniform float ir_reflectivity;
+uniform bool want_aux;
 in vec3 v_pos; in vec3 v_nrm; in vec2 v_uv;
 layout(location = 0) out vec4 f_col;
 layout(location = 1) out float f_depth;
@@ -85,10 +86,13 @@ void main() {
     f_id = obj_id;
     // 850 nm: the material's value, else the compressed curve of the visible albedo (synth.scene.IR_FLOOR);
     // 'precise' (no contraction into fused multiply-adds) makes it bit-identical to DEPTH_FRAG's
-    precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
-    a_ir = a_ir * a_ir;
-    precise float refl = ir_reflectivity >= 0.0 ? ir_reflectivity
-                         : IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(a_ir, vec3(0.3333)), IR_GAMMA);
+    // (skipped when no normal/IR target is bound: want_aux false)
+    precise float refl = ir_reflectivity;
+    if (want_aux && ir_reflectivity < 0.0) {
+        precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
+        a_ir = a_ir * a_ir;
+        refl = IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(a_ir, vec3(0.3333)), IR_GAMMA);
+    }
     f_aux = vec4(n, refl);
 }
 """ % (IR_FLOOR, IR_CEILING, IR_GAMMA, MAX_LIGHTS, MAX_LIGHTS)
@@ -116,10 +120,12 @@ void main() {
     if (dot(n, v) < 0.0) n = -n;
     f_depth = v_pos.z;
     f_id = obj_id;
-    precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
-    a_ir = a_ir * a_ir;
-    precise float refl = ir_reflectivity >= 0.0 ? ir_reflectivity
-                         : IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(a_ir, vec3(0.3333)), IR_GAMMA);
+    precise float refl = ir_reflectivity;
+    if (ir_reflectivity < 0.0) {
+        precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
+        a_ir = a_ir * a_ir;
+        refl = IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(a_ir, vec3(0.3333)), IR_GAMMA);
+    }
     f_aux = vec4(n, refl);
 }
 """ % (IR_FLOOR, IR_CEILING, IR_GAMMA)
@@ -302,6 +308,7 @@ class RasterRenderer:
         prog["light_col"].write(cols.tobytes())
         prog["ambient"].value = tuple((env_mean * scene.environment.ambient).tolist())
         prog["exposure"].value = scene.exposure
+        prog["want_aux"].value = aux
 
         self.fbo.use()
         ctx.viewport = (0, 0, W, H)
