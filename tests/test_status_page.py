@@ -30,8 +30,8 @@ def test_status_page_progress_and_contact_sheet(tmp_path, page):
     srv = Server(tmp_path / "root").start()
     try:
         c = srv.client()
-        jid = c.submit(spec_yaml({"dataset": {"scenes": 5}}), name="browser.yaml")     # 15 frames
-        page.goto(srv.url + "/")
+        jid = c.submit(spec_yaml({"dataset": {"scenes": 10}}), name="browser.yaml")    # 30 frames
+        page.goto(srv.url + "/?refresh=150")   # poll fast enough to see a short job advance
         page.wait_for_selector("#login", state="visible", timeout=20000)    # no token yet: the form
         assert page.locator("#jobs").is_hidden()
         page.fill("#token", "not-the-token")
@@ -54,14 +54,14 @@ def test_status_page_progress_and_contact_sheet(tmp_path, page):
             if state == "done":
                 break
             time.sleep(0.2)
-        assert len(seen) >= 3 and seen == sorted(seen) and 0 < seen[1] < 15, seen
-        assert page.evaluate(f"document.querySelector('{row} progress').max") == 15
-        # done: 15/15 and the contact sheet appears (a decoded image of the right size)
-        page.wait_for_function(f"document.querySelector('{row} progress').value === 15", timeout=30000)
+        assert len(seen) >= 3 and seen == sorted(seen) and 0 < seen[1] < 30, seen
+        assert page.evaluate(f"document.querySelector('{row} progress').max") == 30
+        # done: 30/30 and the contact sheet appears (a decoded image of the right size)
+        page.wait_for_function(f"document.querySelector('{row} progress').value === 30", timeout=30000)
         page.wait_for_function(f"() => {{ const i = document.querySelector('{row} img.sheet');"
                                " return !!i && i.complete && i.naturalWidth > 0; }", timeout=60000)
         assert page.evaluate(f"document.querySelector('{row} img.sheet').naturalWidth") == 960
-        assert "15 / 15" in page.inner_text(f"{row} td.progress")
+        assert "30 / 30" in page.inner_text(f"{row} td.progress")
         # a reload keeps the token (session storage): no login form
         page.reload()
         page.wait_for_selector(row, timeout=20000)

@@ -110,7 +110,9 @@ async function refresh() {{
   document.getElementById("updated").textContent = "updated " + new Date().toLocaleTimeString();
 }}
 refresh();
-setInterval(refresh, 1000);
+// ?refresh=MS sets the polling interval (default 1 s, at least 100 ms)
+const every = Math.max(100, parseInt(new URLSearchParams(location.search).get("refresh") || "1000", 10) || 1000);
+setInterval(refresh, every);
 </script>
 </body></html>
 """
