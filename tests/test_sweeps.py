@@ -157,7 +157,8 @@ def test_killed_sweep_resumes(tmp_path):
     import sys
     import time
     from conftest import REPO
-    over = {"dataset": {"scenes": 1, "frames_per_scene": 3}, "camera": {"resolution": [96, 54]},
+    # 18 frames a variant, so that variant 1 is still rendering when its first frame appears
+    over = {"dataset": {"scenes": 6, "frames_per_scene": 3}, "camera": {"resolution": [96, 54]},
             "sweep": {"mode": "random", "variants": 3, "seed": 2, "axes": {"lighting.intensity": [0.5, 2.0]}}}
     spec = write_spec(tmp_path / "k.yaml", over)
     synth("generate", spec, "--out", tmp_path / "ref", "--quiet", "--workers", "1")
@@ -167,20 +168,20 @@ def test_killed_sweep_resumes(tmp_path):
                             start_new_session=True)
     end = time.time() + 300
     while time.time() < end and not list(out.glob("001_*/data/*/data/*_meta.json")):
-        time.sleep(0.1)
+        time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)          # coordinator and workers, mid-variant 1
     proc.wait()
     st = json.loads(synth("status", out, "--json").stdout)
     states = [v["state"] for v in st["variants"]]
     assert states[0] == "done" and states[1] in ("killed", "running") and states[2] == "pending", states
-    assert st["complete"] == 1 and st["variants"][0]["done"] == 3
+    assert st["complete"] == 1 and st["variants"][0]["done"] == 18
     p = synth("generate", spec, "--out", out, "--quiet", "--workers", "1")
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("synth: wrote")]
-    assert len(lines) == 3 and "wrote 0 frames (3 already complete)" in lines[0]    # variant 0 kept
+    assert len(lines) == 3 and "wrote 0 frames (18 already complete)" in lines[0]    # variant 0 kept
     assert "(0 already complete)" in lines[2]                                       # variant 2 rendered now
-    assert _files(out) == _files(tmp_path / "ref") and len(_files(out)) >= 3 * 3 * 4
+    assert _files(out) == _files(tmp_path / "ref") and len(_files(out)) >= 3 * 18 * 4
     st = json.loads(synth("status", out, "--json").stdout)
-    assert st["complete"] == 3 and [v["done"] for v in st["variants"]] == [3, 3, 3]
+    assert st["complete"] == 3 and [v["done"] for v in st["variants"]] == [18, 18, 18]
     index = json.loads((out / "sweep.json").read_text())["variants"]
-    assert [v["frames"]["complete"] for v in index] == [3, 3, 3]
+    assert [v["frames"]["complete"] for v in index] == [18, 18, 18]
     assert overview_rows(cv2.imread(str(out / "overview.png"))) == 3
