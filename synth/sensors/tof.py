@@ -298,6 +298,42 @@ def simulate_tof(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: 
     return simulate_tof_numpy(geom, Z, normals, refl, p, rng)
 
 
+def _mix_edge_pixels(e, Z, d, S, p: ToFParams, rng):
+    """The sparse step at the flagged edge pixels ``e`` (flat indices, non-empty): each pixel's
+    footprint mixes its own surface with its most different 8-neighbour's; ``S`` is updated in
+    place. Returns the invalidated flat indices and the depth (a copy for phase_mix, else ``d``)."""
+    H, W = Z.shape
+    n_edge = len(e)
+    r, c = np.divmod(e, W)
+    zf = Z.ravel()
+    z0 = zf[e]
+    best = np.zeros(n_edge, np.float32)     # signed gap to the most different 8-neighbour
+    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)):
+        rr = np.clip(r + dr, 0, H - 1)
+        cc = np.clip(c + dc, 0, W - 1)
+        zn = zf[rr * W + cc]
+        gap = np.where(zn > 0, zn - z0, np.inf)      # nothing behind: infinitely far, no return
+        take = np.abs(gap) > np.abs(best)
+        best = np.where(take, gap, best)
+    other_empty = ~np.isfinite(best)
+    de = d.ravel()[e]
+    Se = S.ravel()[e]
+    ratio = np.where(other_empty, 1.0, (z0 + np.where(other_empty, 0, best)) / z0)
+    d_other = de * ratio
+    A_o = np.where(other_empty, 0.0, Se / (ratio * ratio))
+    f = rng.uniform(0.5, 1.0, n_edge).astype(np.float32)      # footprint share of the pixel's own surface
+    d_out = d
+    if p.mixed_depth == "phase_mix":        # raw AMCW phasor mix: a flying pixel between the surfaces
+        w = (1 - f) * A_o / (f * Se + (1 - f) * A_o + 1e-12)
+        d_out = d.copy()
+        d_out.ravel()[e] = de + w * (d_other - de)
+    S.ravel()[e] = f * Se + (1 - f) * A_o
+    gapm = np.where(other_empty, 0.0, np.abs(best))
+    dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
+    p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
+    return e[rng.random(n_edge) < p_inv], d_out
+
+
 def _edges(Z, d, iz, S, present, p: ToFParams, rng):
     """Mixed pixels at depth discontinuities (1/Z is affine on planes: its 2nd difference flags
     edges): the edge mask, its count, the invalidated flat indices and (phase_mix) the new d."""
@@ -307,36 +343,7 @@ def _edges(Z, d, iz, S, present, p: ToFParams, rng):
     edge = np.empty((H, W), bool)
     n_edge = _fused.tof_edge_mask(h2, v2, iz, np.float32(p.edge_rel_threshold), present, edge)
     e = np.flatnonzero(edge) if n_edge else np.zeros(0, np.intp)
-    d_out = d
-    edge_invalid = None
-    if n_edge:
-        r, c = np.divmod(e, W)
-        zf = Z.ravel()
-        z0 = zf[e]
-        best = np.zeros(n_edge, np.float32)     # signed gap to the most different 8-neighbour
-        for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)):
-            rr = np.clip(r + dr, 0, H - 1)
-            cc = np.clip(c + dc, 0, W - 1)
-            zn = zf[rr * W + cc]
-            gap = np.where(zn > 0, zn - z0, np.inf)      # nothing behind: infinitely far, no return
-            take = np.abs(gap) > np.abs(best)
-            best = np.where(take, gap, best)
-        other_empty = ~np.isfinite(best)
-        de = d.ravel()[e]
-        Se = S.ravel()[e]
-        ratio = np.where(other_empty, 1.0, (z0 + np.where(other_empty, 0, best)) / z0)
-        d_other = de * ratio
-        A_o = np.where(other_empty, 0.0, Se / (ratio * ratio))
-        f = rng.uniform(0.5, 1.0, n_edge).astype(np.float32)      # footprint share of the pixel's own surface
-        if p.mixed_depth == "phase_mix":        # raw AMCW phasor mix: a flying pixel between the surfaces
-            w = (1 - f) * A_o / (f * Se + (1 - f) * A_o + 1e-12)
-            d_out = d.copy()
-            d_out.ravel()[e] = de + w * (d_other - de)
-        S.ravel()[e] = f * Se + (1 - f) * A_o
-        gapm = np.where(other_empty, 0.0, np.abs(best))
-        dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
-        p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
-        edge_invalid = e[rng.random(n_edge) < p_inv]
+    edge_invalid, d_out = _mix_edge_pixels(e, Z, d, S, p, rng) if n_edge else (None, d)
     return edge, n_edge, edge_invalid, d_out
 
 
@@ -464,33 +471,7 @@ def simulate_tof_numpy(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, 
         e = np.flatnonzero(edge)
         n_edge = len(e)
         if n_edge:
-            r, c = np.divmod(e, W)
-            zf = Z.ravel()
-            z0 = zf[e]
-            best = np.zeros(n_edge, np.float32)     # signed gap to the most different 8-neighbour
-            for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)):
-                rr = np.clip(r + dr, 0, H - 1)
-                cc = np.clip(c + dc, 0, W - 1)
-                zn = zf[rr * W + cc]
-                gap = np.where(zn > 0, zn - z0, np.inf)      # nothing behind: infinitely far, no return
-                take = np.abs(gap) > np.abs(best)
-                best = np.where(take, gap, best)
-            other_empty = ~np.isfinite(best)
-            de = d.ravel()[e]
-            Se = S.ravel()[e]
-            ratio = np.where(other_empty, 1.0, (z0 + np.where(other_empty, 0, best)) / z0)
-            d_other = de * ratio
-            A_o = np.where(other_empty, 0.0, Se / (ratio * ratio))
-            f = rng.uniform(0.5, 1.0, n_edge).astype(np.float32)      # footprint share of the pixel's own surface
-            if p.mixed_depth == "phase_mix":        # raw AMCW phasor mix: a flying pixel between the surfaces
-                w = (1 - f) * A_o / (f * Se + (1 - f) * A_o + 1e-12)
-                d_out = d.copy()
-                d_out.ravel()[e] = de + w * (d_other - de)
-            S.ravel()[e] = f * Se + (1 - f) * A_o
-            gapm = np.where(other_empty, 0.0, np.abs(best))
-            dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
-            p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
-            edge_invalid = e[rng.random(n_edge) < p_inv]
+            edge_invalid, d_out = _mix_edge_pixels(e, Z, d, S, p, rng)
 
     # --- systematic error: offset + AMCW "wiggling" + multipath in concave corners
     bias = np.float32(p.bias_mm)
