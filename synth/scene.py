@@ -18,18 +18,33 @@ if TYPE_CHECKING:  # the camera module's package imports this one
     from synth.sensors.camera import CameraModel
 
 
-# 850 nm reflectivity of a material without ``reflectivity_ir``: a compressed curve of its mean
-# linear visible albedo, ``IR_FLOOR + (IR_CEILING - IR_FLOOR) * albedo ** IR_GAMMA``. Most printed
-# inks and dyes are transparent or bright in the near infrared, so a visibly black print or dyed
-# plastic still returns a good part of the signal (black 0.02 -> 0.30, mid grey 0.21 -> 0.52, white
-# 0.8 -> 0.83). Carbon-black materials that really are dark at 850 nm need an explicit value
-# (``reflectivity_ir`` in the asset's model_info.json, in the spec's object groups or background).
-IR_FLOOR, IR_CEILING, IR_GAMMA = 0.2, 0.9, 0.5
+@dataclass(frozen=True)
+class IRCurve:
+    """The 850 nm reflectivity of a material without ``reflectivity_ir``: a compressed curve of its
+    mean linear visible albedo ``a``, ``floor + (ceiling - floor) * a ** gamma``. Most printed inks
+    and dyes are transparent or bright in the near infrared, so a visibly black print or dyed
+    plastic still returns a good part of the signal (default: black 0.02 -> 0.30, mid grey
+    0.21 -> 0.52, white 0.8 -> 0.83). Carbon-black materials that really are dark at 850 nm need an
+    explicit value (``reflectivity_ir`` in the asset's model_info.json, in the spec's object groups
+    or background), which overrides the curve. The curve is a sensor parameter (``ir_floor``,
+    ``ir_ceiling``, ``ir_gamma`` of the ToF models); the sensor hands it to the renderers with its
+    depth camera's :class:`View`, whose IR pass applies it."""
+
+    floor: float = 0.2
+    ceiling: float = 0.9
+    gamma: float = 0.5
+
+    def __call__(self, albedo):
+        return self.floor + (self.ceiling - self.floor) * albedo ** self.gamma
 
 
-def ir_from_albedo(albedo):
-    """Default 850 nm reflectivity of a mean linear visible albedo (see IR_FLOOR)."""
-    return IR_FLOOR + (IR_CEILING - IR_FLOOR) * albedo ** IR_GAMMA
+DEFAULT_IR_CURVE = IRCurve()
+IR_FLOOR, IR_CEILING, IR_GAMMA = DEFAULT_IR_CURVE.floor, DEFAULT_IR_CURVE.ceiling, DEFAULT_IR_CURVE.gamma
+
+
+def ir_from_albedo(albedo, curve: IRCurve = DEFAULT_IR_CURVE):
+    """850 nm reflectivity of a mean linear visible albedo through ``curve`` (see :class:`IRCurve`)."""
+    return curve(albedo)
 
 
 @dataclass(frozen=True)
@@ -138,9 +153,11 @@ class View:
     """One extra view of a frame that a consumer (a sensor model) needs rendered: through the
     pinhole ``camera``, from ``T_world_cam`` (None: the frame's own camera pose), with ``passes``
     (a backend that cannot render one is an error) and ``optional`` passes (rendered where the
-    backend can; the consumer copes without them)."""
+    backend can; the consumer copes without them). ``ir_curve``: the visible-albedo -> 850 nm
+    curve the ``IR`` pass applies to materials without ``reflectivity_ir`` (the sensor's own)."""
 
     camera: "CameraModel"
     T_world_cam: np.ndarray | None = None
     passes: frozenset[Pass] = COLOUR
     optional: frozenset[Pass] = frozenset()
+    ir_curve: IRCurve = DEFAULT_IR_CURVE

@@ -20,7 +20,7 @@ from typing import Protocol
 import numpy as np
 
 from synth.errors import SynthError
-from synth.scene import COLOUR, FrameScene, Pass, View
+from synth.scene import COLOUR, DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass, View
 from synth.sensors.camera import CameraModel
 
 __all__ = ["COLOUR", "Pass", "View", "RenderOutput", "Renderer", "BACKENDS", "check_passes", "create_renderer",
@@ -43,10 +43,11 @@ class Renderer(Protocol):
     passes: frozenset[Pass]          # the passes this backend can render
 
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[Pass] = COLOUR) -> RenderOutput:
+               passes: frozenset[Pass] = COLOUR, ir_curve: IRCurve = DEFAULT_IR_CURVE) -> RenderOutput:
         """Render ``scene`` through the pinhole ``camera`` (default pose: ``scene.T_world_cam``).
         Depth and ids always; the other :class:`~synth.scene.Pass` es as asked (checked with
-        :func:`check_passes`); no colour image unless ``Pass.RGB`` is asked for."""
+        :func:`check_passes`); no colour image unless ``Pass.RGB`` is asked for. ``ir_curve``: the
+        visible-albedo -> 850 nm curve of the ``IR`` pass (a backend with an ``IR`` pass takes it)."""
 
     def gl_context(self):
         """Optional capability: the moderngl context this backend renders with, current in this
@@ -71,10 +72,14 @@ def check_passes(passes, supported: frozenset[Pass], backend: str) -> frozenset[
 
 def render_views(renderer: Renderer, scene: FrameScene, views: dict[str, View]) -> dict[str, RenderOutput]:
     """Render the extra views a consumer asked for (:meth:`Sensor.views`) through ``renderer``:
-    each view's passes, plus those of its optional passes the backend can render."""
-    return {name: renderer.render(scene, v.camera, T_world_cam=v.T_world_cam,
-                                  passes=v.passes | (v.optional & renderer.passes))
-            for name, v in views.items()}
+    each view's passes, plus those of its optional passes the backend can render; a view's
+    ``ir_curve`` goes to the backend with its ``IR`` pass (only then: it means nothing without one)."""
+    out = {}
+    for name, v in views.items():
+        passes = v.passes | (v.optional & renderer.passes)
+        kw = {"ir_curve": v.ir_curve} if Pass.IR in passes else {}
+        out[name] = renderer.render(scene, v.camera, T_world_cam=v.T_world_cam, passes=passes, **kw)
+    return out
 
 
 BACKENDS = {

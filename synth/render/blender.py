@@ -42,7 +42,7 @@ from synth.render.base import RenderOutput, check_passes, object_bbox_pixels
 from synth.render.blender_device import choose_device
 from synth.render.blender_readback import BACKGROUND_DEPTH, _channel, _channels, _srgb_encode, render_exr
 from synth.render.blender_scene import BlenderScene, _object_matrix
-from synth.scene import COLOUR, FrameScene, Pass
+from synth.scene import COLOUR, DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass
 from synth.sensors.camera import CameraModel
 
 
@@ -82,12 +82,12 @@ class BlenderRenderer(BlenderScene):
         return render_exr(self.bpy, self.scene, self.tmp, node, seed)
 
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[Pass] = COLOUR) -> RenderOutput:
+               passes: frozenset[Pass] = COLOUR, ir_curve: IRCurve = DEFAULT_IR_CURVE) -> RenderOutput:
         passes = check_passes(passes, self.passes, self.name)
         t0, c0 = time.perf_counter(), time.process_time()
         T_wc = np.asarray(scene.T_world_cam if T_world_cam is None else T_world_cam, float)
         W, H = camera.width, camera.height
-        self._sync(scene, camera, T_wc)
+        self._sync(scene, camera, T_wc, ir_curve)
         sc = self.scene
         sc.render.use_border = False
         seed = int(scene.seed + 7919 * scene.frame_index + 104729 * scene.scene_index) % (2**31 - 1)

@@ -14,7 +14,7 @@ from synth.assets.images import environment_ldr, load_hdr, load_texture
 from synth.assets.mesh import MeshData, load_mesh
 from synth.render.base import hue_matrix
 from synth.render.blender_device import _cpu_threads
-from synth.scene import IR_CEILING, IR_FLOOR, IR_GAMMA, FrameScene, Material
+from synth.scene import DEFAULT_IR_CURVE, FrameScene, IRCurve, Material
 from synth.sensors.camera import CameraModel
 
 # OpenCV camera axes (x right, y down, z forward) -> Blender camera axes (x right, y up, -z forward)
@@ -239,15 +239,17 @@ class BlenderScene:
         mean.operation = "DOT_PRODUCT"
         mean.inputs[1].default_value = (1 / 3, 1 / 3, 1 / 3)
         nt.links.new(gam.outputs["Color"], mean.inputs[0])
-        # the compressed visible-albedo -> 850 nm curve (synth.scene.IR_FLOOR)
+        # the view's visible-albedo -> 850 nm curve (synth.scene.IRCurve; set by _set_material)
         powr = N("ShaderNodeMath")
         powr.operation = "POWER"
-        powr.inputs[1].default_value = IR_GAMMA
+        powr.name = "ir_gamma"
+        powr.inputs[1].default_value = DEFAULT_IR_CURVE.gamma
         nt.links.new(mean.outputs["Value"], powr.inputs[0])
         curve = N("ShaderNodeMath")
         curve.operation = "MULTIPLY_ADD"
-        curve.inputs[1].default_value = IR_CEILING - IR_FLOOR
-        curve.inputs[2].default_value = IR_FLOOR
+        curve.name = "ir_curve"
+        curve.inputs[1].default_value = DEFAULT_IR_CURVE.ceiling - DEFAULT_IR_CURVE.floor
+        curve.inputs[2].default_value = DEFAULT_IR_CURVE.floor
         nt.links.new(powr.outputs["Value"], curve.inputs[0])
         ir = N("ShaderNodeMath")
         ir.operation = "MULTIPLY_ADD"
@@ -266,11 +268,14 @@ class BlenderScene:
         mat["synth_key"] = ""
         return mat
 
-    def _set_material(self, mat, m: Material, uv=None):
-        key = repr((m, uv))
+    def _set_material(self, mat, m: Material, uv=None, ir_curve: IRCurve = DEFAULT_IR_CURVE):
+        key = repr((m, uv, ir_curve))
         if mat["synth_key"] == key:
             return
         nodes = mat.node_tree.nodes
+        nodes["ir_gamma"].inputs[1].default_value = float(ir_curve.gamma)
+        nodes["ir_curve"].inputs[1].default_value = float(ir_curve.ceiling - ir_curve.floor)
+        nodes["ir_curve"].inputs[2].default_value = float(ir_curve.floor)
         H = hue_matrix(m.hue_shift) * m.value_scale
         for i in range(3):
             nodes[f"hue{i}"].inputs[1].default_value = tuple(float(x) for x in H[i])
@@ -477,7 +482,7 @@ class BlenderScene:
         self.cam.matrix_world = _matrix(T_wc @ CV_TO_BLENDER)
 
     # --- rendering -----------------------------------------------------------------------------
-    def _sync(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray):
+    def _sync(self, scene: FrameScene, camera: CameraModel, T_wc: np.ndarray, ir_curve: IRCurve = DEFAULT_IR_CURVE):
         counts: dict[Path, int] = {}
         used = set()
         for o in scene.objects:
@@ -487,7 +492,7 @@ class BlenderScene:
             used.add(ob.name)
             ob.matrix_world = _matrix(_object_matrix(o))
             ob.pass_index = int(o.instance_id)
-            self._set_material(ob.data.materials[0], o.material)
+            self._set_material(ob.data.materials[0], o.material, ir_curve=ir_curve)
             ob["synth_id"] = int(o.instance_id)
         while len(self._meshes) > max(MAX_MESHES, len(used)):
             key, ob = next(iter(self._meshes.items()))
@@ -508,7 +513,7 @@ class BlenderScene:
             names.add(s.name)
             mat = self._surface_texture_material(ob, s.texture)
             sx, sy = s.size[0] / s.tile_m, s.size[1] / s.tile_m
-            self._set_material(mat, s.material, uv=(sx, sy))
+            self._set_material(mat, s.material, uv=(sx, sy), ir_curve=ir_curve)
             S = np.diag([s.size[0], s.size[1], 1.0, 1.0])
             ob.matrix_world = _matrix(np.asarray(s.T_world_surface, float) @ S)
             # walls and floor are backdrop: seen by the camera and in reflections, but they neither

@@ -18,7 +18,7 @@ import numpy as np
 from synth.assets.images import environment_ldr, load_texture
 from synth.assets.mesh import load_mesh
 from synth.render.base import RenderOutput, check_passes, environment_background, hue_matrix
-from synth.scene import COLOUR, FrameScene, Pass
+from synth.scene import COLOUR, DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass
 from synth.sensors.camera import CameraModel
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -95,7 +95,9 @@ class PyrenderRenderer:
         return mesh
 
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[Pass] = COLOUR) -> RenderOutput:
+               passes: frozenset[Pass] = COLOUR, ir_curve: IRCurve = DEFAULT_IR_CURVE) -> RenderOutput:
+        # ir_curve is accepted for the interface's sake: this backend has no IR pass (check_passes
+        # refuses one; the sensor then assumes reflectivity 0.5, synth.sensors.azure_kinect)
         passes = check_passes(passes, self.passes, self.name)
         pr = self.pyrender
         W, H = camera.width, camera.height

@@ -21,7 +21,7 @@ from synth.assets.images import environment_ldr, load_texture
 from synth.assets.mesh import MeshData, load_mesh
 from synth.geometry import invert
 from synth.render.base import RenderOutput, check_passes, hue_matrix, object_bbox_pixels, opengl_projection
-from synth.scene import COLOUR, IR_CEILING, IR_FLOOR, IR_GAMMA, FrameScene, Pass
+from synth.scene import COLOUR, DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass
 from synth.sensors.camera import CameraModel
 
 MAX_LIGHTS = 4
@@ -44,7 +44,7 @@ void main() {
 
 FRAG = """
 #version 400
-const float IR_FLOOR = %r, IR_CEILING = %r, IR_GAMMA = %r;
+uniform float ir_floor, ir_ceiling, ir_gamma;   // the view's visible-albedo -> 850 nm curve (synth.scene.IRCurve)
 uniform sampler2D tex;
 uniform bool use_tex;
 uniform vec3 base_colour;
@@ -84,24 +84,24 @@ void main() {
     f_col = vec4(sqrt(clamp(c * exposure, 0.0, 1.0)), 1.0);   // linear -> sRGB (gamma 2)
     f_depth = v_pos.z;
     f_id = obj_id;
-    // 850 nm: the material's value, else the compressed curve of the visible albedo (synth.scene.IR_FLOOR);
+    // 850 nm: the material's value, else the view's curve of the visible albedo (synth.scene.IRCurve);
     // 'precise' (no contraction into fused multiply-adds) makes it bit-identical to DEPTH_FRAG's
     // (skipped when no normal/IR target is bound: want_aux false)
     precise float refl = ir_reflectivity;
     if (want_aux && ir_reflectivity < 0.0) {
         precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
         a_ir = a_ir * a_ir;
-        refl = IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(a_ir, vec3(0.3333)), IR_GAMMA);
+        refl = ir_floor + (ir_ceiling - ir_floor) * pow(dot(a_ir, vec3(0.3333)), ir_gamma);
     }
     f_aux = vec4(n, refl);
 }
-""" % (IR_FLOOR, IR_CEILING, IR_GAMMA, MAX_LIGHTS, MAX_LIGHTS)
+""" % (MAX_LIGHTS, MAX_LIGHTS)
 
 DEPTH_FRAG = """
 #version 400
 // A sensor's depth-camera view: FRAG without the lighting and the colour target (Z, id and,
 // when bound, the normal and 850 nm reflectivity, computed by the same statements as in FRAG).
-const float IR_FLOOR = %r, IR_CEILING = %r, IR_GAMMA = %r;
+uniform float ir_floor, ir_ceiling, ir_gamma;
 uniform sampler2D tex;
 uniform bool use_tex;
 uniform vec3 base_colour;
@@ -124,11 +124,11 @@ void main() {
     if (ir_reflectivity < 0.0) {
         precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
         a_ir = a_ir * a_ir;
-        refl = IR_FLOOR + (IR_CEILING - IR_FLOOR) * pow(dot(a_ir, vec3(0.3333)), IR_GAMMA);
+        refl = ir_floor + (ir_ceiling - ir_floor) * pow(dot(a_ir, vec3(0.3333)), ir_gamma);
     }
     f_aux = vec4(n, refl);
 }
-""" % (IR_FLOOR, IR_CEILING, IR_GAMMA)
+"""
 
 ENV_VERT = """
 #version 330
@@ -277,7 +277,7 @@ class RasterRenderer:
 
     # --- rendering -----------------------------------------------------------------------
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[Pass] = COLOUR) -> RenderOutput:
+               passes: frozenset[Pass] = COLOUR, ir_curve: IRCurve = DEFAULT_IR_CURVE) -> RenderOutput:
         import moderngl
         t0 = time.perf_counter()
         passes = check_passes(passes, self.passes, self.name)
@@ -285,6 +285,8 @@ class RasterRenderer:
         ctx.__enter__()          # current again, should a private context (a consumer's) have been made current
         W, H = camera.width, camera.height
         aux = Pass.NORMALS in passes or Pass.IR in passes
+        if aux:
+            self._ir_curve(ir_curve)
         if Pass.RGB not in passes and Pass.AMODAL not in passes:
             return self._render_depth_view(scene, camera, T_world_cam, aux, t0)
         self._framebuffers(W, H, aux)
@@ -345,6 +347,15 @@ class RasterRenderer:
             out.amodal = self._amodal(scene, camera, T_cw)
         out.timings = {"draw": t1 - t0, "readback": time.perf_counter() - t1}
         return out
+
+    def _ir_curve(self, curve: IRCurve) -> None:
+        """The IR pass's visible-albedo -> 850 nm curve: uniforms of both programs (set on change)."""
+        if getattr(self, "_curve", None) != curve:
+            for prog in (self.prog, self.depth_prog):
+                prog["ir_floor"].value = curve.floor
+                prog["ir_ceiling"].value = curve.ceiling
+                prog["ir_gamma"].value = curve.gamma
+            self._curve = curve
 
     def _depth_targets(self, w: int, h: int, aux: bool) -> dict:
         """A depth-camera view's own lean targets: Z (float32), ids and, when asked, the normal +
