@@ -48,12 +48,16 @@ Finite = Annotated[float, Field(ge=-1e6, le=1e6)]
 class DepthCameraOverride(SensorParams):
     """Override of the depth camera's intrinsics for this mode (the resolution is the mode's)."""
 
-    fx: Optional[float] = Field(None, gt=0, le=1e5, description="focal length x (px)")
-    fy: Optional[float] = Field(None, gt=0, le=1e5, description="focal length y (px)")
-    cx: Optional[float] = Field(None, ge=-1e4, le=1e4, description="principal point x (px)")
-    cy: Optional[float] = Field(None, ge=-1e4, le=1e4, description="principal point y (px)")
-    distortion: Optional[list[Annotated[float, Field(ge=-1e3, le=1e3)]]] = lax(
-        default=None, description="0, 4, 5 or 8 OpenCV coefficients")
+    fx: Optional[float] = Field(None, gt=0, le=1e5)
+    """focal length x (px)"""
+    fy: Optional[float] = Field(None, gt=0, le=1e5)
+    """focal length y (px)"""
+    cx: Optional[float] = Field(None, ge=-1e4, le=1e4)
+    """principal point x (px)"""
+    cy: Optional[float] = Field(None, ge=-1e4, le=1e4)
+    """principal point y (px)"""
+    distortion: Optional[list[Annotated[float, Field(ge=-1e3, le=1e3)]]] = lax(default=None)
+    """0, 4, 5 or 8 OpenCV coefficients"""
 
     @field_validator("distortion")
     @classmethod
@@ -66,23 +70,25 @@ class DepthCameraOverride(SensorParams):
 class AzureKinectParams(ToFParams, RGBParams):
     """Azure Kinect DK: the ToF depth camera (calibration, illumination, noise) plus colour effects."""
 
-    calibration_file: Optional[str] = Field(None, min_length=1, description="factory calibration JSON (Azure "
-                                            "Kinect SDK / pyk4a export; null: the bundled device_a)")
-    depth_camera: Optional[DepthCameraOverride] = Field(None, description="override of the depth camera's "
-                                                        "intrinsics (fx, fy, cx, cy px; distortion)")
+    calibration_file: Optional[str] = Field(None, min_length=1)
+    """factory calibration JSON (Azure Kinect SDK / pyk4a export; null: the bundled device_a)"""
+    depth_camera: Optional[DepthCameraOverride] = None
+    """override of the depth camera's intrinsics (fx, fy, cx, cy px; distortion)"""
     R_colour_depth: Optional[list[Annotated[list[Finite], Field(min_length=3, max_length=3)]]] = lax(
-        default=None, min_length=3, max_length=3, description="depth -> colour rotation (3x3; null: calibration)")
-    t_colour_depth: Optional[list[Finite]] = lax(default=None, min_length=3, max_length=3,
-                                                 description="depth -> colour translation (m, 3; null: calibration)")
-    hexagon_h_fov_deg: float = Field(88.0, gt=0, lt=170, description="NFOV: angle between the illumination "
-                                     "hexagon's pointed left/right vertices, about the optical axis (deg)")
-    hexagon_v_fov_deg: float = Field(80.0, gt=0, lt=170, description="NFOV: angle between the hexagon's flat "
-                                     "top and bottom edges, about the optical axis (deg)")
-    hexagon_top_fraction: float = Field(0.5, ge=0, le=1, description="NFOV: width of the hexagon's flat "
-                                        "top/bottom edges relative to its vertex-to-vertex width (0.5: regular)")
-    fov_half_angle_deg: float = Field(60.0, gt=0, le=90, description="WFOV: half angle of the circular mask (deg)")
-    render_scale: float = Field(1.0, gt=0, le=4, description="focal of the depth camera's pinhole render relative "
-                                "to the depth camera's (capped to 1600 px)")
+        default=None, min_length=3, max_length=3)
+    """depth -> colour rotation (3x3; null: calibration)"""
+    t_colour_depth: Optional[list[Finite]] = lax(default=None, min_length=3, max_length=3)
+    """depth -> colour translation (m, 3; null: calibration)"""
+    hexagon_h_fov_deg: float = Field(88.0, gt=0, lt=170)
+    """NFOV: angle between the illumination hexagon's pointed left/right vertices, about the optical axis (deg)"""
+    hexagon_v_fov_deg: float = Field(80.0, gt=0, lt=170)
+    """NFOV: angle between the hexagon's flat top and bottom edges, about the optical axis (deg)"""
+    hexagon_top_fraction: float = Field(0.5, ge=0, le=1)
+    """NFOV: width of the hexagon's flat top/bottom edges relative to its vertex-to-vertex width (0.5: regular)"""
+    fov_half_angle_deg: float = Field(60.0, gt=0, le=90)
+    """WFOV: half angle of the circular mask (deg)"""
+    render_scale: float = Field(1.0, gt=0, le=4)
+    """focal of the depth camera's pinhole render relative to the depth camera's (capped to 1600 px)"""
 
     @field_validator("R_colour_depth", mode="before")
     @classmethod
@@ -299,17 +305,29 @@ AzureKinectWFOVUnbinned = _mode_sensor("wfov_unbinned", "AzureKinectWFOVUnbinned
 class IPhoneLiDARParams(RGBParams):
     """iPhone/iPad LiDAR (ARKit sceneDepth, as DTTD v2 recorded it) plus colour effects."""
 
-    depth_width: int = Field(256, ge=8, le=4096, description="depth map width (px)")
-    depth_height: int = Field(192, ge=8, le=4096, description="depth map height (px)")
-    sigma_mm: float = Field(2.0, ge=0, le=1000, description="depth noise std at 0 m (mm)")
-    sigma_per_m_mm: float = Field(6.0, ge=0, le=1000, description="depth noise std growth per metre (mm/m)")
-    bias_mm: float = Field(0.0, ge=-1000, le=1000, description="constant depth offset (mm)")
-    min_range_m: float = Field(0.2, ge=0, le=100, description="depth below this reads 0 (m)")
-    max_range_m: float = Field(5.0, gt=0, le=100, description="depth beyond this reads 0 (m)")
-    edge_gap_m: float = Field(0.1, gt=0, le=100, description="depth range in a 3x3 block above this: low "
-                              "confidence, 0 (m)")
-    upsample: Literal["nearest", "linear"] = Field("nearest", description="upsampling to the colour image")
-    temporal_noise: bool = Field(True, description="depth noise on")
+    # the depth map and how it reaches the colour image
+    depth_width: int = Field(256, ge=8, le=4096)
+    """depth map width (px)"""
+    depth_height: int = Field(192, ge=8, le=4096)
+    """depth map height (px)"""
+    upsample: Literal["nearest", "linear"] = "nearest"
+    """upsampling to the colour image"""
+    # noise: sigma(d) = sigma_mm + sigma_per_m_mm * d
+    temporal_noise: bool = True
+    """depth noise on"""
+    sigma_mm: float = Field(2.0, ge=0, le=1000)
+    """depth noise std at 0 m (mm)"""
+    sigma_per_m_mm: float = Field(6.0, ge=0, le=1000)
+    """depth noise std growth per metre (mm/m)"""
+    bias_mm: float = Field(0.0, ge=-1000, le=1000)
+    """constant depth offset (mm)"""
+    # what ARKit reports as low confidence and the app records as 0
+    min_range_m: float = Field(0.2, ge=0, le=100)
+    """depth below this reads 0 (m)"""
+    max_range_m: float = Field(5.0, gt=0, le=100)
+    """depth beyond this reads 0 (m)"""
+    edge_gap_m: float = Field(0.1, gt=0, le=100)
+    """depth range in a 3x3 block above this: low confidence, 0 (m)"""
 
 
 class IPhoneLiDAR:

@@ -7,6 +7,9 @@ out-of-range parameter is the usual one-line error naming ``sensor.params.<field
 themselves are what the physics reads (``ToFParams``, ``RGBParams`` and their combinations): no
 dict of defaults is copied into parameter classes.
 
+Each parameter is declared as ``name: type = Field(default, bounds)`` with its description
+(text, unit) in the docstring on the line below it (pydantic's ``use_attribute_docstrings``).
+
 Numbers are strict (no ``"1.5"`` strings, no ``true`` for 1) and finite (no NaN/inf).
 """
 
@@ -23,7 +26,19 @@ from synth.errors import SynthError, describe_validation_error, model_fields_at
 class SensorParams(BaseModel):
     """Base of every sensor's parameter model: unknown keys are errors, numbers strict and finite."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False,
+                              use_attribute_docstrings=True)
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs):
+        """Each parameter is documented by the docstring below it (``use_attribute_docstrings``);
+        a docstring wrapped over several lines reads as one line in the schema."""
+        super().__pydantic_init_subclass__(**kwargs)
+        wrapped = [f for f in cls.model_fields.values() if f.description and "\n" in f.description]
+        for f in wrapped:
+            f.description = " ".join(f.description.split())
+        if wrapped:
+            cls.model_rebuild(force=True)
 
 
 def lax(**kw):

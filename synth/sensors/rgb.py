@@ -31,24 +31,32 @@ _IDENTITY_LUT = np.repeat(np.arange(256, dtype=np.uint8)[:, None], 3, axis=1)
 class RGBParams(SensorParams):
     """Colour sensor effects (every sensor except ``ideal``)."""
 
-    rgb_effects: bool = Field(True, description="colour effects on (false: the rendered colour unchanged)")
-    full_well_e: float = Field(6000.0, gt=0, le=1e15, description="photo-electrons at white at gain 1 (e-)")
-    read_noise_e: float = Field(3.0, ge=0, le=1e4, description="read noise (e- rms)")
-    light_ref: float = Field(1.25, gt=0, le=1e3, description="scene light giving gain 1 (sum of light intensity "
-                             "x colour + ambient; 1.25 = one light of intensity 1 plus ambient 0.25)")
-    max_gain: float = Field(8.0, ge=1, le=1e3, description="auto-exposure gain cap: gain = clip(light_ref / "
-                            "scene light, 1, max_gain)")
+    rgb_effects: bool = True
+    """colour effects on (false: the rendered colour unchanged)"""
+    full_well_e: float = Field(6000.0, gt=0, le=1e15)
+    """photo-electrons at white at gain 1 (e-)"""
+    read_noise_e: float = Field(3.0, ge=0, le=1e4)
+    """read noise (e- rms)"""
+    light_ref: float = Field(1.25, gt=0, le=1e3)
+    """scene light giving gain 1 (sum of light intensity x colour + ambient; 1.25 = one light of intensity 1 plus
+    ambient 0.25)"""
+    max_gain: float = Field(8.0, ge=1, le=1e3)
+    """auto-exposure gain cap: gain = clip(light_ref / scene light, 1, max_gain)"""
     preset_gain: Optional[dict[Literal["normal", "dim", "dark"], Annotated[float, Field(gt=0, le=1e3)]]] = Field(
-        None, description="extra gain per lighting preset (default normal 1, dim 1.5, dark 2.5)")
-    exposure_jitter: float = Field(0.05, ge=0, le=2, description="std of log exposure per frame")
-    wb_jitter: float = Field(0.03, ge=0, le=2, description="std of log red/blue white-balance gains per frame")
-    motion_blur_px: float = Field(0.0, ge=0, le=1000, description="linear blur kernel length (px, 0 = off)")
-    motion_blur_angle_deg: Optional[float] = Field(None, ge=-360, le=360,
-                                                   description="linear blur direction (deg; null: random per frame)")
-    motion_blur_shutter: float = Field(0.0, ge=0, le=1, description="shutter open for this share of the frame "
-                                       "interval along an orbit's camera path (0 = off)")
-    jpeg_quality: int = Field(0, ge=0, le=100, description="extra JPEG round trip at this quality before the "
-                              "writer's own (0 = off)")
+        None)
+    """extra gain per lighting preset (default normal 1, dim 1.5, dark 2.5)"""
+    exposure_jitter: float = Field(0.05, ge=0, le=2)
+    """std of log exposure per frame"""
+    wb_jitter: float = Field(0.03, ge=0, le=2)
+    """std of log red/blue white-balance gains per frame"""
+    motion_blur_px: float = Field(0.0, ge=0, le=1000)
+    """linear blur kernel length (px, 0 = off)"""
+    motion_blur_angle_deg: Optional[float] = Field(None, ge=-360, le=360)
+    """linear blur direction (deg; null: random per frame)"""
+    motion_blur_shutter: float = Field(0.0, ge=0, le=1)
+    """shutter open for this share of the frame interval along an orbit's camera path (0 = off)"""
+    jpeg_quality: int = Field(0, ge=0, le=100)
+    """extra JPEG round trip at this quality before the writer's own (0 = off)"""
 
     @property
     def enabled(self) -> bool:

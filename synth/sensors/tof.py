@@ -125,56 +125,70 @@ ANCHOR_RANGE_MAX_M = 3.86
 class ToFParams(SensorParams):
     """Time-of-flight noise and invalidation in the depth camera (``simulate_tof``)."""
 
-    sigma_1m_mm: float = Field(1.0, gt=0, le=1000, description="radial temporal std at 1 m, 50 % reflectivity, "
-                               "head-on, on axis, NFOV unbinned, in the depth image (mm); the noise anchor")
-    noise_exponent: float = Field(0.5, gt=0, le=4, description="sigma = sigma_1m_mm (q / q_ref)^noise_exponent, "
-                                  "q = sqrt(S + B) / S (1: pure shot noise; the depth engine's filtering makes it "
-                                  "grow more slowly)")
-    noise_correlation_px: float = Field(1.0, ge=0, le=20, description="Gaussian correlation length of the depth "
-                                        "noise (kernel sigma, px; 0: white); the per-pixel std is kept")
-    ambient_ir: float = Field(0.2, ge=0, le=1e4, description="ambient IR + read noise B (units of the threshold "
-                              "signal)")
-    amplitude_noise: float = Field(0.08, ge=0, le=10, description="amplitude noise sigma_S = amplitude_noise "
-                                   "sqrt(S + B): a soft range limit")
-    saturation: float = Field(550.0, gt=0, le=1e9, description="signal above this saturates and reads 0 "
-                              "(units of the signal of reference_reflectivity at range_max_m)")
-    validity_threshold: float = Field(0.58, gt=0, le=1e6, description="median of the per-pixel validity threshold "
-                                      "on the measured signal (same units); below it a pixel reads 0")
-    validity_spread: float = Field(0.33, ge=0, le=5, description="log-std of the per-pixel validity threshold: "
-                                   "the valid share rises from 5 % to 95 % over exp(3.29 x spread) in signal")
-    vignetting: float = Field(2.0, ge=0, le=20, description="exponent of the cos(ray angle) illumination falloff")
-    reference_reflectivity: float = Field(REFERENCE_REFLECTIVITY, gt=0, le=1, description="reflectivity that is "
-                                          "exactly at threshold at range_max_m")
-    min_range_m: float = Field(0.0, ge=0, le=100, description="optional hard cut: radial distances below this "
-                               "read 0 (m; 0: off - saturation limits the near range)")
-    range_max_m: float = Field(3.86, gt=0, le=100, description="published range end; sets the signal gain "
-                               "G = range_max_m^2 / reference_reflectivity (m)")
-    max_range_m: Optional[float] = Field(None, gt=0, le=1000, description="optional hard cut beyond which depth "
-                                         "reads 0 (m; null: only the signal limits the range)")
-    bias_mm: float = Field(1.0, ge=-1000, le=1000, description="constant depth offset (mm)")
-    wiggle_mm: float = Field(0.3, ge=0, le=1000, description="AMCW periodic (wiggling) error amplitude (mm)")
-    wiggle_period_m: float = Field(0.1875, gt=0, le=100, description="period of the wiggling error in distance (m)")
-    edge_rel_threshold: float = Field(0.02, gt=0, le=10, description="discontinuity test: |second difference of "
-                                      "1/Z| above this share of 1/Z")
-    edge_gap_m: float = Field(0.2, gt=0, le=100, description="gap that invalidates a mixed pixel with probability "
-                              "1 - 1/e, at 1 m (m)")
-    edge_distance_exponent: float = Field(0.5, ge=-10, le=10, description="edge gap scale ~ (1 m / d)^exponent")
-    edge_gap_power: float = Field(4.0, gt=0, le=100, description="steepness of the edge-drop probability in the gap")
-    mixed_depth: Literal["dominant", "phase_mix"] = Field("dominant", description="what a kept mixed edge pixel "
-                                                          "reads: its dominant surface, or the raw phase mix")
-    multipath_window: int = Field(7, ge=1, le=255, description="box filter of the concavity measure (px)")
-    multipath_bias_mm: float = Field(10.0, ge=-1000, le=1000, description="depth bias in a 90 deg concave "
-                                     "corner (mm, scaled by its strength)")
-    multipath_invalid: float = Field(0.6, ge=0, le=1, description="concavity strength above which a pixel is "
-                                     "invalid")
-    multipath_scale_ratio: int = Field(3, ge=1, le=20, description="the concavity must also hold over this many "
-                                       "times the window (strong inter-reflection needs two large faces; 1: off)")
-    emitter_baseline_m: float = Field(0.01, ge=-0.2, le=0.2, description="IR emitter's offset along the depth "
-                                      "camera's x axis (m); sets the illuminator shadow beside foreground edges")
-    shadow: bool = Field(True, description="illuminator shadow on")
-    temporal_noise: bool = Field(True, description="temporal depth noise on")
-    edge_filter: bool = Field(True, description="mixed-pixel invalidation on")
-    multipath: bool = Field(True, description="multipath bias and invalidation on")
+    sigma_1m_mm: float = Field(1.0, gt=0, le=1000)
+    """radial temporal std at 1 m, 50 % reflectivity, head-on, on axis, NFOV unbinned, in the depth image (mm); the
+    noise anchor"""
+    noise_exponent: float = Field(0.5, gt=0, le=4)
+    """sigma = sigma_1m_mm (q / q_ref)^noise_exponent, q = sqrt(S + B) / S (1: pure shot noise; the depth engine's
+    filtering makes it grow more slowly)"""
+    noise_correlation_px: float = Field(1.0, ge=0, le=20)
+    """Gaussian correlation length of the depth noise (kernel sigma, px; 0: white); the per-pixel std is kept"""
+    ambient_ir: float = Field(0.2, ge=0, le=1e4)
+    """ambient IR + read noise B (units of the threshold signal)"""
+    amplitude_noise: float = Field(0.08, ge=0, le=10)
+    """amplitude noise sigma_S = amplitude_noise sqrt(S + B): a soft range limit"""
+    saturation: float = Field(550.0, gt=0, le=1e9)
+    """signal above this saturates and reads 0 (units of the signal of reference_reflectivity at range_max_m)"""
+    validity_threshold: float = Field(0.58, gt=0, le=1e6)
+    """median of the per-pixel validity threshold on the measured signal (same units); below it a pixel reads 0"""
+    validity_spread: float = Field(0.33, ge=0, le=5)
+    """log-std of the per-pixel validity threshold: the valid share rises from 5 % to 95 % over exp(3.29 x spread)
+    in signal"""
+    vignetting: float = Field(2.0, ge=0, le=20)
+    """exponent of the cos(ray angle) illumination falloff"""
+    reference_reflectivity: float = Field(REFERENCE_REFLECTIVITY, gt=0, le=1)
+    """reflectivity that is exactly at threshold at range_max_m"""
+    min_range_m: float = Field(0.0, ge=0, le=100)
+    """optional hard cut: radial distances below this read 0 (m; 0: off - saturation limits the near range)"""
+    range_max_m: float = Field(3.86, gt=0, le=100)
+    """published range end; sets the signal gain G = range_max_m^2 / reference_reflectivity (m)"""
+    max_range_m: Optional[float] = Field(None, gt=0, le=1000)
+    """optional hard cut beyond which depth reads 0 (m; null: only the signal limits the range)"""
+    bias_mm: float = Field(1.0, ge=-1000, le=1000)
+    """constant depth offset (mm)"""
+    wiggle_mm: float = Field(0.3, ge=0, le=1000)
+    """AMCW periodic (wiggling) error amplitude (mm)"""
+    wiggle_period_m: float = Field(0.1875, gt=0, le=100)
+    """period of the wiggling error in distance (m)"""
+    edge_rel_threshold: float = Field(0.02, gt=0, le=10)
+    """discontinuity test: |second difference of 1/Z| above this share of 1/Z"""
+    edge_gap_m: float = Field(0.2, gt=0, le=100)
+    """gap that invalidates a mixed pixel with probability 1 - 1/e, at 1 m (m)"""
+    edge_distance_exponent: float = Field(0.5, ge=-10, le=10)
+    """edge gap scale ~ (1 m / d)^exponent"""
+    edge_gap_power: float = Field(4.0, gt=0, le=100)
+    """steepness of the edge-drop probability in the gap"""
+    mixed_depth: Literal["dominant", "phase_mix"] = "dominant"
+    """what a kept mixed edge pixel reads: its dominant surface, or the raw phase mix"""
+    multipath_window: int = Field(7, ge=1, le=255)
+    """box filter of the concavity measure (px)"""
+    multipath_bias_mm: float = Field(10.0, ge=-1000, le=1000)
+    """depth bias in a 90 deg concave corner (mm, scaled by its strength)"""
+    multipath_invalid: float = Field(0.6, ge=0, le=1)
+    """concavity strength above which a pixel is invalid"""
+    multipath_scale_ratio: int = Field(3, ge=1, le=20)
+    """the concavity must also hold over this many times the window (strong inter-reflection needs two large faces;
+    1: off)"""
+    emitter_baseline_m: float = Field(0.01, ge=-0.2, le=0.2)
+    """IR emitter's offset along the depth camera's x axis (m); sets the illuminator shadow beside foreground edges"""
+    shadow: bool = True
+    """illuminator shadow on"""
+    temporal_noise: bool = True
+    """temporal depth noise on"""
+    edge_filter: bool = True
+    """mixed-pixel invalidation on"""
+    multipath: bool = True
+    """multipath bias and invalidation on"""
 
     @property
     def gain(self) -> float:
@@ -479,22 +493,13 @@ def simulate_tof_numpy(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, 
         bias = bias + np.float32(p.wiggle_mm) * np.sin(np.float32(2 * np.pi / p.wiggle_period_m) * d)
     mp_invalid = None
     if p.multipath and p.multipath_window > 1:
-        # concave corners: converging normals (negative divergence), box-filtered over the window
-        div = cv2.filter2D(nx, -1, _KDX, borderType=cv2.BORDER_REPLICATE)
-        div += cv2.filter2D(ny, -1, _KDY, borderType=cv2.BORDER_REPLICATE)
-        ok = cv2.erode(present.view(np.uint8), np.ones((3, 3), np.uint8))
-        if edge is not None and n_edge:
-            ok &= ~cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)) & 1
-        div *= ok
-        k = int(p.multipath_window)
-        conc = cv2.boxFilter(div, -1, (k, k), normalize=True, borderType=cv2.BORDER_REPLICATE)
-        conc *= np.float32(-k / np.sqrt(2.0))
-        # Strong inter-reflection needs two large faces: the same concavity must hold over 3x the
-        # window. A small bump (concave rim around a convex top) cancels out at the larger scale.
-        if p.multipath_scale_ratio > 1:
-            K = int(p.multipath_scale_ratio) * k
-            big = cv2.boxFilter(div, -1, (K, K), normalize=True, borderType=cv2.BORDER_REPLICATE)
-            big *= np.float32(-K / np.sqrt(2.0))
+        # concave corners (_concavity); strong inter-reflection needs two large faces: the same
+        # concavity must hold over 3x the window. A small bump (concave rim around a convex top)
+        # cancels out at the larger scale.
+        conc, conc_k, big, big_k, have_big = _concavity(nx, ny, present, edge, n_edge, p)
+        conc *= conc_k
+        if have_big:
+            big *= big_k
             np.minimum(conc, big, out=conc)
         np.clip(conc, 0.0, 1.0, out=conc)
         bias = bias + np.float32(p.multipath_bias_mm) * conc
