@@ -11,6 +11,7 @@ tasks/bytes in the ledger; then it is interrupted (Ctrl-C). Median of --runs.
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import signal
 import sqlite3
@@ -29,7 +30,9 @@ SPEC = {"version": 1, "dataset": {"name": "t", "frames_per_scene": 1, "seed": 11
         "camera_motion": {"mode": "random_views", "distance": [0.6, 0.9], "elevation_deg": [30, 60]}}
 
 
-def once(repo: Path, scenes: int) -> tuple[float, float, int, int]:
+def once(repo: Path, scenes: int, timeout_s: float = 240.0) -> dict:
+    """One start of a SCENES x 1 frame plan: seconds until 2 frames are complete, the
+    coordinator's peak RSS (MB), the ledger's tasks, planned frames and bytes."""
     d = Path(tempfile.mkdtemp(prefix="bench_plan_"))
     try:
         spec = d / "s.yaml"
@@ -40,14 +43,16 @@ def once(repo: Path, scenes: int) -> tuple[float, float, int, int]:
                               "--workers", "1"], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             while len(list(out.glob("data/*/data/*_meta.json"))) < 2:
-                if p.poll() is not None:
-                    raise SystemExit(p.communicate()[1])
+                if p.poll() is not None or time.perf_counter() - t0 > timeout_s:
+                    p.kill()
+                    raise SystemExit(f"bench_plan: {scenes} scenes: no 2 frames ({p.communicate()[1].strip()})")
                 time.sleep(0.05)
-            secs = time.perf_counter() - t0
-            hwm = next(int(line.split()[1]) / 1024 for line in Path(f"/proc/{p.pid}/status").read_text().splitlines()
-                       if line.startswith("VmHWM:"))
+            r = {"scenes": scenes, "seconds": time.perf_counter() - t0}
+            r["hwm_mb"] = next(int(line.split()[1]) / 1024 for line in
+                               Path(f"/proc/{p.pid}/status").read_text().splitlines() if line.startswith("VmHWM:"))
             con = sqlite3.connect(f"file:{out / 'synth_ledger.sqlite'}?mode=ro", uri=True, timeout=30)
-            tasks = con.execute("SELECT COUNT(*) FROM tasks").fetchone()[0]
+            r["tasks"] = con.execute("SELECT COUNT(*) FROM tasks").fetchone()[0]
+            r["planned"] = con.execute("SELECT planned FROM runs").fetchone()[0]
             con.close()
             p.send_signal(signal.SIGINT)
             p.communicate(timeout=120)
@@ -55,7 +60,8 @@ def once(repo: Path, scenes: int) -> tuple[float, float, int, int]:
             if p.poll() is None:
                 p.kill()
                 p.communicate()
-        return secs, hwm, tasks, sum(f.stat().st_size for f in out.glob("synth_ledger*"))
+        r["ledger_bytes"] = sum(f.stat().st_size for f in out.glob("synth_ledger*"))
+        return r
     finally:
         shutil.rmtree(d, ignore_errors=True)
 
@@ -65,14 +71,20 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, nargs="+", default=[50, 1_000_000])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--repo", type=Path, default=Path(__file__).resolve().parents[1])
+    ap.add_argument("--json", type=Path, help="also write every run's figures here")
     a = ap.parse_args()
     print("| frames planned | s until 2 frames (runs; median) | coordinator peak RSS MB (median) | ledger tasks | ledger bytes |")
     print("|---|---|---|---|---|")
+    runs = []
     for n in a.scenes:
         rs = [once(a.repo, n) for _ in range(a.runs)]
-        secs = [r[0] for r in rs]
+        runs += rs
+        secs = [r["seconds"] for r in rs]
         print(f"| {n:,} | {', '.join(f'{s:.1f}' for s in secs)} (**{statistics.median(secs):.1f}**) | "
-              f"**{statistics.median(r[1] for r in rs):.0f}** | {rs[-1][2]:,} | {rs[-1][3]:,} |", flush=True)
+              f"**{statistics.median(r['hwm_mb'] for r in rs):.0f}** | {rs[-1]['tasks']:,} | "
+              f"{rs[-1]['ledger_bytes']:,} |", flush=True)
+    if a.json:
+        a.json.write_text(json.dumps(runs, indent=1))
 
 
 if __name__ == "__main__":

@@ -7,12 +7,10 @@ there before otherwise. And a full disk is reported at the write that failed fir
 
 from __future__ import annotations
 
-import os
-import signal
+import json
 import sqlite3
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from conftest import REPO, synth, write_spec
@@ -29,36 +27,6 @@ def _ledger(root: Path, sql: str) -> list:
         return con.execute(sql).fetchall()
     finally:
         con.close()
-
-
-def _hwm_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError("no VmHWM")
-
-
-def _run_until(spec: Path, out: Path, frames: int) -> tuple[float, int, float]:
-    """Start `generate` (whole plan), wait for ``frames`` complete frames, read the
-    coordinator's peak RSS, interrupt it. Returns (peak MB, tasks in the ledger, seconds)."""
-    t0 = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "synth.cli", "generate", str(spec), "--out", str(out), "--quiet",
-                          "--workers", "1"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        end = time.time() + 240
-        while len(list(out.glob("data/*/data/*_meta.json"))) < frames:
-            assert p.poll() is None and time.time() < end, p.communicate()
-            time.sleep(0.05)
-        secs = time.perf_counter() - t0
-        hwm = _hwm_mb(p.pid)
-        tasks = _ledger(out, "SELECT COUNT(*) FROM tasks")[0][0]
-        p.send_signal(signal.SIGINT)
-        p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-    return hwm, tasks, secs
 
 
 def test_plan_is_arithmetic():
@@ -79,15 +47,17 @@ def test_a_dataset_at_the_frame_limit_starts_at_once_in_bounded_memory(tmp_path)
     r = synth("generate", huge, "--out", tmp_path / "two", "--frames", "2", "--workers", "1", "--quiet")
     assert len(list((tmp_path / "two").glob("data/*/data/*_meta.json"))) == 2, r.stderr
     assert _ledger(tmp_path / "two", "SELECT planned FROM runs") == [(2,)]
-    # The whole million-frame plan against a 50-frame one: same coordinator memory, and the
-    # ledger holds one chunk of tasks, not a million.
-    hwm_s, tasks_s, secs_s = _run_until(small, tmp_path / "s", 2)
-    hwm_h, tasks_h, secs_h = _run_until(huge, tmp_path / "h", 2)
-    assert tasks_s == 50 and tasks_h <= 2 * TASK_CHUNK, (tasks_s, tasks_h)
-    assert _ledger(tmp_path / "h", "SELECT planned FROM runs") == [(MAX_FRAMES,)]
-    assert hwm_h < hwm_s + 30, (hwm_s, hwm_h)          # a listed plan costs > 100 MB here
-    print(f"coordinator peak RSS {hwm_s:.0f} MB (50 frames) vs {hwm_h:.0f} MB ({MAX_FRAMES} frames); "
-          f"2 frames after {secs_s:.1f} s vs {secs_h:.1f} s")
+    # The whole million-frame plan against a 50-frame one (scripts/bench_plan.py, one run each):
+    # same coordinator memory, and the ledger holds one chunk of tasks, not a million.
+    figures = tmp_path / "bench.json"
+    subprocess.run([sys.executable, str(REPO / "scripts" / "bench_plan.py"), "--scenes", "50", str(MAX_FRAMES),
+                    "--runs", "1", "--json", str(figures)], cwd=REPO, check=True, capture_output=True, timeout=600)
+    s, h = json.loads(figures.read_text())
+    assert s["tasks"] == 50 and h["tasks"] <= 2 * TASK_CHUNK, (s, h)
+    assert (s["planned"], h["planned"]) == (50, MAX_FRAMES)
+    assert h["hwm_mb"] < s["hwm_mb"] + 30, (s, h)          # a listed plan costs > 100 MB here
+    print(f"coordinator peak RSS {s['hwm_mb']:.0f} MB (50 frames) vs {h['hwm_mb']:.0f} MB ({MAX_FRAMES} frames); "
+          f"2 frames after {s['seconds']:.1f} s vs {h['seconds']:.1f} s")
 
 
 # glvnd finds no EGL vendor: the raster backend cannot create its context in the worker (a real

@@ -235,16 +235,18 @@ class Undistorter:
 
 @dataclass
 class ExportSummary:
-    out: Path
-    images: int = 0
-    instances: int = 0
-    scenes: int = 0
-    objects: int = 0
-    rendered_amodal: int = 0
-    undistorted: bool = True
-    bytes: int = 0
-    seconds: float = 0.0
-    stage_s: dict = field(default_factory=dict)
+    """What :func:`export_bop` wrote (the CLI's summary line and the export's README read it)."""
+
+    out: Path                   #: the BOP dataset folder
+    images: int = 0             #: images over all scenes
+    instances: int = 0          #: object instances (``scene_gt.json`` entries)
+    scenes: int = 0             #: BOP scenes (one per source scene)
+    objects: int = 0            #: models in ``models/`` (and ``models_info.json``)
+    rendered_amodal: int = 0    #: frames whose amodal masks were rendered from the models (no amodal pass)
+    undistorted: bool = True    #: images undistorted to the pinhole camera BOP assumes
+    bytes: int = 0              #: bytes written
+    seconds: float = 0.0        #: wall time
+    stage_s: dict = field(default_factory=dict)     #: seconds per export stage, summed over workers
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
