@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from synth.errors import SynthError
-from synth.scene import FrameScene, Pass, View
+from synth.scene import DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass, View
 from synth.sensors.base import CleanFrame, SensorOutput, depth_to_mm
 from synth.sensors.calibration import DEPTH_MODE_INFO, default_calibration, load_calibration
 from synth.sensors.camera import CameraModel
@@ -89,6 +89,20 @@ class AzureKinectParams(ToFParams, RGBParams):
     """WFOV: half angle of the circular mask (deg)"""
     render_scale: float = Field(1.0, gt=0, le=4)
     """focal of the depth camera's pinhole render relative to the depth camera's (capped to 1600 px)"""
+    ir_floor: float = Field(DEFAULT_IR_CURVE.floor, ge=0, le=1)
+    """850 nm reflectivity of a visibly black material: the curve ir_floor + (ir_ceiling - ir_floor) albedo^ir_gamma of
+    the mean linear visible albedo, applied by the depth camera's IR pass to materials without reflectivity_ir (model
+    info, spec object groups and background override it) (reflectivity, 0-1)"""
+    ir_ceiling: float = Field(DEFAULT_IR_CURVE.ceiling, ge=0, le=1)
+    """850 nm reflectivity of visible albedo 1 on the same curve (reflectivity, 0-1)"""
+    ir_gamma: float = Field(DEFAULT_IR_CURVE.gamma, gt=0, le=10)
+    """exponent of the visible albedo -> 850 nm reflectivity curve (< 1: compressed, dark prints and dyes stay
+    bright at 850 nm; 1: linear)"""
+
+    @property
+    def ir_curve(self) -> IRCurve:
+        """The visible-albedo -> 850 nm curve of these parameters (what the depth camera's view carries)."""
+        return IRCurve(self.ir_floor, self.ir_ceiling, self.ir_gamma)
 
     @field_validator("R_colour_depth", mode="before")
     @classmethod
@@ -168,9 +182,11 @@ class AzureKinect:
 
     # --- the three steps ---------------------------------------------------------------------
     def views(self, scene: FrameScene) -> dict[str, View]:
-        """The depth camera's view: no colour; normals and IR where the backend renders them."""
+        """The depth camera's view: no colour; normals and IR where the backend renders them (the IR
+        pass through this sensor's visible-albedo -> 850 nm curve, ``ir_floor``/``ir_ceiling``/``ir_gamma``)."""
         return {DEPTH_VIEW: View(self.geometry.render_camera, scene.T_world_cam @ self.T_colour_depth,
-                                 passes=frozenset(), optional=frozenset({Pass.NORMALS, Pass.IR}))}
+                                 passes=frozenset(), optional=frozenset({Pass.NORMALS, Pass.IR}),
+                                 ir_curve=self.params.ir_curve)}
 
     def render_view(self, scene: FrameScene, renderer) -> DepthView:
         """:meth:`views` rendered through ``renderer`` (the backend interface) and read."""

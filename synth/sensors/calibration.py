@@ -56,9 +56,22 @@ class KinectCalibration:
     metric_radius: float                 # validity radius of the depth lens model (normalised)
     R_colour_depth: np.ndarray           # 3x3
     t_colour_depth: np.ndarray           # 3, metres
+    colour_params: tuple[float, ...] | None = None   # colour camera, SDK order, normalised (None: not loaded)
 
     def depth_camera(self, mode: str) -> CameraModel:
         return depth_camera_for_mode(self.depth_params, mode)
+
+    def colour_camera(self, width: int, height: int) -> CameraModel | None:
+        """The colour camera at one of its output resolutions (None without colour intrinsics): the
+        SDK's colour modes scale the 4:3 sensor calibration to ``width`` and crop the 16:9 modes'
+        rows symmetrically (720p: fy = fy_n * 960, cy = cy_n * 960 - 120 - 0.5)."""
+        if self.colour_params is None:
+            return None
+        cx, cy, fx, fy = self.colour_params[:4]
+        bh = width * 3 / 4                      # the binned 4:3 calibration height
+        oy = (bh - height) / 2
+        return CameraModel(width, height, fx * width, fy * bh, cx * width - 0.5, cy * bh - oy - 0.5,
+                           opencv_distortion(self.colour_params))
 
     @property
     def T_colour_depth(self) -> np.ndarray:
@@ -96,6 +109,7 @@ def load_calibration(path: str | Path) -> KinectCalibration:
         cams = {c["Location"]: c for c in data["CalibrationInformation"]["Cameras"]}
         d, c = cams["CALIBRATION_CameraLocationD0"], cams["CALIBRATION_CameraLocationPV0"]
         dp = tuple(float(v) for v in d["Intrinsics"]["ModelParameters"][:14])
+        cp = tuple(float(v) for v in c["Intrinsics"]["ModelParameters"][:14])
         R = np.array(c["Rt"]["Rotation"], float).reshape(3, 3)
         t = np.array(c["Rt"]["Translation"], float)
         Rd = np.array(d["Rt"]["Rotation"], float).reshape(3, 3)
@@ -110,7 +124,7 @@ def load_calibration(path: str | Path) -> KinectCalibration:
     T_c_ref = np.eye(4)
     T_c_ref[:3, :3], T_c_ref[:3, 3] = R, t
     T = T_c_ref @ np.linalg.inv(T_ref_d)
-    return KinectCalibration(dp, radius, T[:3, :3], T[:3, 3])
+    return KinectCalibration(dp, radius, T[:3, :3], T[:3, 3], cp if len(cp) == 14 else None)
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
