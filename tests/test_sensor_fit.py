@@ -1,6 +1,7 @@
 """`synth sensor-fit`: frames rendered by the model itself with known non-default parameters are
-fitted back within 15 % on each fitted parameter; the real WFOV frames run end to end; the
-fitted params.yaml is usable in a spec (`sensor: {name, params_file}`)."""
+fitted back within 15 % on each fitted parameter (the visible-albedo -> 850 nm curve from a capture
+with colour frames); the real WFOV frames run end to end; the fitted params.yaml is usable in a
+spec (`sensor: {name, params_file}`) and its curve reaches the renderer's IR pass."""
 
 from __future__ import annotations
 
@@ -25,7 +26,12 @@ if not DATA.is_dir():
     DATA = Path("/work/shared/data/azure_kinect")
 NAME = "azure_kinect_nfov_unbinned"
 TRUE = {"sigma_1m_mm": 1.6, "noise_correlation_px": 1.8, "validity_threshold": 0.9, "validity_spread": 0.5,
-        "saturation": 150.0, "edge_gap_m": 0.3, "edge_distance_exponent": 1.0, "emitter_baseline_m": 0.02}
+        "saturation": 150.0, "edge_gap_m": 0.3, "edge_distance_exponent": 1.0, "emitter_baseline_m": 0.02,
+        "ir_floor": 0.1, "ir_ceiling": 0.7, "ir_gamma": 0.8}
+CURVE = ("ir_floor", "ir_ceiling", "ir_gamma")
+# the colour frames: known light (exposure and white balance fixed), so the white level is known
+COLOUR_PARAMS = {"exposure_jitter": 0.0, "wb_jitter": 0.0}
+ALBEDOS = (0.01, 0.018, 0.033, 0.06, 0.11, 0.2, 0.35, 0.64)   # mean linear visible albedo of the patches
 STEP_DEPTHS = (0.6, 1.0, 0.7, 1.4, 1.1, 2.0, 1.8, 1.3, 1.5, 0.9, 0.5, 0.8)
 
 
@@ -61,12 +67,45 @@ def steps_scene(sensor, depths=STEP_DEPTHS, t=0.55):
     return _scene(colour_camera(320), out)
 
 
-def write_capture(folder: Path, frames: int = 8, scene=strips_scene):
+def patches_scene(sensor, z=0.8):
+    """A wall at 0.8 m of 4 x 2 textureless patches, one per visible albedo of ALBEDOS (the raster
+    backend's grey 0.6 x value_scale, squared to linear), without reflectivity_ir: their 850 nm
+    reflectivity is the sensor's curve, applied by the renderer's IR pass. Lit head-on by one
+    light plus ambient, so the colour camera sees every patch under the same irradiance."""
+    out = []
+    for i, a in enumerate(ALBEDOS):
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = (-0.36 + (i % 4 + 0.5) * 0.18, -0.16 + (i // 4 + 0.5) * 0.16, z)
+        out.append(Surface(f"a{i}", sensor.T_colour_depth @ T, (0.18, 0.16), None,
+                           material=Material(specular=0.0, value_scale=float(np.sqrt(a) / 0.6))))
+    return _scene(colour_camera(320), out)
+
+
+def white_level(scene) -> float:
+    """The linear colour value of albedo 1 in the raster render of ``scene``'s patches: ambient plus
+    the light's cos(incidence) (the patches face the depth camera, tilted by the extrinsics)."""
+    n = scene.surfaces[0].T_world_surface[:3, 2]
+    L = scene.lights[0]
+    return scene.environment.ambient + L.intensity * abs(float(n @ np.asarray(L.direction)))
+
+
+def write_capture(folder: Path, frames: int = 8, scene=strips_scene, colour: bool = False):
+    """Depth + IR frames of ``scene`` through the model (TRUE parameters); with ``colour``, also the
+    colour frames: the raster render in the calibration's colour camera (distorted), through the
+    sensor's colour effects (noise; exposure and white balance fixed)."""
+    from synth.sensors.calibration import load_calibration
+    from synth.sensors.camera import Distorter
+    from synth.sensors.rgb import apply_rgb
     folder.mkdir(parents=True)
-    s = create_sensor(NAME, **TRUE)
+    s = create_sensor(NAME, **TRUE, **COLOUR_PARAMS)
+    sc = scene(s)
     r = create_renderer("raster")
     try:
-        view = s.render_view(scene(s), r)
+        view = s.render_view(sc, r)
+        if colour:
+            cam = load_calibration(DATA / "device_a_calibration.json").colour_camera(640, 360)
+            rgb = Distorter(cam).colour(r.render(sc, cam.render_camera()).rgb)
     finally:
         r.close()
     for i in range(frames):
@@ -74,6 +113,9 @@ def write_capture(folder: Path, frames: int = 8, scene=strips_scene):
         cv2.imwrite(str(folder / f"frame{i:02d}_depth.png"), np.rint(t.depth_m * 1000).astype(np.uint16))
         ir = np.clip(np.where(view.Z > 0, t.amplitude, 0) * IR_COUNTS_PER_UNIT, 0, 65535)
         cv2.imwrite(str(folder / f"frame{i:02d}_ir.png"), np.rint(ir).astype(np.uint16))
+        if colour:
+            c, _ = apply_rgb(sc, rgb, s.rgb, np.random.default_rng([8, i]))
+            cv2.imwrite(str(folder / f"frame{i:02d}_color.png"), c[..., ::-1])
     shutil.copy(DATA / "device_a_calibration.json", folder / "calibration.json")
 
 
@@ -82,7 +124,11 @@ def fitted(tmp_path_factory):
     d = tmp_path_factory.mktemp("fit")
     write_capture(d / "captures" / "strips")
     write_capture(d / "captures" / "steps", scene=steps_scene)
-    synth("sensor-fit", d / "captures", "--sensor", NAME, "--out", d / "out")
+    write_capture(d / "captures" / "patches", scene=patches_scene, colour=True)
+    W = white_level(patches_scene(create_sensor(NAME)))
+    # synth's raster colour is encoded with gamma 2; the light is known, hence the white level
+    synth("sensor-fit", d / "captures", "--sensor", NAME, "--out", d / "out", "--colour-gamma", "2",
+          "--white-level", f"{W:.6f}")
     return d
 
 
@@ -93,7 +139,7 @@ def test_model_frames_fit_back_within_15_percent(fitted):
     for key, true in TRUE.items():
         assert got[key] == pytest.approx(true, rel=0.15), (key, got[key], true)
     rep = json.loads((fitted / "out" / "report.json").read_text())
-    assert set(TRUE) <= set(rep["fitted"]) and set(rep["not_identifiable"]) == {"IR reflectivity curve"}
+    assert set(TRUE) <= set(rep["fitted"]) and rep["not_identifiable"] == {}
     sc = next(s for s in rep["scenes"] if s["name"].startswith("strips"))
     assert sc["real"]["frames"] == 8
     # sim vs real: the fitted model reproduces the real statistics, the default one does not
@@ -103,13 +149,62 @@ def test_model_frames_fit_back_within_15_percent(fitted):
     # the steps scene: the shadow prediction lies on the unlit pixels; the edge profile of the fitted
     # model follows the real one at the edge, the default's does not
     st = next(s for s in rep["scenes"] if s["name"].startswith("steps"))
-    assert rep["edge_and_shadow"]["shadow"][0]["shadow_iou"] > 0.6
+    names = [sc["name"] for sc in rep["scenes"]]          # the shadow entries follow the scenes
+    assert rep["edge_and_shadow"]["shadow"][names.index(st["name"])]["shadow_iou"] > 0.6
     real, fit, dflt = (st[k]["edge_profile"]["invalid"][:2] for k in ("real", "fitted", "default"))
     err = lambda a: sum(abs(x - y) for x, y in zip(a, real))
     assert err(fit) < 0.06 and err(dflt) > 2 * err(fit), (real, fit, dflt)
     assert st["real"]["causes"]["shadow"] > 0.01 and st["real"]["causes"]["edge"] > 0.005
-    for png in ("scene0_depth_and_masks.png", "validity_and_noise.png", "edge_profile.png", "invalid_causes.png"):
+    for png in ("scene0_depth_and_masks.png", "validity_and_noise.png", "edge_profile.png", "invalid_causes.png",
+                "reflectivity_curve.png"):
         assert (fitted / "out" / png).stat().st_size > 5000
+
+
+def test_reflectivity_curve_from_colour(fitted):
+    """The curve comes from the one scene with colour frames, registered to the depth camera (the
+    registration check finds no better shift), over all eight albedo levels; the fitted curve
+    follows the real points, the default one does not. Without the white level the same points
+    identify the floor and the exponent, and ir_ceiling is named with the reason."""
+    from synth.sensors import fit_ir
+    rep = json.loads((fitted / "out" / "report.json").read_text())
+    c = rep["reflectivity_curve"]
+    assert [s["name"].split(":")[0] for s in c["scenes"]] == ["patches"]
+    assert sorted(n.split(":")[0] for n in c["scenes_without_colour"]) == ["steps", "strips"]
+    reg = c["scenes"][0]["registration"]
+    assert reg["correlation"] > 0.9 and max(map(abs, reg["best_shift_px"])) <= 1
+    assert len(c["bins"]["albedo"]) >= len(ALBEDOS) and c["albedo_span_decades"] > 1.5
+    assert c["rms_log_residual"] < 0.02 < 0.2 < c["rms_log_residual_default"]
+    # the same real points, without the white level (linear colour in place of the albedo)
+    b = c["bins"]
+    a = np.repeat(np.array(b["albedo"]) * c["white_level"], b["pixels"])
+    r = np.repeat(b["reflectivity"], b["pixels"])
+    res = fit_ir.fit_curve(a, r, None)
+    assert set(res["fitted"]) == {"ir_floor", "ir_gamma"} and "--white-level" in res["not_identifiable"]["ir_ceiling"]
+    for key in res["fitted"]:
+        assert res["fitted"][key] == pytest.approx(TRUE[key], rel=0.15), key
+
+
+def test_curve_reaches_the_ir_pass():
+    """The sensor's curve is the depth view's: the raster IR pass gives each patch the curve of its
+    albedo (default and non-default curve); a material's reflectivity_ir still overrides it."""
+    from dataclasses import replace
+    r = create_renderer("raster")
+    try:
+        for params in ({}, {k: TRUE[k] for k in CURVE}):
+            s = create_sensor("azure_kinect_nfov_binned", **params)
+            sc = patches_scene(s)
+            assert s.views(sc)["depth_camera"].ir_curve == s.params.ir_curve
+            want = np.array([s.params.ir_curve(a) for a in ALBEDOS])
+            v = s.render_view(sc, r)
+            got = np.unique(v.ir[v.Z > 0])
+            dist = np.abs(got[:, None] - want[None, :])
+            assert dist.min(axis=1).max() < 1e-3 and dist.min(axis=0).max() < 1e-3, (params, got, want)
+            first = replace(sc.surfaces[0], material=Material(value_scale=0.5, reflectivity_ir=0.42))
+            v2 = s.render_view(replace(sc, surfaces=(first,) + sc.surfaces[1:]), r)
+            got2 = np.unique(v2.ir[v2.Z > 0])
+            assert np.abs(got2 - 0.42).min() < 1e-6 and np.abs(got2 - want[0]).min() > 1e-3
+    finally:
+        r.close()
 
 
 def test_params_file_in_a_spec(fitted, tmp_path):
@@ -118,6 +213,11 @@ def test_params_file_in_a_spec(fitted, tmp_path):
                                                       "params": {"bias_mm": 2.0}}})
     s = load_spec(spec)
     assert s.sensor.params.sigma_1m_mm == pytest.approx(1.6, rel=0.15) and s.sensor.params.bias_mm == 2.0
+    # the fitted curve is the spec's sensor's, and so the depth view's
+    for key in CURVE:
+        assert getattr(s.sensor.params, key) == pytest.approx(TRUE[key], rel=0.15), key
+    sensor = create_sensor(NAME, s.sensor.params)
+    assert sensor.views(patches_scene(sensor))["depth_camera"].ir_curve.gamma == s.sensor.params.ir_gamma
     bad = write_spec(tmp_path / "b.yaml", {"sensor": {"name": NAME, "params_file": "nope.yaml"}})
     p = synth("validate", bad, check=False)
     assert p.returncode == 2 and "sensor.params_file" in p.stderr and "not found" in p.stderr
@@ -138,11 +238,32 @@ def test_real_wfov_frames_end_to_end(tmp_path):
     assert "saturation_lower_bound" in real
     # the board frames hold no shadow and no edge drop: those parameters are named as not identifiable
     why = rep["not_identifiable"]
-    assert {"edge_gap_m", "edge_distance_exponent", "emitter_baseline_m", "IR reflectivity curve"} <= set(why)
+    assert {"edge_gap_m", "edge_distance_exponent", "emitter_baseline_m", *CURVE} <= set(why)
     assert "not identifiable" in why["emitter_baseline_m"] and "not identifiable" in why["edge_gap_m"]
+    # collect_color-0.png is a colour frame of the scene, but the calibration found beside the frames
+    # (device_a) does not line it up with the IR: the registration check rejects it (best match ~8 px off)
+    reg = rep["reflectivity_curve"]["scenes"][0]["registration"]
+    assert max(map(abs, reg["best_shift_px"])) >= 4 and reg["best_correlation"] > reg["correlation"] + 0.3
+    assert all("misregistered" in why[k] for k in CURVE) and not set(CURVE) & set(rep["fitted"])
     assert set(real["causes"]) == {"shadow", "edge", "low_ir", "saturated", "other"}
     assert (tmp_path / "o" / "edge_profile.png").stat().st_size > 5000
     params = yaml.safe_load((tmp_path / "o" / "params.yaml").read_text())["params"]
     create_sensor("azure_kinect_wfov_binned", **params)          # usable as is
     bad = synth("sensor-fit", DATA / "wfov_board", "--sensor", NAME, "--out", tmp_path / "x", check=False)
     assert bad.returncode == 2 and "choose the sensor of that depth mode" in bad.stderr
+
+
+def test_real_wfov_frames_without_colour(tmp_path):
+    """The same real frames without their colour image: the curve is named "no colour frames"."""
+    cap = tmp_path / "board"
+    cap.mkdir()
+    for f in (DATA / "wfov_board").glob("*.png"):
+        if "color" not in f.name:
+            shutil.copy(f, cap / f.name)
+    synth("sensor-fit", cap, "--sensor", "azure_kinect_wfov_binned", "--out", tmp_path / "o", "--no-plots",
+          "--calibration", DATA / "device_a_calibration.json")
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert all(rep["not_identifiable"][k] == "no colour frames" for k in CURVE)
+    assert not (tmp_path / "o" / "reflectivity_curve.png").exists()
+    params = yaml.safe_load((tmp_path / "o" / "params.yaml").read_text())["params"]
+    assert not set(CURVE) & set(params)

@@ -43,6 +43,7 @@ import numpy as np
 import yaml
 
 from synth.errors import SynthError
+from synth.sensors import fit_ir
 from synth.sensors.azure_kinect import point_normals
 from synth.sensors.base import create_sensor
 from synth.sensors.calibration import load_calibration
@@ -52,11 +53,6 @@ from synth.sensors.tof import simulate_tof
 IR_COUNTS_PER_UNIT = 207.0
 FITTED = ("sigma_1m_mm", "noise_correlation_px", "validity_threshold", "validity_spread", "saturation")
 GEOMETRY = ("edge_gap_m", "edge_distance_exponent", "emitter_baseline_m")
-REFLECTIVITY_NOTE = (
-    "not identifiable: the visible-albedo -> 850 nm curve (synth.scene.IR_FLOOR / IR_CEILING / IR_GAMMA) is applied by "
-    "the renderers, not by the sensor model, so params.yaml cannot carry it; from depth + IR alone a reflectivity "
-    "scale is the same as the IR scale (--ir-counts-per-unit), and its shape needs colour registered to the depth "
-    "camera under known light, which the captures do not give")
 
 
 # --- reading ---------------------------------------------------------------------------------------
@@ -91,6 +87,13 @@ def _frames(folder: Path) -> tuple[list[Path], list[Path]]:
     return [p for p in pngs if "depth" in p.name.lower() and not _is_ir(p)], irs
 
 
+def _colours(folder: Path, depths: list[Path]) -> list[Path | None]:
+    """The optional colour image of each depth image (a ``color`` / ``colour`` / ``rgb`` token, PNG or JPEG)."""
+    cols = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")
+                  and fit_ir.is_colour(p) and not _is_ir(p) and "depth" not in p.name.lower())
+    return fit_ir.colour_for(depths, cols) if cols else [None] * len(depths)
+
+
 def read_captures(root: str | Path, calibration: str | None = None) -> list[dict]:
     root = Path(root)
     if not root.is_dir():
@@ -108,6 +111,7 @@ def read_captures(root: str | Path, calibration: str | None = None) -> list[dict
             raise SynthError(f"{f}: no calibration JSON (pass --calibration FILE)")
         D = [_read16(p) for p in depths]
         I = [_read16(p) for p in irs]
+        C = [fit_ir.read_colour(p) if p is not None else None for p in _colours(f, depths)]
         if len({d.shape for d in D + I}) != 1:
             raise SynthError(f"{f}: depth and IR images differ in size")
         # frames of one scene only when they agree (averaged captures of different poses are scenes of their own)
@@ -122,8 +126,12 @@ def read_captures(root: str | Path, calibration: str | None = None) -> list[dict
             else:
                 groups.append([i])
         for g in groups:
+            colour = [C[i] for i in g if C[i] is not None]
+            if len({c.shape for c in colour}) > 1:
+                raise SynthError(f"{f}: the colour images of {depths[g[0]].name}'s scene differ in size")
             scenes.append({"name": f"{f.name}:{depths[g[0]].stem}", "depth": np.stack([D[i] for i in g]),
-                           "ir": np.stack([I[i] for i in g]).astype(np.float32), "calibration": str(cal)})
+                           "ir": np.stack([I[i] for i in g]).astype(np.float32), "calibration": str(cal),
+                           "colour": colour})
     if not scenes:
         raise SynthError(f"{root}: no depth images (*depth*.png) found")
     return scenes
@@ -256,12 +264,7 @@ def twin(sensor, depth: np.ndarray, ir: np.ndarray, counts: float):
     n = point_normals(g.rays * Z[..., None])
     n[Z <= 0] = 0
     n[~np.isfinite(n)] = 0
-    tp = sensor.tof
-    cosi = np.abs(np.sum(n * g.unit, -1))
-    iz = np.where(Z > 0, 1.0 / np.maximum(Z, 1e-6), 0)
-    sgeom = tp.gain * g.cos_ray ** 2 * g.cos_ray ** tp.vignetting
-    refl = S / np.maximum(np.maximum(cosi, 0.05) * iz * iz * sgeom, 1e-9)
-    return Z, n.astype(np.float32), np.where(Z > 0, refl, 0).astype(np.float32)
+    return Z, n.astype(np.float32), fit_ir.reflectivity_from_signal(sensor, Z, n, S)
 
 
 def model_frames(sensor, Z, N, refl, frames: int, seed: int, counts: float):
@@ -276,7 +279,8 @@ def model_frames(sensor, Z, N, refl, frames: int, seed: int, counts: float):
 
 # --- the command -------------------------------------------------------------------------------------
 def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, counts: float = IR_COUNTS_PER_UNIT,
-        plots: bool = True, seed: int = 0) -> dict:
+        plots: bool = True, seed: int = 0, colour_gamma: float = fit_ir.COLOUR_GAMMA,
+        white_level: float | None = None) -> dict:
     scenes = read_captures(captures, calibration)
     out = Path(out_dir)
     base = create_sensor(sensor_name, calibration_file=scenes[0]["calibration"])
@@ -315,12 +319,17 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
             fitted[k] = geo[k]
             params[k] = round(geo[k], 6)
     model = _make(sensor_name, params)
+    # the visible-albedo -> 850 nm curve, from the scenes with colour frames (fit_ir.py)
+    curve, curve_pts = _fit_curve(model, scenes, counts, sat_ir is not None, colour_gamma, white_level)
+    for k, v in curve["fitted"].items():
+        fitted[k] = v
+        params[k] = v
+    model = _make(sensor_name, params)
     # sim vs real: the same statistics of the fitted and the default model applied to each twin
     report = {"sensor": sensor_name, "captures": str(captures), "ir_counts_per_unit": counts,
-              "fitted": params, "not_fitted": sorted(set(FITTED + GEOMETRY) - set(fitted)) + [
-                  "IR reflectivity curve"],
-              "not_identifiable": _why_not(geo, fitted), "edge_and_shadow": _json(geo),
-              "scenes": []}
+              "fitted": params, "not_fitted": sorted(set(FITTED + GEOMETRY + fit_ir.CURVE) - set(fitted)),
+              "not_identifiable": _why_not(geo, fitted) | curve["not_identifiable"], "edge_and_shadow": _json(geo),
+              "reflectivity_curve": curve, "scenes": []}
     sims = {}
     for sc, r in zip(scenes, real):
         entry = {"name": sc["name"], "real": r}
@@ -346,7 +355,33 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
     tmp.replace(out / "report.json")
     if plots:
         _plots(out, scenes, report, sims)
+        if curve_pts:
+            fit_ir.plot(out, curve, curve_pts, base.params.ir_curve)
     return report
+
+
+def _fit_curve(model, scenes, counts: float, sat_known: bool, colour_gamma: float, white_level: float | None):
+    """The curve's fit over every scene with colour frames: per-scene pixel counts and registration
+    check, the pooled fit (fit_ir.fit_curve), and the points for the figure."""
+    with_colour = [sc for sc in scenes if sc["colour"]]
+    if not with_colour:
+        return fit_ir.no_colour(), []
+    tp = model.tof
+    per_scene, pts = [], []
+    for sc in with_colour:
+        Zr = nearest_fill(model, sc["depth"])
+        info = fit_ir.curve_points(model, sc["calibration"], sc["depth"], sc["ir"], sc["colour"], counts,
+                                   tp.validity_threshold, tp.saturation if sat_known else None,
+                                   _edge_zone(np.rint(Zr * 1000)), colour_gamma)
+        pts.append((info.pop("albedo"), info.pop("reflectivity")))
+        per_scene.append({"name": sc["name"]} | info)
+    a = np.concatenate([p[0] for p in pts])
+    r = np.concatenate([p[1] for p in pts])
+    notes = [f"{e['name']}: {e['note']}" for e in per_scene if e.get("note")]
+    res = fit_ir.fit_curve(a, r, white_level, model.params.ir_curve, notes)
+    res.update(colour_gamma=colour_gamma, scenes=per_scene, pixels=int(len(a)),
+               scenes_without_colour=[sc["name"] for sc in scenes if not sc["colour"]])
+    return res, pts
 
 
 def _nan(x):
@@ -378,7 +413,7 @@ def _json(geo: dict) -> dict:
 
 
 def _why_not(geo: dict, fitted: dict) -> dict:
-    why = {"IR reflectivity curve": REFLECTIVITY_NOTE}
+    why = {}
     for k in ("edge_gap_m", "edge_distance_exponent"):
         if k not in fitted:
             why[k] = geo.get("edge_note", "no edge pixels")
@@ -470,6 +505,12 @@ def register(subparsers) -> None:
     p.add_argument("--calibration", default=None, help="device calibration JSON (default: found beside the frames)")
     p.add_argument("--ir-counts-per-unit", type=float, default=IR_COUNTS_PER_UNIT,
                    help=f"IR counts per model signal unit (default {IR_COUNTS_PER_UNIT:g}, from the real WFOV frames)")
+    p.add_argument("--colour-gamma", type=float, default=fit_ir.COLOUR_GAMMA,
+                   help=f"decoding exponent of the colour images (default {fit_ir.COLOUR_GAMMA:g}, sRGB-like; synth's "
+                        f"own renders: 2)")
+    p.add_argument("--white-level", type=float, default=None,
+                   help="linear colour value (0-1, after --colour-gamma) that a visible albedo of 1 reads under the "
+                        "capture's light (a known white); without it ir_ceiling is not identifiable")
     p.add_argument("--no-plots", action="store_true")
     p.set_defaults(func=_run)
 
@@ -477,7 +518,11 @@ def register(subparsers) -> None:
 def _run(args) -> int:
     if not args.ir_counts_per_unit > 0:
         raise SynthError("--ir-counts-per-unit: must be > 0")
+    if not 0.1 <= args.colour_gamma <= 10:
+        raise SynthError("--colour-gamma: must be between 0.1 and 10")
+    if args.white_level is not None and not 0 < args.white_level <= 100:
+        raise SynthError("--white-level: must be > 0 (a linear colour value)")
     rep = fit(args.captures, args.sensor, args.out, calibration=args.calibration, counts=args.ir_counts_per_unit,
-              plots=not args.no_plots)
+              plots=not args.no_plots, colour_gamma=args.colour_gamma, white_level=args.white_level)
     print(f"wrote {args.out}/params.yaml ({', '.join(f'{k} {v}' for k, v in rep['fitted'].items() if k != 'calibration_file')})")
     return 0
