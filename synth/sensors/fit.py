@@ -2,10 +2,11 @@
 
 Captures: a folder of scenes (the folder itself when it holds depth images, else each
 sub-folder). A scene folder holds depth-camera images ``*depth*.png`` (uint16 mm, 0 = invalid)
-and IR images ``*ir*.png`` (uint16), paired in sorted order, an optional colour image, and the
-device calibration JSON (Azure Kinect SDK / pyk4a export; ``--calibration`` or a ``*.json``
-with ``CalibrationInformation`` in the scene folder or above it). Several depth frames of one
-scene give the temporal noise; a single frame gives spatial residuals about a smoothed surface.
+and IR images ``*ir*.png`` (uint16), paired in sorted order, optional colour images (8-bit,
+a ``color`` / ``colour`` / ``rgb`` token; paired in sorted order when there are as many, else by
+name), and the device calibration JSON (Azure Kinect SDK / pyk4a export; ``--calibration`` or a
+``*.json`` with ``CalibrationInformation`` in the scene folder or above it). Several depth frames of
+one scene give the temporal noise; a single frame gives spatial residuals about a smoothed surface.
 
 The twin of each scene is built from the real data: Z = the per-pixel median of the real
 depth (holes filled from their neighbours), normals from that surface, and the returned signal
@@ -22,11 +23,16 @@ from the IR image (``S = IR / IR_COUNTS_PER_UNIT``). Statistics of the real fram
 Edge band (``edge_gap_m``, ``edge_distance_exponent``) and shadow (``emitter_baseline_m``):
 ``fit_edges.py`` (maximum likelihood of the mixed-pixel drops against gap and distance; unlit row
 holes against the predicted shadow), read off the real frames directly (no filled twin value
-enters them). A parameter the frames cannot identify is
-kept at its default and named with the reason in report.json ``not_identifiable``. The
-reflectivity curve is not fitted (it is applied by the renderers, not the sensor model; see
-``REFLECTIVITY_NOTE``). Report extras: the edge profile and the invalid-pixel causes, real vs
-fitted vs default. ``IR_COUNTS_PER_UNIT`` fixes the scale between IR counts and the model's
+enters them). Reflectivity curve (``ir_floor``, ``ir_ceiling``, ``ir_gamma``: visible albedo ->
+850 nm, applied by the renderers' IR pass through the depth camera's view): ``fit_ir.py``, from the
+scenes with colour frames - colour registered to the depth camera with the calibration, IR
+reflectivity from IR, distance and vignetting, visible albedo from the linearised colour under
+one unknown uniform light (``--colour-gamma``; ``ir_ceiling`` only with the anchor
+``--white-level``), a robust least-squares fit on albedo bins. A parameter the frames cannot
+identify is kept at its default and named with the reason in report.json ``not_identifiable``
+(the curve without colour frames: "no colour frames"). Report extras: the edge profile, the
+invalid-pixel causes (real vs fitted vs default) and the reflectivity curve (real points, fitted
+and default curve). ``IR_COUNTS_PER_UNIT`` fixes the scale between IR counts and the model's
 signal unit; it is set from the real WFOV frames of ``shared/data/azure_kinect`` (their 50 %
 validity point, ~120 counts, equals the default threshold 0.58) and is a parameter
 (``--ir-counts-per-unit``) for other devices or IR exports.
@@ -467,13 +473,8 @@ def _plots(out: Path, scenes, report, sims) -> None:
         for label, st in (("real", "-o"), ("fitted", "--s"), ("default", ":^")):
             ep = entry[label]["edge_profile"]
             ax.plot(ep["distance_px"], ep["invalid"], st, label=f"{entry['name']} {label}")
-    ax.set_xlabel("distance to the nearest depth edge (px)")
-    ax.set_ylabel("invalid share")
-    ax.set_title("edge profile (real / fitted / default)")
-    ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(out / "edge_profile.png", dpi=90)
-    plt.close(fig)
+    fit_ir.finish_figure(fig, ax, out / "edge_profile.png", "distance to the nearest depth edge (px)", "invalid share",
+                         "edge profile (real / fitted / default)")
     # invalid-pixel causes, read off the frames the same way for all three
     keys = ("shadow", "edge", "low_ir", "saturated", "other")
     n = len(report["scenes"])
@@ -496,10 +497,12 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "sensor-fit", help="fit a ToF sensor model's parameters to real frames of static scenes",
         description="Fit noise scale and correlation, validity threshold and spread, saturation, the edge band "
-                    "(edge_gap_m, edge_distance_exponent) and the emitter baseline to real depth + IR frames; write "
+                    "(edge_gap_m, edge_distance_exponent), the emitter baseline and, from scenes with colour frames, "
+                    "the visible-albedo -> 850 nm curve (ir_floor, ir_ceiling, ir_gamma) to real depth + IR frames; write "
                     "DIR/params.yaml (sensor: {name, params_file}), report.json (with the parameters the frames "
                     "cannot identify and why) and PNGs.")
-    p.add_argument("captures", help="folder of scenes: *depth*.png (uint16 mm), *ir*.png, calibration JSON")
+    p.add_argument("captures", help="folder of scenes: *depth*.png (uint16 mm), *ir*.png, optional *color*.png, "
+                                    "calibration JSON")
     p.add_argument("--sensor", required=True, help="sensor model (the depth mode of the captures)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--calibration", default=None, help="device calibration JSON (default: found beside the frames)")

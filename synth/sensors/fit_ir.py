@@ -357,11 +357,18 @@ def plot(out: Path, res: dict, pts: list[tuple[np.ndarray, np.ndarray]], default
     ax.plot(xs, default(np.minimum(xs, 1.0)), "b--", label=f"default curve ({default.floor:g} + "
                                                            f"{default.ceiling - default.floor:g} a^{default.gamma:g})")
     ax.set_xscale("log")
-    ax.set_xlabel("visible albedo (linear colour / white level)" if res.get("white_level") else
-                  "linear colour value (albedo x unknown light scale)")
-    ax.set_ylabel("850 nm reflectivity (from IR, distance, vignetting)")
-    ax.set_title("IR reflectivity vs visible albedo")
-    ax.legend(fontsize=7)
+    finish_figure(fig, ax, out / "reflectivity_curve.png", "visible albedo (linear colour / white level)"
+                  if res.get("white_level") else "linear colour value (albedo x unknown light scale)",
+                  "850 nm reflectivity (from IR, distance, vignetting)", "IR reflectivity vs visible albedo", 7)
+
+
+def finish_figure(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, legend_size: int = 6) -> None:
+    """Label one report figure's axes, add its legend and write it (90 dpi)."""
+    import matplotlib.pyplot as plt
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=legend_size)
     fig.tight_layout()
-    fig.savefig(out / "reflectivity_curve.png", dpi=90)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
