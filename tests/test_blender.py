@@ -115,6 +115,24 @@ def test_planar_depth_and_intrinsics(renderers):
     assert (out.ids == 0).all()
 
 
+def test_ir_curve_of_the_view(renderers):
+    """The IR AOV applies the curve it is handed (a sensor's View.ir_curve) to the visible albedo
+    (Cycles linearises with gamma 2.2, raster with 2), and a material's reflectivity_ir overrides it."""
+    from synth.scene import IRCurve, Material
+    raster, blender = renderers
+    cam = CameraModel(96, 64, 80.0, 80.0, 47.5, 31.5)
+    walls = tuple(Surface(f"wall_{i}", make_transform(np.diag([1.0, -1.0, -1.0]), [-0.5 + 0.5 * i, 0.0, 1.0]),
+                          (0.5, 1.0), None, material=Material(specular=0.0, value_scale=vs, reflectivity_ir=rir))
+                  for i, (vs, rir) in enumerate(((1.0, None), (0.5, None), (1.0, 0.42))))
+    scene = FrameScene(0, 0, 0, cam, np.eye(4), (), walls, (Light((0, 0, 1), (1, 1, 1), 1.0),), Environment(None))
+    for curve in (IRCurve(), IRCurve(0.1, 0.6, 1.0)):
+        for r, gamma in ((raster, 2.0), (blender, 2.2)):
+            ir = r.render(scene, cam, passes=frozenset({Pass.IR}), ir_curve=curve).ir
+            got = [float(np.median(ir[:, c])) for c in (19, 48, 77)]
+            want = [curve((0.6 * vs) ** gamma) for vs in (1.0, 0.5)] + [0.42]
+            assert np.allclose(got, want, atol=2e-3), (r.name, curve, got, want)
+
+
 def test_warm_worker_reuses_data(spec, renderers):
     """Scenes come and go; Blender's datablock counts stay bounded (no orphan growth)."""
     _, blender = renderers

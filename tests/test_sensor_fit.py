@@ -267,3 +267,27 @@ def test_real_wfov_frames_without_colour(tmp_path):
     assert not (tmp_path / "o" / "reflectivity_curve.png").exists()
     params = yaml.safe_load((tmp_path / "o" / "params.yaml").read_text())["params"]
     assert not set(CURVE) & set(params)
+    # a colour image that is not 8-bit colour: one line naming the file, exit 2, nothing written
+    cv2.imwrite(str(cap / "collect_color-0.png"), np.zeros((72, 128), np.uint16))
+    p = synth("sensor-fit", cap, "--sensor", "azure_kinect_wfov_binned", "--out", tmp_path / "bad",
+              "--calibration", DATA / "device_a_calibration.json", check=False)
+    assert p.returncode == 2 and "collect_color-0.png: expected an 8-bit colour image" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_spec_sets_the_curve(tmp_path):
+    """`synth generate` with the curve set in the spec: a curve dark at 850 nm (reflectivity <= 0.001)
+    leaves almost no valid depth; the spec's background reflectivity still overrides it for the
+    table (depth back on it)."""
+    from synth.dataset import DTTDReader
+    dark = {"name": "azure_kinect_nfov_binned", "params": {"ir_floor": 0.0005, "ir_ceiling": 0.001}}
+    valid = {}
+    for label, over in (("dark", {}), ("dark_table", {"background": {"reflectivity_ir": {"table": 0.5}}})):
+        spec = write_spec(tmp_path / f"{label}.yaml", {"sensor": dark, "dataset": {"scenes": 1, "frames_per_scene": 1,
+                                                                                  "test_fraction": 0.0}} | over)
+        synth("generate", spec, "--out", tmp_path / label, "--workers", "1", "--quiet")
+        r = DTTDReader(tmp_path / label)
+        sc = next(iter(r.scenes()))
+        fr = r.read(sc, next(iter(r.frames(sc))))
+        valid[label] = float((fr["depth"] > 0).mean())
+    assert valid["dark"] < 0.02 and valid["dark_table"] > valid["dark"] + 0.2, valid
