@@ -172,16 +172,21 @@ def test_reflectivity_curve_from_colour(fitted):
     assert sorted(n.split(":")[0] for n in c["scenes_without_colour"]) == ["steps", "strips"]
     reg = c["scenes"][0]["registration"]
     assert reg["correlation"] > 0.9 and max(map(abs, reg["best_shift_px"])) <= 1
-    assert len(c["bins"]["albedo"]) >= len(ALBEDOS) and c["albedo_span_decades"] > 1.5
+    b = c["bins"][0]
+    assert len(b["albedo"]) >= len(ALBEDOS) and c["albedo_span_decades"] > 1.5
     assert c["rms_log_residual"] < 0.02 < 0.2 < c["rms_log_residual_default"]
-    # the same real points, without the white level (linear colour in place of the albedo)
-    b = c["bins"]
+    # the same real points, without the white level (linear colour in place of the albedo): once as
+    # they are, once as two scenes whose colour frames differ in exposure by 2x (each its own scale)
     a = np.repeat(np.array(b["albedo"]) * c["white_level"], b["pixels"])
     r = np.repeat(b["reflectivity"], b["pixels"])
-    res = fit_ir.fit_curve(a, r, None)
-    assert set(res["fitted"]) == {"ir_floor", "ir_gamma"} and "--white-level" in res["not_identifiable"]["ir_ceiling"]
-    for key in res["fitted"]:
-        assert res["fitted"][key] == pytest.approx(TRUE[key], rel=0.15), key
+    for groups in ([(a, r)], [(a, r), (0.5 * a, r)]):
+        res = fit_ir.fit_curve(groups, None)
+        assert set(res["fitted"]) == {"ir_floor", "ir_gamma"}, res["not_identifiable"]
+        assert "--white-level" in res["not_identifiable"]["ir_ceiling"]
+        for key in res["fitted"]:
+            assert res["fitted"][key] == pytest.approx(TRUE[key], rel=0.15), key
+    s1, s2 = res["curve_scale"]
+    assert s2 / s1 == pytest.approx(2 ** TRUE["ir_gamma"], rel=0.05)
 
 
 def test_curve_reaches_the_ir_pass():

@@ -381,11 +381,9 @@ def _fit_curve(model, scenes, counts: float, sat_known: bool, colour_gamma: floa
                                    _edge_zone(np.rint(Zr * 1000)), colour_gamma)
         pts.append((info.pop("albedo"), info.pop("reflectivity")))
         per_scene.append({"name": sc["name"]} | info)
-    a = np.concatenate([p[0] for p in pts])
-    r = np.concatenate([p[1] for p in pts])
     notes = [f"{e['name']}: {e['note']}" for e in per_scene if e.get("note")]
-    res = fit_ir.fit_curve(a, r, white_level, model.params.ir_curve, notes)
-    res.update(colour_gamma=colour_gamma, scenes=per_scene, pixels=int(len(a)),
+    res = fit_ir.fit_curve(pts, white_level, model.params.ir_curve, notes)
+    res.update(colour_gamma=colour_gamma, scenes=per_scene, pixels=int(sum(len(p[0]) for p in pts)),
                scenes_without_colour=[sc["name"] for sc in scenes if not sc["colour"]])
     return res, pts
 

@@ -17,14 +17,15 @@ camera's IR pass applies it). Per pixel of the depth camera:
   is linearised with ``--colour-gamma`` (default 2.2, the usual approximation of the colour
   camera's sRGB encoding; synth's own renders encode with 2.0) and averaged over the channels.
 
-**Illumination assumption.** The colour frames see the scene under one unknown light that is
+**Illumination assumption.** The colour frames of a scene see it under one unknown light that is
 uniform over the surfaces used (the same irradiance on every patch: no shadows, no strong
 shading differences, no specular highlights; highlights and clipped pixels are dropped). The
-linear colour is then ``W a`` with one unknown scale ``W`` (light x exposure x gain). ``ir_floor``
-and ``ir_gamma`` do not depend on ``W``; ``ir_ceiling`` trades off against it
-(``r = f + (ir_ceiling - f) W^-gamma c^gamma``), so it is fitted only with the anchor
-``--white-level W`` (the linear colour value that a visible albedo of 1 reads under the capture's
-light, e.g. from a known white card); without it it stays default and report.json names it.
+linear colour is then ``W_k a`` with one unknown scale ``W_k`` per scene (light x exposure x gain).
+``ir_floor`` and ``ir_gamma`` do not depend on it and are shared; each scene gets its own scale
+``s_k = (ir_ceiling - f) W_k^-gamma`` (``r = f + s_k c^gamma``). ``ir_ceiling`` trades off against
+the scale, so it is fitted only with the anchor ``--white-level W`` (the linear colour value that a
+visible albedo of 1 reads under the capture's light, e.g. from a known white card; one light for
+all colour scenes, one scale); without it it stays default and report.json names it.
 The colour-to-IR scale also assumes ``--ir-counts-per-unit`` is right for the device.
 
 Only pixels inside uniform regions (a 7x7 window of both the registered colour and the IR
@@ -34,7 +35,7 @@ curve is a robust least-squares fit (``scipy.optimize.least_squares``, soft-L1 l
 log reflectivity) to the bins' medians. A parameter is identifiable when its standard error
 (from the fit's Jacobian and residual scatter) is small (``ir_floor`` < 0.02, ``ir_gamma`` and
 ``ir_ceiling`` < 10 %), not at a bound, and the bins span enough albedo levels; with too few
-levels ``ir_gamma`` is kept at its default and the rest refitted. Everything not identifiable
+levels (fewer than the scales + 3) ``ir_gamma`` is kept at its default and the rest refitted. Everything not identifiable
 keeps its default and is named with the reason (no colour frames, no colour intrinsics, too
 few albedo levels, standard error too large, no white level).
 """
@@ -244,72 +245,87 @@ def bins(a: np.ndarray, r: np.ndarray) -> dict:
     return out
 
 
-def fit_curve(a: np.ndarray, r: np.ndarray, white: float | None, default: IRCurve = DEFAULT_IR_CURVE,
-              notes: list[str] = ()) -> dict:
-    """Robust least squares of ``r = f + s c^gamma`` to the binned (colour, reflectivity) medians
-    (c: linear colour / white level, i.e. the albedo when the white level is known). Returns the
-    identifiable parameters under ``fitted``, the others under ``not_identifiable`` with the reason."""
+def fit_curve(groups: list[tuple[np.ndarray, np.ndarray]], white: float | None,
+              default: IRCurve = DEFAULT_IR_CURVE, notes: list[str] = ()) -> dict:
+    """Robust least squares of ``r = f + s_k c^gamma`` to the binned (colour, reflectivity) medians
+    of each scene k (c: linear colour / white level, the albedo when the white level is known).
+    Without a white level every scene has a scale ``s_k`` of its own (its own light and exposure,
+    e.g. auto exposure) and ``f``, ``gamma`` are shared; with it one light, one ``s`` and
+    ``ir_ceiling = f + s``. Returns the identifiable parameters under ``fitted``, the others under
+    ``not_identifiable`` with the reason."""
     from scipy.optimize import least_squares
     scale = white if white else 1.0
-    b = bins(a / scale, r) if len(a) else {"albedo": [], "reflectivity": [], "pixels": []}
-    x, y = np.array(b["albedo"]), np.array(b["reflectivity"])
-    out = {"bins": {k: [round(v, 6) for v in vals] for k, vals in b.items()}, "fitted": {}, "not_identifiable": {},
-           "white_level": white}
-    if not len(a):
-        out["not_identifiable"] = {k: "no usable colour pixels" + "".join(f"; {n}" for n in notes) for k in CURVE}
+    empty = {"albedo": [], "reflectivity": [], "pixels": []}
+    gb = [bins(a / scale, r) if len(a) else empty for a, r in groups]
+    out = {"bins": [{k: [round(v, 6) for v in vals] for k, vals in b.items()} for b in gb], "fitted": {},
+           "not_identifiable": {}, "white_level": white}
+    tail = "".join(f"; {n}" for n in notes)
+    if not any(len(a) for a, _ in groups):
+        out["not_identifiable"] = {k: "no usable colour pixels" + tail for k in CURVE}
         return out
-    no_white = "the colour images' scale (light x exposure x gain) is unknown and ir_ceiling trades off against " \
-               "it: pass --white-level (the linear colour of albedo 1 under the capture's light) to fit it"
-    span = float(np.log10(x.max() / x.min())) if len(x) > 1 else 0.0
+    # without a common light a scene with a single level only gives its own scale
+    used = [k for k, b in enumerate(gb) if len(b["albedo"]) >= (1 if white else 2)]
+    x = np.concatenate([gb[k]["albedo"] for k in used]) if used else np.zeros(0)
+    y = np.concatenate([gb[k]["reflectivity"] for k in used]) if used else np.zeros(0)
+    grp = np.concatenate([np.full(len(gb[k]["albedo"]), j) for j, k in enumerate(used)]).astype(int) if used else \
+        np.zeros(0, int)
+    K = 1 if white else len(used)
+    if white:
+        grp[:] = 0
+    spans = [float(np.log10(max(gb[k]["albedo"]) / min(gb[k]["albedo"]))) for k in used] if used else [0.0]
+    span = max(spans) if white is None else (float(np.log10(x.max() / x.min())) if len(x) else 0.0)
     out["albedo_span_decades"] = round(span, 3)
-    if len(x) < 2 or span < 0.3:
-        why = f"{len(x)} albedo level(s) of >= {MIN_BIN_PX} usable pixels spanning {span:.2f} decades (needs 2+ " \
-              f"levels over 0.3 decades)" + "".join(f"; {n}" for n in notes)
+    n = len(x)
+    if n < K + 1 or span < 0.3:
+        why = f"{n} albedo level(s) of >= {MIN_BIN_PX} usable pixels spanning {span:.2f} decades" + \
+              ("" if white else " within a scene") + " (needs 2+ levels over 0.3 decades)" + tail
         out["not_identifiable"] = {k: why for k in CURVE}
         return out
-    fit_gamma = len(x) >= 4
+    fit_gamma = n >= K + 3
     g0 = default.gamma
 
-    def model(th, xx):
-        f, s = th[0], th[1]
-        gm = th[2] if fit_gamma else g0
-        return f + s * xx ** gm
+    def model(th):
+        gm = th[1] if fit_gamma else g0
+        return th[0] + th[1 + fit_gamma:][grp] * x ** gm
 
-    th0 = [max(min(y.min() * 0.5, 0.9), 0.0), max(y.max() - y.min() * 0.5, 1e-3)] + ([g0] if fit_gamma else [])
-    lo = [0.0, 1e-6] + ([0.02] if fit_gamma else [])
-    hi = [1.0, 100.0] + ([10.0] if fit_gamma else [])
-    res = least_squares(lambda th: np.log(np.maximum(model(th, x), 1e-9)) - np.log(y), th0, bounds=(lo, hi),
+    s0 = [max(float(y[grp == j].max() - y.min() * 0.5), 1e-3) for j in range(K)]
+    th0 = [max(min(float(y.min()) * 0.5, 0.9), 0.0)] + ([g0] if fit_gamma else []) + s0
+    lo = [0.0] + ([0.02] if fit_gamma else []) + [1e-6] * K
+    hi = [1.0] + ([10.0] if fit_gamma else []) + [100.0] * K
+    res = least_squares(lambda th: np.log(np.maximum(model(th), 1e-9)) - np.log(y), th0, bounds=(lo, hi),
                         loss="soft_l1", f_scale=0.05, x_scale="jac")
     th = res.x
-    dof = max(len(x) - len(th), 1)
-    s2 = float(np.sum(res.fun ** 2) / dof)
+    s2 = float(np.sum(res.fun ** 2) / max(n - len(th), 1))
     try:
         cov = np.linalg.inv(res.jac.T @ res.jac) * max(s2, 1e-12)
     except np.linalg.LinAlgError:
         cov = np.full((len(th), len(th)), np.inf)
     se = np.sqrt(np.maximum(np.diag(cov), 0))
-    f, s = float(th[0]), float(th[1])
-    gm = float(th[2]) if fit_gamma else g0
-    out.update(curve_scale=round(s, 6), rms_log_residual=round(float(np.sqrt(np.mean(res.fun ** 2))), 5),
-               standard_error={"ir_floor": round(float(se[0]), 6), "curve_scale": round(float(se[1]), 6)})
-    ok_f = se[0] < SE_FLOOR and f < 0.999
-    (out["fitted"] if ok_f else out["not_identifiable"]).__setitem__(
-        "ir_floor", round(f, 5) if ok_f else f"standard error {se[0]:.3f} (fitted {f:.3f}) over {len(x)} albedo levels")
+    f = float(th[0])
+    gm = float(th[1]) if fit_gamma else g0
+    si = 1 + fit_gamma                                  # index of the first scale
+    scales = [float(v) for v in th[si:]]
+    out.update(scenes_fitted=[int(k) for k in used], curve_scale=[round(v, 6) for v in scales],
+               rms_log_residual=round(float(np.sqrt(np.mean(res.fun ** 2))), 5),
+               standard_error={"ir_floor": round(float(se[0]), 6),
+                               "curve_scale": [round(float(v), 6) for v in se[si:]]})
+    levels = f"{n} albedo levels in {K} scene(s)"
+    if se[0] < SE_FLOOR and f < 0.999:
+        out["fitted"]["ir_floor"] = round(f, 5)
+    else:
+        out["not_identifiable"]["ir_floor"] = f"standard error {se[0]:.3f} (fitted {f:.3f}) over {levels}"
     if fit_gamma:
-        out["standard_error"]["ir_gamma"] = round(float(se[2]), 6)
-        ok_g = se[2] < SE_REL * gm and 0.021 < gm < 9.99
-        if ok_g:
+        out["standard_error"]["ir_gamma"] = round(float(se[1]), 6)
+        if se[1] < SE_REL * gm and 0.021 < gm < 9.99:
             out["fitted"]["ir_gamma"] = round(gm, 5)
         else:
-            out["not_identifiable"]["ir_gamma"] = f"standard error {se[2]:.3f} (fitted {gm:.3f}) over {len(x)} " \
-                                                  f"albedo levels"
+            out["not_identifiable"]["ir_gamma"] = f"standard error {se[1]:.3f} (fitted {gm:.3f}) over {levels}"
     else:
-        out["not_identifiable"]["ir_gamma"] = f"only {len(x)} albedo levels (needs 4 for the exponent): kept at " \
-                                              f"{g0}, floor and scale fitted with it"
+        out["not_identifiable"]["ir_gamma"] = f"only {levels} (the exponent needs 3 more levels than scales): " \
+                                              f"kept at {g0}, floor and scale fitted with it"
     if white:
-        c = f + s
-        var_c = cov[0, 0] + cov[1, 1] + 2 * cov[0, 1]
-        se_c = float(np.sqrt(max(var_c, 0)))
+        c = f + scales[0]
+        se_c = float(np.sqrt(max(cov[0, 0] + cov[si, si] + 2 * cov[0, si], 0)))
         out["standard_error"]["ir_ceiling"] = round(se_c, 6)
         if c > 1.0:
             out["not_identifiable"]["ir_ceiling"] = f"fitted {c:.3f} > 1: --ir-counts-per-unit or --white-level does " \
@@ -319,46 +335,60 @@ def fit_curve(a: np.ndarray, r: np.ndarray, white: float | None, default: IRCurv
         else:
             out["not_identifiable"]["ir_ceiling"] = f"standard error {se_c:.3f} (fitted {c:.3f})"
     else:
-        out["not_identifiable"]["ir_ceiling"] = no_white
-    # sim vs real: the residual of the real points against the fitted and the default curve
-    pred_default = default(x)
-    out["rms_log_residual_default"] = round(float(np.sqrt(np.mean((np.log(pred_default) - np.log(y)) ** 2))), 5)
-    out["curve"] = {"floor": f, "scale": s, "gamma": gm}
+        out["not_identifiable"]["ir_ceiling"] = "the colour images' scale (light x exposure x gain) is unknown and " \
+            "ir_ceiling trades off against it: pass --white-level (the linear colour of albedo 1 under the capture's " \
+            "light) to fit it"
+    # sim vs real: the residual of the real bins against the fitted and the default curve (the default
+    # with the colour / white level as the albedo)
+    out["rms_log_residual_default"] = round(float(np.sqrt(np.mean((np.log(default(x)) - np.log(y)) ** 2))), 5)
+    out["curve"] = {"floor": f, "gamma": gm, "scale": scales}
     return out
 
 
 def no_colour() -> dict:
-    return {"bins": {"albedo": [], "reflectivity": [], "pixels": []}, "fitted": {},
-            "not_identifiable": {k: NO_COLOUR for k in CURVE}}
+    return {"bins": [], "fitted": {}, "not_identifiable": {k: NO_COLOUR for k in CURVE}}
 
 
 def plot(out: Path, res: dict, pts: list[tuple[np.ndarray, np.ndarray]], default: IRCurve = DEFAULT_IR_CURVE) -> None:
     """reflectivity_curve.png: IR reflectivity vs visible albedo - real pixels (a sample), the binned
-    medians, the fitted curve and the default curve."""
+    medians, the fitted curve and the default curve. Without a white level each scene's colour is
+    put on the first fitted scene's scale (``c (s_k / s_0)^(1 / gamma)``)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    scale = res.get("white_level") or 1.0
+    white = res.get("white_level")
+    c = res.get("curve")
+    used = res.get("scenes_fitted", [])
+
+    def to_common(k):
+        if white:
+            return 1.0 / white
+        if c is None or k not in used:
+            return 1.0
+        return (c["scale"][used.index(k)] / c["scale"][0]) ** (1.0 / c["gamma"])
+
     rng = np.random.default_rng(0)
-    for a, r in pts:
+    xs_all = []
+    for k, (a, r) in enumerate(pts):
         if len(a):
-            k = rng.choice(len(a), min(len(a), 4000), replace=False)
-            ax.scatter(a[k] / scale, r[k], s=2, alpha=0.25, color="0.5", label="real pixels" if a is pts[0][0] else None)
-    b = res["bins"]
-    if b["albedo"]:
-        ax.plot(b["albedo"], b["reflectivity"], "ko", ms=5, label="real, binned medians")
-        xs = np.geomspace(min(b["albedo"]) / 1.5, min(max(b["albedo"]) * 1.5, 1.0 if res.get("white_level") else 10), 200)
-    else:
-        xs = np.geomspace(1e-3, 1, 200)
-    if "curve" in res:
-        c = res["curve"]
-        ax.plot(xs, c["floor"] + c["scale"] * xs ** c["gamma"], "r-", label="fitted curve")
+            m = to_common(k)
+            j = rng.choice(len(a), min(len(a), 4000), replace=False)
+            ax.scatter(a[j] * m, r[j], s=2, alpha=0.25, color="0.5", label="real pixels" if k == 0 else None)
+        b = res["bins"][k] if k < len(res["bins"]) else {"albedo": []}
+        if b["albedo"]:
+            xb = np.array(b["albedo"]) * (to_common(k) * (white or 1.0))
+            xs_all += list(xb)
+            ax.plot(xb, b["reflectivity"], "ko", ms=5, label="real, binned medians" if not ax.lines else None)
+    lo, hi = (min(xs_all) / 1.5, max(xs_all) * 1.5) if xs_all else (1e-3, 1.0)
+    xs = np.geomspace(lo, min(hi, 1.0) if white else hi, 200)
+    if c is not None:
+        ax.plot(xs, c["floor"] + c["scale"][0] * xs ** c["gamma"], "r-", label="fitted curve")
     ax.plot(xs, default(np.minimum(xs, 1.0)), "b--", label=f"default curve ({default.floor:g} + "
                                                            f"{default.ceiling - default.floor:g} a^{default.gamma:g})")
     ax.set_xscale("log")
     finish_figure(fig, ax, out / "reflectivity_curve.png", "visible albedo (linear colour / white level)"
-                  if res.get("white_level") else "linear colour value (albedo x unknown light scale)",
+                  if white else "linear colour value (albedo x the first scene's unknown light scale)",
                   "850 nm reflectivity (from IR, distance, vignetting)", "IR reflectivity vs visible albedo", 7)
 
 
