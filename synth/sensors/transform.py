@@ -12,10 +12,11 @@ stretch, exactly like the SDK.
 The default path rasterises in compiled code (`_quad_raster`, numba): fixed-point (1/256 px)
 exact-integer edge functions with the same tie rule as the GPU, ~15 ms per 1280x720 frame on
 one core. The reference path (``force_gl``, or when numba is missing) is one OpenGL draw
-(moderngl; the raster backend's context when there is one, else a private headless context)
-of a triangle list built per frame from the validity mask with four precomputed index tables;
-the two agree pixel for pixel. The distortion is applied through a cached pinhole -> distorted
-lookup table sampled bilinearly, which matches the exact model to well below 0.01 px.
+(moderngl; the raster backend's context when there is one, else a private headless context;
+either is set up on the first draw, so the compiled path creates no GL objects) of a triangle
+list built per frame from the validity mask with four precomputed index tables; the two agree
+pixel for pixel. The distortion is applied through a cached pinhole -> distorted lookup table
+sampled bilinearly, which matches the exact model to well below 0.01 px.
 """
 
 from __future__ import annotations
@@ -111,15 +112,20 @@ class DepthToColour:
                 _LUTS[colour] = _DistortLUT(colour)
             self.lut = _LUTS[colour]
         self._own = ctx is None
-        self.ctx = ctx if ctx is not None else _own_context()
-        self._current()
-        self._gl_setup()
+        self.ctx = ctx           # the OpenGL path's context; a private one is made on its first use
+        self._gl = False         # its program and buffers: set up on the OpenGL path's first draw only
 
     def _current(self):
         """A private context is made current before every use (moderngl issues calls to whatever
-        context is current); a shared one (the raster backend's) already is."""
+        context is current); a shared one (the raster backend's) already is. The GL objects are
+        created here on first use: the compiled path never needs them."""
+        if self.ctx is None:
+            self.ctx = _own_context()
         if self._own:
             self.ctx.__enter__()
+        if not self._gl:
+            self._gl_setup()
+            self._gl = True
 
     def _gl_setup(self):
         ctx = self.ctx
@@ -194,7 +200,6 @@ class DepthToColour:
             return self._compiled(depth_m)
         verts, valid = self.vertices(depth_m)
         tris = self.triangles(valid)
-        self._current()
         return self._draw(verts, tris)
 
     def _compiled(self, depth_m: np.ndarray) -> np.ndarray:
@@ -212,6 +217,7 @@ class DepthToColour:
 
     def _draw(self, verts, tris) -> np.ndarray:
         import moderngl
+        self._current()
         ctx = self.ctx
         self.vbo.write(verts.tobytes())          # invalid (NaN) vertices are never referenced
         if len(tris):
@@ -228,8 +234,13 @@ class DepthToColour:
         return np.frombuffer(self.tex.read(), np.float32).reshape(H, W)
 
     def release(self):
+        if not self._gl:
+            if self._own and self.ctx is not None:
+                self.ctx.release()
+            return
         self._current()
         for o in (self.vao, self.vbo, self.ibo, self.fbo, self.tex, self.zb, self.prog):
             o.release()
+        self._gl = False
         if self._own:
             self.ctx.release()
