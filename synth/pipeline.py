@@ -84,6 +84,7 @@ class FrameProducer:
         self.sampler = FrameSampler(spec, self.library, name)
         self.distorter = Distorter(self.sampler.camera)
         self.sensor = create_sensor(spec.sensor.name, spec.sensor.params)
+        self.sensor_uses_clean_depth = bool(getattr(self.sensor, "uses_clean_depth", True))
         self.renderer = create_renderer(spec.backend, settings=spec.render, znear=spec.camera.znear,
                                         zfar=spec.camera.zfar)
         self.gl_context = self.renderer.gl_context()    # shared with the sensor where the backend has one
@@ -98,7 +99,10 @@ class FrameProducer:
         out = self.renderer.render(scene, self.distorter.source, passes=frozenset(passes))
         t2 = time.perf_counter()
         d = self.distorter
-        rgb, depth, ids = d.colour(out.rgb), d.nearest(out.depth), d.nearest(out.ids)
+        # the clean colour-camera depth only where the sensor reads it (the Azure Kinect model
+        # delivers its own transformed depth and reads the clean one only for motion blur)
+        depth = d.nearest(out.depth) if self.sensor_uses_clean_depth else None
+        rgb, ids = d.colour(out.rgb), d.nearest(out.ids)
         # visible fractions are taken where both masks were rendered (the pinhole image)
         fractions = _visible_fractions(out.ids, out.amodal)
         amodal = {i: d.nearest(m) for i, m in out.amodal.items()} if spec.outputs.amodal_masks else {}

@@ -160,6 +160,13 @@ class AzureKinect:
         self._geom: DepthGeometry | None = None
         self._transforms: dict = {}
 
+    @property
+    def uses_clean_depth(self) -> bool:
+        """The clean colour-camera depth is read only by the colour motion blur along the camera's
+        path; the delivered depth is the depth camera's, transformed (the pipeline skips resampling
+        the clean depth when this is False)."""
+        return bool(self.rgb.enabled and self.rgb.motion_blur_shutter > 0)
+
     # --- geometry ----------------------------------------------------------------------------
     @property
     def geometry(self) -> DepthGeometry:

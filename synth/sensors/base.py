@@ -27,7 +27,8 @@ from synth.sensors.params import SensorParams, validate_params
 @dataclass
 class CleanFrame:
     rgb: np.ndarray       # (H, W, 3) uint8
-    depth: np.ndarray     # (H, W) float32 metres, 0 = nothing
+    depth: np.ndarray | None   # (H, W) float32 metres, 0 = nothing; None for a sensor whose
+                               # ``uses_clean_depth`` is False (the pipeline then skips its resampling)
     ids: np.ndarray       # (H, W) uint16 instance ids
 
 
@@ -41,6 +42,8 @@ class SensorOutput:
 class Sensor(Protocol):
     name: str
     Params: type[SensorParams]      # the parameter model (part of the spec schema)
+    # optional: ``uses_clean_depth`` (bool, default True) - False when ``simulate`` never reads
+    # ``clean.depth`` with these parameters, so the pipeline need not produce it
 
     def views(self, scene: FrameScene) -> dict[str, View]:
         """The extra views of ``scene`` this sensor needs rendered, by name (often none)."""
