@@ -496,7 +496,8 @@ def register(subparsers) -> None:
         "sensor-fit", help="fit a ToF sensor model's parameters to real frames of static scenes",
         description="Fit noise scale and correlation, validity threshold and spread, saturation, the edge band "
                     "(edge_gap_m, edge_distance_exponent), the emitter baseline and, from scenes with colour frames, "
-                    "the visible-albedo -> 850 nm curve (ir_floor, ir_ceiling, ir_gamma) to real depth + IR frames; write "
+                    "the visible-albedo -> 850 nm curve (ir_floor, ir_ceiling, ir_gamma) to real depth + IR frames; "
+                    "write "
                     "DIR/params.yaml (sensor: {name, params_file}), report.json (with the parameters the frames "
                     "cannot identify and why) and PNGs.")
     p.add_argument("captures", help="folder of scenes: *depth*.png (uint16 mm), *ir*.png, optional *color*.png, "

@@ -35,9 +35,10 @@ curve is a robust least-squares fit (``scipy.optimize.least_squares``, soft-L1 l
 log reflectivity) to the bins' medians. A parameter is identifiable when its standard error
 (from the fit's Jacobian and residual scatter) is small (``ir_floor`` < 0.02, ``ir_gamma`` and
 ``ir_ceiling`` < 10 %), not at a bound, and the bins span enough albedo levels; with too few
-levels (fewer than the scales + 3) ``ir_gamma`` is kept at its default and the rest refitted. Everything not identifiable
-keeps its default and is named with the reason (no colour frames, no colour intrinsics, too
-few albedo levels, standard error too large, no white level).
+levels (fewer than the scales + 3) ``ir_gamma`` is kept at its default and the rest refitted.
+Everything not identifiable keeps its default and is named with the reason (no colour frames, no
+colour intrinsics, misregistered colour, too few albedo levels, standard error too large, no white
+level).
 """
 
 from __future__ import annotations
@@ -197,9 +198,9 @@ def curve_points(sensor, calibration: str, depth: np.ndarray, ir: np.ndarray, co
                 registration=reg)
     if reg["correlation"] is not None and max(map(abs, reg["best_shift_px"])) >= MISREGISTERED_PX and \
             reg["best_correlation"] > reg["correlation"] + 0.05:
-        info["note"] = (f"colour and IR misregistered: they match best shifted by {reg['best_shift_px']} px (correlation "
-                        f"{reg['best_correlation']:.2f} against {reg['correlation']:.2f} as registered), so the "
-                        f"calibration does not line up these frames' cameras; the scene's colour is not used")
+        info["note"] = (f"colour and IR misregistered: they match best shifted by {reg['best_shift_px']} px "
+                        f"(correlation {reg['best_correlation']:.2f} against {reg['correlation']:.2f} as registered), "
+                        f"so the calibration does not line up these frames' cameras; the scene's colour is not used")
         use[:] = False
     return info | {"albedo": grey[use].astype(np.float64), "reflectivity": refl[use].astype(np.float64)}
 
