@@ -281,18 +281,23 @@ def test_real_wfov_frames_without_colour(tmp_path):
 
 
 def test_spec_sets_the_curve(tmp_path):
-    """`synth generate` with the curve set in the spec: a curve dark at 850 nm (reflectivity <= 0.001)
-    leaves almost no valid depth; the spec's background reflectivity still overrides it for the
-    table (depth back on it)."""
+    """`synth generate` with the curve set in the spec: with a curve dark at 850 nm (reflectivity
+    <= 0.001) the objects (no reflectivity_ir of their own) return too little signal and lose their
+    depth, while the spec's background reflectivity_ir still overrides the curve for the table,
+    which keeps depth."""
     from synth.dataset import DTTDReader
-    dark = {"name": "azure_kinect_nfov_binned", "params": {"ir_floor": 0.0005, "ir_ceiling": 0.001}}
-    valid = {}
-    for label, over in (("dark", {}), ("dark_table", {"background": {"reflectivity_ir": {"table": 0.5}}})):
-        spec = write_spec(tmp_path / f"{label}.yaml", {"sensor": dark, "dataset": {"scenes": 1, "frames_per_scene": 1,
-                                                                                  "test_fraction": 0.0}} | over)
-        synth("generate", spec, "--out", tmp_path / label, "--workers", "1", "--quiet")
-        r = DTTDReader(tmp_path / label)
-        sc = next(iter(r.scenes()))
-        fr = r.read(sc, next(iter(r.frames(sc))))
-        valid[label] = float((fr["depth"] > 0).mean())
-    assert valid["dark"] < 0.02 and valid["dark_table"] > valid["dark"] + 0.2, valid
+    spec = write_spec(tmp_path / "dark.yaml", {
+        "sensor": {"name": "azure_kinect_nfov_binned", "params": {"ir_floor": 0.0005, "ir_ceiling": 0.001}},
+        "background": {"reflectivity_ir": {"table": 0.5}},
+        "dataset": {"scenes": 1, "frames_per_scene": 1, "test_fraction": 0.0}})
+    synth("generate", spec, "--out", tmp_path / "out", "--workers", "1", "--quiet")
+    r = DTTDReader(tmp_path / "out")
+    sc = next(iter(r.scenes()))
+    fr = r.read(sc, next(iter(r.frames(sc))))
+    objects = fr["label"] > 0
+    assert objects.mean() > 0.02
+    valid_obj, valid_bg = (fr["depth"][objects] > 0).mean(), (fr["depth"][~objects] > 0).mean()
+    assert valid_obj < 0.03 and valid_bg > 0.2, (valid_obj, valid_bg)
+    sensor = fr["meta"]["sensor"]            # in the depth camera: most pixels dropped for low signal
+    cam = sensor["depth_camera"]
+    assert sensor["depth_invalid_px"]["low_signal"] > 0.4 * cam["width"] * cam["height"]
