@@ -39,7 +39,6 @@ class IRCurve:
 
 
 DEFAULT_IR_CURVE = IRCurve()
-IR_FLOOR, IR_CEILING, IR_GAMMA = DEFAULT_IR_CURVE.floor, DEFAULT_IR_CURVE.ceiling, DEFAULT_IR_CURVE.gamma
 
 
 def ir_from_albedo(albedo, curve: IRCurve = DEFAULT_IR_CURVE):
