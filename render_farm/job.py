@@ -1,4 +1,5 @@
-"""The coordinator: one job (spec -> dataset folder) over an executor's workers.
+"""The coordinator: one job (spec -> dataset folder, or every variant of a sweep -> its
+sub-folders) over an executor's workers.
 
 1. Check the spec (nothing is written for a bad one); take the folder's exclusive lock and
    claim it (a folder of another spec, or whose input files changed, is refused); remove the
@@ -11,6 +12,12 @@
    Frames a failed attempt completed are kept. Progress goes to a callback.
 4. Finalise from what is on disk (:func:`finalise`): lists and scene metas for every complete
    frame in the folder, also when the run ends by an error or Ctrl-C.
+
+A sweep is one job of several :class:`Part` s (:func:`run_parts`): every variant's folder is
+claimed and planned as above, the tasks of all variants go through one queue (variant by
+variant) to one set of workers started once, one ledger in the sweep's folder records them
+(each task and frame names its variant), and each variant is finalised as soon as its frames
+are settled, so its folder is a complete dataset while the next variants render.
 """
 
 from __future__ import annotations
@@ -63,7 +70,8 @@ class RunSummary:
     workers: int = 0
     startup_s: float = 0.0        # until the first worker held a warm renderer (Ray start-up included)
     hosts: list[str] = field(default_factory=list)
-    quarantined: list[dict] = field(default_factory=list)   # scene, frames, attempts, error
+    quarantined: list[dict] = field(default_factory=list)   # scene, frames, attempts, error, variant
+    worker_s: float = 0.0         # the summed time workers spent on its tasks
 
     @property
     def ok(self) -> bool:
@@ -201,15 +209,15 @@ def plan_tasks(todo, batch: int):
 
 # --- finalising from disk --------------------------------------------------------------------
 
-def finalise(root: str | Path, spec, ledger: Ledger | None = None) -> tuple[int, int]:
+def finalise(root: str | Path, spec, ledger: Ledger | None = None, variant: str = "") -> tuple[int, int]:
     """Lists and ``scene_meta.yaml`` for every complete frame in the folder (any writer, any
     run): lists name every complete frame; a scene's ``num_frames`` counts its complete frames
     from 00000 without a gap. Objects come from the ledger, else from each frame's meta.
-    Returns (scenes, frames) indexed."""
+    ``variant``: the folder's variant in a sweep's ledger. Returns (scenes, frames) indexed."""
     from synth.dataset.layout import DTTDWriter, list_line
     from synth.pipeline import camera_name, is_test_scene, scene_index
     writer = DTTDWriter(root)
-    known = ledger.frame_objects() if ledger is not None else {}
+    known = ledger.frame_objects(variant) if ledger is not None else {}
     data = Path(root) / "data"
     train, test = [], []
     n_frames = n_scenes = 0
@@ -255,54 +263,115 @@ def _frames_on_disk(writer, scene_name: str, frames: list[int]) -> list[dict]:
 
 # --- the job ---------------------------------------------------------------------------------
 
+@dataclass
+class Part:
+    """One dataset of a job: the whole run (label ``""``) or one sweep variant (its label, its
+    sub-folder ``out``). A job of several parts has one ledger, one executor start and one set of
+    workers; every task names its part's label."""
+
+    label: str
+    spec: object
+    out: Path
+    # filled in by the job
+    writer: object = None
+    planned: "FramePlan | None" = None
+    todo: object = None
+    n_todo: int = 0
+    settled: int = 0             # frames of n_todo written, or given up (quarantined), so far
+    finalised: bool = False
+    started: float | None = None    # its first task's dispatch (perf_counter)
+    last: float | None = None       # its last task's end
+    worker_s: float = 0.0
+    summary: RunSummary | None = None
+    stage_times: dict = field(default_factory=dict)
+
+
 def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
             executor: str = "local", address: str | None = None, batch: int | None = None,
             max_attempts: int = 3, backoff_s: float = 1.0, recycle_frames: int | None = None,
             memory_limit_mb: float | None = None,
             progress: Callable[[Progress], None] | None = None) -> RunSummary:
+    """One dataset ``spec`` -> ``out`` (its ledger in ``out``)."""
+    return run_parts(name, [Part("", spec, Path(out))], Path(out), frames=frames, workers=workers,
+                     executor=executor, address=address, batch=batch, max_attempts=max_attempts,
+                     backoff_s=backoff_s, recycle_frames=recycle_frames, memory_limit_mb=memory_limit_mb,
+                     progress=progress)[""]
+
+
+def run_parts(name: str, parts: list[Part], root: str | Path, frames: int | None = None, workers: int | None = None,
+              executor: str = "local", address: str | None = None, batch: int | None = None,
+              max_attempts: int = 3, backoff_s: float = 1.0, recycle_frames: int | None = None,
+              memory_limit_mb: float | None = None, progress: Callable[[Progress], None] | None = None,
+              on_part_done: Callable[[Part], None] | None = None) -> dict[str, RunSummary]:
+    """One job over ``parts`` (a dataset, or every variant of a sweep), its ledger in ``root``:
+    one executor start, workers shared by all parts, tasks of all parts in one queue (in part
+    order). Each part's folder is claimed and finalised from disk as soon as its frames are
+    settled, then ``on_part_done(part)`` is called (``part.summary`` is its result: frames
+    written/skipped, quarantined tasks; ``seconds`` its span from first task to last, and
+    ``worker_s`` the summed worker time of its tasks). Returns label -> RunSummary."""
+    from contextlib import ExitStack
     from synth.dataset.io import HOST
     from synth.dataset.layout import DTTDWriter, write_object_table
-    from synth.pipeline import STAGES, camera_name, check_spec, scene_name
+    from synth.pipeline import camera_name, check_spec, scene_name
     from synth.sampling.placement import asset_scales
-    out = Path(out)
+    root = Path(root)
     if max_attempts < 1:
         raise SynthError("--max-attempts: must be >= 1")
-    library, sampler = check_spec(spec, name)    # before anything is written
+    sweep = not (len(parts) == 1 and parts[0].out == root)
+    checked = [check_spec(p.spec, name) for p in parts]          # before anything is written
     ex = create_executor(executor, address)      # an unknown executor is refused before writing too
-    writer = DTTDWriter(out)
-    fingerprint = run_fingerprint(spec, name, library, sampler)
-    before = _start_snapshot(out)                # taken before the lock creates the folder
-    with writer.lock(), _undone_if_start_fails(writer, out, before):
-        writer.claim(fingerprint)
-        writer.remove_stale_temporaries()       # only those whose writer is gone
-        write_object_table(writer, {a.id: a.name for a in library})   # classes.txt + objects/objectids.csv
-        scales = asset_scales(sampler.groups)
-        for a in library:
-            writer.write_object(a.name, a.mesh_path, a.points_path, a.info, scale=scales.get(a.id, 1.0))
-        cam = sampler.camera
-        writer.write_camera(camera_name(spec), cam.K, list(cam.distortion))
-
-        planned = plan_frames(spec, frames)
-        skipped = complete_in_plan(out, spec, planned)
-        # The frames left, lazily: a fresh folder needs no look at the disk per frame.
-        todo = (t for t in planned if not (skipped and writer.is_complete(scene_name(spec, t[0]), t[1])))
-        summary = RunSummary(skipped=skipped, out=out, executor=executor)
-        ledger = Ledger.open(out)
+    prints = [run_fingerprint(p.spec, name, lib, sampler) for p, (lib, sampler) in zip(parts, checked)]
+    with ExitStack() as stack:
+        if sweep:                                # the job's folder (the ledger's): one job at a time
+            stack.enter_context(DTTDWriter(root).lock())
+        for p, (library, sampler), fingerprint in zip(parts, checked, prints):
+            p.writer = writer = DTTDWriter(p.out)
+            before = _start_snapshot(p.out)          # taken before the lock creates the folder
+            stack.enter_context(writer.lock())
+            stack.enter_context(_undone_if_start_fails(writer, p.out, before))
+            writer.claim(fingerprint)
+            writer.remove_stale_temporaries()       # only those whose writer is gone
+            write_object_table(writer, {a.id: a.name for a in library})   # classes.txt + objects/objectids.csv
+            scales = asset_scales(sampler.groups)
+            for a in library:
+                writer.write_object(a.name, a.mesh_path, a.points_path, a.info, scale=scales.get(a.id, 1.0))
+            cam = sampler.camera
+            writer.write_camera(camera_name(p.spec), cam.K, list(cam.distortion))
+            p.planned = plan_frames(p.spec, frames)
+            skipped = complete_in_plan(p.out, p.spec, p.planned)
+            p.n_todo = len(p.planned) - skipped
+            # The frames left, lazily: a fresh folder needs no look at the disk per frame.
+            p.todo = _frames_left(p, skipped, scene_name)
+            p.summary = RunSummary(skipped=skipped, out=p.out, executor=executor)
+        if sweep:
+            stack.enter_context(_ledger_undone_if_start_fails(root, parts))
+        ledger = Ledger.open(root)
         try:
-            ledger.set_meta(fingerprint=json.dumps(fingerprint, sort_keys=True), spec=name, out=str(out.resolve()))
-            run = ledger.start_run(executor, address, HOST, os.getpid(), len(planned), summary.skipped)
+            meta = dict(spec=name, out=str(root.resolve()))
+            if sweep:
+                meta["sweep"] = "1"
+            else:
+                meta["fingerprint"] = json.dumps(prints[0], sort_keys=True)
+            ledger.set_meta(**meta)
+            planned = sum(len(p.planned) for p in parts)
+            run = ledger.start_run(executor, address, HOST, os.getpid(), planned, sum(p.summary.skipped for p in parts))
+            ledger.add_variants(run, [(p.label, _rel(p.out, root), len(p.planned), p.summary.skipped)
+                                      for p in parts])
+            job = RunSummary(skipped=sum(p.summary.skipped for p in parts), out=root, executor=executor)
             state, status = "interrupted", 130
             try:
-                _dispatch(spec, name, out, ex, ledger, run, todo, len(planned) - skipped, workers, batch,
-                          max_attempts, backoff_s, recycle_frames, memory_limit_mb, progress, summary,
-                          len(planned))
-                state, status = ("done", 0) if summary.ok else ("failed", 1)
+                _dispatch(name, parts, ex, ledger, run, workers, batch, max_attempts, backoff_s, recycle_frames,
+                          memory_limit_mb, progress, job, planned, on_part_done)
+                state, status = ("done", 0) if job.ok else ("failed", 1)
             except SynthError:
                 state, status = "interrupted", 2
                 raise
             finally:
                 try:
-                    finalise(out, spec, ledger)
+                    for p in parts:             # after an error or Ctrl-C too: the index covers what is on disk
+                        if not p.finalised:
+                            _finish_part(p, ledger, run, job, None if state == "interrupted" else on_part_done,
+                                         whole=not sweep)
                 except SynthError:
                     if state == "interrupted":   # the run's own error is on its way: report that one
                         pass                     # (e.g. a full disk names the frame, not the list after it)
@@ -312,9 +381,55 @@ def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers
                     ledger.finish_run(run, state, status)
         finally:
             ledger.close(checkpoint=True)
-    times = summary.__dict__.pop("_stage_times", {})
-    summary.stage_ms = {k: 1000 * float(np.median(times[k])) for k in STAGES if times.get(k)}
-    return summary
+    return {p.label: p.summary for p in parts}
+
+
+def _rel(folder: Path, root: Path) -> str:
+    try:
+        return folder.relative_to(root).as_posix()
+    except ValueError:
+        return str(folder)
+
+
+@contextmanager
+def _ledger_undone_if_start_fails(root: Path, parts: list[Part]):
+    """A sweep whose start fails before any frame of any variant leaves no ledger behind (the
+    variants' folders are undone by :func:`_undone_if_start_fails`)."""
+    from render_farm.ledger import LEDGER_FILE
+    existed = (root / LEDGER_FILE).exists()
+    try:
+        yield
+    except Exception:
+        if not existed and not any(p.writer.has_frames() for p in parts):
+            for suffix in ("", "-wal", "-shm", "-journal"):
+                (root / (LEDGER_FILE + suffix)).unlink(missing_ok=True)
+        raise
+
+
+def _frames_left(p: Part, skipped: int, scene_name):
+    return (t for t in p.planned if not (skipped and p.writer.is_complete(scene_name(p.spec, t[0]), t[1])))
+
+
+def _finish_part(p: Part, ledger: Ledger, run: int, job: RunSummary, on_done, whole: bool = False) -> None:
+    """Finalise a part's folder from disk and complete its summary (its frames are settled, or
+    the job is ending)."""
+    from synth.pipeline import STAGES
+    p.finalised = True
+    s = p.summary
+    s.workers, s.startup_s, s.hosts = job.workers, job.startup_s, list(job.hosts)
+    if whole:                                    # a plain dataset: the whole run, start-up included
+        s.seconds = job.seconds
+    else:                                        # a variant: its first task's start to its last's end
+        s.seconds = (p.last - p.started) if p.started is not None and p.last is not None else 0.0
+    s.worker_s = p.worker_s
+    s.stage_ms = {k: 1000 * float(np.median(p.stage_times[k])) for k in STAGES if p.stage_times.get(k)}
+    s.quarantined = ledger.quarantined(run, p.label)
+    finalise(p.out, p.spec, ledger, p.label)
+    done = p.settled >= p.n_todo
+    ledger.variant_finished(run, p.label, ("failed" if s.quarantined else "done") if done else "interrupted",
+                            s.written, p.worker_s)
+    if on_done is not None:
+        on_done(p)
 
 
 # Tasks enter the ledger in chunks of this many as the queue runs low (never the whole plan).
@@ -364,34 +479,53 @@ def _undo_start(out: Path, created: Path | None, before: set[str]) -> None:
         pass
 
 
-def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, workers, batch, max_attempts,
-              backoff_s, recycle_frames, memory_limit_mb, progress, summary: RunSummary, total: int) -> None:
-    from synth.dataset.layout import DTTDWriter
+def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, batch, max_attempts, backoff_s,
+              recycle_frames, memory_limit_mb, progress, job: RunSummary, total: int, on_part_done) -> None:
     from synth.pipeline import scene_name
-    writer = DTTDWriter(out)
     t_start = time.perf_counter()
-    stage_times: dict[str, deque[float]] = {}     # the last STAGE_SAMPLES frames' (bounded memory)
-    summary._stage_times = stage_times
     n_quarantined = 0
+    early = len(parts) > 1                # a sweep: each variant is finalised as soon as its frames settle
+    by_label = {p.label: p for p in parts}
 
     def report(n_workers: int, failed: int) -> None:
         if progress is None:
             return
         el = time.perf_counter() - t_start
-        rate = summary.written / el if el > 0 else 0.0
-        left = total - summary.skipped - summary.written
-        progress(Progress(total, summary.skipped + summary.written, summary.skipped, summary.written, failed,
+        rate = job.written / el if el > 0 else 0.0
+        left = total - job.skipped - job.written
+        progress(Progress(total, job.skipped + job.written, job.skipped, job.written, failed,
                           n_quarantined, n_workers, el, rate, left / rate if rate > 0 else None))
 
+    def settle(p: Part, n: int) -> None:
+        p.settled += n
+        if early and not p.finalised and p.settled >= p.n_todo:
+            p.last = time.perf_counter()
+            _finish_part(p, ledger, run, job, on_part_done)
+
+    n_todo = sum(p.n_todo for p in parts)
+    if early:
+        for p in parts:
+            if p.n_todo <= 0:
+                settle(p, 0)
     if n_todo <= 0:
         report(0, 0)
-        summary.seconds = 0.0
+        job.seconds = 0.0
         return
-    cfg = WorkerConfig(json.dumps(spec.model_dump(mode="json")), name, str(out),
-                       faults=parse_faults(os.environ.get(FAULT_ENV)))
+    faults = parse_faults(os.environ.get(FAULT_ENV))
+    first = next(p for p in parts if p.n_todo > 0)
+    cfg = WorkerConfig(name, {p.label: (json.dumps(p.spec.model_dump(mode="json")), str(p.out)) for p in parts},
+                       first.label, faults=faults)
     want = max(1, min(workers or os.cpu_count() or 1, n_todo))
-    b = batch or default_batch(spec, n_todo, want)
-    pending = plan_tasks(todo, b)        # lazy: tasks are made and recorded as the queue needs them
+
+    def plan():
+        """(part, scene, frames) of every part in order, made lazily as the queue needs them."""
+        for p in parts:
+            if p.n_todo > 0:
+                b = batch or default_batch(p.spec, p.n_todo, want)
+                for sc, fs in plan_tasks(p.todo, b):
+                    yield p, sc, fs
+
+    pending = plan()
     tasks: dict[int, TaskRow] = {}       # tasks in the queue, in flight or waiting for a retry
     queue: deque[TaskRow] = deque()
 
@@ -403,8 +537,8 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, 
         if len(queue) >= 2 * want:
             return True
         chunk = []
-        for s, fs in pending:
-            chunk.append((s, scene_name(spec, s), fs))
+        for p, sc, fs in pending:
+            chunk.append((sc, scene_name(p.spec, sc), fs, p.label))
             if len(chunk) >= TASK_CHUNK:
                 break
         if chunk:
@@ -423,7 +557,7 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, 
     try:
         n = ex.start(cfg, want, recycle_frames, memory_limit_mb)
         ledger.set_run_workers(run, n)
-        summary.workers = n
+        job.workers = n
         report(0, 0)
         while queue or retry or in_flight or refill():
             refill()
@@ -434,37 +568,45 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, 
             while idle and queue:
                 t, w = queue.popleft(), idle.pop(0)
                 ledger.task_started(t, w, up[w].host, up[w].pid)
+                p = by_label[t.variant]
+                if p.started is None:
+                    p.started = time.perf_counter()
+                    ledger.variant_started(run, p.label)
                 in_flight[t.id] = w
-                ex.submit(w, TaskSpec(t.id, t.scene, list(t.frames)))
+                ex.submit(w, TaskSpec(t.id, t.scene, list(t.frames), t.variant))
             wait = 0.5 if not retry else max(0.01, min(0.5, min(r[0] for r in retry) - time.time()))
             events = ex.poll(wait)
             for ev in events:
                 if ev.kind == "ready":
-                    if not summary.startup_s:
-                        summary.startup_s = time.perf_counter() - t_start
+                    if not job.startup_s:
+                        job.startup_s = time.perf_counter() - t_start
                     up[ev.worker] = ev
                     idle.append(ev.worker)
                     ledger.worker_up(run, ev.worker, ex.name, ev.host, ev.node, ev.pid, ev.device)
-                    if ev.host and ev.host not in summary.hosts:
-                        summary.hosts.append(ev.host)
+                    if ev.host and ev.host not in job.hosts:
+                        job.hosts.append(ev.host)
                     continue
                 task = tasks.get(ev.task) if ev.task is not None else None
                 if task is not None:
                     in_flight.pop(task.id, None)
+                p = by_label[task.variant] if task is not None else None
                 if ev.kind == "done":
                     res = ev.result
-                    ledger.frames_written(run, task.id, ev.worker, res.host, res.frames)
+                    ledger.frames_written(run, task.id, ev.worker, res.host, res.frames, task.variant)
                     ledger.task_done(task, len(res.frames), ev.worker, res.rss_mb)
                     tasks.pop(task.id, None)
-                    summary.written += len(res.frames)
+                    job.written += len(res.frames)
+                    p.summary.written += len(res.frames)
+                    p.worker_s += res.seconds
                     for t in res.timings:
                         for k, v in t.items():
-                            stage_times.setdefault(k, deque(maxlen=STAGE_SAMPLES)).append(v)
+                            p.stage_times.setdefault(k, deque(maxlen=STAGE_SAMPLES)).append(v)
                     if ev.retired:
                         ledger.worker_down(ev.worker, "retired", ev.retired)
                         up.pop(ev.worker, None)
                     else:
                         idle.append(ev.worker)
+                    settle(p, len(task.frames))
                     continue
                 # "failed" (the task raised) or "lost" (the worker died)
                 if ev.kind == "lost":
@@ -478,27 +620,31 @@ def _dispatch(spec, name, out, ex, ledger: Ledger, run: int, todo, n_todo: int, 
                     continue
                 if ev.kind == "failed" and ev.fatal:
                     raise SynthError(ev.error)
-                kept = _frames_on_disk(writer, task.scene_name, task.frames)
+                kept = _frames_on_disk(p.writer, task.scene_name, task.frames)
                 if kept:                     # frames the failed attempt completed stay
-                    ledger.frames_written(run, task.id, ev.worker, up.get(ev.worker, ev).host, kept)
-                    summary.written += len(kept)
+                    ledger.frames_written(run, task.id, ev.worker, up.get(ev.worker, ev).host, kept, task.variant)
+                    job.written += len(kept)
+                    p.summary.written += len(kept)
                     done_f = {k["frame"] for k in kept}
                     ledger.task_pending(task, [f for f in task.frames if f not in done_f])
                 if not task.frames:
                     ledger.task_done(task, len(kept), ev.worker, None)
                     tasks.pop(task.id, None)
+                    settle(p, len(kept))
                     continue
                 if task.attempts >= max_attempts:
                     ledger.task_failed(task, ev.error, True, 0)
                     tasks.pop(task.id, None)
                     n_quarantined += 1
+                    settle(p, len(kept) + len(task.frames))
                 else:
                     at = time.time() + backoff_s * 2 ** (task.attempts - 1)
                     ledger.task_failed(task, ev.error, False, at)
                     retry.append((at, task))
+                    settle(p, len(kept))
             if events:
                 report(len(up), len(retry))
     finally:
         ex.shutdown()
-        summary.seconds = time.perf_counter() - t_start
-    summary.quarantined = ledger.quarantined(run)
+        job.seconds = time.perf_counter() - t_start
+    job.quarantined = ledger.quarantined(run)

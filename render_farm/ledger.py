@@ -7,19 +7,32 @@ every worker. Only the coordinator writes it; any other process may read it whil
 blocking the writer. Readers on the coordinator's host only - SQLite's WAL needs shared memory,
 so the ledger is not for network filesystems; workers on other machines never touch it.
 
-Schema (version 1; ``meta.schema_version``) - a stable contract for other readers:
+Schema (version 2; ``meta.schema_version``) - a stable contract for other readers:
+
+One ledger holds one job: a dataset (its folder's ``synth_ledger.sqlite``) or every variant of a
+sweep (``SWEEP_DIR/synth_ledger.sqlite``; the variants' sub-folders hold none). ``variant`` is
+the variant's label (its sub-folder's name; ``''`` for a plain dataset) in every table that has it.
 
 ``meta(key, value)``
-    ``schema_version``, ``fingerprint`` (the run record, JSON), ``spec`` (spec name),
-    ``out`` (dataset folder).
+    ``schema_version``, ``fingerprint`` (the run record, JSON; a plain dataset only - each
+    variant's is its folder's ``synth_run.json``), ``spec`` (spec name), ``out`` (the job's folder),
+    ``sweep`` (``1`` for a sweep's ledger).
 ``runs(id, started, finished, executor, address, host, pid, workers, planned, skipped, state,
 exit_status)``
-    One row per ``synth generate`` into the folder. ``state``: ``running``, ``done``,
+    One row per ``synth generate`` into the folder (one executor start: Ray starts once per run,
+    whatever the number of variants). ``state``: ``running``, ``done``,
     ``failed`` (tasks quarantined), ``interrupted`` (an error or Ctrl-C), or ``running`` left
     behind by a killed coordinator (``pid`` is no longer alive). ``planned``: frames this run
-    asked for; ``skipped``: those already complete when it started. Times are Unix seconds.
+    asked for; ``skipped``: those already complete when it started (all variants together).
+    Times are Unix seconds.
+``variants(run, variant, folder, planned, skipped, written, state, started, finished, worker_s)``
+    Per run, one row per dataset of the job (one with ``variant=''`` for a plain dataset).
+    ``state``: ``pending`` (no task started yet), ``running``, ``done`` (every planned frame
+    settled and the folder finalised), ``failed`` (finalised with quarantined tasks) or
+    ``interrupted``; ``written``: frames this run wrote; ``worker_s``: the summed time
+    workers spent on its tasks; ``started``/``finished``: its first task's start, its finalising.
 ``tasks(id, run, scene, scene_name, frames, state, attempts, not_before, worker, host, pid,
-started, finished, frames_done, error, rss_mb)``
+started, finished, frames_done, error, rss_mb, variant)``
     ``frames``: JSON list of frame indices. ``state``: ``pending``, ``running`` (``worker``,
     ``host``, ``pid``, ``started``), ``done`` (``frames_done``), ``failed`` (``error``; retried at
     ``not_before``, exponential backoff) or ``quarantined`` (failed ``attempts`` times; the job
@@ -27,14 +40,18 @@ started, finished, frames_done, error, rss_mb)``
     frames a later run planned again. ``rss_mb``: the worker's resident memory when it finished.
 ``attempts(task, attempt, worker, host, started, finished, error)``
     Every try of every task; ``error`` NULL for a success.
-``frames(scene, frame, run, task, worker, host, written, objects, files)``
-    Every complete frame known to the ledger: ``objects`` the JSON list of ids in its label
-    image, ``files`` JSON ``{file name: sha256}``.
+``frames(scene, frame, run, task, worker, host, written, objects, files, variant)``
+    Every complete frame known to the ledger (key: variant, scene, frame): ``objects`` the JSON
+    list of ids in its label image, ``files`` JSON ``{file name: sha256}``.
 ``workers(id, run, executor, host, node, pid, device, started, last_seen, frames, rss_mb, state,
 reason)``
     ``node``: the Ray node id (the host name for local workers); ``device``: ``cpu`` or
     ``gpu<N>``. ``state``: ``starting``, ``idle``, ``busy``, ``retired`` (recycled: ``reason`` says frames or
-    memory), ``lost`` (died; its task is retried) or ``stopped``.
+    memory), ``lost`` (died; its task is retried) or ``stopped``. A worker renders tasks of any
+    variant of its job.
+
+Version 1 (before sweeps were one job) had no ``variant`` columns and no ``variants`` table;
+the coordinator upgrades such a ledger in place when it resumes the folder.
 """
 
 from __future__ import annotations
@@ -46,7 +63,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 LEDGER_FILE = "synth_ledger.sqlite"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -58,19 +75,47 @@ CREATE TABLE IF NOT EXISTS tasks (
     id INTEGER PRIMARY KEY, run INTEGER NOT NULL, scene INTEGER NOT NULL, scene_name TEXT NOT NULL,
     frames TEXT NOT NULL, state TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0,
     not_before REAL NOT NULL DEFAULT 0, worker TEXT, host TEXT, pid INTEGER, started REAL, finished REAL,
-    frames_done INTEGER NOT NULL DEFAULT 0, error TEXT, rss_mb REAL);
-CREATE INDEX IF NOT EXISTS tasks_state ON tasks (run, state);
+    frames_done INTEGER NOT NULL DEFAULT 0, error TEXT, rss_mb REAL, variant TEXT NOT NULL DEFAULT '');
 CREATE TABLE IF NOT EXISTS attempts (
     task INTEGER NOT NULL, attempt INTEGER NOT NULL, worker TEXT, host TEXT, started REAL, finished REAL,
     error TEXT, PRIMARY KEY (task, attempt));
 CREATE TABLE IF NOT EXISTS frames (
     scene TEXT NOT NULL, frame INTEGER NOT NULL, run INTEGER, task INTEGER, worker TEXT, host TEXT,
-    written REAL, objects TEXT NOT NULL, files TEXT NOT NULL, PRIMARY KEY (scene, frame));
+    written REAL, objects TEXT NOT NULL, files TEXT NOT NULL, variant TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (variant, scene, frame));
+CREATE TABLE IF NOT EXISTS variants (
+    run INTEGER NOT NULL, variant TEXT NOT NULL, folder TEXT NOT NULL, planned INTEGER NOT NULL,
+    skipped INTEGER NOT NULL, written INTEGER NOT NULL DEFAULT 0, state TEXT NOT NULL, started REAL,
+    finished REAL, worker_s REAL NOT NULL DEFAULT 0, PRIMARY KEY (run, variant));
 CREATE TABLE IF NOT EXISTS workers (
     id TEXT PRIMARY KEY, run INTEGER NOT NULL, executor TEXT NOT NULL, host TEXT, node TEXT, pid INTEGER,
     device TEXT, started REAL NOT NULL, last_seen REAL NOT NULL, frames INTEGER NOT NULL DEFAULT 0, rss_mb REAL,
     state TEXT NOT NULL, reason TEXT);
 """
+_INDEXES = """
+CREATE INDEX IF NOT EXISTS tasks_state ON tasks (run, state);
+CREATE INDEX IF NOT EXISTS frames_run ON frames (run, variant);
+"""
+
+
+def _upgrade_v1(conn: sqlite3.Connection) -> None:
+    """A version-1 ledger (no variants): add the ``variant`` columns ('' - a plain dataset)."""
+    cols = {r[1] for r in conn.execute("PRAGMA table_info(tasks)")}
+    if "variant" not in cols:
+        conn.execute("ALTER TABLE tasks ADD COLUMN variant TEXT NOT NULL DEFAULT ''")
+    cols = {r[1] for r in conn.execute("PRAGMA table_info(frames)")}
+    if "variant" not in cols:                   # the key changes: the table is rebuilt
+        conn.executescript("""
+BEGIN IMMEDIATE;
+CREATE TABLE frames_v2 (
+    scene TEXT NOT NULL, frame INTEGER NOT NULL, run INTEGER, task INTEGER, worker TEXT, host TEXT,
+    written REAL, objects TEXT NOT NULL, files TEXT NOT NULL, variant TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (variant, scene, frame));
+INSERT INTO frames_v2 (scene, frame, run, task, worker, host, written, objects, files)
+    SELECT scene, frame, run, task, worker, host, written, objects, files FROM frames;
+DROP TABLE frames;
+ALTER TABLE frames_v2 RENAME TO frames;
+COMMIT;""")
 
 
 @dataclass
@@ -80,6 +125,7 @@ class TaskRow:
     scene_name: str
     frames: list[int]
     attempts: int
+    variant: str = ""
 
 
 class Ledger:
@@ -97,7 +143,9 @@ class Ledger:
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA synchronous=NORMAL")
             conn.executescript(_SCHEMA)
-            conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+            _upgrade_v1(conn)
+            conn.executescript(_INDEXES)
+            conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
         except sqlite3.Error as exc:
             from synth.errors import SynthError
             raise SynthError(f"{path}: ledger write failed ({exc})") from None
@@ -139,6 +187,7 @@ class Ledger:
             self.db.execute("UPDATE workers SET state='stopped', reason='coordinator gone' "
                             "WHERE state IN ('starting', 'idle', 'busy')")
             self.db.execute("UPDATE runs SET state='interrupted' WHERE state='running'")
+            self.db.execute("UPDATE variants SET state='interrupted' WHERE state IN ('pending', 'running')")
             cur = self.db.execute("INSERT INTO runs (started, executor, address, host, pid, planned, skipped, state) "
                                   "VALUES (?, ?, ?, ?, ?, ?, ?, 'running')",
                                   (time.time(), executor, address, host, pid, planned, skipped))
@@ -154,14 +203,35 @@ class Ledger:
                             (time.time(), state, exit_status, run))
             self.db.execute("UPDATE workers SET state='stopped' WHERE run=? AND state IN ('starting','idle','busy')",
                             (run,))
+            self.db.execute("UPDATE variants SET state='interrupted' WHERE run=? AND state IN ('pending', 'running')",
+                            (run,))
 
-    def add_tasks(self, run: int, tasks: list[tuple[int, str, list[int]]]) -> list[TaskRow]:
+    def add_variants(self, run: int, rows: list[tuple[str, str, int, int]]) -> None:
+        """``rows``: (variant, folder, planned, skipped) of every dataset of the run."""
+        with self._tx():
+            self.db.executemany("INSERT OR REPLACE INTO variants (run, variant, folder, planned, skipped, state) "
+                                "VALUES (?, ?, ?, ?, ?, 'pending')", [(run, *r) for r in rows])
+
+    def variant_started(self, run: int, variant: str) -> None:
+        with self._tx():
+            self.db.execute("UPDATE variants SET state='running', started=? WHERE run=? AND variant=?",
+                            (time.time(), run, variant))
+
+    def variant_finished(self, run: int, variant: str, state: str, written: int, worker_s: float) -> None:
+        with self._tx():
+            self.db.execute("UPDATE variants SET state=?, finished=?, written=?, worker_s=? WHERE run=? AND variant=?",
+                            (state, time.time(), written, worker_s, run, variant))
+
+    def add_tasks(self, run: int, tasks: list[tuple[int, str, list[int]]], variant: str = "") -> list[TaskRow]:
+        """``tasks``: (scene, scene name, frames) or (scene, scene name, frames, variant)."""
         rows = []
         with self._tx():
-            for scene, name, frames in tasks:
-                cur = self.db.execute("INSERT INTO tasks (run, scene, scene_name, frames, state) "
-                                      "VALUES (?, ?, ?, ?, 'pending')", (run, scene, name, json.dumps(frames)))
-                rows.append(TaskRow(int(cur.lastrowid), scene, name, list(frames), 0))
+            for t in tasks:
+                scene, name, frames = t[:3]
+                v = t[3] if len(t) > 3 else variant
+                cur = self.db.execute("INSERT INTO tasks (run, scene, scene_name, frames, state, variant) "
+                                      "VALUES (?, ?, ?, ?, 'pending', ?)", (run, scene, name, json.dumps(frames), v))
+                rows.append(TaskRow(int(cur.lastrowid), scene, name, list(frames), 0, v))
         return rows
 
     def task_started(self, task: TaskRow, worker: str, host: str | None, pid: int | None) -> None:
@@ -175,14 +245,15 @@ class Ledger:
         task.attempts += 1
 
     def frames_written(self, run: int, task: int | None, worker: str | None, host: str | None,
-                       frames: list[dict]) -> None:
+                       frames: list[dict], variant: str = "") -> None:
         """``frames``: dicts with scene, frame, objects, files (name -> sha256)."""
         now = time.time()
         with self._tx():
             for fr in frames:
-                self.db.execute("INSERT OR REPLACE INTO frames VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                self.db.execute("INSERT OR REPLACE INTO frames (scene, frame, run, task, worker, host, written, "
+                                "objects, files, variant) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                                 (fr["scene"], fr["frame"], run, task, worker, host, fr.get("written", now),
-                                 json.dumps(fr["objects"]), json.dumps(fr["files"], sort_keys=True)))
+                                 json.dumps(fr["objects"]), json.dumps(fr["files"], sort_keys=True), variant))
 
     def task_done(self, task: TaskRow, frames_done: int, worker: str, rss_mb: float | None) -> None:
         now = time.time()
@@ -223,13 +294,16 @@ class Ledger:
     def meta(self) -> dict:
         return {k: v for k, v in self.db.execute("SELECT key, value FROM meta")}
 
-    def frame_objects(self) -> dict[tuple[str, int], list[int]]:
-        return {(s, f): json.loads(o) for s, f, o in self.db.execute("SELECT scene, frame, objects FROM frames")}
+    def frame_objects(self, variant: str = "") -> dict[tuple[str, int], list[int]]:
+        return {(s, f): json.loads(o) for s, f, o in self.db.execute(
+            "SELECT scene, frame, objects FROM frames WHERE variant=?", (variant,))}
 
-    def quarantined(self, run: int) -> list[dict]:
-        cur = self.db.execute("SELECT scene_name, frames, attempts, error FROM tasks WHERE run=? AND state='quarantined' "
-                              "ORDER BY id", (run,))
-        return [{"scene": s, "frames": json.loads(f), "attempts": a, "error": e} for s, f, a, e in cur]
+    def quarantined(self, run: int, variant: str | None = None) -> list[dict]:
+        """The run's quarantined tasks (of one variant, or all), each naming its variant."""
+        cur = self.db.execute("SELECT scene_name, frames, attempts, error, variant FROM tasks WHERE run=? AND "
+                              "state='quarantined' AND (? IS NULL OR variant=?) ORDER BY id", (run, variant, variant))
+        return [{"scene": s, "frames": json.loads(f), "attempts": a, "error": e, "variant": v}
+                for s, f, a, e, v in cur]
 
 
 class _Tx:

@@ -4,6 +4,12 @@ A task is a pure function of (spec, seed, scene, frames): the worker renders eac
 not complete on disk yet, writes it atomically into the final layout (meta last) and returns,
 per frame, the ids in its label image and the sha256 of every file written. Start-up (assets,
 renderer, sensor) is paid once per worker, not per task.
+
+A job may hold several datasets (the variants of a sweep, :class:`WorkerConfig` ``parts``); a
+task names its variant and any worker renders any variant. The worker keeps the producers of
+the last :data:`PRODUCERS_KEPT` variants it rendered (sampler, renderer, sensor; the asset
+library is shared by variants with the same asset sources), so the switch from one variant to
+the next - and back, for a retry - costs no new start-up in the common case.
 """
 
 from __future__ import annotations
@@ -21,15 +27,24 @@ from synth.errors import SynthError
 # Test hook: "scene:frame[,scene:frame...]" frames whose rendering raises (a task that always
 # fails). The coordinator reads it and passes it to the workers (they may run on other hosts).
 FAULT_ENV = "SYNTH_INJECT_FAULT"
+# Producers (one per variant) a worker keeps warm; older ones are closed (bounded memory).
+PRODUCERS_KEPT = 3
 
 
 @dataclass
 class WorkerConfig:
-    spec_json: str
+    """``parts``: variant label -> (spec JSON, output folder); ``first``: the variant a worker
+    starts warm on (a plain dataset is the one part ``""``)."""
+
     name: str
-    out: str
+    parts: dict[str, tuple[str, str]]
+    first: str = ""
     threads: int = 1
-    faults: list[tuple[int, int]] = field(default_factory=list)
+    faults: list[tuple[str | None, int, int]] = field(default_factory=list)
+
+    @classmethod
+    def single(cls, spec_json: str, name: str, out: str, **kw) -> "WorkerConfig":
+        return cls(name, {"": (spec_json, out)}, "", **kw)
 
 
 @dataclass
@@ -37,6 +52,7 @@ class TaskSpec:
     id: int
     scene: int
     frames: list[int]
+    variant: str = ""
 
 
 @dataclass
@@ -48,15 +64,25 @@ class TaskResult:
     host: str
     pid: int
     worker_frames: int = 0        # frames this worker has rendered since it started
+    variant: str = ""
+    seconds: float = 0.0          # the task's time in the worker (a variant switch included)
 
 
-def parse_faults(text: str | None) -> list[tuple[int, int]]:
+def parse_faults(text: str | None) -> list[tuple[str | None, int, int]]:
+    """``scene:frame`` (every variant) or ``variant:scene:frame`` (the variant's label or its
+    number, e.g. ``002``), comma-separated."""
     out = []
     for part in (text or "").split(","):
         if part.strip():
-            s, f = part.split(":")
-            out.append((int(s), int(f)))
+            bits = part.strip().split(":")
+            v = bits[0] if len(bits) == 3 else None
+            out.append((v, int(bits[-2]), int(bits[-1])))
     return out
+
+
+def _fault_hits(faults, variant: str, scene: int, frame: int) -> bool:
+    return any(s == scene and f == frame and (v is None or variant == v or variant.startswith(v + "_"))
+               for v, s, f in faults)
 
 
 def rss_mb() -> float:
@@ -70,54 +96,88 @@ def rss_mb() -> float:
     return 0.0
 
 
+class _Part:
+    """One variant's warm state in a worker: its spec, producer and writer."""
+
+    def __init__(self, spec, producer, writer):
+        self.spec, self.producer, self.writer = spec, producer, writer
+
+
 class BatchRenderer:
-    """One worker's warm state and the task function."""
+    """One worker's warm state (a producer per recently rendered variant) and the task function."""
 
     def __init__(self, cfg: WorkerConfig):
         os.environ["LP_NUM_THREADS"] = str(cfg.threads)       # llvmpipe: one thread per worker
         import cv2
         cv2.setNumThreads(cfg.threads)
-        from synth.dataset.layout import DTTDWriter
-        from synth.pipeline import FrameProducer
-        from synth.spec import parse_spec
+        from collections import OrderedDict
         self.cfg = cfg
+        self.parts: OrderedDict[str, _Part] = OrderedDict()   # least recently used first
+        self.libraries: dict[str, object] = {}               # asset sources (JSON) -> AssetLibrary
+        self.faults = list(map(tuple, cfg.faults))
+        self.host = socket.gethostname()
+        self.frames_done = 0
+        self.part(cfg.first)                                 # warm on the first variant (start errors now)
+
+    def part(self, variant: str) -> _Part:
+        """The variant's producer: kept from an earlier task, else built (the oldest one closed)."""
+        if variant in self.parts:
+            self.parts.move_to_end(variant)
+            return self.parts[variant]
+        from synth.dataset.layout import DTTDWriter
+        from synth.pipeline import FrameProducer, load_library
+        from synth.spec import parse_spec
+        cfg = self.cfg
+        if variant not in cfg.parts:
+            raise SynthError(f"{cfg.name}: no sweep variant {variant!r} in this job")
+        spec_json, out = cfg.parts[variant]
+        spec = None
         try:
-            self.spec = parse_spec(json.loads(cfg.spec_json), cfg.name)
-            self.producer = FrameProducer(self.spec, cfg.name)
+            spec = parse_spec(json.loads(spec_json), cfg.name)
+            key = json.dumps([spec.asset_library, [str(f) for f in spec.asset_folders]])
+            if key not in self.libraries:
+                self.libraries[key] = load_library(spec, cfg.name)
+            producer = FrameProducer(spec, cfg.name, self.libraries[key])
         except SynthError:
             raise
         except Exception as exc:
-            raise SynthError(f"{cfg.name}: backend {self.spec.backend if hasattr(self, 'spec') else '?'!r} failed "
+            raise SynthError(f"{cfg.name}: backend {spec.backend if spec is not None else '?'!r} failed "
                              f"to start in a worker: {type(exc).__name__}: {exc}") from None
-        self.writer = DTTDWriter(cfg.out)
-        self.faults = set(map(tuple, cfg.faults))
-        self.host = socket.gethostname()
-        self.frames_done = 0
+        while len(self.parts) >= PRODUCERS_KEPT:
+            _, old = self.parts.popitem(last=False)
+            old.producer.close()
+        self.parts[variant] = p = _Part(spec, producer, DTTDWriter(out))
+        return p
 
     def run(self, task: TaskSpec) -> TaskResult:
         from synth.pipeline import scene_name
-        name = scene_name(self.spec, task.scene)
+        t_start = time.perf_counter()
+        part = self.part(task.variant)
+        name = scene_name(part.spec, task.scene)
         frames, timings = [], []
         for f in task.frames:
-            if self.writer.is_complete(name, f):        # written by an earlier attempt
+            if part.writer.is_complete(name, f):        # written by an earlier attempt
                 continue
-            if (task.scene, f) in self.faults:
+            if _fault_hits(self.faults, task.variant, task.scene, f):
                 raise RuntimeError(f"injected fault at scene {task.scene} frame {f} ({FAULT_ENV})")
             t: dict = {}
-            rec = self.producer.produce(task.scene, f, t)
+            rec = part.producer.produce(task.scene, f, t)
             t0 = time.perf_counter()
-            files = self.writer.encode(rec)
+            files = part.writer.encode(rec)
             t1 = time.perf_counter()
-            self.writer.write_frame(rec, files)
+            part.writer.write_frame(rec, files)
             t["encode"], t["write"] = t1 - t0, time.perf_counter() - t1
             frames.append({"scene": name, "frame": f, "objects": rec.objects(), "written": time.time(),
                            "files": {n: hashlib.sha256(data).hexdigest() for n, data in files}})
             timings.append(t)
             self.frames_done += 1
-        return TaskResult(task.id, frames, timings, rss_mb(), self.host, os.getpid(), self.frames_done)
+        return TaskResult(task.id, frames, timings, rss_mb(), self.host, os.getpid(), self.frames_done,
+                          task.variant, time.perf_counter() - t_start)
 
     def close(self) -> None:
-        self.producer.close()
+        for p in self.parts.values():
+            p.producer.close()
+        self.parts.clear()
 
 
 def die_with_parent(parent_pid: int) -> None:

@@ -72,7 +72,7 @@ def startup(a) -> None:
     from render_farm.worker import WorkerConfig
     from synth.spec import load_spec
     spec = load_spec(ROOT / SPEC)
-    cfg = WorkerConfig(json.dumps(spec.model_dump(mode="json")), "dttd_synthetic.yaml", tempfile.mkdtemp())
+    cfg = WorkerConfig.single(json.dumps(spec.model_dump(mode="json")), "dttd_synthetic.yaml", tempfile.mkdtemp())
     res = {"ray_init": [], "ray_ready": [], "local_ready": []}
     for _ in range(a.runs):
         for name, ex in (("ray", RayExecutor()), ("local", LocalExecutor())):

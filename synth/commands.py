@@ -90,7 +90,9 @@ def _report(s) -> int:
               f"not written (the index lists every complete frame; rerun to retry them):", file=sys.stderr)
         for q in s.quarantined:
             fr = q["frames"]
-            print(f"  {q['scene']} frames {fr[0]}-{fr[-1]} ({q['attempts']} attempts): {q['error']}", file=sys.stderr)
+            where = f"sweep variant {q['variant']}: " if q.get("variant") else ""
+            print(f"  {where}{q['scene']} frames {fr[0]}-{fr[-1]} ({q['attempts']} attempts): {q['error']}",
+                  file=sys.stderr)
         return 1
     return 0
 

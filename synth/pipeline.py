@@ -283,19 +283,32 @@ def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
     on stderr, a callable to receive :class:`render_farm.job.Progress` after each change, or
     False/None. ``options``: batch, max_attempts, backoff_s, recycle_frames, memory_limit_mb
     (see :func:`render_farm.job.run_job`). Quarantined tasks are in the summary (not raised)."""
-    from render_farm.job import run_job
-    if executor == "local":        # local workers share this machine's memory
+    from render_farm.job import Part
+    return generate_parts(name, [Part("", spec, Path(out))], out, frames, workers, progress, executor, address,
+                          **options)[""]
+
+
+def generate_parts(name: str, parts: list, root: str | Path, frames: int | None = None, workers: int | None = None,
+                   progress: bool | Callable | None = True, executor: str = "local", address: str | None = None,
+                   on_part_done: Callable | None = None, **options) -> dict:
+    """:func:`generate` for one job of several datasets (:class:`render_farm.job.Part`, e.g. the
+    variants of a sweep; the ledger in ``root``): label -> RunSummary."""
+    from render_farm.job import run_parts
+    if executor == "local":        # local workers share this machine's memory (the largest variant decides)
         from synth.sampling.frame import camera_from_spec
-        cam = camera_from_spec(spec.camera)
-        fit = workers_that_fit(spec, name, cam, workers)
+        need = []
+        for p in parts:
+            cam = camera_from_spec(p.spec.camera)
+            need.append((workers_that_fit(p.spec, name, cam, workers), p.spec, cam))
+        fit, spec, cam = min(need, key=lambda x: x[0])
         if fit < (workers or os.cpu_count() or 1):
             print(f"synth: note: {cam.width}x{cam.height} needs about {worker_memory_mb(spec, cam) / 1024:.1f} GB per "
                   f"worker; running {fit} worker(s) ({available_memory_mb() / 1024:.1f} GB available)", file=sys.stderr)
             workers = fit
     callback = progress if callable(progress) else (_ProgressBar() if progress else None)
     try:
-        return run_job(spec, name, out, frames=frames, workers=workers, executor=executor, address=address,
-                       progress=callback, **options)
+        return run_parts(name, parts, Path(root), frames=frames, workers=workers, executor=executor, address=address,
+                         progress=callback, on_part_done=on_part_done, **options)
     finally:
         if isinstance(callback, _ProgressBar):
             callback.close()

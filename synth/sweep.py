@@ -5,7 +5,13 @@ A spec without ``sweep:`` renders into ``out`` itself. A sweep renders each vari
 own sub-folder of ``out`` and indexes them in ``sweep.json`` (per variant: values, folder, frame
 counts, timings, summary statistics, contact sheet); ``sheets/<variant>.png`` is each variant's
 contact sheet and ``overview.png`` has a row per variant labelled with its values. Every variant
-is validated before anything is written, and a rerun resumes every variant.
+is validated before anything is written.
+
+All variants of a sweep are one farm job (:func:`render_farm.job.run_parts`): one ledger in
+``out`` (``synth_ledger.sqlite``; every task and frame names its variant), one executor start
+(Ray starts once), workers shared by every variant. Each variant's folder is finalised - a
+complete dataset - and its ``sweep.json`` record written as soon as its frames are done; a
+rerun resumes every variant together.
 """
 
 from __future__ import annotations
@@ -72,8 +78,10 @@ def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
         return result
     for _, _, v in variants:      # every variant is checked before anything is written
         check_spec(v, name)
+    from render_farm.job import Part
     from synth.dataset.io import ensure_dir
     from synth.dataset.layout import holds_run, holds_sweep, write_sweep_index
+    from synth.pipeline import generate_parts
     if holds_run(out) or (out.is_dir() and not holds_sweep(out) and any(out.iterdir())):
         raise SynthError(f"{out}: holds other output; a sweep needs an empty folder or its own earlier sweep")
     ensure_dir(out)
@@ -84,22 +92,33 @@ def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
             if e.get("variant") in entries and e.get("values") == entries[e["variant"]]["values"]:
                 entries[e["variant"]] = e
     write_sweep_index(out, name, list(entries.values()))
-    for label, values, v in variants:
-        if on_variant:
+    values_of = {label: values for label, values, _ in variants}
+    if on_variant:
+        for label, values, _ in variants:
             on_variant(label, values)
-        t0 = time.time()
-        run = VariantRun(label, values, generate(v, name, out / label, frames=frames, workers=workers,
-                                                 progress=progress, **farm))
+    t0 = time.time()
+    runs: dict[str, VariantRun] = {}
+
+    def done(part) -> None:
+        """A variant's frames are settled and its folder finalised: its record, its sheet."""
+        label, values = part.label, values_of[part.label]
+        run = VariantRun(label, values, part.summary)
         prev = entries[label]
         entries[label] = variant_record(label, values, out / label, run.summary, time.time() - t0, sheets)
         if not run.summary.written and "timing" in prev:      # a resume with nothing to do keeps the render's timings
             entries[label]["timing"] = prev["timing"]
             entries[label]["frames"]["written"] = prev["frames"]["written"]
             entries[label]["frames"]["skipped"] = prev["frames"]["skipped"]
-        write_sweep_index(out, name, list(entries.values()))
-        result.runs.append(run)
+        job = {"executor": run.summary.executor, "workers": run.summary.workers,
+               "startup_s": round(run.summary.startup_s, 3), "ledger": "synth_ledger.sqlite"}
+        write_sweep_index(out, name, list(entries.values()), job=job, timing_basis=TIMING_BASIS)
+        runs[label] = run
         if on_run:
             on_run(run)
+
+    parts = [Part(label, v, out / label) for label, _, v in variants]
+    generate_parts(name, parts, out, frames=frames, workers=workers, progress=progress, on_part_done=done, **farm)
+    result.runs.extend(runs[label] for label, _, _ in variants if label in runs)
     if sheets:
         overview_sheet(out, list(entries.values()), out / OVERVIEW)
     return result
@@ -109,20 +128,28 @@ OVERVIEW = "overview.png"
 SHEETS = "sheets"
 
 
+# What a variant's "timing" in sweep.json measures (the variants are one job sharing workers).
+TIMING_BASIS = ("render_s: wall seconds from the variant's first task starting to its last task ending (variants "
+                "overlap at their boundaries; the job's start-up, e.g. Ray's, is job.startup_s, paid once); "
+                "worker_s: the summed time workers spent on its tasks; frames_per_s: written / render_s; "
+                "wall_s: from the sweep's start until its record was written (statistics and sheet included)")
+
+
 def variant_record(label: str, values: dict, folder: Path, s: RunSummary, wall_s: float, sheets: bool = True,
                    stat_frames: int = 20) -> dict:
-    """A variant's entry in ``sweep.json``: values, folder, frame counts, timings, summary statistics
-    (over up to ``stat_frames`` frames spread over the set, :func:`synth.dataset.compare.dataset_stats`)
-    and its contact sheet (``sheets/<label>.png``)."""
+    """A variant's entry in ``sweep.json``: values, folder, frame counts, timings (see
+    :data:`TIMING_BASIS`), summary statistics (over up to ``stat_frames`` frames spread over the
+    set, :func:`synth.dataset.compare.dataset_stats`) and its contact sheet (``sheets/<label>.png``)."""
     from synth.dataset.layout import DTTDReader
     r = DTTDReader(folder)
     complete = sum(len(r.frames(sc)) for sc in r.scenes())
     rec = {"variant": label, "values": values, "folder": label,
            "frames": {"complete": complete, "written": s.written, "skipped": s.skipped,
                       "quarantined": sum(len(q["frames"]) for q in s.quarantined)},
-           "timing": {"wall_s": round(wall_s, 3), "render_s": round(s.seconds, 3),
+           "timing": {"wall_s": round(wall_s, 3), "render_s": round(s.seconds, 3), "worker_s": round(s.worker_s, 3),
                       "frames_per_s": round(s.written / s.seconds, 4) if s.seconds > 0 and s.written else 0.0,
-                      "stage_ms": {k: round(v, 2) for k, v in s.stage_ms.items()}},
+                      "stage_ms": {k: round(v, 2) for k, v in s.stage_ms.items()},
+                      "executor": s.executor, "workers": s.workers, "job_startup_s": round(s.startup_s, 3)},
            "summary": None, "sheet": None}
     if complete:
         from synth.dataset.compare import dataset_stats
@@ -182,29 +209,54 @@ def overview_sheet(out: Path, entries: list[dict], path: Path, per_row: int = 4,
 
 
 def sweep_status(out: Path) -> dict:
-    """``synth status SWEEP_DIR``: each variant's job state read from its ledger (read-only)."""
-    from render_farm.status import read_status
+    """``synth status SWEEP_DIR``: each variant's progress (state, frames done/planned, rate,
+    failed tasks) from the sweep's one ledger (read-only); a sweep written before variants
+    shared one job falls back to each variant's own ledger."""
+    from render_farm.status import read_status, read_variants
     from synth.dataset.layout import read_sweep_index
+    index = read_sweep_index(out)["variants"]
+    job = read_variants(Path(out))
     rows = []
-    for e in read_sweep_index(out)["variants"]:
-        folder = Path(out) / e["folder"]
-        try:
-            st = read_status(folder)
-        except SynthError:                        # not started yet (no folder or no ledger)
-            st = None
-        rows.append({"variant": e["variant"], "values": e["values"], "folder": e["folder"],
-                     "state": st["state"] if st else "pending", "done": st["done"] if st else 0,
-                     "planned": st["planned"] if st else None, "frames_per_s": st["frames_per_s"] if st else 0.0,
-                     "failures": len(st["failures"]) if st else 0})
+    if job is not None:
+        by_label = {r["variant"]: r for r in job["variants"]}
+        for e in index:
+            r = by_label.get(e["variant"])
+            rows.append({"variant": e["variant"], "values": e["values"], "folder": e["folder"],
+                         "state": r["state"] if r else "pending", "done": r["done"] if r else 0,
+                         "planned": r["planned"] if r else None, "written": r["written"] if r else 0,
+                         "frames_per_s": r["frames_per_s"] if r else 0.0,
+                         "worker_s": r["worker_s"] if r else 0.0,
+                         "failures": len(r["failures"]) if r else 0,
+                         "quarantined": [f for f in r["failures"] if f["state"] == "quarantined"] if r else []})
+        job = {k: v for k, v in job.items() if k != "variants"}
+    else:
+        for e in index:
+            folder = Path(out) / e["folder"]
+            try:
+                st = read_status(folder)
+            except SynthError:                        # not started yet (no folder or no ledger)
+                st = None
+            rows.append({"variant": e["variant"], "values": e["values"], "folder": e["folder"],
+                         "state": st["state"] if st else "pending", "done": st["done"] if st else 0,
+                         "planned": st["planned"] if st else None, "frames_per_s": st["frames_per_s"] if st else 0.0,
+                         "failures": len(st["failures"]) if st else 0})
     finished = sum(r["state"] == "done" and r["done"] == r["planned"] for r in rows)
-    return {"folder": str(out), "variants": rows, "complete": finished, "total": len(rows)}
+    return {"folder": str(out), "job": job, "variants": rows, "complete": finished, "total": len(rows)}
 
 
 def format_sweep_status(st: dict) -> str:
-    lines = [f"{st['folder']}: sweep of {st['total']} variants, {st['complete']} complete"]
+    job = st.get("job")
+    head = f"{st['folder']}: sweep of {st['total']} variants, {st['complete']} complete"
+    if job:
+        head += (f"; one job: run {job['run']} {job['state']} ({job['executor']}, {job['workers'] or 0} workers; "
+                 f"coordinator pid {job['coordinator']['pid']} on {job['coordinator']['host']})")
+    lines = [head]
     for r in st["variants"]:
         planned = "?" if r["planned"] is None else r["planned"]
         lines.append(f"  {r['variant']}: {r['state']} {r['done']}/{planned} frames"
                      + (f", {r['frames_per_s']:.2f} frames/s" if r["state"] == "running" else "")
                      + (f", {r['failures']} failed task(s)" if r["failures"] else ""))
+        for q in r.get("quarantined", []):
+            lines.append(f"    QUARANTINED {q['scene_name']} frames {q['frames'][0]}-{q['frames'][-1]} after "
+                         f"{q['attempts']} attempt(s): {q['error']}")
     return "\n".join(lines)

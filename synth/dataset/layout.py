@@ -241,9 +241,11 @@ def holds_sweep(folder: str | Path) -> bool:
     return (Path(folder) / SWEEP_FILE).is_file()
 
 
-def write_sweep_index(folder: str | Path, spec_name: str, variants: list[dict]) -> None:
-    """``sweep.json``: the spec and each variant's label, swept values and sub-folder."""
-    atomic_write_text(Path(folder) / SWEEP_FILE, json.dumps({"spec": spec_name, "variants": variants}, indent=1) + "\n")
+def write_sweep_index(folder: str | Path, spec_name: str, variants: list[dict], **extra) -> None:
+    """``sweep.json``: the spec and each variant's label, swept values and sub-folder (``extra``:
+    more top-level keys, e.g. the job's)."""
+    atomic_write_text(Path(folder) / SWEEP_FILE,
+                      json.dumps({"spec": spec_name, **extra, "variants": variants}, indent=1) + "\n")
 
 
 def read_sweep_index(folder: str | Path) -> dict:
