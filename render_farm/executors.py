@@ -57,6 +57,13 @@ class Executor:
     def submit(self, worker: str, task: TaskSpec) -> None:
         raise NotImplementedError
 
+    def warm_on(self, variant: str) -> None:
+        """Workers started from now on (replacements of recycled or lost ones) start warm on this
+        variant of the job (the one being dispatched)."""
+        cfg = getattr(self, "cfg", None)
+        if cfg is not None and variant in cfg.parts:
+            self.cfg = dataclasses.replace(cfg, first=variant)
+
     def poll(self, timeout: float) -> list[Event]:
         """Events since the last call, waiting up to ``timeout`` s for the first. A worker that
         cannot start at all raises SynthError (one line)."""

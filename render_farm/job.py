@@ -572,6 +572,7 @@ def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, ba
                 if p.started is None:
                     p.started = time.perf_counter()
                     ledger.variant_started(run, p.label)
+                    ex.warm_on(p.label)
                 in_flight[t.id] = w
                 ex.submit(w, TaskSpec(t.id, t.scene, list(t.frames), t.variant))
             wait = 0.5 if not retry else max(0.01, min(0.5, min(r[0] for r in retry) - time.time()))

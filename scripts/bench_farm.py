@@ -4,6 +4,8 @@
     .venv/bin/python scripts/bench_farm.py throughput [--frames 300] [--runs 3] [--workers 2]
     .venv/bin/python scripts/bench_farm.py startup [--runs 3] [--workers 2]
     .venv/bin/python scripts/bench_farm.py memory [--frames 10000] [--executor ray] [--resolution 320 180]
+    .venv/bin/python scripts/bench_farm.py sweep [--runs 3] [--variants 4] [--frames 2] [--executor ray] \
+        [--before OLD_TREE]
 
 throughput: `synth generate scene_specs/dttd_synthetic.yaml --frames N` with `--executor local`
 and `--executor ray` back to back (alternating, each into a fresh folder), wall clock of the
@@ -12,6 +14,10 @@ startup: the seconds from `ray.init` (a Ray started here) to every actor holding
 renderer, and the same for the local pool; then `ray.shutdown`.
 memory: one long run; each worker's resident memory after each task, read from the job
 ledger (tasks.rss_mb); prints the series' warm-up value, final value and drift.
+sweep: `synth generate` of a random sweep (--variants x --frames at 96x54) with this tree's code
+and, when --before names another source tree (e.g. `git archive REV | tar -x -C DIR`), with
+that one, alternating, each into a fresh folder: wall clock of the whole command and the CPU
+seconds of the processes it waited for (RUSAGE_CHILDREN); prints medians and their ratio.
 """
 
 from __future__ import annotations
@@ -64,6 +70,40 @@ def throughput(a) -> None:
                       "wall_fps": {k: a.frames / v for k, v in m.items()}, "ray_over_local_wall": m["local"] / m["ray"],
                       "steady_fps": steady, "median_steady_fps": st,
                       "ray_over_local_steady": st["ray"] / st["local"]}))
+
+
+def sweep(a) -> None:
+    import resource
+    import yaml
+    tmp = Path(tempfile.mkdtemp(prefix="synth-sweep-bench-"))
+    spec = yaml.safe_load((ROOT / SPEC).read_text())
+    spec["camera"]["resolution"] = [96, 54]
+    spec["dataset"].update(scenes=1, frames_per_scene=a.frames)
+    spec["sweep"] = {"mode": "random", "variants": a.variants, "seed": 3, "axes": {"lighting.intensity": [0.5, 2.0]}}
+    (tmp / "sweep.yaml").write_text(yaml.safe_dump(spec))
+    trees = {"after": ROOT} | ({"before": Path(a.before).resolve()} if a.before else {})
+    res = {k: {"wall_s": [], "cpu_s": []} for k in trees}
+    for i in range(a.runs):
+        for name in (list(trees) if i % 2 == 0 else list(trees)[::-1]):
+            out = tmp / f"{name}{i}"
+            cmd = [sys.executable, "-m", "synth.cli", "generate", str(tmp / "sweep.yaml"), "--out", str(out),
+                   "--workers", str(a.workers), "--executor", a.executor, "--quiet"]
+            r0, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
+            p = subprocess.run(cmd, cwd=trees[name], capture_output=True, text=True)
+            wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+            if p.returncode != 0:
+                raise SystemExit(p.stderr)
+            res[name]["wall_s"].append(round(wall, 2))
+            res[name]["cpu_s"].append(round(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime, 2))
+            print(name, res[name]["wall_s"][-1], "s wall", res[name]["cpu_s"][-1], "s cpu", flush=True)
+            shutil.rmtree(out, ignore_errors=True)
+    med = {k: {m: statistics.median(v[m]) for m in v} for k, v in res.items()}
+    out = {"variants": a.variants, "frames": a.frames, "executor": a.executor, "workers": a.workers, "runs": res,
+           "median": med}
+    if "before" in med:
+        out["after_over_before_wall"] = med["after"]["wall_s"] / med["before"]["wall_s"]
+    print(json.dumps(out))
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 def startup(a) -> None:
@@ -145,8 +185,15 @@ def main() -> None:
     m.add_argument("--resolution", type=int, nargs=2, default=[320, 180])
     m.add_argument("--sensor", default="ideal")
     m.add_argument("--warmup", type=int, default=500, help="frames per worker counted as warm-up")
+    w = sub.add_parser("sweep")
+    w.add_argument("--runs", type=int, default=3)
+    w.add_argument("--variants", type=int, default=4)
+    w.add_argument("--frames", type=int, default=2, help="frames per variant")
+    w.add_argument("--workers", type=int, default=2)
+    w.add_argument("--executor", default="ray")
+    w.add_argument("--before", help="another source tree to run the same sweep with (the code before a change)")
     a = ap.parse_args()
-    {"throughput": throughput, "startup": startup, "memory": memory}[a.what](a)
+    {"throughput": throughput, "startup": startup, "memory": memory, "sweep": sweep}[a.what](a)
 
 
 if __name__ == "__main__":

@@ -150,38 +150,163 @@ def test_zipped_grid(tmp_path):
     assert len(vals) == 6
 
 
+def _ledger(root, sql, args=()):
+    import sqlite3
+    con = sqlite3.connect(f"file:{root / 'synth_ledger.sqlite'}?mode=ro", uri=True, timeout=30)
+    try:
+        return con.execute(sql, args).fetchall()
+    finally:
+        con.close()
+
+
+def _frame_count(root):
+    return {v.name: len(list(v.glob("data/*/data/*_meta.json"))) for v in sorted(root.iterdir())
+            if v.is_dir() and v.name[:3].isdigit()}
+
+
+KILL = {"dataset": {"scenes": 6, "frames_per_scene": 3}, "camera": {"resolution": [96, 54]},
+        "sweep": {"mode": "random", "variants": 3, "seed": 2, "axes": {"lighting.intensity": [0.5, 2.0]}}}
+
+
 def test_killed_sweep_resumes(tmp_path):
+    """All variants are one job: a SIGKILL of the whole process group leaves several variants partly
+    done (two workers work across the boundary); a rerun resumes them all together, byte-identical."""
     import os
     import signal
     import subprocess
     import sys
     import time
     from conftest import REPO
-    # 18 frames a variant, so that variant 1 is still rendering when its first frame appears
-    over = {"dataset": {"scenes": 6, "frames_per_scene": 3}, "camera": {"resolution": [96, 54]},
-            "sweep": {"mode": "random", "variants": 3, "seed": 2, "axes": {"lighting.intensity": [0.5, 2.0]}}}
-    spec = write_spec(tmp_path / "k.yaml", over)
-    synth("generate", spec, "--out", tmp_path / "ref", "--quiet", "--workers", "1")
+    spec = write_spec(tmp_path / "k.yaml", KILL)
+    synth("generate", spec, "--out", tmp_path / "ref", "--quiet", "--workers", "2", "--batch", "2")
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "synth.cli", "generate", str(spec), "--out", str(out), "--quiet",
-                             "--workers", "1"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+                             "--workers", "2", "--batch", "2"], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
     end = time.time() + 300
     while time.time() < end and not list(out.glob("001_*/data/*/data/*_meta.json")):
         time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGKILL)          # coordinator and workers, mid-variant 1
+    os.killpg(proc.pid, signal.SIGKILL)          # coordinator and workers, in variant 1
     proc.wait()
+    on_disk = _frame_count(out)
+    assert on_disk and 0 < sum(on_disk.values()) < 3 * 18, on_disk
     st = json.loads(synth("status", out, "--json").stdout)
     states = [v["state"] for v in st["variants"]]
-    assert states[0] == "done" and states[1] in ("killed", "running") and states[2] == "pending", states
-    assert st["complete"] == 1 and st["variants"][0]["done"] == 18
-    p = synth("generate", spec, "--out", out, "--quiet", "--workers", "1")
+    assert st["job"]["state"] == "killed" and "killed" in states and set(states) <= {"done", "killed", "pending"}
+    assert states[0] in ("done", "killed") and states[-1] in ("killed", "pending"), states
+    for v in st["variants"]:                      # the ledger records a task's frames when it ends
+        assert v["planned"] == 18 and v["done"] <= on_disk.get(v["folder"], 0)
+        assert (v["state"] == "done") == (v["done"] == 18)
+    text = synth("status", out).stdout
+    assert "sweep of 3 variants" in text and "killed" in text and "/18 frames" in text
+    p = synth("generate", spec, "--out", out, "--quiet", "--workers", "2", "--batch", "2")
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("synth: wrote")]
-    assert len(lines) == 3 and "wrote 0 frames (18 already complete)" in lines[0]    # variant 0 kept
-    assert "(0 already complete)" in lines[2]                                       # variant 2 rendered now
+    assert len(lines) == 3
+    kept = [int(ln.split("(")[1].split()[0]) for ln in lines]      # "(N already complete)", variant by variant
+    assert sorted(kept) == sorted(on_disk.get(v["folder"], 0) for v in st["variants"])
     assert _files(out) == _files(tmp_path / "ref") and len(_files(out)) >= 3 * 18 * 4
     st = json.loads(synth("status", out, "--json").stdout)
     assert st["complete"] == 3 and [v["done"] for v in st["variants"]] == [18, 18, 18]
+    assert st["job"]["runs"] == 2 and st["job"]["state"] == "done"
     index = json.loads((out / "sweep.json").read_text())["variants"]
     assert [v["frames"]["complete"] for v in index] == [18, 18, 18]
     assert overview_rows(cv2.imread(str(out / "overview.png"))) == 3
+    assert [p.name for p in out.rglob("synth_ledger*")] == ["synth_ledger.sqlite"]
+
+
+def test_sweep_is_one_job_one_ledger_status_per_variant(tmp_path):
+    """A 4-variant sweep: one ledger in the sweep's folder (none in the variants'), its rows per
+    variant, one run, workers shared by the variants; status per variant, also of one variant's folder."""
+    over = {"dataset": {"scenes": 2, "frames_per_scene": 2}, "camera": {"resolution": [96, 54]},
+            "sweep": {"lighting.preset": ["normal", "dark"], "materials.hue_jitter": [0.0, 0.05]}}
+    spec = write_spec(tmp_path / "one.yaml", over)
+    out = tmp_path / "out"
+    p = synth("generate", spec, "--out", out, "--workers", "2", "--batch", "1", "--quiet")
+    assert p.stdout.count("synth: wrote 4 frames (0 already complete)") == 4
+    assert [q.relative_to(out).as_posix() for q in out.rglob("synth_ledger*")] == ["synth_ledger.sqlite"]
+    labels = [v["variant"] for v in json.loads((out / "sweep.json").read_text())["variants"]]
+    assert len(labels) == 4
+    assert _ledger(out, "SELECT variant, folder, planned, skipped, written, state FROM variants ORDER BY rowid") == \
+        [(lb, lb, 4, 0, 4, "done") for lb in labels]
+    assert _ledger(out, "SELECT variant, COUNT(*) FROM frames GROUP BY variant ORDER BY variant") == \
+        [(lb, 4) for lb in labels]
+    assert _ledger(out, "SELECT variant, COUNT(*), SUM(frames_done) FROM tasks GROUP BY variant ORDER BY variant") == \
+        [(lb, 4, 4) for lb in labels]                                  # --batch 1: a task per frame
+    assert _ledger(out, "SELECT COUNT(*), MIN(workers) FROM runs") == [(1, 2)]
+    assert len(_ledger(out, "SELECT id FROM workers")) == 2             # one executor start for the whole sweep
+    spans = _ledger(out, "SELECT worker, COUNT(DISTINCT variant) FROM tasks GROUP BY worker")
+    assert len(spans) == 2 and max(n for _, n in spans) >= 2            # a worker renders several variants
+    for lb in labels:                                                   # the ledger's checksums are the files' bytes
+        import hashlib
+        for scene, frame, files in _ledger(out, "SELECT scene, frame, files FROM frames WHERE variant=?", (lb,)):
+            for name, h in json.loads(files).items():
+                assert hashlib.sha256((out / lb / "data" / scene / "data" / name).read_bytes()).hexdigest() == h
+        assert (out / lb / "synth_run.json").is_file() and (out / lb / "objects").is_dir()
+        assert len((out / lb / "train_data_list.txt").read_text().split()) + \
+            len((out / lb / "test_data_list.txt").read_text().split()) == 4
+    st = json.loads(synth("status", out, "--json").stdout)
+    assert st["complete"] == 4 and st["job"]["runs"] == 1 and st["job"]["workers"] == 2
+    assert [(v["state"], v["done"], v["planned"], v["written"]) for v in st["variants"]] == [("done", 4, 4, 4)] * 4
+    assert all(v["worker_s"] > 0 for v in st["variants"])
+    text = synth("status", out).stdout
+    assert text.count(": done 4/4 frames") == 4 and "one job: run 1 done (local, 2 workers" in text
+    one = json.loads(synth("status", out / labels[2], "--json").stdout)   # a variant's folder: its part of the job
+    assert one["variant"] == labels[2] and one["state"] == "done" and one["done"] == one["planned"] == 4
+    assert one["frames_in_ledger"] == 4 and one["tasks"] == {"done": 4}
+    assert "frames 4/4" in synth("status", out / labels[2]).stdout
+    m = json.loads((out / "sweep.json").read_text())
+    assert m["job"]["executor"] == "local" and m["job"]["workers"] == 2 and "worker_s" in m["timing_basis"]
+    for v in m["variants"]:
+        t = v["timing"]
+        assert t["worker_s"] > 0 and t["render_s"] > 0 and t["wall_s"] >= t["render_s"] and t["workers"] == 2
+
+
+def test_sweep_quarantine_names_the_variant(tmp_path):
+    """A frame that always fails in variant 2 only: the sweep exits 1 naming that variant's task;
+    the other variants are complete; status shows the variant failed; a rerun completes it."""
+    over = {"dataset": {"scenes": 1, "frames_per_scene": 3}, "camera": {"resolution": [96, 54]},
+            "sweep": {"lighting.intensity": [0.6, 1.0, 1.4]}}
+    spec = write_spec(tmp_path / "q.yaml", over)
+    out = tmp_path / "out"
+    p = synth("generate", spec, "--out", out, "--workers", "2", "--batch", "1", "--max-attempts", "2", "--quiet",
+              check=False, env={"SYNTH_INJECT_FAULT": "002:0:1"})
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
+    labels = [v["variant"] for v in json.loads((out / "sweep.json").read_text())["variants"]]
+    assert "1 task(s) quarantined" in p.stderr and p.stderr.count("quarantined") == 1
+    assert f"sweep variant {labels[2]}: t_synthetic_00000 frames 1-1 (2 attempts)" in p.stderr, p.stderr
+    assert "injected fault at scene 0 frame 1" in p.stderr
+    assert _frame_count(out) == {labels[0]: 3, labels[1]: 3, labels[2]: 2}
+    index = {v["variant"]: v for v in json.loads((out / "sweep.json").read_text())["variants"]}
+    assert [index[lb]["frames"]["quarantined"] for lb in labels] == [0, 0, 1]
+    assert _ledger(out, "SELECT variant, state, attempts FROM tasks WHERE state != 'done'") == \
+        [(labels[2], "quarantined", 2)]
+    st = json.loads(synth("status", out, "--json").stdout)
+    assert [v["state"] for v in st["variants"]] == ["done", "done", "failed"] and st["job"]["state"] == "failed"
+    assert f"QUARANTINED t_synthetic_00000 frames 1-1 after 2 attempt(s)" in synth("status", out).stdout
+    p = synth("generate", spec, "--out", out, "--workers", "2", "--quiet")        # the fault is gone
+    assert p.stdout.count("synth: wrote 0 frames (3 already complete)") == 2 and "wrote 1 frames (2 already" in p.stdout
+    assert _frame_count(out) == {lb: 3 for lb in labels}
+
+
+def test_sweep_ray_once_identical_to_local(tmp_path):
+    """--executor ray: Ray starts once for the whole sweep (one run, two actors for three variants,
+    each rendering tasks of several variants), and the frames are byte-identical to the local run."""
+    over = {"dataset": {"scenes": 2, "frames_per_scene": 2}, "camera": {"resolution": [96, 54]},
+            "sweep": {"mode": "random", "variants": 3, "seed": 4, "axes": {"lighting.intensity": [0.5, 2.0]}}}
+    spec = write_spec(tmp_path / "r.yaml", over)
+    synth("generate", spec, "--out", tmp_path / "local", "--workers", "2", "--quiet")
+    p = synth("generate", spec, "--out", tmp_path / "ray", "--executor", "ray", "--workers", "2", "--batch", "1",
+              "--quiet")
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("synth: wrote")]
+    assert len(lines) == 3 and all("on 2 ray workers" in ln for ln in lines)
+    assert len({ln.split("first up after ")[1].split()[0] for ln in lines}) == 1   # one start-up, shared
+    out = tmp_path / "ray"
+    assert _ledger(out, "SELECT COUNT(*), executor, workers FROM runs") == [(1, "ray", 2)]
+    workers = _ledger(out, "SELECT id FROM workers")
+    assert sorted(w for (w,) in workers) == ["ray-1", "ray-2"]
+    spans = _ledger(out, "SELECT worker, COUNT(DISTINCT variant) FROM tasks GROUP BY worker")
+    assert len(spans) == 2 and max(n for _, n in spans) >= 2
+    a, b = _files(tmp_path / "local"), _files(out)
+    assert len(a) == 3 * 4 * 4 and a == b
+    assert (tmp_path / "local" / "overview.png").read_bytes() == (out / "overview.png").read_bytes()
+    assert json.loads((out / "sweep.json").read_text())["job"]["executor"] == "ray"
