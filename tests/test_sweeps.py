@@ -170,7 +170,9 @@ KILL = {"dataset": {"scenes": 6, "frames_per_scene": 3}, "camera": {"resolution"
 
 def test_killed_sweep_resumes(tmp_path):
     """All variants are one job: a SIGKILL of the whole process group leaves several variants partly
-    done (two workers work across the boundary); a rerun resumes them all together, byte-identical."""
+    done; a rerun resumes them all together, byte-identical. (In the killed run a task of variant 0
+    fails and waits for its retry while the shared workers go on with variant 1, so variant 0 is
+    still incomplete when variant 1's first frames appear.)"""
     import os
     import signal
     import subprocess
@@ -180,30 +182,33 @@ def test_killed_sweep_resumes(tmp_path):
     spec = write_spec(tmp_path / "k.yaml", KILL)
     synth("generate", spec, "--out", tmp_path / "ref", "--quiet", "--workers", "2", "--batch", "2")
     out = tmp_path / "out"
+    env = dict(os.environ, SYNTH_INJECT_FAULT="000:1:0")
     proc = subprocess.Popen([sys.executable, "-m", "synth.cli", "generate", str(spec), "--out", str(out), "--quiet",
-                             "--workers", "2", "--batch", "2"], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+                             "--workers", "2", "--batch", "2", "--max-attempts", "5"], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     end = time.time() + 300
     while time.time() < end and not list(out.glob("001_*/data/*/data/*_meta.json")):
         time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)          # coordinator and workers, in variant 1
     proc.wait()
-    on_disk = _frame_count(out)
-    assert on_disk and 0 < sum(on_disk.values()) < 3 * 18, on_disk
+    on_disk = list(_frame_count(out).values())
+    assert len(on_disk) >= 2 and 0 < on_disk[0] <= 16 and 0 < on_disk[1] < 18, on_disk     # both partly done
     st = json.loads(synth("status", out, "--json").stdout)
     states = [v["state"] for v in st["variants"]]
-    assert st["job"]["state"] == "killed" and "killed" in states and set(states) <= {"done", "killed", "pending"}
-    assert states[0] in ("done", "killed") and states[-1] in ("killed", "pending"), states
-    for v in st["variants"]:                      # the ledger records a task's frames when it ends
-        assert v["planned"] == 18 and v["done"] <= on_disk.get(v["folder"], 0)
-        assert (v["state"] == "done") == (v["done"] == 18)
+    assert st["job"]["state"] == "killed" and states[:2] == ["killed", "killed"], states
+    assert states[2] in ("killed", "pending"), states
+    failed = _ledger(out, "SELECT t.variant, COUNT(*) FROM attempts a JOIN tasks t ON a.task = t.id WHERE "
+                          "a.error LIKE '%injected fault at scene 1 frame 0%' GROUP BY t.variant")
+    assert len(failed) == 1 and failed[0][0] == st["variants"][0]["variant"] and failed[0][1] >= 1
+    for v, n in zip(st["variants"], on_disk + [0]):     # the ledger records a task's frames when it ends
+        assert v["planned"] == 18 and v["done"] <= n
     text = synth("status", out).stdout
     assert "sweep of 3 variants" in text and "killed" in text and "/18 frames" in text
     p = synth("generate", spec, "--out", out, "--quiet", "--workers", "2", "--batch", "2")
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("synth: wrote")]
     assert len(lines) == 3
     kept = [int(ln.split("(")[1].split()[0]) for ln in lines]      # "(N already complete)", variant by variant
-    assert sorted(kept) == sorted(on_disk.get(v["folder"], 0) for v in st["variants"])
+    assert sorted(kept) == sorted((on_disk + [0])[:3])
     assert _files(out) == _files(tmp_path / "ref") and len(_files(out)) >= 3 * 18 * 4
     st = json.loads(synth("status", out, "--json").stdout)
     assert st["complete"] == 3 and [v["done"] for v in st["variants"]] == [18, 18, 18]
