@@ -370,7 +370,8 @@ def run_parts(name: str, parts: list[Part], root: str | Path, frames: int | None
                 try:
                     for p in parts:             # after an error or Ctrl-C too: the index covers what is on disk
                         if not p.finalised:
-                            _finish_part(p, ledger, run, job, None if state == "interrupted" else on_part_done,
+                            ended = state != "interrupted"      # every task done or quarantined
+                            _finish_part(p, ledger, run, job, on_part_done if ended else None, ended,
                                          whole=not sweep)
                 except SynthError:
                     if state == "interrupted":   # the run's own error is on its way: report that one
@@ -410,9 +411,10 @@ def _frames_left(p: Part, skipped: int, scene_name):
     return (t for t in p.planned if not (skipped and p.writer.is_complete(scene_name(p.spec, t[0]), t[1])))
 
 
-def _finish_part(p: Part, ledger: Ledger, run: int, job: RunSummary, on_done, whole: bool = False) -> None:
-    """Finalise a part's folder from disk and complete its summary (its frames are settled, or
-    the job is ending)."""
+def _finish_part(p: Part, ledger: Ledger, run: int, job: RunSummary, on_done, complete: bool,
+                 whole: bool = False) -> None:
+    """Finalise a part's folder from disk and complete its summary: its frames are settled
+    (``complete``: each written or quarantined), or the job is ending by an error or Ctrl-C."""
     from synth.pipeline import STAGES
     p.finalised = True
     s = p.summary
@@ -423,10 +425,10 @@ def _finish_part(p: Part, ledger: Ledger, run: int, job: RunSummary, on_done, wh
         s.seconds = (p.last - p.started) if p.started is not None and p.last is not None else 0.0
     s.worker_s = p.worker_s
     s.stage_ms = {k: 1000 * float(np.median(p.stage_times[k])) for k in STAGES if p.stage_times.get(k)}
+    p.stage_times = {}                           # its medians are kept (a sweep's memory stays bounded)
     s.quarantined = ledger.quarantined(run, p.label)
     finalise(p.out, p.spec, ledger, p.label)
-    done = p.settled >= p.n_todo
-    ledger.variant_finished(run, p.label, ("failed" if s.quarantined else "done") if done else "interrupted",
+    ledger.variant_finished(run, p.label, ("failed" if s.quarantined else "done") if complete else "interrupted",
                             s.written, p.worker_s)
     if on_done is not None:
         on_done(p)
@@ -500,7 +502,7 @@ def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, ba
         p.settled += n
         if early and not p.finalised and p.settled >= p.n_todo:
             p.last = time.perf_counter()
-            _finish_part(p, ledger, run, job, on_part_done)
+            _finish_part(p, ledger, run, job, on_part_done, True)
 
     n_todo = sum(p.n_todo for p in parts)
     if early:
