@@ -104,7 +104,8 @@ def read_status(root: Path) -> dict:
             r["frames"] = json.loads(r["frames"])
         total_frames = db.execute("SELECT COUNT(*) FROM frames WHERE 1=1" + vf, va).fetchone()[0]
         return {
-            "folder": str(root), "run": rid, "state": state, "variant": variant, "executor": run["executor"], "address": run["address"],
+            "folder": str(root), "run": rid, "state": state, "variant": variant, "executor": run["executor"],
+            "address": run["address"],
             "coordinator": {"host": run["host"], "pid": run["pid"]},
             "planned": run["planned"], "done": done, "skipped": run["skipped"], "written": n_written,
             "left": left, "elapsed_s": round(elapsed, 2), "frames_per_s": round(rate, 3),
