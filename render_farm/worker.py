@@ -96,6 +96,24 @@ def rss_mb() -> float:
     return 0.0
 
 
+def keep_freed_memory() -> bool:
+    """Keep freed heap memory in this (worker) process instead of returning it to the OS.
+
+    A frame allocates and frees ~100 MB of images (the Azure Kinect model: render read-backs,
+    the depth view, the ToF planes, the transform's buffers). glibc's defaults trim the heap
+    after each frame, so the next frame takes the same pages back through page faults, each
+    zero-filled by the kernel: ~1,900 faults and 2.5-3 ms of kernel time per Azure Kinect frame,
+    ~750 for an ideal one. A fixed mmap threshold (32 MiB) and a 1 GiB trim threshold keep them
+    mapped (~450 faults; peak RSS +30 MB). glibc only; elsewhere nothing changes."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
+    except (OSError, AttributeError):
+        return False
+
+
 class _Part:
     """One variant's warm state in a worker: its spec, producer and writer."""
 
@@ -107,6 +125,7 @@ class BatchRenderer:
     """One worker's warm state (a producer per recently rendered variant) and the task function."""
 
     def __init__(self, cfg: WorkerConfig):
+        keep_freed_memory()                                   # a worker is a process of its own
         os.environ["LP_NUM_THREADS"] = str(cfg.threads)       # llvmpipe: one thread per worker
         import cv2
         cv2.setNumThreads(cfg.threads)
