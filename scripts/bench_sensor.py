@@ -49,7 +49,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=15)
     ap.add_argument("--json", default=None)
     ap.add_argument("--check", action="store_true", help="only check that the compiled kernels give the same "
-                    "bytes as the numpy formulations (ToF with three parameter sets, depth view, colour noise, mm)")
+                    "bytes as the numpy formulations (ToF with three parameter sets, depth view, colour noise, mm) and "
+                    "the transform's block rasteriser the per-triangle one")
     a = ap.parse_args(argv)
     if a.check:
         return check(a.sensor)
@@ -128,6 +129,8 @@ def check(sensor_name: str) -> int:
                 bad.append(f"tof variant {k} at {near}/{far} m")
             if not np.array_equal(depth_to_mm(a.depth_m), _mm_numpy(a.depth_m)):
                 bad.append(f"depth_to_mm at {near}/{far} m")
+            if not _quads_equal_triangles(sensor, cam, renderer, a.depth_m):
+                bad.append(f"transform's block rasteriser at {near}/{far} m")
         x, _ = apply_rgb(scene, clean.rgb, sensor.rgb, np.random.default_rng(7))
         rgbm._fused = None
         try:
@@ -139,6 +142,16 @@ def check(sensor_name: str) -> int:
     renderer.close()
     print("compiled kernels == numpy: " + ("OK" if not bad else "DIFFER: " + "; ".join(bad)))
     return 1 if bad else 0
+
+
+def _quads_equal_triangles(sensor, cam, renderer, depth_m) -> bool:
+    """The transform's rasteriser drawing full blocks as quads == drawing their two triangles."""
+    from synth.sensors import _quad_raster as q
+    tr = sensor.transform_for(cam, renderer.gl_context())
+    c, lut = tr.colour, tr.lut
+    P = q.project_depth(np.ascontiguousarray(depth_m, np.float32), tr.rr[0], tr.rr[1], tr.rr[2], tr.t, lut.map,
+                        lut.fx, lut.fy, lut.cx, lut.cy, c.fx, c.fy, c.cx, c.cy, True, c.height, c.width, 3.0)
+    return np.array_equal(q.raster_blocks(*P, c.height, c.width, True), q.raster_blocks(*P, c.height, c.width, False))
 
 
 def render_views_of(sensor, scene, renderer):

@@ -50,3 +50,24 @@ def test_compiled_matches_opengl_on_a_rendered_edge(renderer):
     out = tr(depth)
     assert ((ref > 0) != (out > 0)).mean() < 1e-4
     assert np.mean(np.abs(ref - out)[(ref > 0) & (out > 0)] < 1e-3) > 0.999   # within 1 mm
+
+
+def test_block_rasteriser_equals_two_triangles_on_ties_and_folds():
+    """A full block drawn as one quad (shared edge tested once) gives the same bytes as its two
+    triangles drawn one after the other - on vertices on pixel centres and half-pixel positions
+    (ties on every kind of edge), folded and zero-area blocks included."""
+    rng = np.random.default_rng(11)
+    for k in range(40):
+        h, w = 7, 9
+        step = (128, 256, 37)[k % 3]                       # half-pixel, pixel-centre and odd fixed-point grids
+        U = (rng.integers(0, 16 * 256 // step, (h, w)) * step).astype(np.int32)
+        V = (rng.integers(0, 12 * 256 // step, (h, w)) * step).astype(np.int32)
+        if k % 4 == 0:                                     # a regular grid, as the SDK's blocks mostly are
+            U = (np.arange(w)[None, :] * 384 + rng.integers(-40, 40, (h, w))).astype(np.int32)
+            V = (np.arange(h)[:, None] * 384 + rng.integers(-40, 40, (h, w))).astype(np.int32)
+        Z = rng.uniform(0.5, 3.0, (h, w)).astype(np.float32)
+        valid = rng.random((h, w)) > 0.1
+        ref = q.raster_blocks(U, V, Z, valid, 16, 20, False)
+        out = q.raster_blocks(U, V, Z, valid, 16, 20, True)
+        assert (ref > 0).sum() > 0
+        assert np.array_equal(ref, out)

@@ -70,10 +70,84 @@ def _tri(u0, v0, z0, u1, v1, z1, u2, v2, z2, zb):
                 zb[row, xi] = z
 
 
+@njit(cache=True, inline="always")
+def _setup(u0, v0, z0, u1, v1, z1, u2, v2, z2, area):
+    """_tri's set-up of a triangle of non-zero ``area`` (v already negated): counter-clockwise
+    order, positive area, the tie rule of each edge as a bias (an edge value e passes when
+    e - bias >= 0: bias 0 on a top/left edge, 1 otherwise; exact in integers) and 1 / area."""
+    if area < 0:
+        u1, v1, z1, u2, v2, z2 = u2, v2, z2, u1, v1, z1
+        area = -area
+    return (u0, v0, z0, u1, v1, z1, u2, v2, z2, area,
+            np.int64(0 if _tl(u1, v1, u2, v2) else 1), np.int64(0 if _tl(u2, v2, u0, v0) else 1),
+            np.int64(0 if _tl(u0, v0, u1, v1) else 1), 1.0 / area)
+
+
+@njit(cache=True, inline="always")
+def _quad(ua, va, za, ub, vb, zb_, uc, vc, zc, ud, vd, zd, zb):
+    """Triangles abc and bdc of one block, exactly as _tri(abc) then _tri(bdc) draw them, ~10 %
+    faster. When both have the same orientation, a and d lie on opposite sides of their shared
+    edge b-c and each pixel centre of the block's box belongs to at most one of them: it is tested
+    against that edge once (the tie rule gives a centre on the edge to exactly one triangle) and
+    then against its own triangle only, with _tri's integer edge values, tie rule and
+    interpolation. Otherwise (a zero-area or folded block) both triangles are drawn by _tri."""
+    H, W = zb.shape
+    ua, va, ub, vb = np.int64(ua), np.int64(va), np.int64(ub), np.int64(vb)
+    uc, vc, ud, vd = np.int64(uc), np.int64(vc), np.int64(ud), np.int64(vd)
+    ymin = max((min(min(va, vb), min(vc, vd)) + 255) >> 8, 0)
+    ymax = min(max(max(va, vb), max(vc, vd)) >> 8, H - 1)
+    if ymin > ymax:
+        return
+    xmin = max((min(min(ua, ub), min(uc, ud)) + 255) >> 8, 0)
+    xmax = min(max(max(ua, ub), max(uc, ud)) >> 8, W - 1)
+    if xmin > xmax:
+        return
+    na, nb, nc, nd = -va, -vb, -vc, -vd
+    A1 = (ub - ua) * (nc - na) - (uc - ua) * (nb - na)
+    A2 = (ud - ub) * (nc - nb) - (uc - ub) * (nd - nb)
+    if A1 == 0 or A2 == 0 or (A1 > 0) != (A2 > 0):
+        _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
+        _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
+        return
+    p0, q0, y0_, p1, q1, y1_, p2, q2, y2_, ar, b0, b1, b2, iv = _setup(ua, na, za, ub, nb, zb_, uc, nc, zc, A1)
+    r0, s0, x0_, r1, s1, x1_, r2, s2, x2_, br, c0, c1, c2, jv = _setup(ub, nb, zb_, ud, nd, zd, uc, nc, zc, A2)
+    sg = np.int64(1) if A1 > 0 else np.int64(-1)
+    tb = np.int64(0 if (_tl(ub, nb, uc, nc) if A1 > 0 else _tl(uc, nc, ub, nb)) else 1)
+    for row in range(ymin, ymax + 1):
+        y = -row * 256
+        for xi in range(xmin, xmax + 1):
+            x = xi * 256
+            e = sg * ((uc - ub) * (y - nb) - (nc - nb) * (x - ub))
+            t = e - tb >= 0
+            u0 = p0 if t else r0
+            v0 = q0 if t else s0
+            u1 = p1 if t else r1
+            v1 = q1 if t else s1
+            u2 = p2 if t else r2
+            v2 = q2 if t else s2
+            k0 = b0 if t else c0
+            k1 = b1 if t else c1
+            k2 = b2 if t else c2
+            area = ar if t else br
+            e0 = (u2 - u1) * (y - v1) - (v2 - v1) * (x - u1)
+            e1 = (u0 - u2) * (y - v2) - (v0 - v2) * (x - u2)
+            e2 = area - e0 - e1
+            if ((e0 - k0) | (e1 - k1) | (e2 - k2)) >= 0:
+                z0 = y0_ if t else x0_
+                z1 = y1_ if t else x1_
+                z2 = y2_ if t else x2_
+                inv = iv if t else jv
+                z = (e0 * z0 + e1 * z1 + e2 * z2) * inv
+                old = zb[row, xi]
+                if old == 0.0 or z < old:
+                    zb[row, xi] = z
+
+
 @njit(cache=True)
-def raster_blocks(U, V, Z, valid, H, W):
+def raster_blocks(U, V, Z, valid, H, W, quads=True):
     """(h, w) fixed-point colour coordinates U, V (int32, 1/256 px) and Z of every depth pixel,
-    its validity -> (H, W) colour-camera Z, 0 = none."""
+    its validity -> (H, W) colour-camera Z, 0 = none. ``quads=False``: a full block's two
+    triangles drawn one after the other by _tri (the reference of _quad; the same bytes)."""
     zb = np.zeros((H, W), np.float32)
     h, w = U.shape
     for i in range(h - 1):
@@ -90,8 +164,11 @@ def raster_blocks(U, V, Z, valid, H, W):
             uc, vc, zc = U[i + 1, j], V[i + 1, j], Z[i + 1, j]
             ud, vd, zd = U[i + 1, j + 1], V[i + 1, j + 1], Z[i + 1, j + 1]
             if n == 4:
-                _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
-                _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
+                if quads:
+                    _quad(ua, va, za, ub, vb, zb_, uc, vc, zc, ud, vd, zd, zb)
+                else:
+                    _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
+                    _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
             elif not d:
                 _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
             elif not a:
