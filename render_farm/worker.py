@@ -7,9 +7,11 @@ renderer, sensor) is paid once per worker, not per task.
 
 A job may hold several datasets (the variants of a sweep, :class:`WorkerConfig` ``parts``); a
 task names its variant and any worker renders any variant. The worker keeps the producers of
-the last :data:`PRODUCERS_KEPT` variants it rendered (sampler, renderer, sensor; the asset
-library is shared by variants with the same asset sources), so the switch from one variant to
-the next - and back, for a retry - costs no new start-up in the common case.
+the last :data:`PRODUCERS_KEPT` variants it rendered (sampler, sensor, distortion maps), and
+shares between variants what does not depend on the swept fields: the asset library (same
+asset sources) and the renderer with its uploaded meshes, textures and environment maps (same
+backend, render settings and depth range) - so the switch to the next variant, or back to an
+earlier one for a retry, costs no new start-up in the common case.
 """
 
 from __future__ import annotations
@@ -117,8 +119,8 @@ def keep_freed_memory() -> bool:
 class _Part:
     """One variant's warm state in a worker: its spec, producer and writer."""
 
-    def __init__(self, spec, producer, writer):
-        self.spec, self.producer, self.writer = spec, producer, writer
+    def __init__(self, spec, producer, writer, renderer_key: str):
+        self.spec, self.producer, self.writer, self.renderer_key = spec, producer, writer, renderer_key
 
 
 class BatchRenderer:
@@ -133,6 +135,7 @@ class BatchRenderer:
         self.cfg = cfg
         self.parts: OrderedDict[str, _Part] = OrderedDict()   # least recently used first
         self.libraries: dict[str, object] = {}               # asset sources (JSON) -> AssetLibrary
+        self.renderers: dict[str, object] = {}               # pipeline.renderer_key -> renderer
         self.faults = list(map(tuple, cfg.faults))
         self.host = socket.gethostname()
         self.frames_done = 0
@@ -144,7 +147,7 @@ class BatchRenderer:
             self.parts.move_to_end(variant)
             return self.parts[variant]
         from synth.dataset.layout import DTTDWriter
-        from synth.pipeline import FrameProducer, load_library
+        from synth.pipeline import FrameProducer, load_library, renderer_for, renderer_key
         from synth.spec import parse_spec
         cfg = self.cfg
         if variant not in cfg.parts:
@@ -156,16 +159,21 @@ class BatchRenderer:
             key = json.dumps([spec.asset_library, [str(f) for f in spec.asset_folders]])
             if key not in self.libraries:
                 self.libraries[key] = load_library(spec, cfg.name)
-            producer = FrameProducer(spec, cfg.name, self.libraries[key])
+            rkey = renderer_key(spec)
+            if rkey not in self.renderers:
+                self.renderers[rkey] = renderer_for(spec)
+            producer = FrameProducer(spec, cfg.name, self.libraries[key], self.renderers[rkey])
         except SynthError:
             raise
         except Exception as exc:
             raise SynthError(f"{cfg.name}: backend {spec.backend if spec is not None else '?'!r} failed "
                              f"to start in a worker: {type(exc).__name__}: {exc}") from None
-        while len(self.parts) >= PRODUCERS_KEPT:
+        self.parts[variant] = p = _Part(spec, producer, DTTDWriter(out), rkey)
+        while len(self.parts) > PRODUCERS_KEPT:
             _, old = self.parts.popitem(last=False)
             old.producer.close()
-        self.parts[variant] = p = _Part(spec, producer, DTTDWriter(out))
+            if all(q.renderer_key != old.renderer_key for q in self.parts.values()):
+                self.renderers.pop(old.renderer_key).close()     # no kept variant renders with it
         return p
 
     def run(self, task: TaskSpec) -> TaskResult:
@@ -196,7 +204,10 @@ class BatchRenderer:
     def close(self) -> None:
         for p in self.parts.values():
             p.producer.close()
+        for r in self.renderers.values():
+            r.close()
         self.parts.clear()
+        self.renderers.clear()
 
 
 def die_with_parent(parent_pid: int) -> None:

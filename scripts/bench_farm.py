@@ -6,6 +6,7 @@
     .venv/bin/python scripts/bench_farm.py memory [--frames 10000] [--executor ray] [--resolution 320 180]
     .venv/bin/python scripts/bench_farm.py sweep [--runs 3] [--variants 4] [--frames 2] [--executor ray] \
         [--before OLD_TREE]
+    .venv/bin/python scripts/bench_farm.py switch [--variants 6] [--sensor ideal] [--resolution 320 180]
 
 throughput: `synth generate scene_specs/dttd_synthetic.yaml --frames N` with `--executor local`
 and `--executor ray` back to back (alternating, each into a fresh folder), wall clock of the
@@ -18,6 +19,9 @@ sweep: `synth generate` of a random sweep (--variants x --frames at 96x54) with 
 and, when --before names another source tree (e.g. `git archive REV | tar -x -C DIR`), with
 that one, alternating, each into a fresh folder: wall clock of the whole command and the CPU
 seconds of the processes it waited for (RUSAGE_CHILDREN); prints medians and their ratio.
+switch: one worker (render_farm.worker.BatchRenderer, in this process) of a job of --variants
+variants (lighting.intensity swept) renders 3 frames of each variant in turn; the CPU seconds
+of each variant's first frame (the switch included) against the median of the others.
 """
 
 from __future__ import annotations
@@ -106,6 +110,32 @@ def sweep(a) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
 
 
+def switch(a) -> None:
+    import yaml
+    from render_farm.worker import BatchRenderer, TaskSpec, WorkerConfig
+    from synth.spec import parse_spec
+    base = yaml.safe_load((ROOT / SPEC).read_text())
+    base["camera"]["resolution"] = list(a.resolution)
+    base["sensor"] = a.sensor
+    tmp = Path(tempfile.mkdtemp(prefix="synth-switch-bench-"))
+    parts = {}
+    for i in range(a.variants):
+        base["lighting"]["intensity"] = 0.5 + 0.3 * i
+        spec = parse_spec(json.loads(json.dumps(base)), "switch")
+        parts[f"{i:03d}"] = (json.dumps(spec.model_dump(mode="json")), str(tmp / f"{i:03d}"))
+    w = BatchRenderer(WorkerConfig("switch", parts, "000"))
+    first, warm = [], []
+    for v in parts:
+        for f in range(3):
+            t0 = time.process_time()
+            w.run(TaskSpec(0, 0, [f], v))
+            (first if f == 0 else warm).append(round(time.process_time() - t0, 4))
+    w.close()
+    shutil.rmtree(tmp, ignore_errors=True)
+    print(json.dumps({"sensor": a.sensor, "resolution": a.resolution, "first_frame_cpu_s": first,
+                      "median_switch_cpu_s": statistics.median(first[1:]), "median_warm_cpu_s": statistics.median(warm)}))
+
+
 def startup(a) -> None:
     import ray
     from render_farm.executors import LocalExecutor, RayExecutor
@@ -192,8 +222,12 @@ def main() -> None:
     w.add_argument("--workers", type=int, default=2)
     w.add_argument("--executor", default="ray")
     w.add_argument("--before", help="another source tree to run the same sweep with (the code before a change)")
+    c = sub.add_parser("switch")
+    c.add_argument("--variants", type=int, default=6)
+    c.add_argument("--sensor", default="ideal")
+    c.add_argument("--resolution", type=int, nargs=2, default=[320, 180])
     a = ap.parse_args()
-    {"throughput": throughput, "startup": startup, "memory": memory, "sweep": sweep}[a.what](a)
+    {"throughput": throughput, "startup": startup, "memory": memory, "sweep": sweep, "switch": switch}[a.what](a)
 
 
 if __name__ == "__main__":

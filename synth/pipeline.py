@@ -78,15 +78,17 @@ def camera_name(spec: Spec) -> str:
 class FrameProducer:
     """One worker's long-lived state: sampler, renderer, sensor, distortion maps."""
 
-    def __init__(self, spec: Spec, name: str, library: AssetLibrary | None = None):
+    def __init__(self, spec: Spec, name: str, library: AssetLibrary | None = None, renderer=None):
+        """``renderer``: one to share (a farm worker's, made by :func:`renderer_for` with the
+        same backend, render settings and depth range); it then outlives :meth:`close`."""
         self.spec = spec
         self.library = library or load_library(spec, name)
         self.sampler = FrameSampler(spec, self.library, name)
         self.distorter = Distorter(self.sampler.camera)
         self.sensor = create_sensor(spec.sensor.name, spec.sensor.params)
         self.sensor_uses_clean_depth = bool(getattr(self.sensor, "uses_clean_depth", True))
-        self.renderer = create_renderer(spec.backend, settings=spec.render, znear=spec.camera.znear,
-                                        zfar=spec.camera.zfar)
+        self.owns_renderer = renderer is None
+        self.renderer = renderer_for(spec) if renderer is None else renderer
         self.gl_context = self.renderer.gl_context()    # shared with the sensor where the backend has one
 
     def produce(self, s: int, f: int, timings: dict | None = None) -> FrameRecord:
@@ -155,7 +157,18 @@ class FrameProducer:
                            present=sorted(present), truth=truth)
 
     def close(self):
-        self.renderer.close()
+        if self.owns_renderer:
+            self.renderer.close()
+
+
+def renderer_key(spec: Spec) -> str:
+    """What a renderer is built from (:func:`renderer_for`): specs with the same key can share one."""
+    import json
+    return json.dumps([spec.backend, spec.render.model_dump(mode="json"), spec.camera.znear, spec.camera.zfar])
+
+
+def renderer_for(spec: Spec):
+    return create_renderer(spec.backend, settings=spec.render, znear=spec.camera.znear, zfar=spec.camera.zfar)
 
 
 def count_ids(ids: np.ndarray, n: int) -> np.ndarray:
