@@ -42,36 +42,59 @@ void main() {
 }
 """
 
-FRAG = """
-#version 400
+# What the colour and the depth-only programs share: the surface's uniforms and inputs, its
+# visible colour, the normal facing the camera and the 850 nm reflectivity - one text spliced
+# into both, so both compute them by the same statements ('precise': no contraction into fused
+# multiply-adds, so the two programs' IR is bit-identical; test_passes_share_one_rasterisation).
+SURFACE = """
 uniform float ir_floor, ir_ceiling, ir_gamma;   // the view's visible-albedo -> 850 nm curve (synth.scene.IRCurve)
 uniform sampler2D tex;
 uniform bool use_tex;
 uniform vec3 base_colour;
 uniform uint obj_id;
+uniform float value_scale;
+uniform mat3 hue;
+uniform float ir_reflectivity;
+in vec3 v_pos; in vec3 v_nrm; in vec2 v_uv;
+vec3 surface_rgb() { return use_tex ? texture(tex, v_uv).rgb : base_colour; }
+vec3 facing_normal() {
+    vec3 n = normalize(v_nrm);
+    if (dot(n, normalize(-v_pos)) < 0.0) n = -n;
+    return n;
+}
+// 850 nm: the material's value, else the view's curve of the visible albedo
+float reflectivity_850(vec3 tex_rgb) {
+    precise float refl = ir_reflectivity;
+    if (ir_reflectivity < 0.0) {
+        precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
+        a_ir = a_ir * a_ir;
+        refl = ir_floor + (ir_ceiling - ir_floor) * pow(dot(a_ir, vec3(0.3333)), ir_gamma);
+    }
+    return refl;
+}
+"""
+
+FRAG = """
+#version 400
+%s
 uniform int n_lights;
 uniform vec3 light_dir[%d];     // camera frame, from light towards the scene
 uniform vec3 light_col[%d];     // colour x intensity
 uniform vec3 ambient;
 uniform float spec_strength;
 uniform float shininess;
-uniform float value_scale;
-uniform mat3 hue;
 uniform float exposure;
-uniform float ir_reflectivity;
 uniform bool want_aux;
-in vec3 v_pos; in vec3 v_nrm; in vec2 v_uv;
 layout(location = 0) out vec4 f_col;
 layout(location = 1) out float f_depth;
 layout(location = 2) out uint f_id;
 layout(location = 3) out vec4 f_aux;    // normal (xyz) and IR reflectivity (w), when bound
 void main() {
-    vec3 tex_rgb = use_tex ? texture(tex, v_uv).rgb : base_colour;
+    vec3 tex_rgb = surface_rgb();
     vec3 albedo = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
     albedo = albedo * albedo;                      // sRGB -> linear (gamma 2)
-    vec3 n = normalize(v_nrm);
+    vec3 n = facing_normal();
     vec3 v = normalize(-v_pos);
-    if (dot(n, v) < 0.0) n = -n;
     vec3 c = ambient * albedo;
     for (int i = 0; i < n_lights; ++i) {
         vec3 l = -light_dir[i];
@@ -84,51 +107,25 @@ void main() {
     f_col = vec4(sqrt(clamp(c * exposure, 0.0, 1.0)), 1.0);   // linear -> sRGB (gamma 2)
     f_depth = v_pos.z;
     f_id = obj_id;
-    // 850 nm: the material's value, else the view's curve of the visible albedo (synth.scene.IRCurve);
-    // 'precise' (no contraction into fused multiply-adds) makes it bit-identical to DEPTH_FRAG's
-    // (skipped when no normal/IR target is bound: want_aux false)
-    precise float refl = ir_reflectivity;
-    if (want_aux && ir_reflectivity < 0.0) {
-        precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
-        a_ir = a_ir * a_ir;
-        refl = ir_floor + (ir_ceiling - ir_floor) * pow(dot(a_ir, vec3(0.3333)), ir_gamma);
-    }
-    f_aux = vec4(n, refl);
+    // the reflectivity is skipped when no normal/IR target is bound (want_aux false)
+    f_aux = vec4(n, want_aux ? reflectivity_850(tex_rgb) : ir_reflectivity);
 }
-""" % (MAX_LIGHTS, MAX_LIGHTS)
+""" % (SURFACE, MAX_LIGHTS, MAX_LIGHTS)
 
 DEPTH_FRAG = """
 #version 400
 // A sensor's depth-camera view: FRAG without the lighting and the colour target (Z, id and,
-// when bound, the normal and 850 nm reflectivity, computed by the same statements as in FRAG).
-uniform float ir_floor, ir_ceiling, ir_gamma;
-uniform sampler2D tex;
-uniform bool use_tex;
-uniform vec3 base_colour;
-uniform uint obj_id;
-uniform float value_scale;
-uniform mat3 hue;
-uniform float ir_reflectivity;
-in vec3 v_pos; in vec3 v_nrm; in vec2 v_uv;
+// when bound, the normal and 850 nm reflectivity, by the same SURFACE statements as FRAG's).
+%s
 layout(location = 0) out float f_depth;
 layout(location = 1) out uint f_id;
 layout(location = 2) out vec4 f_aux;
 void main() {
-    vec3 tex_rgb = use_tex ? texture(tex, v_uv).rgb : base_colour;
-    vec3 n = normalize(v_nrm);
-    vec3 v = normalize(-v_pos);
-    if (dot(n, v) < 0.0) n = -n;
     f_depth = v_pos.z;
     f_id = obj_id;
-    precise float refl = ir_reflectivity;
-    if (ir_reflectivity < 0.0) {
-        precise vec3 a_ir = clamp(hue * tex_rgb * value_scale, 0.0, 1.0);
-        a_ir = a_ir * a_ir;
-        refl = ir_floor + (ir_ceiling - ir_floor) * pow(dot(a_ir, vec3(0.3333)), ir_gamma);
-    }
-    f_aux = vec4(n, refl);
+    f_aux = vec4(facing_normal(), reflectivity_850(surface_rgb()));
 }
-"""
+""" % SURFACE
 
 ENV_VERT = """
 #version 330
@@ -278,7 +275,6 @@ class RasterRenderer:
     # --- rendering -----------------------------------------------------------------------
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
                passes: frozenset[Pass] = COLOUR, ir_curve: IRCurve = DEFAULT_IR_CURVE) -> RenderOutput:
-        import moderngl
         t0 = time.perf_counter()
         passes = check_passes(passes, self.passes, self.name)
         ctx = self.ctx
@@ -312,24 +308,7 @@ class RasterRenderer:
         prog["exposure"].value = scene.exposure
         prog["want_aux"].value = aux
 
-        self.fbo.use()
-        ctx.viewport = (0, 0, W, H)
-        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        ctx.enable(moderngl.DEPTH_TEST)
-        ctx.disable(moderngl.CULL_FACE)
-        ctx.depth_func = "<"
-
-        # objects first, then the table, floor and walls: the depth test then rejects hidden
-        # background fragments before they are shaded (most of the frame is background)
-        for o in scene.objects:
-            vao, _, tex, colour, _, dvao = self._mesh(o.mesh_path)
-            self._draw(vao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), tex, colour,
-                       o.instance_id, o.material)
-        for s in scene.surfaces:
-            vao = self._quad[0]
-            S = np.diag([s.size[0], s.size[1], 1.0, 1.0])
-            self._draw(vao, T_cw @ s.T_world_surface @ S, self._surface_texture(s.texture) if s.texture else None,
-                       (0.6, 0.6, 0.6), 0, s.material, uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m))
+        self._draw_scene(self.fbo, W, H, scene, T_cw)
 
         # environment behind everything: only where the depth buffer is still empty
         if shade:
@@ -381,8 +360,6 @@ class RasterRenderer:
                            t0: float) -> RenderOutput:
         """A view without colour (a sensor's depth camera): the depth-only program (no lighting,
         no colour target, no environment pass), read straight into fresh arrays (no copies)."""
-        import moderngl
-        ctx = self.ctx
         W, H = camera.width, camera.height
         fb = self._depth_targets(W, H, aux)
         T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
@@ -390,21 +367,7 @@ class RasterRenderer:
         P = opengl_projection(camera, self.znear, self.zfar)
         prog = self.depth_prog
         prog["P"].write(P.T.astype("f4").tobytes())
-        fb["fbo"].use()
-        ctx.viewport = (0, 0, W, H)
-        fb["fbo"].clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        ctx.enable(moderngl.DEPTH_TEST)
-        ctx.disable(moderngl.CULL_FACE)
-        ctx.depth_func = "<"
-        for o in scene.objects:
-            _, _, tex, colour, _, dvao = self._mesh(o.mesh_path)
-            self._draw(dvao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), tex, colour,
-                       o.instance_id, o.material, prog=prog)
-        for s in scene.surfaces:
-            S = np.diag([s.size[0], s.size[1], 1.0, 1.0])
-            self._draw(self._quad[5], T_cw @ s.T_world_surface @ S,
-                       self._surface_texture(s.texture) if s.texture else None, (0.6, 0.6, 0.6), 0, s.material,
-                       uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m), prog=prog)
+        self._draw_scene(fb["fbo"], W, H, scene, T_cw, prog=prog)
         t1 = time.perf_counter()
         depth = np.empty((H, W), np.float32)
         fb["dep"].read_into(depth)
@@ -436,6 +399,31 @@ class RasterRenderer:
         ctx.depth_mask = False
         self.env_vao.render(moderngl.TRIANGLES)
         ctx.depth_mask = True
+
+    def _draw_scene(self, fbo, W: int, H: int, scene: FrameScene, T_cw: np.ndarray, prog=None) -> None:
+        """Clear ``fbo`` and draw the objects, then the table, floor and walls, depth test on: objects
+        first, so the test rejects hidden background fragments before they are shaded (most of the
+        frame is background). ``prog``: the depth-only program with its lean vertex arrays (a depth
+        camera's view); None: the colour program."""
+        import moderngl
+        ctx = self.ctx
+        fbo.use()
+        ctx.viewport = (0, 0, W, H)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.depth_func = "<"
+        lean = prog is not None
+        for o in scene.objects:
+            vao, _, tex, colour, _, dvao = self._mesh(o.mesh_path)
+            self._draw(dvao if lean else vao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]),
+                       tex, colour, o.instance_id, o.material, prog=prog)
+        quad = self._quad[5 if lean else 0]
+        for s in scene.surfaces:
+            S = np.diag([s.size[0], s.size[1], 1.0, 1.0])
+            self._draw(quad, T_cw @ s.T_world_surface @ S, self._surface_texture(s.texture) if s.texture else None,
+                       (0.6, 0.6, 0.6), 0, s.material, uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m),
+                       prog=prog)
 
     def _draw(self, vao, M, tex, colour, obj_id, material, uv_scale=(1.0, 1.0), prog=None):
         p = self.prog if prog is None else prog
