@@ -14,6 +14,8 @@ import httpx
 
 from conftest import REPO, SMALL, merge
 
+from synth.service.store import group_alive  # noqa: F401 (the tests import it from here)
+
 
 def spec_yaml(over: dict | None = None) -> str:
     import yaml
@@ -97,14 +99,6 @@ def job_pgids(root: Path) -> list[int]:
         if pg:
             out.append(pg)
     return out
-
-
-def group_alive(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-        return True
-    except (ProcessLookupError, PermissionError):
-        return False
 
 
 def kill_job_groups(root: Path) -> None:

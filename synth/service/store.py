@@ -250,7 +250,8 @@ def _set_pdeathsig() -> None:     # runs in the child between fork and exec
         pass
 
 
-def _group_alive(pgid: int) -> bool:
+def group_alive(pgid: int) -> bool:
+    """Whether any process of the process group ``pgid`` is still alive."""
     try:
         os.killpg(pgid, 0)
         return True
@@ -310,7 +311,7 @@ class JobStore:
     def _kill_leftover(self, job: Job) -> None:
         """A child of a server that was killed may still run: stop its group before resuming."""
         pgid = job.rec.pgid
-        if not pgid or not _group_alive(pgid):
+        if not pgid or not group_alive(pgid):
             return
         try:
             cmd = Path(f"/proc/{pgid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
@@ -320,7 +321,7 @@ class JobStore:
             return                             # the id was reused by an unrelated process
         os.killpg(pgid, signal.SIGKILL)
         deadline = time.time() + 10
-        while _group_alive(pgid) and time.time() < deadline:
+        while group_alive(pgid) and time.time() < deadline:
             time.sleep(0.05)
 
     # --- submission -------------------------------------------------------------------------
@@ -374,12 +375,12 @@ class JobStore:
         deadline = time.time() + grace_s
         self._signal_group(pgid, signal.SIGINT)
         job.exited.wait(grace_s)
-        while _group_alive(pgid) and time.time() < deadline:     # the workers follow their coordinator
+        while group_alive(pgid) and time.time() < deadline:     # the workers follow their coordinator
             time.sleep(0.05)
-        if _group_alive(pgid):
+        if group_alive(pgid):
             self._signal_group(pgid, signal.SIGKILL)
             end = time.time() + 10
-            while _group_alive(pgid) and time.time() < end:
+            while group_alive(pgid) and time.time() < end:
                 time.sleep(0.05)
         job.exited.wait(10)
 
@@ -412,9 +413,9 @@ class JobStore:
                 j.proc.wait(max(0.1, deadline - time.time()))
             except subprocess.TimeoutExpired:
                 pass
-            while _group_alive(pgid) and time.time() < deadline:     # its workers follow it
+            while group_alive(pgid) and time.time() < deadline:     # its workers follow it
                 time.sleep(0.05)
-            if _group_alive(pgid):
+            if group_alive(pgid):
                 self._signal_group(pgid, signal.SIGKILL)
                 j.proc.wait(5)
             j.scan()
