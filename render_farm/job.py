@@ -428,8 +428,11 @@ def _finish_part(p: Part, ledger: Ledger, run: int, job: RunSummary, on_done, co
     p.stage_times = {}                           # its medians are kept (a sweep's memory stays bounded)
     s.quarantined = ledger.quarantined(run, p.label)
     finalise(p.out, p.spec, ledger, p.label)
-    ledger.variant_finished(run, p.label, ("failed" if s.quarantined else "done") if complete else "interrupted",
-                            s.written, p.worker_s)
+    if complete:
+        state = "failed" if s.quarantined else "done"
+    else:                                        # the job ended by an error or Ctrl-C
+        state = "interrupted" if p.started is not None else "pending"
+    ledger.variant_finished(run, p.label, state, s.written, p.worker_s)
     if on_done is not None:
         on_done(p)
 

@@ -27,9 +27,10 @@ exit_status)``
     Times are Unix seconds.
 ``variants(run, variant, folder, planned, skipped, written, state, started, finished, worker_s)``
     Per run, one row per dataset of the job (one with ``variant=''`` for a plain dataset).
-    ``state``: ``pending`` (no task started yet), ``running``, ``done`` (every planned frame
-    settled and the folder finalised), ``failed`` (finalised with quarantined tasks) or
-    ``interrupted``; ``written``: frames this run wrote; ``worker_s``: the summed time
+    ``state``: ``pending`` (no task started yet, also after a run that ended before it),
+    ``running``, ``done`` (every planned frame settled and the folder finalised), ``failed``
+    (finalised with quarantined tasks) or ``interrupted`` (started; the run ended by an error or
+    Ctrl-C); ``written``: frames this run wrote; ``worker_s``: the summed time
     workers spent on its tasks; ``started``/``finished``: its first task's start, its finalising.
 ``tasks(id, run, scene, scene_name, frames, state, attempts, not_before, worker, host, pid,
 started, finished, frames_done, error, rss_mb, variant)``
@@ -203,8 +204,7 @@ class Ledger:
                             (time.time(), state, exit_status, run))
             self.db.execute("UPDATE workers SET state='stopped' WHERE run=? AND state IN ('starting','idle','busy')",
                             (run,))
-            self.db.execute("UPDATE variants SET state='interrupted' WHERE run=? AND state IN ('pending', 'running')",
-                            (run,))
+            self.db.execute("UPDATE variants SET state='interrupted' WHERE run=? AND state='running'", (run,))
 
     def add_variants(self, run: int, rows: list[tuple[str, str, int, int]]) -> None:
         """``rows``: (variant, folder, planned, skipped) of every dataset of the run."""

@@ -331,3 +331,31 @@ def test_progress_reaches_a_callback(tmp_path):
     again = []
     generate(spec, "p.yaml", tmp_path / "out", frames=6, progress=again.append)      # all complete: one report
     assert [(p.done, p.skipped, p.written) for p in again] == [(6, 6, 0)]
+
+
+def test_version1_ledger_is_upgraded_when_resumed(farm_spec, reference, tmp_path):
+    """A folder whose ledger a version-1 coordinator wrote (before sweeps were one job: no variant
+    columns, no variants table) is read by status as it is and upgraded in place by a resume."""
+    out = tmp_path / "out"
+    synth("generate", farm_spec, "--out", out, "--frames", "5", "--workers", "1", "--quiet")
+    con = sqlite3.connect(out / "synth_ledger.sqlite")
+    con.executescript("""
+        DROP TABLE variants; DROP INDEX frames_run;
+        ALTER TABLE tasks DROP COLUMN variant;
+        CREATE TABLE frames_v1 (
+            scene TEXT NOT NULL, frame INTEGER NOT NULL, run INTEGER, task INTEGER, worker TEXT, host TEXT,
+            written REAL, objects TEXT NOT NULL, files TEXT NOT NULL, PRIMARY KEY (scene, frame));
+        INSERT INTO frames_v1 SELECT scene, frame, run, task, worker, host, written, objects, files FROM frames;
+        DROP TABLE frames; ALTER TABLE frames_v1 RENAME TO frames;
+        UPDATE meta SET value='1' WHERE key='schema_version';""")
+    con.close()
+    st = json.loads(synth("status", out, "--json").stdout)
+    assert st["state"] == "done" and st["done"] == st["frames_in_ledger"] == 5 and st["variant"] is None
+    p = synth("generate", farm_spec, "--out", out, "--workers", "2", "--quiet")
+    assert f"wrote {N - 5} frames (5 already complete)" in p.stdout
+    assert_same(reference, out)
+    assert ledger(out, "SELECT value FROM meta WHERE key='schema_version'") == [("2",)]
+    assert ledger(out, "SELECT variant, COUNT(*), COUNT(DISTINCT run) FROM frames GROUP BY variant") == [("", N, 2)]
+    assert ledger(out, "SELECT variant, planned, skipped, written, state FROM variants") == [("", N, 5, N - 5, "done")]
+    st = json.loads(synth("status", out, "--json").stdout)
+    assert st["state"] == "done" and st["done"] == st["planned"] == N and st["frames_in_ledger"] == N
