@@ -7,10 +7,11 @@ renderer, sensor) is paid once per worker, not per task.
 
 A job may hold several datasets (the variants of a sweep, :class:`WorkerConfig` ``parts``); a
 task names its variant and any worker renders any variant. The worker keeps the producers of
-the last :data:`PRODUCERS_KEPT` variants it rendered (sampler, sensor, distortion maps), and
-shares between variants what does not depend on the swept fields: the asset library (same
-asset sources) and the renderer with its uploaded meshes, textures and environment maps (same
-backend, render settings and depth range) - so the switch to the next variant, or back to an
+the last :data:`PRODUCERS_KEPT` variants it rendered (sampler, distortion maps), and shares
+between variants what does not depend on the swept fields: the asset library (same asset
+sources), the renderer with its uploaded meshes, textures and environment maps (same backend,
+render settings and depth range) and the sensor model with its geometry (same sensor name and
+parameters) - so the switch to the next variant, or back to an
 earlier one for a retry, costs no new start-up in the common case.
 """
 
@@ -119,8 +120,9 @@ def keep_freed_memory() -> bool:
 class _Part:
     """One variant's warm state in a worker: its spec, producer and writer."""
 
-    def __init__(self, spec, producer, writer, renderer_key: str):
-        self.spec, self.producer, self.writer, self.renderer_key = spec, producer, writer, renderer_key
+    def __init__(self, spec, producer, writer, renderer_key: str, sensor_key: str):
+        self.spec, self.producer, self.writer = spec, producer, writer
+        self.renderer_key, self.sensor_key = renderer_key, sensor_key
 
 
 class BatchRenderer:
@@ -136,6 +138,7 @@ class BatchRenderer:
         self.parts: OrderedDict[str, _Part] = OrderedDict()   # least recently used first
         self.libraries: dict[str, object] = {}               # asset sources (JSON) -> AssetLibrary
         self.renderers: dict[str, object] = {}               # pipeline.renderer_key -> renderer
+        self.sensors: dict[str, object] = {}                 # sensor name and parameters (JSON) -> sensor
         self.faults = list(map(tuple, cfg.faults))
         self.host = socket.gethostname()
         self.frames_done = 0
@@ -162,18 +165,24 @@ class BatchRenderer:
             rkey = renderer_key(spec)
             if rkey not in self.renderers:
                 self.renderers[rkey] = renderer_for(spec)
-            producer = FrameProducer(spec, cfg.name, self.libraries[key], self.renderers[rkey])
+            skey = json.dumps(spec.sensor.model_dump(mode="json"), sort_keys=True)      # name and parameters
+            if skey not in self.sensors:
+                from synth.sensors import create_sensor
+                self.sensors[skey] = create_sensor(spec.sensor.name, spec.sensor.params)
+            producer = FrameProducer(spec, cfg.name, self.libraries[key], self.renderers[rkey], self.sensors[skey])
         except SynthError:
             raise
         except Exception as exc:
             raise SynthError(f"{cfg.name}: backend {spec.backend if spec is not None else '?'!r} failed "
                              f"to start in a worker: {type(exc).__name__}: {exc}") from None
-        self.parts[variant] = p = _Part(spec, producer, DTTDWriter(out), rkey)
+        self.parts[variant] = p = _Part(spec, producer, DTTDWriter(out), rkey, skey)
         while len(self.parts) > PRODUCERS_KEPT:
             _, old = self.parts.popitem(last=False)
             old.producer.close()
             if all(q.renderer_key != old.renderer_key for q in self.parts.values()):
                 self.renderers.pop(old.renderer_key).close()     # no kept variant renders with it
+            if all(q.sensor_key != old.sensor_key for q in self.parts.values()):
+                self.sensors.pop(old.sensor_key)
         return p
 
     def run(self, task: TaskSpec) -> TaskResult:
@@ -208,6 +217,7 @@ class BatchRenderer:
             r.close()
         self.parts.clear()
         self.renderers.clear()
+        self.sensors.clear()
 
 
 def die_with_parent(parent_pid: int) -> None:

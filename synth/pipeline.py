@@ -78,14 +78,15 @@ def camera_name(spec: Spec) -> str:
 class FrameProducer:
     """One worker's long-lived state: sampler, renderer, sensor, distortion maps."""
 
-    def __init__(self, spec: Spec, name: str, library: AssetLibrary | None = None, renderer=None):
+    def __init__(self, spec: Spec, name: str, library: AssetLibrary | None = None, renderer=None, sensor=None):
         """``renderer``: one to share (a farm worker's, made by :func:`renderer_for` with the
-        same backend, render settings and depth range); it then outlives :meth:`close`."""
+        same backend, render settings and depth range); it then outlives :meth:`close`.
+        ``sensor``: one to share, made from the same sensor name and parameters."""
         self.spec = spec
         self.library = library or load_library(spec, name)
         self.sampler = FrameSampler(spec, self.library, name)
         self.distorter = Distorter(self.sampler.camera)
-        self.sensor = create_sensor(spec.sensor.name, spec.sensor.params)
+        self.sensor = create_sensor(spec.sensor.name, spec.sensor.params) if sensor is None else sensor
         self.sensor_uses_clean_depth = bool(getattr(self.sensor, "uses_clean_depth", True))
         self.owns_renderer = renderer is None
         self.renderer = renderer_for(spec) if renderer is None else renderer
