@@ -76,8 +76,13 @@ def cmd_generate(args) -> int:
 
 
 def _report(s) -> int:
-    """The summary line; quarantined tasks listed on stderr and exit status 1."""
+    """The summary line; quarantined tasks listed on stderr and exit status 1. Written through
+    tqdm so that a sweep's per-variant lines, which arrive while the job's bar is drawn, stand on
+    lines of their own."""
     import sys
+
+    from tqdm import tqdm
+    print = tqdm.write          # noqa: A001 - same arguments (file=...), the bar cleared and redrawn
     fps = s.written / s.seconds if s.seconds > 0 and s.written else 0.0
     stages = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items())
     where = (f" on {s.workers} {s.executor} workers" + (f" ({len(s.hosts)} hosts)" if len(s.hosts) > 1 else "")
