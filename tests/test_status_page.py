@@ -37,6 +37,8 @@ def test_status_page_progress_and_contact_sheet(tmp_path, page):
         page.fill("#token", "not-the-token")
         page.click("#save")
         page.wait_for_function("document.getElementById('msg').textContent.includes('refused')", timeout=20000)
+        time.sleep(0.6)                     # four polling periods later the message still stands
+        assert "refused" in page.inner_text("#msg") and page.locator("#login").is_visible()
         page.fill("#token", srv.token)
         page.click("#save")
         row = f'tr[data-job="{jid}"]'

@@ -44,15 +44,18 @@ PAGE = """<!doctype html>
 const KEY = "synth_token";
 const sheets = {{}};
 function token() {{ return sessionStorage.getItem(KEY); }}
+// the form's message ("token refused") stays until the next token is tried: the polling
+// refresh shows the form again without touching it
 function showLogin(message) {{
   document.getElementById("login").hidden = false;
   document.getElementById("jobs").hidden = true;
-  document.getElementById("msg").textContent = message || "";
+  if (message !== undefined) {{ document.getElementById("msg").textContent = message; }}
 }}
 document.getElementById("login").addEventListener("submit", (ev) => {{
   ev.preventDefault();
   sessionStorage.setItem(KEY, document.getElementById("token").value.trim());
   document.getElementById("login").hidden = true;
+  document.getElementById("msg").textContent = "";
   refresh();
 }});
 async function api(path, asBlob) {{
