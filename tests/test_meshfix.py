@@ -307,33 +307,37 @@ def _ply_header_claiming(path: Path, faces: int) -> None:
     path.write_bytes(header + body)
 
 
+# case -> (file written, its content, what the one error line says); the error names that file
+_BAD_FILES = {
+    "empty": ("empty.obj", "", "empty file"),
+    "not_a_mesh": ("notmesh.obj", "hello, this is not a mesh\n", "no 'v' lines"),
+    "no_faces": ("nofaces.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
+    "single_triangle": ("one.obj", "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n", "faces: only 1 face with area"),
+    "all_degenerate": ("flat.obj", "v 0 0 0\nv 0.05 0 0\nv 0.1 0 0\nv 0.15 0 0\nf 1 2 3\nf 2 3 4\n",
+                       "faces: all 2 faces are degenerate"),
+    "ambiguous_units": ("amb.obj", "v 0 0 0\nv 30 0 0\nv 0 30 0\nv 0 0 30\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+                        "units: ambiguous"),
+    "implausible_size": ("giant.obj", "v 0 0 0\nv 1e6 0 0\nv 0 1e6 0\nf 1 2 3\n", "implausible"),
+    "unsupported": ("mesh.stl", "solid x\nendsolid x\n", "unsupported extension"),
+    "bad_glb": ("garbage.glb", b"\x00\x01binary junk" * 10, "not a glTF"),
+}
+
+
 def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
-    cases: dict[str, tuple[Path, str]] = {}
-    cases["missing"] = (tmp / "nope.obj", "no such file")
-    (tmp / "empty.obj").write_text("")
-    cases["empty"] = (tmp / "empty.obj", "empty file")
-    (tmp / "notmesh.obj").write_text("hello, this is not a mesh\n")
-    cases["not_a_mesh"] = (tmp / "notmesh.obj", "no 'v' lines")
-    (tmp / "nofaces.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    cases["no_faces"] = (tmp / "nofaces.obj", "no faces")
+    cases: dict[str, tuple[Path, str]] = {"missing": (tmp / "nope.obj", "no such file")}
+    for case, (name, content, expect) in _BAD_FILES.items():
+        path = tmp / name
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            path.write_text(content)
+        cases[case] = (path, expect)
     (tmp / "notex.mtl").write_text("newmtl m\nmap_Kd /Volumes/scan/missing_texture.jpg\n")
     (tmp / "notex.obj").write_text("mtllib notex.mtl\nv 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
                                    "usemtl m\nf 1/1 2/2 3/3\n")
     cases["missing_texture"] = (tmp / "notex.mtl", "map_Kd: texture '/Volumes/scan/missing_texture.jpg' not found")
-    (tmp / "one.obj").write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n")
-    cases["single_triangle"] = (tmp / "one.obj", "faces: only 1 face with area")
-    (tmp / "flat.obj").write_text("v 0 0 0\nv 0.05 0 0\nv 0.1 0 0\nv 0.15 0 0\nf 1 2 3\nf 2 3 4\n")
-    cases["all_degenerate"] = (tmp / "flat.obj", "faces: all 2 faces are degenerate")
-    (tmp / "amb.obj").write_text("v 0 0 0\nv 30 0 0\nv 0 30 0\nv 0 0 30\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
-    cases["ambiguous_units"] = (tmp / "amb.obj", "units: ambiguous")
     _ply_header_claiming(tmp / "huge.ply", 5_000_000)
     cases["five_million_faces"] = (tmp / "huge.ply", "5,000,000 faces")
-    (tmp / "giant.obj").write_text("v 0 0 0\nv 1e6 0 0\nv 0 1e6 0\nf 1 2 3\n")
-    cases["implausible_size"] = (tmp / "giant.obj", "implausible")
-    (tmp / "mesh.stl").write_text("solid x\nendsolid x\n")
-    cases["unsupported"] = (tmp / "mesh.stl", "unsupported extension")
-    (tmp / "garbage.glb").write_bytes(b"\x00\x01binary junk" * 10)
-    cases["bad_glb"] = (tmp / "garbage.glb", "not a glTF")
     return cases
 
 
