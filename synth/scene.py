@@ -41,11 +41,6 @@ class IRCurve:
 DEFAULT_IR_CURVE = IRCurve()
 
 
-def ir_from_albedo(albedo, curve: IRCurve = DEFAULT_IR_CURVE):
-    """850 nm reflectivity of a mean linear visible albedo through ``curve`` (see :class:`IRCurve`)."""
-    return curve(albedo)
-
-
 @dataclass(frozen=True)
 class Material:
     """Surface appearance shared by all backends (domain randomisation lands here)."""

@@ -216,32 +216,30 @@ def sweep_status(out: Path) -> dict:
     from synth.dataset.layout import read_sweep_index
     index = read_sweep_index(out)["variants"]
     job = read_variants(Path(out))
-    rows = []
     if job is not None:
-        by_label = {r["variant"]: r for r in job["variants"]}
-        for e in index:
-            r = by_label.get(e["variant"])
-            rows.append({"variant": e["variant"], "values": e["values"], "folder": e["folder"],
-                         "state": r["state"] if r else "pending", "done": r["done"] if r else 0,
-                         "planned": r["planned"] if r else None, "written": r["written"] if r else 0,
-                         "frames_per_s": r["frames_per_s"] if r else 0.0,
-                         "worker_s": r["worker_s"] if r else 0.0,
-                         "failures": len(r["failures"]) if r else 0,
-                         "quarantined": [f for f in r["failures"] if f["state"] == "quarantined"] if r else []})
-        job = {k: v for k, v in job.items() if k != "variants"}
+        by_label = {r["variant"]: r for r in job.pop("variants")}
+        progress = [by_label.get(e["variant"]) for e in index]
     else:
+        progress = []
         for e in index:
-            folder = Path(out) / e["folder"]
             try:
-                st = read_status(folder)
+                progress.append(read_status(Path(out) / e["folder"]))
             except SynthError:                        # not started yet (no folder or no ledger)
-                st = None
-            rows.append({"variant": e["variant"], "values": e["values"], "folder": e["folder"],
-                         "state": st["state"] if st else "pending", "done": st["done"] if st else 0,
-                         "planned": st["planned"] if st else None, "frames_per_s": st["frames_per_s"] if st else 0.0,
-                         "failures": len(st["failures"]) if st else 0})
+                progress.append(None)
+    rows = [_variant_row(e, p or {}) for e, p in zip(index, progress)]
     finished = sum(r["state"] == "done" and r["done"] == r["planned"] for r in rows)
     return {"folder": str(out), "job": job, "variants": rows, "complete": finished, "total": len(rows)}
+
+
+def _variant_row(e: dict, st: dict) -> dict:
+    """A variant's status row from its ``sweep.json`` entry and its progress (the sweep's ledger's
+    row for it, or its own ledger's status; empty: not started)."""
+    failures = st.get("failures", [])
+    return {"variant": e["variant"], "values": e["values"], "folder": e["folder"],
+            "state": st.get("state", "pending"), "done": st.get("done", 0), "planned": st.get("planned"),
+            "written": st.get("written", 0), "frames_per_s": st.get("frames_per_s", 0.0),
+            "worker_s": st.get("worker_s", 0.0), "failures": len(failures),
+            "quarantined": [f for f in failures if f["state"] == "quarantined"]}
 
 
 def format_sweep_status(st: dict) -> str:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from synth.render import create_renderer
-from synth.scene import Material, Surface, ir_from_albedo
+from synth.scene import DEFAULT_IR_CURVE, Material, Surface
 from synth.sensors import create_sensor
 from synth.sensors.report import _scene, colour_camera, edge_target, plane_target
 
@@ -229,7 +229,7 @@ def test_visibly_black_print_keeps_its_depth(renderer, tmp_path):
     print_ = Surface("print", s.T_colour_depth @ T, (4.0, 4.0), black, material=Material(specular=0.0))
     view, t = tof(s, _scene(CAM, [print_]), renderer)
     ir = centre(view.ir, sensor=s)
-    assert np.allclose(ir, ir_from_albedo((36 / 255) ** 2), atol=0.02)    # compressed: ~0.3, not 0.02
+    assert np.allclose(ir, DEFAULT_IR_CURVE((36 / 255) ** 2), atol=0.02)    # compressed: ~0.3, not 0.02
     assert (centre(t.depth_m, sensor=s) > 0).mean() > 0.95
     # the raw visible albedo (an explicit 850 nm value equal to it) drops the print at 2.5 m
     dark = Surface("print", s.T_colour_depth @ T, (4.0, 4.0), black,
