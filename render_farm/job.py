@@ -286,18 +286,6 @@ class Part:
     stage_times: dict = field(default_factory=dict)
 
 
-def run_job(spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
-            executor: str = "local", address: str | None = None, batch: int | None = None,
-            max_attempts: int = 3, backoff_s: float = 1.0, recycle_frames: int | None = None,
-            memory_limit_mb: float | None = None,
-            progress: Callable[[Progress], None] | None = None) -> RunSummary:
-    """One dataset ``spec`` -> ``out`` (its ledger in ``out``)."""
-    return run_parts(name, [Part("", spec, Path(out))], Path(out), frames=frames, workers=workers,
-                     executor=executor, address=address, batch=batch, max_attempts=max_attempts,
-                     backoff_s=backoff_s, recycle_frames=recycle_frames, memory_limit_mb=memory_limit_mb,
-                     progress=progress)[""]
-
-
 def run_parts(name: str, parts: list[Part], root: str | Path, frames: int | None = None, workers: int | None = None,
               executor: str = "local", address: str | None = None, batch: int | None = None,
               max_attempts: int = 3, backoff_s: float = 1.0, recycle_frames: int | None = None,

@@ -296,7 +296,7 @@ def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
     """Render ``spec`` into ``out`` (resuming what is there). ``progress``: True for the CLI's bar
     on stderr, a callable to receive :class:`render_farm.job.Progress` after each change, or
     False/None. ``options``: batch, max_attempts, backoff_s, recycle_frames, memory_limit_mb
-    (see :func:`render_farm.job.run_job`). Quarantined tasks are in the summary (not raised)."""
+    (see :func:`render_farm.job.run_parts`). Quarantined tasks are in the summary (not raised)."""
     from render_farm.job import Part
     return generate_parts(name, [Part("", spec, Path(out))], out, frames, workers, progress, executor, address,
                           **options)[""]
