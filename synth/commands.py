@@ -82,22 +82,21 @@ def _report(s) -> int:
     import sys
 
     from tqdm import tqdm
-    print = tqdm.write          # noqa: A001 - same arguments (file=...), the bar cleared and redrawn
     fps = s.written / s.seconds if s.seconds > 0 and s.written else 0.0
     stages = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items())
     where = (f" on {s.workers} {s.executor} workers" + (f" ({len(s.hosts)} hosts)" if len(s.hosts) > 1 else "")
              + f", first up after {s.startup_s:.1f} s") if s.workers else ""
-    print(f"synth: wrote {s.written} frames ({s.skipped} already complete) to {s.out} in {s.seconds:.1f} s"
-          f" = {fps:.2f} frames/s{where}" + (f"; per frame ms: {stages}" if stages else ""))
+    tqdm.write(f"synth: wrote {s.written} frames ({s.skipped} already complete) to {s.out} in {s.seconds:.1f} s"
+               f" = {fps:.2f} frames/s{where}" + (f"; per frame ms: {stages}" if stages else ""))
     if s.quarantined:
         lost = sum(len(q["frames"]) for q in s.quarantined)
-        print(f"synth: FAILED: {len(s.quarantined)} task(s) quarantined after repeated failures, {lost} frame(s) "
-              f"not written (the index lists every complete frame; rerun to retry them):", file=sys.stderr)
+        tqdm.write(f"synth: FAILED: {len(s.quarantined)} task(s) quarantined after repeated failures, {lost} frame(s) "
+                   f"not written (the index lists every complete frame; rerun to retry them):", file=sys.stderr)
         for q in s.quarantined:
             fr = q["frames"]
             where = f"sweep variant {q['variant']}: " if q.get("variant") else ""
-            print(f"  {where}{q['scene']} frames {fr[0]}-{fr[-1]} ({q['attempts']} attempts): {q['error']}",
-                  file=sys.stderr)
+            tqdm.write(f"  {where}{q['scene']} frames {fr[0]}-{fr[-1]} ({q['attempts']} attempts): {q['error']}",
+                       file=sys.stderr)
         return 1
     return 0
 
