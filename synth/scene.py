@@ -148,10 +148,17 @@ class View:
     pinhole ``camera``, from ``T_world_cam`` (None: the frame's own camera pose), with ``passes``
     (a backend that cannot render one is an error) and ``optional`` passes (rendered where the
     backend can; the consumer copes without them). ``ir_curve``: the visible-albedo -> 850 nm
-    curve the ``IR`` pass applies to materials without ``reflectivity_ir`` (the sensor's own)."""
+    curve the ``IR`` pass applies to materials without ``reflectivity_ir`` (the sensor's own).
+
+    ``rays``: for a view without colour whose real camera has a lens no pinhole shares (a depth
+    camera), the (H, W, 2) normalised undistorted coordinates of every pixel's ray (NaN: no ray
+    needed). A backend that renders per-ray views (``Renderer.ray_views``) renders those exact rays
+    and its output is in their pixel grid (``RenderOutput.rays`` is set); any other backend renders
+    the covering pinhole ``camera`` and the consumer resamples."""
 
     camera: "CameraModel"
     T_world_cam: np.ndarray | None = None
     passes: frozenset[Pass] = COLOUR
     optional: frozenset[Pass] = frozenset()
     ir_curve: IRCurve = DEFAULT_IR_CURVE
+    rays: np.ndarray | None = None

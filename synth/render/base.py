@@ -36,6 +36,7 @@ class RenderOutput:
     normals: np.ndarray | None = None  # (H, W, 3) float32 camera-frame unit normals (0 where empty)
     ir: np.ndarray | None = None       # (H, W) float32 reflectivity at 850 nm (0 where empty)
     timings: dict[str, float] = field(default_factory=dict)
+    rays: np.ndarray | None = None     # a per-ray view's rays (View.rays): the images are in their grid
 
 
 class Renderer(Protocol):
@@ -48,6 +49,9 @@ class Renderer(Protocol):
         Depth and ids always; the other :class:`~synth.scene.Pass` es as asked (checked with
         :func:`check_passes`); no colour image unless ``Pass.RGB`` is asked for. ``ir_curve``: the
         visible-albedo -> 850 nm curve of the ``IR`` pass (a backend with an ``IR`` pass takes it)."""
+
+    # Optional capability ``ray_views = True``: ``render(..., rays=...)`` renders a view without
+    # colour at the given per-pixel rays (View.rays) instead of through the pinhole ``camera``.
 
     def gl_context(self):
         """Optional capability: the moderngl context this backend renders with, current in this
@@ -73,11 +77,14 @@ def check_passes(passes, supported: frozenset[Pass], backend: str) -> frozenset[
 def render_views(renderer: Renderer, scene: FrameScene, views: dict[str, View]) -> dict[str, RenderOutput]:
     """Render the extra views a consumer asked for (:meth:`Sensor.views`) through ``renderer``:
     each view's passes, plus those of its optional passes the backend can render; a view's
-    ``ir_curve`` goes to the backend with its ``IR`` pass (only then: it means nothing without one)."""
+    ``ir_curve`` goes to the backend with its ``IR`` pass (only then: it means nothing without one);
+    a view's ``rays`` to a backend that renders per-ray views (``ray_views``)."""
     out = {}
     for name, v in views.items():
         passes = v.passes | (v.optional & renderer.passes)
         kw = {"ir_curve": v.ir_curve} if Pass.IR in passes else {}
+        if v.rays is not None and getattr(renderer, "ray_views", False):
+            kw["rays"] = v.rays
         out[name] = renderer.render(scene, v.camera, T_world_cam=v.T_world_cam, passes=passes, **kw)
     return out
 

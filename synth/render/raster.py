@@ -180,6 +180,7 @@ class RasterRenderer:
 
     name = "raster"
     passes = frozenset(Pass)
+    ray_views = True         # views without colour at given per-pixel rays: on the CPU (synth.render.raycast)
 
     def __init__(self, settings=None, znear: float = 0.05, zfar: float = 20.0):
         self.ctx = _egl_context(settings.device if settings is not None else "auto")
@@ -202,6 +203,7 @@ class RasterRenderer:
         self._textures: dict[Path, object] = {}
         self._envs: dict[Path, tuple] = {}
         self._fb_size = None
+        self._rays = None        # the CPU per-ray renderer, made on the first per-ray view
 
     # --- resources -----------------------------------------------------------------------
     def _upload(self, m: MeshData):
@@ -274,9 +276,12 @@ class RasterRenderer:
 
     # --- rendering -----------------------------------------------------------------------
     def render(self, scene: FrameScene, camera: CameraModel, *, T_world_cam: np.ndarray | None = None,
-               passes: frozenset[Pass] = COLOUR, ir_curve: IRCurve = DEFAULT_IR_CURVE) -> RenderOutput:
+               passes: frozenset[Pass] = COLOUR, ir_curve: IRCurve = DEFAULT_IR_CURVE,
+               rays: np.ndarray | None = None) -> RenderOutput:
         t0 = time.perf_counter()
         passes = check_passes(passes, self.passes, self.name)
+        if rays is not None:
+            return self._ray_view(scene, rays, T_world_cam, passes, ir_curve, t0)
         ctx = self.ctx
         ctx.__enter__()          # current again, should a private context (a consumer's) have been made current
         W, H = camera.width, camera.height
@@ -379,6 +384,24 @@ class RasterRenderer:
             fb["aux"].read_into(a)
             out.normals, out.ir = a[..., :3], a[..., 3]       # views of one read-back (float32, writable)
         out.timings = {"draw": t1 - t0, "readback": time.perf_counter() - t1}
+        return out
+
+    def _ray_view(self, scene: FrameScene, rays: np.ndarray, T_world_cam, passes, ir_curve, t0: float) -> RenderOutput:
+        """A view without colour at the exact per-pixel ``rays`` (a depth camera's lens): rendered
+        on the CPU by :mod:`synth.render.raycast` (no pinhole, no resampling), in the rays' grid."""
+        if Pass.RGB in passes or Pass.AMODAL in passes:
+            raise ValueError("raster: a per-ray view renders depth, ids, normals and IR only")
+        if self._rays is None:
+            from synth.render.raycast import RayCaster
+            self._rays = RayCaster(load_mesh, load_texture)
+        T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
+        Z, ids, N, ir = self._rays.render(scene, rays, invert(T_wc), ir_curve, self.znear, self.zfar, hue_matrix)
+        out = RenderOutput(None, Z, ids, rays=rays)
+        if Pass.NORMALS in passes:
+            out.normals = N
+        if Pass.IR in passes:
+            out.ir = ir
+        out.timings = {"draw": time.perf_counter() - t0, "readback": 0.0}
         return out
 
     def _environment(self, camera, T_wc, scene, env_tex):

@@ -190,10 +190,22 @@ class AzureKinect:
     # --- the three steps ---------------------------------------------------------------------
     def views(self, scene: FrameScene) -> dict[str, View]:
         """The depth camera's view: no colour; normals and IR where the backend renders them (the IR
-        pass through this sensor's visible-albedo -> 850 nm curve, ``ir_floor``/``ir_ceiling``/``ir_gamma``)."""
+        pass through this sensor's visible-albedo -> 850 nm curve, ``ir_floor``/``ir_ceiling``/``ir_gamma``);
+        the exact rays of its pixels inside the mask for a backend that renders per-ray views, else
+        the covering pinhole (:meth:`depth_view` resamples it)."""
         return {DEPTH_VIEW: View(self.geometry.render_camera, scene.T_world_cam @ self.T_colour_depth,
                                  passes=frozenset(), optional=frozenset({Pass.NORMALS, Pass.IR}),
-                                 ir_curve=self.params.ir_curve)}
+                                 ir_curve=self.params.ir_curve, rays=self._view_rays())}
+
+    def _view_rays(self) -> np.ndarray:
+        """(H, W, 2) float32 ray coordinates of the depth camera's pixels, NaN outside its mask."""
+        g = self.geometry
+        r = g.cache.get("view_rays")
+        if r is None:
+            r = np.where(g.mask[..., None], g.rays[..., :2], np.float32(np.nan)).astype(np.float32)
+            r.flags.writeable = False
+            r = g.cache["view_rays"] = r
+        return r
 
     def render_view(self, scene: FrameScene, renderer) -> DepthView:
         """:meth:`views` rendered through ``renderer`` (the backend interface) and read."""
@@ -203,6 +215,8 @@ class AzureKinect:
     def depth_view(self, out) -> DepthView:
         """The depth camera's clean view from the render of :meth:`views` (a ``RenderOutput``)."""
         g = self.geometry
+        if out.rays is not None:             # rendered at the depth camera's own rays: nothing to resample
+            return self._depth_view_rays(out)
         if _fused is not None:
             return self._depth_view_fused(out)
         Zr = resample(g, out.depth)
@@ -222,6 +236,17 @@ class AzureKinect:
         Z = np.where(ok & (np.abs(corr - 1) < 0.05), Zr * corr, Zr).astype(np.float32)
         Z[~g.mask] = 0
         return DepthView(Z, N, ir)
+
+    def _depth_view_rays(self, out) -> DepthView:
+        """A per-ray render (View.rays): Z, normals and IR are already the depth camera's own."""
+        g = self.geometry
+        Z = np.asarray(out.depth, np.float32)
+        if Z.shape != g.mask.shape:
+            raise ValueError(f"per-ray depth view of shape {Z.shape}, expected {g.mask.shape}")
+        Z = np.where(g.mask, Z, np.float32(0.0))
+        normals = out.normals if out.normals is not None else normals_from_rays(Z, g.rays)
+        ir = np.asarray(out.ir, np.float32) if out.ir is not None else np.where(Z > 0, 0.5, 0).astype(np.float32)
+        return DepthView(Z, np.asarray(normals, np.float32), ir)
 
     def _depth_view_fused(self, out) -> DepthView:
         """:meth:`depth_view` in one compiled pass (same operations; no per-step temporaries)."""
@@ -279,6 +304,13 @@ def normals_from_depth(depth: np.ndarray, cam: CameraModel) -> np.ndarray:
     P = np.dstack([(u - cam.cx) / cam.fx * depth, (v - cam.cy) / cam.fy * depth, depth]).astype(np.float32)
     n = point_normals(P)
     n[depth <= 0] = 0
+    return n.astype(np.float32)
+
+
+def normals_from_rays(Z: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """Camera-frame unit normals of a depth image whose pixels have the given rays (x, y, 1)."""
+    n = point_normals((rays * Z[..., None]).astype(np.float32))
+    n[Z <= 0] = 0
     return n.astype(np.float32)
 
 

@@ -1,0 +1,487 @@
+"""Exact per-ray rendering on the CPU (numba) of views without colour: a sensor's depth camera.
+
+A depth camera with a real lens (the Azure Kinect's ToF camera) has a ray per pixel that no
+pinhole shares. The OpenGL path renders a pinhole covering the lens and the consumer resamples it
+(nearest pixel, then a tangent-plane correction onto the ray); llvmpipe shades ~1.5x the pixels
+the lens has. Here each pixel's own ray (``View.rays``) is intersected with the scene's triangles
+directly, by homogeneous rasterisation (Olano and Greer 1997): for a ray ``r = (x, y, 1)`` from
+the camera centre, the edge functions ``E_i(r) = (v_j x v_k) . r`` of a triangle (camera-frame
+vertices ``v``) are linear in ``(x, y)``; the ray meets the triangle in front of the camera exactly
+when all three have the sign of ``det(v0, v1, v2)``; the hit's Z is ``det / sum(E)`` and its
+perspective-correct barycentrics are ``E_i / sum(E)``. No clipping is needed (triangles crossing
+the camera plane included); the near and far planes are the z-test's bounds, as in OpenGL.
+
+Candidate pixels of a triangle come from a table of the rays binned on a grid of the normalised
+image plane (per cell the range of pixel rows and columns whose rays fall in it): conservative
+for any lens, however distorted. A second pass shades each pixel's nearest triangle once: its
+instance id, its interpolated vertex normal (unit, turned to face the camera, as the OpenGL
+programs do) and its 850 nm reflectivity: the material's ``reflectivity_ir``, else the view's
+curve (:class:`synth.scene.IRCurve`) of the texture's visible albedo - hue, value scale, sRGB
+squared, channel mean, exactly the OpenGL programs' statements - sampled bilinearly in the mip
+level of the pixel's footprint (OpenGL's LINEAR_MIPMAP_NEAREST; the level from the analytic
+texel footprint of the pixel's ray step on the surface, not from 2x2 finite differences).
+
+Written by hand because no library renders per-ray views of textured triangle meshes in process
+(Open3D's ray casting has no textures, and is a 10x slower dependency to start): on 640x576
+Azure Kinect NFOV frames of the DTTD scenes it takes ~22 ms on one core (ray tests ~7, shading ~11,
+set-up ~4) where llvmpipe's pinhole render of the same view (780x703 pixels) plus the resampling
+took ~32 (same process, alternating; BENCHMARKS.md "Sensor speed, part 4").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+CELL_PX = 2.0          # ray-table cell size, in pixels at the lens centre
+
+
+class RayGrid:
+    """Per-pixel rays of one view and their binning table (built once per ray image)."""
+
+    def __init__(self, rays: np.ndarray):
+        """``rays``: (H, W, 2) normalised undistorted coordinates (x, y) of each pixel's ray;
+        NaN where the view needs no ray (outside a sensor's mask)."""
+        self.rays = rays
+        x = np.ascontiguousarray(rays[..., 0], np.float64)
+        y = np.ascontiguousarray(rays[..., 1], np.float64)
+        self.x, self.y = x, y
+        self.H, self.W = x.shape
+        ok = np.isfinite(x) & np.isfinite(y)
+        if not ok.any():
+            raise ValueError("a ray view needs at least one finite ray")
+        x0, x1, y0, y1 = x[ok].min(), x[ok].max(), y[ok].min(), y[ok].max()
+        # cell size: CELL_PX pixels of the finest ray spacing along the rows
+        dx = np.abs(np.diff(np.where(ok, x, np.nan), axis=1))
+        step = float(np.nanmedian(dx)) if np.isfinite(dx).any() else (x1 - x0 + 1e-9)
+        cell = CELL_PX * step
+        nx = max(1, int(np.ceil((x1 - x0) / cell)) + 1)
+        ny = max(1, int(np.ceil((y1 - y0) / cell)) + 1)
+        self.ext = np.array([x0, y0, cell, nx, ny], np.float64)
+        self.table = _bin_rays(x, y, ok, x0, y0, cell, nx, ny)
+        # the ray step per pixel (normalised units, for the texture footprint)
+        gx = np.gradient(np.where(ok, x, 0.0), axis=1)
+        gy = np.gradient(np.where(ok, y, 0.0), axis=0)
+        self.step = np.ascontiguousarray(np.where(ok, np.maximum(np.abs(gx), np.abs(gy)), 0.0), np.float64)
+
+
+@njit(cache=True, nogil=True)
+def _bin_rays(x, y, ok, x0, y0, cell, nx, ny):
+    """(ny, nx, 4) int32: per cell the min/max pixel row and column of the rays in it (-1: none)."""
+    t = np.full((ny, nx, 4), -1, np.int32)
+    H, W = x.shape
+    for i in range(H):
+        for j in range(W):
+            if not ok[i, j]:
+                continue
+            cx = int((x[i, j] - x0) / cell)
+            cy = int((y[i, j] - y0) / cell)
+            if t[cy, cx, 0] < 0:
+                t[cy, cx, 0] = i
+                t[cy, cx, 1] = i
+                t[cy, cx, 2] = j
+                t[cy, cx, 3] = j
+            else:
+                t[cy, cx, 0] = min(t[cy, cx, 0], i)
+                t[cy, cx, 1] = max(t[cy, cx, 1], i)
+                t[cy, cx, 2] = min(t[cy, cx, 2], j)
+                t[cy, cx, 3] = max(t[cy, cx, 3], j)
+    return t
+
+
+@njit(cache=True, nogil=True)
+def _box(P, t, znear, ext, table, H, W):
+    """Pixel rows r0..r1 and columns c0..c1 that can see triangle ``t`` (r0 > r1: none): the part
+    of it beyond the near plane, projected, its normalised bounding box looked up in the table."""
+    bx0 = np.inf
+    bx1 = -np.inf
+    by0 = np.inf
+    by1 = -np.inf
+    n = 0
+    for k in range(3):
+        a = P[t, k]
+        b = P[t, (k + 1) % 3]
+        ina = a[2] >= znear
+        inb = b[2] >= znear
+        if ina:
+            px = a[0] / a[2]
+            py = a[1] / a[2]
+            bx0 = min(bx0, px)
+            bx1 = max(bx1, px)
+            by0 = min(by0, py)
+            by1 = max(by1, py)
+            n += 1
+        if ina != inb:
+            s = (znear - a[2]) / (b[2] - a[2])
+            px = (a[0] + s * (b[0] - a[0])) / znear
+            py = (a[1] + s * (b[1] - a[1])) / znear
+            bx0 = min(bx0, px)
+            bx1 = max(bx1, px)
+            by0 = min(by0, py)
+            by1 = max(by1, py)
+            n += 1
+    if n == 0:
+        return 1, 0, 1, 0
+    x0, y0, cell = ext[0], ext[1], ext[2]
+    nx, ny = int(ext[3]), int(ext[4])
+    ci0 = max(0, int(np.floor((bx0 - x0) / cell)))
+    ci1 = min(nx - 1, int(np.floor((bx1 - x0) / cell)))
+    cj0 = max(0, int(np.floor((by0 - y0) / cell)))
+    cj1 = min(ny - 1, int(np.floor((by1 - y0) / cell)))
+    r0 = H
+    r1 = -1
+    c0 = W
+    c1 = -1
+    for cy in range(cj0, cj1 + 1):
+        for cx in range(ci0, ci1 + 1):
+            if table[cy, cx, 0] >= 0:
+                r0 = min(r0, table[cy, cx, 0])
+                r1 = max(r1, table[cy, cx, 1])
+                c0 = min(c0, table[cy, cx, 2])
+                c1 = max(c1, table[cy, cx, 3])
+    return r0, r1, c0, c1
+
+
+@njit(cache=True, nogil=True)
+def raycast(P, E, x, y, ext, table, znear, zfar, wbuf, tri):
+    """Nearest triangle per pixel ray. ``P``: (T, 3, 3) camera-frame vertices; ``E``: (T, 11)
+    edge-function coefficients (a_i, b_i, c_i for i = 0..2, then det, then twice the area).
+    Writes 1/Z (``wbuf``, 0: nothing; 1/Z = sum(E) / det is linear in the ray, so the loop has no
+    division) and the triangle index (``tri``, -1: nothing)."""
+    H, W = x.shape
+    wnear, wfar = 1.0 / znear, 1.0 / zfar
+    for t in range(P.shape[0]):
+        det = E[t, 9]
+        if det == 0.0:
+            continue
+        s = 1.0 / det                                  # edge values / det: >= 0 inside, in front
+        a0, b0, c0 = s * E[t, 0], s * E[t, 1], s * E[t, 2]
+        a1, b1, c1 = s * E[t, 3], s * E[t, 4], s * E[t, 5]
+        a2, b2, c2 = s * E[t, 6], s * E[t, 7], s * E[t, 8]
+        A, B, C = a0 + a1 + a2, b0 + b1 + b2, c0 + c1 + c2
+        r0, r1, k0, k1 = _box(P, t, znear, ext, table, H, W)
+        for i in range(r0, r1 + 1):
+            xr = x[i]
+            yr = y[i]
+            wr = wbuf[i]
+            tr = tri[i]
+            for j in range(k0, k1 + 1):
+                xx = xr[j]
+                yy = yr[j]
+                e0 = a0 * xx + b0 * yy + c0
+                e1 = a1 * xx + b1 * yy + c1
+                e2 = a2 * xx + b2 * yy + c2
+                w = A * xx + B * yy + C                 # 1/Z of the hit
+                ok = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
+                wr[j] = w if ok else wr[j]              # NaN rays fail every test
+                tr[j] = t if ok else tr[j]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _albedo(cr, cg, cb, hue, k, vs):
+    """The OpenGL programs' mean linear albedo: clamp(hue x rgb x value_scale)^2, channel mean."""
+    r = (hue[k, 0, 0] * cr + hue[k, 0, 1] * cg + hue[k, 0, 2] * cb) * vs
+    g = (hue[k, 1, 0] * cr + hue[k, 1, 1] * cg + hue[k, 1, 2] * cb) * vs
+    b = (hue[k, 2, 0] * cr + hue[k, 2, 1] * cg + hue[k, 2, 2] * cb) * vs
+    r = min(max(r, 0.0), 1.0)
+    g = min(max(g, 0.0), 1.0)
+    b = min(max(b, 0.0), 1.0)
+    return (r * r + g * g + b * b) * 0.3333
+
+
+@njit(cache=True, nogil=True)
+def shade(tri, x, y, step, E, NRM, FLAT, UV, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_ir,
+          it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
+    """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module)."""
+    H, W = tri.shape
+    floor_, ceil_, gamma = curve[0], curve[1], curve[2]
+    for i in range(H):
+        for j in range(W):
+            t = tri[i, j]
+            if t < 0:                                  # the outputs come zeroed
+                continue
+            xx = x[i, j]
+            yy = y[i, j]
+            e0 = E[t, 0] * xx + E[t, 1] * yy + E[t, 2]
+            e1 = E[t, 3] * xx + E[t, 4] * yy + E[t, 5]
+            e2 = E[t, 6] * xx + E[t, 7] * yy + E[t, 8]
+            inv = 1.0 / (e0 + e1 + e2)
+            z = E[t, 9] * inv
+            Z[i, j] = np.float32(z)
+            l0, l1, l2 = e0 * inv, e1 * inv, e2 * inv
+            if FLAT[t]:                                # one normal (already unit): a plane, a box face
+                nx, ny, nz = NRM[t, 0, 0], NRM[t, 0, 1], NRM[t, 0, 2]
+            else:
+                nx = l0 * NRM[t, 0, 0] + l1 * NRM[t, 1, 0] + l2 * NRM[t, 2, 0]
+                ny = l0 * NRM[t, 0, 1] + l1 * NRM[t, 1, 1] + l2 * NRM[t, 2, 1]
+                nz = l0 * NRM[t, 0, 2] + l1 * NRM[t, 1, 2] + l2 * NRM[t, 2, 2]
+                nn = nx * nx + ny * ny + nz * nz
+                if nn > 0:
+                    rn = 1.0 / np.sqrt(nn)
+                    nx, ny, nz = nx * rn, ny * rn, nz * rn
+            if nx * xx + ny * yy + nz > 0.0:          # facing the camera: dot(n, -P) >= 0
+                nx, ny, nz = -nx, -ny, -nz
+            N[i, j, 0] = np.float32(nx)
+            N[i, j, 1] = np.float32(ny)
+            N[i, j, 2] = np.float32(nz)
+            k = item[t]
+            IDS[i, j] = it_id[k]
+            refl = it_ir[k]
+            if refl < 0.0:
+                tx = it_tex[k]
+                if tx >= 0:
+                    u = l0 * UV[t, 0, 0] + l1 * UV[t, 1, 0] + l2 * UV[t, 2, 0]
+                    v = l0 * UV[t, 0, 1] + l1 * UV[t, 1, 1] + l2 * UV[t, 2, 1]
+                    # footprint: the hit point's move for one ray step along x and along y, in texels
+                    gnx, gny, gnz = NG[t, 0], NG[t, 1], NG[t, 2]
+                    q = E[t, 10] * inv                 # 1 / (n . r) = 2 area / sum(E)
+                    ps = z * step[i, j]
+                    # along x: (1 - x nx q, -y nx q, -nx q); along y: (-x ny q, 1 - y ny q, -ny q)
+                    fx_ = gnx * q
+                    fy_ = gny * q
+                    du = (GRAD[t, 0, 0] * (1.0 - xx * fx_) - GRAD[t, 0, 1] * yy * fx_ - GRAD[t, 0, 2] * fx_) * ps
+                    dv = (GRAD[t, 1, 0] * (1.0 - xx * fx_) - GRAD[t, 1, 1] * yy * fx_ - GRAD[t, 1, 2] * fx_) * ps
+                    rho2 = du * du + dv * dv
+                    du = (-GRAD[t, 0, 0] * xx * fy_ + GRAD[t, 0, 1] * (1.0 - yy * fy_) - GRAD[t, 0, 2] * fy_) * ps
+                    dv = (-GRAD[t, 1, 0] * xx * fy_ + GRAD[t, 1, 1] * (1.0 - yy * fy_) - GRAD[t, 1, 2] * fy_) * ps
+                    rho2 = max(rho2, du * du + dv * dv)
+                    # OpenGL's nearest level ceil(lambda + 0.5) - 1 for lambda = log2(rho) > 0.5, else 0:
+                    # the number of thresholds 2^(k + 0.5), k = 0, 1, ..., that rho exceeds
+                    lev = 0
+                    th2 = 2.0
+                    top = nlev[tx] - 1
+                    while rho2 > th2 and lev < top:
+                        lev += 1
+                        th2 *= 4.0
+                    off = levels[tx, lev, 0]
+                    w = levels[tx, lev, 1]
+                    h = levels[tx, lev, 2]
+                    rep = it_repeat[k]
+                    su = u * w - 0.5
+                    sv = v * h - 0.5
+                    if rep:                                     # wrap into [0, w) once (no integer modulo)
+                        su -= np.floor(su * ilevels[tx, lev, 0]) * w
+                        sv -= np.floor(sv * ilevels[tx, lev, 1]) * h
+                    fc = np.floor(su)
+                    fr = np.floor(sv)
+                    ax_ = su - fc
+                    ay_ = sv - fr
+                    c0 = int(fc)
+                    r0 = int(fr)
+                    if rep:
+                        c0 = min(c0, w - 1)
+                        r0 = min(r0, h - 1)
+                        c1 = c0 + 1 if c0 + 1 < w else 0
+                        r1 = r0 + 1 if r0 + 1 < h else 0
+                    else:
+                        c1 = min(max(c0 + 1, 0), w - 1)
+                        r1 = min(max(r0 + 1, 0), h - 1)
+                        c0 = min(max(c0, 0), w - 1)
+                        r0 = min(max(r0, 0), h - 1)
+                    w00 = (1 - ax_) * (1 - ay_)
+                    w01 = ax_ * (1 - ay_)
+                    w10 = (1 - ax_) * ay_
+                    w11 = ax_ * ay_
+                    q00 = off + r0 * w + c0
+                    q01 = off + r0 * w + c1
+                    q10 = off + r1 * w + c0
+                    q11 = off + r1 * w + c1
+                    vs = it_vs[k]
+                    if it_hue[k, 0, 0] == 1.0 and it_hue[k, 1, 1] == 1.0 and it_hue[k, 2, 2] == 1.0:
+                        # no hue shift: the linear-light albedo map, filtered in linear light
+                        m = (w00 * albbuf[q00] + w01 * albbuf[q01] + w10 * albbuf[q10] + w11 * albbuf[q11]) * (
+                            1.0 / 65535.0)
+                        acc = min(m * vs * vs, 1.0)
+                    else:
+                        q00, q01, q10, q11 = 3 * q00, 3 * q01, 3 * q10, 3 * q11
+                        cr = (w00 * rgbbuf[q00] + w01 * rgbbuf[q01] + w10 * rgbbuf[q10] + w11 * rgbbuf[q11]) * (
+                            1.0 / 255.0)
+                        cg = (w00 * rgbbuf[q00 + 1] + w01 * rgbbuf[q01 + 1] + w10 * rgbbuf[q10 + 1]
+                              + w11 * rgbbuf[q11 + 1]) * (1.0 / 255.0)
+                        cb = (w00 * rgbbuf[q00 + 2] + w01 * rgbbuf[q01 + 2] + w10 * rgbbuf[q10 + 2]
+                              + w11 * rgbbuf[q11 + 2]) * (1.0 / 255.0)
+                        acc = _albedo(cr, cg, cb, it_hue, k, vs)
+                else:
+                    acc = _albedo(it_col[k, 0], it_col[k, 1], it_col[k, 2], it_hue, k, it_vs[k])
+                refl = floor_ + (ceil_ - floor_) * (np.sqrt(acc) if gamma == 0.5 else acc ** gamma)
+            IR[i, j] = np.float32(refl)
+
+
+MAX_LEVELS = 16
+_QUAD_V = np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0]], np.float64)
+_QUAD_UV = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)
+_QUAD_F = np.array([[0, 1, 2], [0, 2, 3]], np.int64)
+_QUAD_N = np.tile(np.array([0, 0, 1], np.float64), (4, 1))
+
+
+class RayCaster:
+    """A backend's CPU per-ray renderer: its meshes and textures (mip pyramids) kept in memory,
+    the binning tables of the ray images it has seen."""
+
+    def __init__(self, load_mesh, load_texture):
+        self._load_mesh, self._load_texture = load_mesh, load_texture
+        self._meshes: dict = {}
+        self._tex_index: dict = {}
+        self._tex_levels: list[list[np.ndarray]] = []
+        self._packed = None
+        self._grids: dict[int, tuple[np.ndarray, RayGrid]] = {}
+
+    # --- resources -----------------------------------------------------------------------
+    def _texture(self, key, img: np.ndarray) -> int:
+        """Index of a texture: its linear-light albedo pyramid (mean of the squared sRGB channels,
+        box-filtered level to level like OpenGL's, uint16) and its sRGB one (for hue shifts)."""
+        if key not in self._tex_index:
+            import cv2
+            rgb = [np.ascontiguousarray(img[..., :3], np.uint8)]
+            alb = [np.mean(np.square(rgb[0] / np.float32(255.0), dtype=np.float32), -1, dtype=np.float32)]
+            while max(rgb[-1].shape[:2]) > 1 and len(rgb) < MAX_LEVELS:
+                h, w = rgb[-1].shape[:2]
+                size = (max(1, w // 2), max(1, h // 2))
+                rgb.append(cv2.resize(rgb[-1], size, interpolation=cv2.INTER_AREA))
+                alb.append(cv2.resize(alb[-1], size, interpolation=cv2.INTER_AREA))
+            alb = [np.rint(np.clip(a, 0, 1) * 65535).astype(np.uint16) for a in alb]
+            self._tex_index[key] = len(self._tex_levels)
+            self._tex_levels.append((alb, rgb))
+            self._packed = None
+        return self._tex_index[key]
+
+    def _pack(self):
+        if self._packed is None:
+            n = max(1, len(self._tex_levels))
+            table = np.zeros((n, MAX_LEVELS, 3), np.int64)
+            nlev = np.ones(n, np.int64)
+            albs, rgbs, off = [], [], 0
+            for t, (alb, rgb) in enumerate(self._tex_levels):
+                nlev[t] = len(alb)
+                for k, (a, c) in enumerate(zip(alb, rgb)):
+                    table[t, k] = (off, a.shape[1], a.shape[0])      # offset in texels
+                    albs.append(a.reshape(-1))
+                    rgbs.append(c.reshape(-1))
+                    off += a.size
+            itable = np.ones((n, MAX_LEVELS, 2))
+            itable[..., 0] = 1.0 / np.maximum(table[..., 1], 1)
+            itable[..., 1] = 1.0 / np.maximum(table[..., 2], 1)
+            self._packed = (np.concatenate(albs) if albs else np.zeros(1, np.uint16),
+                            np.concatenate(rgbs) if rgbs else np.zeros(3, np.uint8), table, itable, nlev)
+        return self._packed
+
+    def _mesh(self, path):
+        if path not in self._meshes:
+            m = self._load_mesh(path)
+            tex = self._texture(("mesh", path), m.texture) if m.texture is not None else -1
+            self._meshes[path] = (np.asarray(m.vertices, np.float64), np.asarray(m.normals, np.float64),
+                                  np.asarray(m.uv, np.float64), np.asarray(m.faces, np.int64), tex,
+                                  tuple(m.colour))
+        return self._meshes[path]
+
+    def grid(self, rays: np.ndarray) -> RayGrid:
+        hit = self._grids.get(id(rays))
+        if hit is None or hit[0] is not rays:
+            if len(self._grids) >= 8:
+                self._grids.pop(next(iter(self._grids)))
+            hit = self._grids[id(rays)] = (rays, RayGrid(rays))
+        return hit[1]
+
+    # --- one view ------------------------------------------------------------------------
+    def render(self, scene, rays: np.ndarray, T_cw: np.ndarray, ir_curve, znear: float, zfar: float, hue_matrix):
+        """Z (float32, 0: nothing), ids (uint16), normals (H, W, 3) and 850 nm reflectivity of
+        ``scene`` along ``rays`` seen from camera pose ``T_cw`` (world -> camera)."""
+        g = self.grid(rays)
+        P, NRM, UV, item, items = [], [], [], [], []
+        sizes = []
+
+        def add(V, Nv, uvs, F, M, tex, repeat, colour, inst, material):
+            R, t = M[:3, :3], M[:3, 3]
+            Vc = V @ R.T + t
+            P.append(Vc[F])
+            NRM.append((Nv @ R.T)[F])
+            UV.append(uvs[F])
+            item.append(np.full(len(F), len(items), np.int64))
+            items.append((tex, repeat, colour, material.value_scale, hue_matrix(material.hue_shift),
+                          -1.0 if material.reflectivity_ir is None else material.reflectivity_ir, inst))
+            lv = self._tex_levels[tex][0][0] if tex >= 0 else None
+            sizes.append(np.full((len(F), 2), (lv.shape[1], lv.shape[0]) if lv is not None else (1, 1), np.float64))
+
+        for o in scene.objects:
+            V, Nv, uv, F, tex, colour = self._mesh(o.mesh_path)
+            M = T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
+            add(V, Nv, np.stack([uv[:, 0], 1.0 - uv[:, 1]], -1), F, M, tex, False, colour, o.instance_id, o.material)
+        for s in scene.surfaces:
+            M = T_cw @ s.T_world_surface @ np.diag([s.size[0], s.size[1], 1.0, 1.0])
+            tex = self._texture(("surface", s.texture), self._load_texture(s.texture)) if s.texture else -1
+            su, sv = s.size[0] / s.tile_m, s.size[1] / s.tile_m
+            add(_QUAD_V, _QUAD_N, np.stack([_QUAD_UV[:, 0] * su, 1.0 - _QUAD_UV[:, 1] * sv], -1), _QUAD_F, M, tex,
+                True, (0.6, 0.6, 0.6), 0, s.material)
+        H, W = g.H, g.W
+        wbuf = np.zeros((H, W))
+        tri = np.full((H, W), -1, np.int32)
+        Z = np.zeros((H, W), np.float32)
+        N = np.zeros((H, W, 3), np.float32)
+        IR = np.zeros((H, W), np.float32)
+        IDS = np.zeros((H, W), np.uint16)
+        if not P:
+            return Z, IDS, N, IR
+        P = np.ascontiguousarray(np.concatenate(P))
+        NRM = np.ascontiguousarray(np.concatenate(NRM))
+        UV = np.ascontiguousarray(np.concatenate(UV))
+        item = np.concatenate(item)
+        E, GRAD, NG = _triangle_constants(P, UV, np.concatenate(sizes))
+        flat = (np.abs(NRM[:, 1] - NRM[:, 0]).max(1) < 1e-12) & (np.abs(NRM[:, 2] - NRM[:, 0]).max(1) < 1e-12)
+        length = np.linalg.norm(NRM[:, 0], axis=1)
+        flat &= length > 0
+        NRM[flat] /= length[flat, None, None]
+        raycast(P, E, g.x, g.y, g.ext, g.table, float(znear), float(zfar), wbuf, tri)
+        k = len(items)
+        it_tex = np.array([i[0] for i in items], np.int64)
+        it_rep = np.array([i[1] for i in items], np.bool_)
+        it_col = np.array([i[2] for i in items], np.float64).reshape(k, 3)
+        it_vs = np.array([i[3] for i in items], np.float64)
+        it_hue = np.array([i[4] for i in items], np.float64).reshape(k, 3, 3)
+        it_ir = np.array([i[5] for i in items], np.float64)
+        it_id = np.array([i[6] for i in items], np.uint16)
+        alb, rgb, table, itable, nlev = self._pack()
+        curve = np.array([ir_curve.floor, ir_curve.ceiling, ir_curve.gamma], np.float64)
+        shade(tri, g.x, g.y, g.step, E, NRM, flat, UV, GRAD, NG, item, it_tex, it_rep, it_col, it_vs, it_hue, it_ir,
+              it_id, alb, rgb, table, itable, nlev, curve, Z, N, IR, IDS)
+        return Z, IDS, N, IR
+
+
+@njit(cache=True, nogil=True)
+def _triangle_constants(P, UV, size):
+    """Per triangle: edge-function coefficients (T, 11: e_0, e_1, e_2 = v_j x v_k, det, 2 area), the
+    texel-coordinate gradient on its plane (T, 2, 3; texels of the texture's level 0 per metre:
+    GRAD [a b n] = [dT_1 dT_2 0] for its edges a, b and unit normal n) and its unit normal."""
+    T = P.shape[0]
+    E = np.zeros((T, 11))
+    GRAD = np.zeros((T, 2, 3))
+    NG = np.zeros((T, 3))
+    for t in range(T):
+        x0, y0, z0 = P[t, 0, 0], P[t, 0, 1], P[t, 0, 2]
+        x1, y1, z1 = P[t, 1, 0], P[t, 1, 1], P[t, 1, 2]
+        x2, y2, z2 = P[t, 2, 0], P[t, 2, 1], P[t, 2, 2]
+        ax, ay, az = x1 - x0, y1 - y0, z1 - z0
+        bx, by, bz = x2 - x0, y2 - y0, z2 - z0
+        nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        nl = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if nl <= 1e-20:
+            continue                                   # degenerate: never drawn (det stays 0)
+        E[t, 0], E[t, 1], E[t, 2] = y1 * z2 - z1 * y2, z1 * x2 - x1 * z2, x1 * y2 - y1 * x2      # v1 x v2
+        E[t, 3], E[t, 4], E[t, 5] = y2 * z0 - z2 * y0, z2 * x0 - x2 * z0, x2 * y0 - y2 * x0      # v2 x v0
+        E[t, 6], E[t, 7], E[t, 8] = y0 * z1 - z0 * y1, z0 * x1 - x0 * z1, x0 * y1 - y0 * x1      # v0 x v1
+        E[t, 9] = x0 * E[t, 0] + y0 * E[t, 1] + z0 * E[t, 2]
+        E[t, 10] = nl
+        nx, ny, nz = nx / nl, ny / nl, nz / nl
+        NG[t, 0], NG[t, 1], NG[t, 2] = nx, ny, nz
+        # rows of the inverse of [a b n] (columns): (b x n, n x a, a x b) / det([a b n])
+        d = ax * (by * nz - bz * ny) - bx * (ay * nz - az * ny) + nx * (ay * bz - az * by)
+        if d == 0.0:
+            continue
+        i0 = ((by * nz - bz * ny) / d, (bz * nx - bx * nz) / d, (bx * ny - by * nx) / d)
+        i1 = ((ny * az - nz * ay) / d, (nz * ax - nx * az) / d, (nx * ay - ny * ax) / d)
+        for c in range(2):
+            d1 = (UV[t, 1, c] - UV[t, 0, c]) * size[t, c]
+            d2 = (UV[t, 2, c] - UV[t, 0, c]) * size[t, c]
+            GRAD[t, c, 0] = d1 * i0[0] + d2 * i1[0]
+            GRAD[t, c, 1] = d1 * i0[1] + d2 * i1[1]
+            GRAD[t, c, 2] = d1 * i0[2] + d2 * i1[2]
+    return E, GRAD, NG

@@ -1,0 +1,87 @@
+"""The raster backend's per-ray depth-camera views (synth.render.raycast) against the OpenGL pinhole
+render resampled onto the same rays, and against analytic geometry."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from synth.render import create_renderer
+from synth.render.base import render_views
+from synth.scene import Pass
+from synth.sensors import create_sensor
+from synth.sensors.azure_kinect import DEPTH_VIEW
+from synth.sensors.report import colour_camera, plane_target
+
+PASSES = frozenset({Pass.NORMALS, Pass.IR})
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    r = create_renderer("raster")
+    yield r
+    r.close()
+
+
+def both_views(sensor, scene, renderer):
+    """The depth camera's view through the OpenGL pinhole (resampled) and at its own rays."""
+    v = sensor.views(scene)[DEPTH_VIEW]
+    gl = renderer.render(scene, v.camera, T_world_cam=v.T_world_cam, passes=PASSES, ir_curve=v.ir_curve)
+    rays = render_views(renderer, scene, {DEPTH_VIEW: v})[DEPTH_VIEW]
+    assert gl.rays is None and rays.rays is v.rays          # the raster backend took the per-ray path
+    return sensor.depth_view(gl), sensor.depth_view(rays)
+
+
+def dttd_scenes(n, hue=0.0):
+    from synth.pipeline import load_library
+    from synth.sampling.frame import FrameSampler
+    from synth.spec import load_spec
+    spec = load_spec("scene_specs/dttd_synthetic.yaml")
+    sampler = FrameSampler(spec, load_library(spec, "dttd"), "dttd")
+    for k in range(n):
+        sc = sampler.frame(k, k % 3)
+        if hue:
+            sc = dataclasses.replace(sc, objects=tuple(dataclasses.replace(o, material=dataclasses.replace(
+                o.material, hue_shift=hue)) for o in sc.objects))
+        yield sc
+
+
+@pytest.mark.parametrize("hue", [0.0, 0.3])
+def test_per_ray_view_equals_the_resampled_pinhole_render(renderer, hue):
+    """Same pixels, Z to well below a millimetre off silhouettes, same normals, the same 850 nm
+    reflectivity (the textured no-hue path filters the albedo in linear light, OpenGL in sRGB; the
+    hue-shift path is the OpenGL programs' statements) on DTTD scenes with walls, floor, table,
+    textured objects and surfaces crossing the camera plane."""
+    sensor = create_sensor("azure_kinect_nfov_unbinned")
+    for sc in dttd_scenes(3, hue):
+        a, b = both_views(sensor, sc, renderer)
+        va, vb = a.Z > 0, b.Z > 0
+        assert va.mean() > 0.85
+        assert (va != vb).mean() < 1e-3
+        both = va & vb
+        dz = np.abs(a.Z - b.Z)[both]
+        assert np.mean(dz < 1e-4) > 0.97 and np.mean(dz < 1e-3) > 0.99     # off silhouettes: exact
+        cos = np.sum(a.normals * b.normals, -1)[both]
+        assert np.percentile(cos, 1) > 0.999
+        dir_ = np.abs(a.ir - b.ir)[both]
+        assert np.median(dir_) < 0.005 and np.mean(dir_ < 0.05) > 0.95      # texture detail: mip choice
+        assert np.abs(a.ir[both].mean() - b.ir[both].mean()) < 0.01
+
+
+def test_per_ray_view_is_exact_on_a_tilted_plane(renderer):
+    """Every ray's Z is the ray-plane intersection (no resampling, no tangent-plane step): a plane
+    1.2 m along the depth camera's axis turned 35 deg, to 10 micrometres at every pixel it covers."""
+    sensor = create_sensor("azure_kinect_nfov_unbinned")
+    scene, _ = plane_target(colour_camera(640), sensor.T_colour_depth, 1.2, 35.0, 0.5)
+    _, b = both_views(sensor, scene, renderer)
+    g = sensor.geometry
+    a = np.radians(35.0)
+    n = np.array([np.sin(a), 0.0, -np.cos(a)])     # the plane n . P = n . (0, 0, 1.2) in the depth frame
+    Z = (n @ np.array([0.0, 0.0, 1.2])) / (g.rays.astype(np.float64) @ n)
+    hit = b.Z > 0
+    assert hit.sum() > 0.8 * g.mask.sum()
+    assert np.abs(b.Z[hit] - Z[hit]).max() < 1e-5
+    assert np.allclose(b.ir[hit], 0.5)
+    assert np.abs(np.abs(b.normals[hit] @ n) - 1).max() < 1e-5
