@@ -200,6 +200,8 @@ class RasterRenderer:
             faces=np.array([[0, 1, 2], [0, 2, 3]], np.uint32), texture=None)
         self._quad = self._upload(quad)
         self._meshes: dict[Path, tuple] = {}
+        self._loaded: dict[Path, MeshData] = {}
+        self._images: dict[Path, np.ndarray] = {}
         self._textures: dict[Path, object] = {}
         self._envs: dict[Path, tuple] = {}
         self._fb_size = None
@@ -231,13 +233,25 @@ class RasterRenderer:
 
     def _mesh(self, path: Path):
         if path not in self._meshes:
-            self._meshes[path] = self._upload(load_mesh(path))
+            self._meshes[path] = self._upload(self._mesh_data(path))
         return self._meshes[path]
+
+    def _mesh_data(self, path: Path):
+        """A model's arrays, loaded once for both the OpenGL upload and the per-ray renderer."""
+        if path not in self._loaded:
+            self._loaded[path] = load_mesh(path)
+        return self._loaded[path]
 
     def _surface_texture(self, path: Path):
         if path not in self._textures:
-            self._textures[path] = self._texture_from(load_texture(path), repeat=True)
+            self._textures[path] = self._texture_from(self._image(path), repeat=True)
         return self._textures[path]
+
+    def _image(self, path: Path):
+        """A surface texture's pixels, decoded once for both the OpenGL upload and the per-ray renderer."""
+        if path not in self._images:
+            self._images[path] = load_texture(path)
+        return self._images[path]
 
     def _env(self, path: Path):
         if path not in self._envs:
@@ -393,7 +407,7 @@ class RasterRenderer:
             raise ValueError("raster: a per-ray view renders depth, ids, normals and IR only")
         if self._rays is None:
             from synth.render.raycast import RayCaster
-            self._rays = RayCaster(load_mesh, load_texture)
+            self._rays = RayCaster(self._mesh_data, self._image)
         T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
         Z, ids, N, ir = self._rays.render(scene, rays, invert(T_wc), ir_curve, self.znear, self.zfar, hue_matrix)
         out = RenderOutput(None, Z, ids, rays=rays)
