@@ -143,16 +143,22 @@ def _box(P, t, znear, ext, table, H, W):
 
 
 @njit(cache=True, nogil=True)
-def raycast(P, E, x, y, ext, table, znear, zfar, wbuf, tri):
+def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri):
     """Nearest triangle per pixel ray. ``P``: (T, 3, 3) camera-frame vertices; ``E``: (T, 11)
-    edge-function coefficients (a_i, b_i, c_i for i = 0..2, then det, then twice the area).
+    edge-function coefficients (a_i, b_i, c_i for i = 0..2, then det, then twice the area);
+    ``quad[t]``: triangles t = (v0, v1, v2) and t + 1 = (v0, v2, v3) are one planar convex quad (a
+    surface), tested together: its four outer edges, then the diagonal picks the triangle.
     Writes 1/Z (``wbuf``, 0: nothing; 1/Z = sum(E) / det is linear in the ray, so the loop has no
     division) and the triangle index (``tri``, -1: nothing)."""
     H, W = x.shape
     wnear, wfar = 1.0 / znear, 1.0 / zfar
-    for t in range(P.shape[0]):
+    t = 0
+    T = P.shape[0]
+    while t < T:
         det = E[t, 9]
+        pair = quad[t] and t + 1 < T and E[t + 1, 9] != 0.0 and (E[t + 1, 9] > 0) == (det > 0)
         if det == 0.0:
+            t += 1
             continue
         s = 1.0 / det                                  # edge values / det: >= 0 inside, in front
         a0, b0, c0 = s * E[t, 0], s * E[t, 1], s * E[t, 2]
@@ -160,6 +166,31 @@ def raycast(P, E, x, y, ext, table, znear, zfar, wbuf, tri):
         a2, b2, c2 = s * E[t, 6], s * E[t, 7], s * E[t, 8]
         A, B, C = a0 + a1 + a2, b0 + b1 + b2, c0 + c1 + c2
         r0, r1, k0, k1 = _box(P, t, znear, ext, table, H, W)
+        if not pair:
+            for i in range(r0, r1 + 1):
+                xr = x[i]
+                yr = y[i]
+                wr = wbuf[i]
+                tr = tri[i]
+                for j in range(k0, k1 + 1):
+                    xx = xr[j]
+                    yy = yr[j]
+                    e0 = a0 * xx + b0 * yy + c0
+                    e1 = a1 * xx + b1 * yy + c1
+                    e2 = a2 * xx + b2 * yy + c2
+                    w = A * xx + B * yy + C             # 1/Z of the hit
+                    ok = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
+                    wr[j] = w if ok else wr[j]          # NaN rays fail every test
+                    tr[j] = t if ok else tr[j]
+            t += 1
+            continue
+        # the quad: outer edges v1v2 (e0 of t), v0v1 (e2 of t), v2v3 (e0 of t+1), v3v0 (e1 of t+1);
+        # diagonal v2v0 (e1 of t) >= 0: triangle t, else t + 1
+        u = t + 1
+        d0, f0, g0 = s * E[u, 0], s * E[u, 1], s * E[u, 2]
+        d1, f1, g1 = s * E[u, 3], s * E[u, 4], s * E[u, 5]
+        q0, q1, p0, p1 = _box(P, u, znear, ext, table, H, W)
+        r0, r1, k0, k1 = min(r0, q0), max(r1, q1), min(k0, p0), max(k1, p1)
         for i in range(r0, r1 + 1):
             xr = x[i]
             yr = y[i]
@@ -169,12 +200,15 @@ def raycast(P, E, x, y, ext, table, znear, zfar, wbuf, tri):
                 xx = xr[j]
                 yy = yr[j]
                 e0 = a0 * xx + b0 * yy + c0
-                e1 = a1 * xx + b1 * yy + c1
                 e2 = a2 * xx + b2 * yy + c2
-                w = A * xx + B * yy + C                 # 1/Z of the hit
-                ok = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
-                wr[j] = w if ok else wr[j]              # NaN rays fail every test
-                tr[j] = t if ok else tr[j]
+                h0 = d0 * xx + f0 * yy + g0
+                h1 = d1 * xx + f1 * yy + g1
+                w = A * xx + B * yy + C
+                ok = (e0 >= 0.0) & (e2 >= 0.0) & (h0 >= 0.0) & (h1 >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
+                diag = a1 * xx + b1 * yy + c1
+                wr[j] = w if ok else wr[j]
+                tr[j] = (t if diag >= 0.0 else u) if ok else tr[j]
+        t += 2
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -387,16 +421,17 @@ class RayCaster:
         """Z (float32, 0: nothing), ids (uint16), normals (H, W, 3) and 850 nm reflectivity of
         ``scene`` along ``rays`` seen from camera pose ``T_cw`` (world -> camera)."""
         g = self.grid(rays)
-        P, NRM, UV, item, items = [], [], [], [], []
+        P, NRM, UV, item, items, quad = [], [], [], [], [], []
         sizes = []
 
-        def add(V, Nv, uvs, F, M, tex, repeat, colour, inst, material):
+        def add(V, Nv, uvs, F, M, tex, repeat, colour, inst, material, is_quad=False):
             R, t = M[:3, :3], M[:3, 3]
             Vc = V @ R.T + t
             P.append(Vc[F])
             NRM.append((Nv @ R.T)[F])
             UV.append(uvs[F])
             item.append(np.full(len(F), len(items), np.int64))
+            quad.append(np.array([is_quad, False]) if is_quad else np.zeros(len(F), np.bool_))
             items.append((tex, repeat, colour, material.value_scale, hue_matrix(material.hue_shift),
                           -1.0 if material.reflectivity_ir is None else material.reflectivity_ir, inst))
             lv = self._tex_levels[tex][0][0] if tex >= 0 else None
@@ -411,7 +446,7 @@ class RayCaster:
             tex = self._texture(("surface", s.texture), self._load_texture(s.texture)) if s.texture else -1
             su, sv = s.size[0] / s.tile_m, s.size[1] / s.tile_m
             add(_QUAD_V, _QUAD_N, np.stack([_QUAD_UV[:, 0] * su, 1.0 - _QUAD_UV[:, 1] * sv], -1), _QUAD_F, M, tex,
-                True, (0.6, 0.6, 0.6), 0, s.material)
+                True, (0.6, 0.6, 0.6), 0, s.material, is_quad=True)
         H, W = g.H, g.W
         wbuf = np.zeros((H, W))
         tri = np.full((H, W), -1, np.int32)
@@ -430,7 +465,7 @@ class RayCaster:
         length = np.linalg.norm(NRM[:, 0], axis=1)
         flat &= length > 0
         NRM[flat] /= length[flat, None, None]
-        raycast(P, E, g.x, g.y, g.ext, g.table, float(znear), float(zfar), wbuf, tri)
+        raycast(P, E, np.concatenate(quad), g.x, g.y, g.ext, g.table, float(znear), float(zfar), wbuf, tri)
         k = len(items)
         it_tex = np.array([i[0] for i in items], np.int64)
         it_rep = np.array([i[1] for i in items], np.bool_)
