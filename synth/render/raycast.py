@@ -30,6 +30,8 @@ took ~32 (same process, alternating; BENCHMARKS.md "Sensor speed, part 4").
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numba import njit
 
@@ -342,10 +344,21 @@ def shade(tri, x, y, step, E, NRM, FLAT, UV, GRAD, NG, item, it_tex, it_repeat, 
 
 
 MAX_LEVELS = 16
-_QUAD_V = np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0]], np.float64)
-_QUAD_UV = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)
+# a surface: the unit square of the OpenGL path's quad as triangles (0, 1, 2) and (0, 2, 3)
 _QUAD_F = np.array([[0, 1, 2], [0, 2, 3]], np.int64)
-_QUAD_N = np.tile(np.array([0, 0, 1], np.float64), (4, 1))
+_QUAD_P = np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0]], np.float64)[_QUAD_F]
+_QUAD_NF = np.tile(np.array([0, 0, 1], np.float64), (2, 3, 1))
+_QUAD_UVF = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)[_QUAD_F]
+_PAIR = np.array([True, False])
+
+
+@dataclass
+class _Geometry:
+    V: np.ndarray            # (T, 3, 3) model-frame vertices per triangle
+    N: np.ndarray            # (T, 3, 3) vertex normals per triangle
+    UV: np.ndarray | None    # (T, 3, 2) texture coordinates (OpenGL convention: row 0 at t = 0)
+    tex: int                 # texture index, -1: none
+    colour: tuple
 
 
 class RayCaster:
@@ -359,6 +372,16 @@ class RayCaster:
         self._tex_levels: list[list[np.ndarray]] = []
         self._packed = None
         self._grids: dict[int, tuple[np.ndarray, RayGrid]] = {}
+        self._buf = None          # the ray pass's own 1/Z and triangle images, reused frame to frame
+        self._size_rows: dict[int, np.ndarray] = {}
+
+    def _sizes(self, tex: int, n: int) -> np.ndarray:
+        """(n, 2) level-0 size (w, h) of texture ``tex`` (1, 1 without one), per triangle."""
+        row = self._size_rows.get(tex)
+        if row is None:
+            lv = self._tex_levels[tex][0][0] if tex >= 0 else None
+            row = self._size_rows[tex] = np.array([(lv.shape[1], lv.shape[0]) if lv is not None else (1, 1)], float)
+        return np.broadcast_to(row, (n, 2))
 
     # --- resources -----------------------------------------------------------------------
     def _texture(self, key, img: np.ndarray) -> int:
@@ -400,12 +423,15 @@ class RayCaster:
         return self._packed
 
     def _mesh(self, path):
+        """A model as per-triangle arrays (gathered once): vertices, normals and OpenGL-convention
+        texture coordinates (T, 3, k), its texture index and colour."""
         if path not in self._meshes:
             m = self._load_mesh(path)
             tex = self._texture(("mesh", path), m.texture) if m.texture is not None else -1
-            self._meshes[path] = (np.asarray(m.vertices, np.float64), np.asarray(m.normals, np.float64),
-                                  np.asarray(m.uv, np.float64), np.asarray(m.faces, np.int64), tex,
-                                  tuple(m.colour))
+            F = np.asarray(m.faces, np.int64)
+            uv = np.asarray(m.uv, np.float64)
+            self._meshes[path] = _Geometry(np.asarray(m.vertices, np.float64)[F], np.asarray(m.normals, np.float64)[F],
+                                           np.stack([uv[:, 0], 1.0 - uv[:, 1]], -1)[F], tex, tuple(m.colour))
         return self._meshes[path]
 
     def grid(self, rays: np.ndarray) -> RayGrid:
@@ -421,35 +447,37 @@ class RayCaster:
         """Z (float32, 0: nothing), ids (uint16), normals (H, W, 3) and 850 nm reflectivity of
         ``scene`` along ``rays`` seen from camera pose ``T_cw`` (world -> camera)."""
         g = self.grid(rays)
-        P, NRM, UV, item, items, quad = [], [], [], [], [], []
-        sizes = []
+        P, NRM, UV, item, items, quad, sizes = [], [], [], [], [], [], []
 
-        def add(V, Nv, uvs, F, M, tex, repeat, colour, inst, material, is_quad=False):
-            R, t = M[:3, :3], M[:3, 3]
-            Vc = V @ R.T + t
-            P.append(Vc[F])
-            NRM.append((Nv @ R.T)[F])
-            UV.append(uvs[F])
-            item.append(np.full(len(F), len(items), np.int64))
-            quad.append(np.array([is_quad, False]) if is_quad else np.zeros(len(F), np.bool_))
-            items.append((tex, repeat, colour, material.value_scale, hue_matrix(material.hue_shift),
+        def add(geo, M, repeat, colour, inst, material, uv=None):
+            A = M[:3, :3].T
+            n = len(geo.V)
+            P.append(geo.V @ A + M[:3, 3])
+            NRM.append(geo.N @ A)
+            UV.append(geo.UV if uv is None else uv)
+            item.append(np.full(n, len(items), np.int64))
+            quad.append(_PAIR if uv is not None else np.zeros(n, np.bool_))
+            items.append((geo.tex, repeat, colour, material.value_scale, hue_matrix(material.hue_shift),
                           -1.0 if material.reflectivity_ir is None else material.reflectivity_ir, inst))
-            lv = self._tex_levels[tex][0][0] if tex >= 0 else None
-            sizes.append(np.full((len(F), 2), (lv.shape[1], lv.shape[0]) if lv is not None else (1, 1), np.float64))
+            sizes.append(self._sizes(geo.tex, n))
 
         for o in scene.objects:
-            V, Nv, uv, F, tex, colour = self._mesh(o.mesh_path)
-            M = T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
-            add(V, Nv, np.stack([uv[:, 0], 1.0 - uv[:, 1]], -1), F, M, tex, False, colour, o.instance_id, o.material)
+            geo = self._mesh(o.mesh_path)
+            add(geo, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), False, geo.colour,
+                o.instance_id, o.material)
         for s in scene.surfaces:
-            M = T_cw @ s.T_world_surface @ np.diag([s.size[0], s.size[1], 1.0, 1.0])
             tex = self._texture(("surface", s.texture), self._load_texture(s.texture)) if s.texture else -1
             su, sv = s.size[0] / s.tile_m, s.size[1] / s.tile_m
-            add(_QUAD_V, _QUAD_N, np.stack([_QUAD_UV[:, 0] * su, 1.0 - _QUAD_UV[:, 1] * sv], -1), _QUAD_F, M, tex,
-                True, (0.6, 0.6, 0.6), 0, s.material, is_quad=True)
+            add(_Geometry(_QUAD_P, _QUAD_NF, None, tex, (0.6, 0.6, 0.6)),
+                T_cw @ s.T_world_surface @ np.diag([s.size[0], s.size[1], 1.0, 1.0]), True, (0.6, 0.6, 0.6), 0,
+                s.material, uv=(_QUAD_UVF * (su, -sv) + (0.0, 1.0)))
         H, W = g.H, g.W
-        wbuf = np.zeros((H, W))
-        tri = np.full((H, W), -1, np.int32)
+        if self._buf is None or self._buf[0].shape != (H, W):
+            self._buf = (np.zeros((H, W)), np.full((H, W), -1, np.int32))
+        else:
+            self._buf[0].fill(0.0)
+            self._buf[1].fill(-1)
+        wbuf, tri = self._buf
         Z = np.zeros((H, W), np.float32)
         N = np.zeros((H, W, 3), np.float32)
         IR = np.zeros((H, W), np.float32)
