@@ -243,7 +243,8 @@ class AzureKinect:
         Z = np.asarray(out.depth, np.float32)
         if Z.shape != g.mask.shape:
             raise ValueError(f"per-ray depth view of shape {Z.shape}, expected {g.mask.shape}")
-        Z = np.where(g.mask, Z, np.float32(0.0))
+        if out.rays is not g.cache.get("view_rays"):      # rays of another mask: apply this one
+            Z = np.where(g.mask, Z, np.float32(0.0))
         normals = out.normals if out.normals is not None else normals_from_rays(Z, g.rays)
         ir = np.asarray(out.ir, np.float32) if out.ir is not None else np.where(Z > 0, 0.5, 0).astype(np.float32)
         return DepthView(Z, np.asarray(normals, np.float32), ir)
