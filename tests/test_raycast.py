@@ -8,21 +8,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from synth.render import create_renderer
 from synth.render.base import render_views
 from synth.scene import Pass
 from synth.sensors import create_sensor
 from synth.sensors.azure_kinect import DEPTH_VIEW
 from synth.sensors.report import colour_camera, plane_target
+from test_sensor_geometry import renderer  # noqa: F401 (a fixture)
 
 PASSES = frozenset({Pass.NORMALS, Pass.IR})
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    r = create_renderer("raster")
-    yield r
-    r.close()
 
 
 def both_views(sensor, scene, renderer):

@@ -168,31 +168,20 @@ def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri):
         a2, b2, c2 = s * E[t, 6], s * E[t, 7], s * E[t, 8]
         A, B, C = a0 + a1 + a2, b0 + b1 + b2, c0 + c1 + c2
         r0, r1, k0, k1 = _box(P, t, znear, ext, table, H, W)
-        if not pair:
-            for i in range(r0, r1 + 1):
-                xr = x[i]
-                yr = y[i]
-                wr = wbuf[i]
-                tr = tri[i]
-                for j in range(k0, k1 + 1):
-                    xx = xr[j]
-                    yy = yr[j]
-                    e0 = a0 * xx + b0 * yy + c0
-                    e1 = a1 * xx + b1 * yy + c1
-                    e2 = a2 * xx + b2 * yy + c2
-                    w = A * xx + B * yy + C             # 1/Z of the hit
-                    ok = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
-                    wr[j] = w if ok else wr[j]          # NaN rays fail every test
-                    tr[j] = t if ok else tr[j]
-            t += 1
-            continue
-        # the quad: outer edges v1v2 (e0 of t), v0v1 (e2 of t), v2v3 (e0 of t+1), v3v0 (e1 of t+1);
-        # diagonal v2v0 (e1 of t) >= 0: triangle t, else t + 1
-        u = t + 1
-        d0, f0, g0 = s * E[u, 0], s * E[u, 1], s * E[u, 2]
-        d1, f1, g1 = s * E[u, 3], s * E[u, 4], s * E[u, 5]
-        q0, q1, p0, p1 = _box(P, u, znear, ext, table, H, W)
-        r0, r1, k0, k1 = min(r0, q0), max(r1, q1), min(k0, p0), max(k1, p1)
+        u = t
+        if pair:
+            # the quad: outer edges v1v2 (e0 of t), v0v1 (e2 of t), v2v3 (e0 of t+1), v3v0 (e1 of t+1);
+            # the diagonal v2v0 (e1 of t) >= 0: triangle t, else t + 1
+            u = t + 1
+            d0, f0, g0 = s * E[u, 0], s * E[u, 1], s * E[u, 2]
+            d1, f1, g1 = s * E[u, 3], s * E[u, 4], s * E[u, 5]
+            q0, q1, p0, p1 = _box(P, u, znear, ext, table, H, W)
+            r0, r1, k0, k1 = min(r0, q0), max(r1, q1), min(k0, p0), max(k1, p1)
+            da, db, dc = a1, b1, c1
+        else:                                          # a triangle: its third edge twice, no diagonal
+            d0, f0, g0 = a1, b1, c1
+            d1, f1, g1 = a1, b1, c1
+            da, db, dc = 0.0, 0.0, 1.0
         for i in range(r0, r1 + 1):
             xr = x[i]
             yr = y[i]
@@ -205,12 +194,12 @@ def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri):
                 e2 = a2 * xx + b2 * yy + c2
                 h0 = d0 * xx + f0 * yy + g0
                 h1 = d1 * xx + f1 * yy + g1
-                w = A * xx + B * yy + C
+                w = A * xx + B * yy + C                 # 1/Z of the hit
                 ok = (e0 >= 0.0) & (e2 >= 0.0) & (h0 >= 0.0) & (h1 >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
-                diag = a1 * xx + b1 * yy + c1
-                wr[j] = w if ok else wr[j]
+                diag = da * xx + db * yy + dc
+                wr[j] = w if ok else wr[j]              # NaN rays fail every test
                 tr[j] = (t if diag >= 0.0 else u) if ok else tr[j]
-        t += 2
+        t = u + 1
 
 
 @njit(cache=True, nogil=True, inline="always")
