@@ -2,10 +2,17 @@
 
 Steps timed separately (medians of --runs): the depth camera's render (not part of the sensor
 budget), the time-of-flight noise (target <= 15 ms) and the depth -> colour transformation
-(target <= 15 ms), plus the colour effects. The scene is a plate 1 m in front of a wall at 3 m
-(many discontinuity pixels) seen by the DTTD colour camera (1280x720, rational distortion).
+(``transform``: the gather path with the clean colour depth, as the pipeline runs it;
+``transform_forward``: every block rasterised, the reference; timed alternately), plus the
+colour effects. The scene is a plate 1 m in front of a wall at 3 m (many discontinuity pixels)
+seen by the DTTD colour camera (1280x720, rational distortion).
 
-    LP_NUM_THREADS=1 python scripts/bench_sensor.py [--sensor NAME] [--runs 15] [--json OUT]
+``--dttd N``: instead, N frames of scene_specs/dttd_synthetic.yaml are made once (clean colour
+depth and ToF depth exactly as the pipeline makes them) and only the transform is replayed on
+them, gather and forward alternating in one process; prints medians and the two paths'
+agreement (valid masks; values within 0.5 mm).
+
+    LP_NUM_THREADS=1 python scripts/bench_sensor.py [--sensor NAME] [--runs 15] [--json OUT] [--dttd 6]
 """
 
 from __future__ import annotations
@@ -51,17 +58,21 @@ def main(argv=None) -> int:
     ap.add_argument("--check", action="store_true", help="only check that the compiled kernels give the same "
                     "bytes as the numpy formulations (ToF with three parameter sets, depth view, colour noise, mm) and "
                     "the transform's block rasteriser the per-triangle one")
+    ap.add_argument("--dttd", type=int, default=0, help="replay the transform on N DTTD frames (gather vs forward)")
     a = ap.parse_args(argv)
     if a.check:
         return check(a.sensor)
     cv2.setNumThreads(1)
+    if a.dttd:
+        return replay(a.sensor, a.dttd, a.runs, a.json)
     sensor = create_sensor(a.sensor)
     renderer = create_renderer("raster")
     cam = colour_camera(1280)
     scene, _, _, _ = edge_target(cam, sensor.T_colour_depth, 1.0, 3.0)
     clean = clean_frame(scene, renderer)
     tr = sensor.transform_for(cam, renderer.gl_context())
-    times = {"render_depth_view": [], "tof_noise": [], "transform": [], "rgb": [], "simulate_total": []}
+    times = {"render_depth_view": [], "tof_noise": [], "transform": [], "transform_forward": [], "rgb": [],
+             "simulate_total": []}
     for i in range(a.runs + 2):
         rng = np.random.default_rng(i)
         t0 = time.perf_counter()
@@ -69,14 +80,16 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         tof = simulate_tof(sensor.geometry, view.Z, view.normals, view.ir, sensor.tof, rng)
         t2 = time.perf_counter()
-        zc = tr(tof.depth_m)
+        zc = tr(tof.depth_m, clean.depth)
         t3 = time.perf_counter()
+        tr(tof.depth_m)
+        t3b = time.perf_counter()
         apply_rgb(scene, clean.rgb, sensor.rgb, rng)
         t4 = time.perf_counter()
         sense(sensor, scene, clean, renderer, rng, rng)
         t5 = time.perf_counter()
         if i >= 2:   # warm-up: shader compilation, caches
-            for k, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+            for k, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t3b - t3, t4 - t3b, t5 - t4)):
                 times[k].append(dt * 1e3)
     res = {"sensor": a.sensor, "cpu": cpu_model(), "date": time.strftime("%Y-%m-%d"), "runs": a.runs,
            "gl_renderer": getattr(renderer, "device", "?"), "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS"),
@@ -89,6 +102,56 @@ def main(argv=None) -> int:
         with open(a.json, "w") as f:
             json.dump(res, f, indent=1)
     renderer.close()
+    return 0
+
+
+def replay(sensor_name: str, n: int, runs: int, json_out) -> int:
+    """The transform alone on ``n`` DTTD frames: gather and forward alternating, medians over all."""
+    from synth.pipeline import FrameProducer
+    from synth.render.base import render_views
+    from synth.sampling.rng import frame_rng
+    from synth.scene import Pass
+    from synth.spec.load import load_spec, with_overrides
+    spec = load_spec(os.path.join(os.path.dirname(__file__), "..", "scene_specs", "dttd_synthetic.yaml"))
+    spec = with_overrides(spec, "dttd_synthetic", sensor=sensor_name)
+    fp = FrameProducer(spec, "dttd_synthetic")
+    sensor = fp.sensor
+    frames = []
+    for k in range(n):
+        s, f = k // 2, 7 * (k % 2)
+        scene = fp.sampler.frame(s, f)
+        out = fp.renderer.render(scene, fp.distorter.source, passes=frozenset({Pass.RGB}))
+        view = sensor.depth_view(render_views(fp.renderer, scene, sensor.views(scene))["depth_camera"])
+        frames.append((sensor.noisy_depth(view, frame_rng(spec.dataset.seed, s, f, "sensor")).depth_m,
+                       fp.distorter.nearest(out.depth)))
+    tr = sensor.transform_for(fp.sampler.camera, fp.gl_context)
+    gat, fwd, agree = [], [], []
+    for r in range(runs + 1):
+        for depth, clean in frames:
+            t0 = time.perf_counter()
+            a = tr(depth, clean)
+            t1 = time.perf_counter()
+            b = tr(depth)
+            t2 = time.perf_counter()
+            if r:
+                gat.append((t1 - t0) * 1e3)
+                fwd.append((t2 - t1) * 1e3)
+            else:
+                both = (a > 0) & (b > 0)
+                agree.append(((a > 0) == (b > 0)).mean())
+                agree.append(float((np.abs(a - b)[both] < 5e-4).mean()))
+    fp.close()
+    res = {"sensor": sensor_name, "cpu": cpu_model(), "date": time.strftime("%Y-%m-%d"), "frames": n, "runs": runs,
+           "median_ms": {"transform_gather": round(float(np.median(gat)), 2),
+                         "transform_forward": round(float(np.median(fwd)), 2)},
+           "min_ms": {"transform_gather": round(float(np.min(gat)), 2),
+                      "transform_forward": round(float(np.min(fwd)), 2)},
+           "mask_agreement_min": round(float(min(agree[0::2])), 6),
+           "values_within_0.5mm_min": round(float(min(agree[1::2])), 6)}
+    print(json.dumps(res, indent=1))
+    if json_out:
+        with open(json_out, "w") as f:
+            json.dump(res, f, indent=1)
     return 0
 
 

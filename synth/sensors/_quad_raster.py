@@ -143,6 +143,38 @@ def _quad(ua, va, za, ub, vb, zb_, uc, vc, zc, ud, vd, zd, zb):
                     zb[row, xi] = z
 
 
+@njit(cache=True, inline="always")
+def _block(i, j, U, V, Z, valid, zb, quads):
+    """Block (i, j) (corners a b / c d = (i, j) (i, j+1) / (i+1, j) (i+1, j+1)) into the z-buffer:
+    abc + bdc when all four corners are valid, the triangle of the three valid ones when one is
+    not, nothing otherwise."""
+    a = valid[i, j]
+    b = valid[i, j + 1]
+    c = valid[i + 1, j]
+    d = valid[i + 1, j + 1]
+    n = int(a) + int(b) + int(c) + int(d)
+    if n < 3:
+        return
+    ua, va, za = U[i, j], V[i, j], Z[i, j]
+    ub, vb, zb_ = U[i, j + 1], V[i, j + 1], Z[i, j + 1]
+    uc, vc, zc = U[i + 1, j], V[i + 1, j], Z[i + 1, j]
+    ud, vd, zd = U[i + 1, j + 1], V[i + 1, j + 1], Z[i + 1, j + 1]
+    if n == 4:
+        if quads:
+            _quad(ua, va, za, ub, vb, zb_, uc, vc, zc, ud, vd, zd, zb)
+        else:
+            _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
+            _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
+    elif not d:
+        _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
+    elif not a:
+        _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
+    elif not b:
+        _tri(ua, va, za, ud, vd, zd, uc, vc, zc, zb)
+    else:
+        _tri(ua, va, za, ub, vb, zb_, ud, vd, zd, zb)
+
+
 @njit(cache=True)
 def raster_blocks(U, V, Z, valid, H, W, quads=True):
     """(h, w) fixed-point colour coordinates U, V (int32, 1/256 px) and Z of every depth pixel,
@@ -152,32 +184,48 @@ def raster_blocks(U, V, Z, valid, H, W, quads=True):
     h, w = U.shape
     for i in range(h - 1):
         for j in range(w - 1):
-            a = valid[i, j]
-            b = valid[i, j + 1]
-            c = valid[i + 1, j]
-            d = valid[i + 1, j + 1]
-            n = int(a) + int(b) + int(c) + int(d)
-            if n < 3:
-                continue
-            ua, va, za = U[i, j], V[i, j], Z[i, j]
-            ub, vb, zb_ = U[i, j + 1], V[i, j + 1], Z[i, j + 1]
-            uc, vc, zc = U[i + 1, j], V[i + 1, j], Z[i + 1, j]
-            ud, vd, zd = U[i + 1, j + 1], V[i + 1, j + 1], Z[i + 1, j + 1]
-            if n == 4:
-                if quads:
-                    _quad(ua, va, za, ub, vb, zb_, uc, vc, zc, ud, vd, zd, zb)
-                else:
-                    _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
-                    _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
-            elif not d:
-                _tri(ua, va, za, ub, vb, zb_, uc, vc, zc, zb)
-            elif not a:
-                _tri(ub, vb, zb_, ud, vd, zd, uc, vc, zc, zb)
-            elif not b:
-                _tri(ua, va, za, ud, vd, zd, uc, vc, zc, zb)
-            else:
-                _tri(ua, va, za, ub, vb, zb_, ud, vd, zd, zb)
+            _block(i, j, U, V, Z, valid, zb, quads)
     return zb
+
+
+@njit(cache=True)
+def raster_listed(U, V, Z, valid, blocks, n, zb):
+    """:func:`raster_blocks` for the first ``n`` blocks of ``blocks`` (flat block indices
+    i * (w - 1) + j) only, into the z-buffer ``zb``."""
+    w1 = U.shape[1] - 1
+    for k in range(n):
+        _block(blocks[k] // w1, blocks[k] % w1, U, V, Z, valid, zb, True)
+
+
+@njit(cache=True, inline="always")
+def _project(z, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorted, H, W, margin):
+    """One depth pixel (Z ``z``, rotated ray ``r0, r1, r2``) -> (U, V fixed point, colour Z, valid)."""
+    Zc = z * r2 + t[2]
+    if not (z > 0 and Zc > 1e-3):
+        return np.int32(0), np.int32(0), Zc, False
+    x = (z * r0 + t[0]) / Zc
+    y = (z * r1 + t[1]) / Zc
+    if distorted:
+        lh, lw = lut.shape[0], lut.shape[1]
+        mx = x * lfx + lcx
+        my = y * lfy + lcy
+        x0 = int(np.floor(mx))
+        y0 = int(np.floor(my))
+        if x0 < 0 or y0 < 0 or x0 + 1 >= lw or y0 + 1 >= lh:
+            return np.int32(0), np.int32(0), Zc, False
+        ax = mx - x0
+        ay = my - y0
+        u = ((1 - ax) * (1 - ay) * lut[y0, x0, 0] + ax * (1 - ay) * lut[y0, x0 + 1, 0]
+             + (1 - ax) * ay * lut[y0 + 1, x0, 0] + ax * ay * lut[y0 + 1, x0 + 1, 0])
+        v = ((1 - ax) * (1 - ay) * lut[y0, x0, 1] + ax * (1 - ay) * lut[y0, x0 + 1, 1]
+             + (1 - ax) * ay * lut[y0 + 1, x0, 1] + ax * ay * lut[y0 + 1, x0 + 1, 1])
+    else:
+        u = fx * x + cx
+        v = fy * y + cy
+    if u > -margin and u < W - 1 + margin and v > -margin and v < H - 1 + margin:
+        # OpenGL's fixed-point vertex snapping
+        return np.int32(np.round(u * SUBPIXEL)), np.int32(np.round(v * SUBPIXEL)), Zc, True
+    return np.int32(0), np.int32(0), Zc, False
 
 
 @njit(cache=True, fastmath=True)
@@ -196,34 +244,9 @@ def project_depth(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy,
     V = np.zeros((h, w), np.int32)
     Z = np.empty((h, w), np.float32)
     valid = np.zeros((h, w), np.bool_)
-    lh, lw = lut.shape[0], lut.shape[1]
     for i in range(h):
         for j in range(w):
-            z = depth[i, j]
-            Zc = z * r2[i, j] + t[2]
-            Z[i, j] = Zc
-            if not (z > 0 and Zc > 1e-3):
-                continue
-            x = (z * r0[i, j] + t[0]) / Zc
-            y = (z * r1[i, j] + t[1]) / Zc
-            if distorted:
-                mx = x * lfx + lcx
-                my = y * lfy + lcy
-                x0 = int(np.floor(mx))
-                y0 = int(np.floor(my))
-                if x0 < 0 or y0 < 0 or x0 + 1 >= lw or y0 + 1 >= lh:
-                    continue
-                ax = mx - x0
-                ay = my - y0
-                u = ((1 - ax) * (1 - ay) * lut[y0, x0, 0] + ax * (1 - ay) * lut[y0, x0 + 1, 0]
-                     + (1 - ax) * ay * lut[y0 + 1, x0, 0] + ax * ay * lut[y0 + 1, x0 + 1, 0])
-                v = ((1 - ax) * (1 - ay) * lut[y0, x0, 1] + ax * (1 - ay) * lut[y0, x0 + 1, 1]
-                     + (1 - ax) * ay * lut[y0 + 1, x0, 1] + ax * ay * lut[y0 + 1, x0 + 1, 1])
-            else:
-                u = fx * x + cx
-                v = fy * y + cy
-            if u > -margin and u < W - 1 + margin and v > -margin and v < H - 1 + margin:
-                U[i, j] = np.int32(np.round(u * SUBPIXEL))   # OpenGL's fixed-point vertex snapping
-                V[i, j] = np.int32(np.round(v * SUBPIXEL))
-                valid[i, j] = True
+            U[i, j], V[i, j], Z[i, j], valid[i, j] = _project(depth[i, j], r0[i, j], r1[i, j], r2[i, j], t, lut,
+                                                              lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorted, H, W,
+                                                              margin)
     return U, V, Z, valid

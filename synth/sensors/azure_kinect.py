@@ -162,10 +162,10 @@ class AzureKinect:
 
     @property
     def uses_clean_depth(self) -> bool:
-        """The clean colour-camera depth is read only by the colour motion blur along the camera's
-        path; the delivered depth is the depth camera's, transformed (the pipeline skips resampling
-        the clean depth when this is False)."""
-        return bool(self.rgb.enabled and self.rgb.motion_blur_shutter > 0)
+        """The clean colour-camera depth is read by the depth -> colour transform (its gather path
+        looks up, per colour pixel, where the colour camera's surface lies in the depth image) and
+        by the colour motion blur; the delivered depth is still the depth camera's, transformed."""
+        return True
 
     # --- geometry ----------------------------------------------------------------------------
     @property
@@ -184,7 +184,8 @@ class AzureKinect:
         from synth.sensors.transform import DepthToColour
         key = (colour, id(gl_context))
         if key not in self._transforms:
-            self._transforms[key] = DepthToColour(self.geometry.rays, self.R, self.t, colour, ctx=gl_context)
+            self._transforms[key] = DepthToColour(self.geometry.rays, self.R, self.t, colour, ctx=gl_context,
+                                                  depth_camera=self.depth_camera)
         return self._transforms[key]
 
     # --- the three steps ---------------------------------------------------------------------
@@ -276,13 +277,17 @@ class AzureKinect:
     def noisy_depth(self, view: DepthView, rng_depth: np.random.Generator):
         return simulate_tof(self.geometry, view.Z, view.normals, view.ir, self.tof, rng_depth)
 
-    def to_colour(self, depth_m: np.ndarray, colour: CameraModel, gl_context=None) -> np.ndarray:
-        return self.transform_for(colour, gl_context)(depth_m)
+    def to_colour(self, depth_m: np.ndarray, colour: CameraModel, gl_context=None,
+                  clean_depth: np.ndarray | None = None) -> np.ndarray:
+        """``clean_depth``: the frame's clean colour-camera depth (``CleanFrame.depth``): with it the
+        transform gathers smooth blocks instead of rasterising them (same result, faster); without
+        it every block is rasterised."""
+        return self.transform_for(colour, gl_context)(depth_m, clean_depth)
 
     def process(self, scene: FrameScene, clean: CleanFrame, view: DepthView, rng_depth, rng_rgb,
                 rgb: bool = True, gl_context=None) -> SensorOutput:
         tof = self.noisy_depth(view, rng_depth)
-        zc = self.to_colour(tof.depth_m, scene.camera, gl_context)
+        zc = self.to_colour(tof.depth_m, scene.camera, gl_context, clean.depth)
         depth_mm = depth_to_mm(zc)
         out_rgb, rgb_extra = apply_rgb(scene, clean.rgb, self.rgb, rng_rgb, clean.depth) if rgb else (clean.rgb, {})
         extra = {"model": self.name, "depth_mode": self.mode, "exposure_ms": MODES[self.mode]["exposure_ms"],

@@ -9,8 +9,23 @@ more invalid corners are dropped; a quad with exactly one invalid corner keeps t
 its three valid corners. There is no discontinuity test, so across valid edges triangles
 stretch, exactly like the SDK.
 
-The default path rasterises in compiled code (`_quad_raster`, numba): fixed-point (1/256 px)
-exact-integer edge functions with the same tie rule as the GPU, ~15 ms per 1280x720 frame on
+With the frame's clean colour-camera depth (``CleanFrame.depth``: the colour render's, already
+distorted into the colour image - what :meth:`AzureKinect.process` passes) the default path is a
+hybrid with the same result (:mod:`_gather`, numba): every colour pixel looks up where its own
+surface point lies in the depth image (its undistorted ray precomputed in the depth frame, the
+depth lens applied in compiled code) and interpolates the SDK's triangle there (abc or bdc,
+barycentric in depth-pixel space, to first order moved to where the colour ray meets the
+measured surface), kept when it agrees with the clean point within ``tol_abs + tol_rel * Z``
+(else the colour camera's surface is hidden from the depth camera). Blocks with an invalid
+corner, across a depth step (max - min of the corners > ``smooth_rel`` x min) or within
+``see_through_px`` of an invalid pixel on the side the colour camera looks past it are
+rasterised as below and composited by the z-buffer rule. On rendered DTTD frames it matches the
+forward transform on >= 99.97 % of the valid masks and within 0.5 mm on >= 99.94 % of the pixels
+valid in both (tests/test_sensor_transform_gather.py). ``force_forward`` (or no clean depth, or no
+depth camera model) rasterises every block: the reference.
+
+The forward path rasterises in compiled code (`_quad_raster`, numba): fixed-point (1/256 px)
+exact-integer edge functions with the same tie rule as the GPU, ~15-19 ms per 1280x720 frame on
 one core. The reference path (``force_gl``, or when numba is missing) is one OpenGL draw
 (moderngl; the raster backend's context when there is one, else a private headless context;
 either is set up on the first draw, so the compiled path creates no GL objects) of a triangle
@@ -85,23 +100,38 @@ def _own_context():
 
 
 try:  # compiled rasterisation: ~10x faster than llvmpipe's triangle set-up for ~700k tiny triangles
+    from synth.sensors import _gather
     from synth.sensors import _quad_raster as _compiled
 except ImportError:  # pragma: no cover - numba is a pinned dependency
-    _compiled = None
+    _compiled = _gather = None
 
 
 class DepthToColour:
     """Transforms depth images of one depth camera into one colour camera (both fixed)."""
 
     force_gl = False      # True: always the OpenGL path (kept as the reference implementation)
+    force_forward = False  # True: rasterise every block even when the clean colour depth is given
+    smooth_rel = np.float32(0.03)  # a block is gathered when max - min of its corners' depth <= this x min
+    tol_abs = 0.015       # a gathered value needs the measured depth-camera Z within
+    tol_rel = 0.01        # tol_abs + tol_rel x Z (m) of the clean point's
+    see_through_px = 8    # blocks this close (depth px) to an invalid pixel, on the side the colour camera looks
+                          # past it, are rasterised: they can show through an invalid surface the colour camera sees
 
     def __init__(self, rays: np.ndarray, R_colour_depth: np.ndarray, t_colour_depth: np.ndarray,
-                 colour: CameraModel, ctx=None, zfar: float = 30.0):
-        """``rays``: (H, W, 3) float32 depth-camera rays (x, y, 1) with Z = 1 (undistorted)."""
+                 colour: CameraModel, ctx=None, zfar: float = 30.0, depth_camera: CameraModel | None = None):
+        """``rays``: (H, W, 3) float32 depth-camera rays (x, y, 1) with Z = 1 (undistorted);
+        ``depth_camera``: the model whose pixel centres those rays are (needed by the gather path:
+        without it every block is rasterised)."""
         self.h, self.w = rays.shape[:2]
         self.colour = colour
         self.zfar = zfar
-        R = np.asarray(R_colour_depth, np.float64)
+        if depth_camera is not None and (depth_camera.height, depth_camera.width) != (self.h, self.w):
+            raise ValueError(f"depth camera {depth_camera.width}x{depth_camera.height} does not match the rays "
+                             f"{self.w}x{self.h}")
+        self.depth_camera = depth_camera
+        self._g = None           # the gather path's per-colour-pixel constants and scratch (first use)
+        self.last = {}           # the last gather call's block and pixel counts
+        self.R = R = np.asarray(R_colour_depth, np.float64)
         self.t = np.asarray(t_colour_depth, np.float64).astype(np.float32)
         rr = rays.reshape(-1, 3).astype(np.float64) @ R.T
         self.rr = [np.ascontiguousarray(rr[:, i].reshape(self.h, self.w), np.float32) for i in range(3)]
@@ -194,9 +224,14 @@ class DepthToColour:
                     out.append(np.stack([x[m] for x in tri], -1))
         return np.concatenate(out) if len(out) > 1 else out[0]
 
-    def __call__(self, depth_m: np.ndarray) -> np.ndarray:
-        """Depth-camera Z (metres, 0 = invalid) -> colour-camera Z (metres, 0 = no depth)."""
+    def __call__(self, depth_m: np.ndarray, clean_depth: np.ndarray | None = None) -> np.ndarray:
+        """Depth-camera Z (metres, 0 = invalid) -> colour-camera Z (metres, 0 = no depth).
+        ``clean_depth``: the frame's clean colour-camera Z (the colour render's, distorted into the
+        colour image; 0 = nothing): with it (and the depth camera model) smooth blocks are gathered;
+        without it every block is rasterised."""
         if _compiled is not None and not self.force_gl:
+            if clean_depth is not None and self.depth_camera is not None and not self.force_forward:
+                return self._gathered(depth_m, clean_depth)
             return self._compiled(depth_m)
         verts, valid = self.vertices(depth_m)
         tris = self.triangles(valid)
@@ -206,14 +241,66 @@ class DepthToColour:
         """The same transformation as the OpenGL draw, rasterised by compiled code (numba)."""
         c = self.colour
         z = np.ascontiguousarray(depth_m, np.float32)
-        if self.lut is None:
-            lut, lfx, lfy, lcx, lcy = np.zeros((2, 2, 2), np.float32), 1.0, 1.0, 0.0, 0.0
-        else:
-            lut, lfx, lfy, lcx, lcy = self.lut.map, self.lut.fx, self.lut.fy, self.lut.cx, self.lut.cy
+        lut, lfx, lfy, lcx, lcy = self._lut_args()
         U, V, Z, valid = _compiled.project_depth(z, self.rr[0], self.rr[1], self.rr[2], self.t, lut, lfx, lfy,
                                                  lcx, lcy, c.fx, c.fy, c.cx, c.cy, self.lut is not None,
                                                  c.height, c.width, 3.0)
         return _compiled.raster_blocks(U, V, Z, valid, c.height, c.width)
+
+    def _lut_args(self):
+        if self.lut is None:
+            return np.zeros((2, 2, 2), np.float32), 1.0, 1.0, 0.0, 0.0
+        return self.lut.map, self.lut.fx, self.lut.fy, self.lut.cx, self.lut.cy
+
+    def _gather_setup(self):
+        """Per colour pixel, everything that does not depend on depth: its undistorted ray rotated
+        into the depth frame (a colour-frame point Z * ray is Z * q - s there); the depth lens;
+        per-frame scratch."""
+        from synth.sensors.camera import undistorted_grid
+        c, dc = self.colour, self.depth_camera
+        x, y = undistorted_grid(c)
+        Rt = self.R.T.astype(np.float32)
+        q = tuple(np.ascontiguousarray(Rt[k, 0] * x + Rt[k, 1] * y + Rt[k, 2], np.float32) for k in range(3))
+        # d(depth position)/d(colour Z) along each colour ray, x colour Z^2 (about constant along the
+        # ray): central difference of the exact projection at 1 m
+        s_ = self.R.T @ self.t.astype(np.float64)
+        pos = []
+        for zc in (1.0 - 1e-3, 1.0 + 1e-3):
+            P = [zc * q[k].astype(np.float64) - s_[k] for k in range(3)]
+            xd, yd = dc.distort_normalized(P[0] / P[2], P[1] / P[2])
+            pos.append((dc.fx * xd, dc.fy * yd))
+        j = [(pos[1][k] - pos[0][k]) / 2e-3 for k in range(2)]
+        jscale = max(float(np.abs(j[0]).max()), float(np.abs(j[1]).max()), 1e-6) / 32000   # int16 fixed point
+        j = tuple(np.rint(x / jscale).astype(np.int16) for x in j)
+        dist = np.zeros(8)
+        dist[:len(dc.distortion)] = dc.distortion
+        consts = np.concatenate([self.R.T @ self.t.astype(np.float64), dist, [dc.fx, dc.fy, dc.cx, dc.cy],
+                                 [self.tol_abs, self.tol_rel, self.h, self.w, jscale]]).astype(np.float32)
+        h, w = self.h, self.w
+        f32 = np.float32
+        scratch = (np.empty((h, w), f32), np.empty((h, w), f32), np.empty((h, w), f32),   # Z, D, G
+                   np.empty((h, w), np.int32), np.empty((h - 1, w - 1), np.int8),       # near, flags
+                   np.zeros((h, w), np.int32), np.zeros((h, w), np.int32), np.zeros((h, w), np.bool_),  # U, V, valid
+                   np.empty((h - 1) * (w - 1), np.int32), np.empty((3, c.width), f32))  # blocks, row
+        self._g = (q + j, consts, scratch)
+
+    def _gathered(self, depth_m: np.ndarray, clean_depth: np.ndarray) -> np.ndarray:
+        """The hybrid path (:mod:`synth.sensors._gather`): smooth blocks gathered per colour pixel
+        from the clean colour depth, every other block rasterised; nearest wins."""
+        c = self.colour
+        if clean_depth.shape != (c.height, c.width):
+            raise ValueError(f"clean depth {clean_depth.shape} is not the colour image's {(c.height, c.width)}")
+        if self._g is None:
+            self._gather_setup()
+        q, consts, (Z, D, G, near, flags, U, V, valid, blocks, row) = self._g
+        z = np.ascontiguousarray(depth_m, np.float32)
+        zb = np.zeros((c.height, c.width), np.float32)
+        nb = _gather.prepare(z, self.rr[0], self.rr[1], self.rr[2], self.t, *self._lut_args(), c.fx, c.fy, c.cx,
+                             c.cy, self.lut is not None, c.height, c.width, 3.0, self.smooth_rel,
+                             self.see_through_px, self.t[0] < 0, Z, D, G, near, flags, U, V, valid, blocks, zb)
+        _gather.gather(np.ascontiguousarray(clean_depth, np.float32), *q, consts, G.reshape(-1), zb, row)
+        self.last = {"rasterised_blocks": int(nb)}
+        return zb
 
     def _draw(self, verts, tris) -> np.ndarray:
         import moderngl
