@@ -36,9 +36,9 @@ BIG = 1e4   # depth and Z of an invalid depth pixel in the gather's table: any w
 
 @njit(cache=True, fastmath=True, error_model="numpy")
 def prepare(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorted, H, W, margin, smooth_rel,
-            see_px, see_right, Z, D, G, near, flags, U, V, valid, blocks, zb):
-    """Per frame: colour-camera Z of every depth pixel into ``Z``; the gather's tables ``D``, ``G``
-    (measured depth-camera Z, colour-camera Z; BIG where invalid); ``near``: per pixel, the
+            see_px, see_right, D, G, near, flags, U, V, valid, blocks, zb):
+    """Per frame: the tables ``D``, ``G`` (measured depth-camera Z and colour-camera Z of every depth
+    pixel, BIG where invalid); ``near``: per pixel, the
     distance along its row to the nearest invalid pixel on the see-through side (to the right
     with ``see_right``, else to the left); block flags into ``flags`` ((h-1, w-1) int8; 0: fewer
     than three valid corners, 1: smooth - four valid corners whose depth max - min <=
@@ -54,12 +54,10 @@ def prepare(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, disto
     big = np.float32(BIG)
     for i in range(h):
         for j in range(w):
-            Z[i, j] = depth[i, j] * r2[i, j] + t2
-        for j in range(w):
             z = depth[i, j]
-            D[i, j] = z if (z > zero) & (Z[i, j] > zmin) else big
+            D[i, j] = z if (z > zero) & (z * r2[i, j] + t2 > zmin) else big
         for j in range(w):
-            G[i, j] = Z[i, j] if D[i, j] < big else big
+            G[i, j] = depth[i, j] * r2[i, j] + t2 if D[i, j] < big else big
         for j in range(w):
             valid[i, j] = False
     lim = np.float32(BIG / 2)
@@ -101,7 +99,7 @@ def prepare(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, disto
                                                             margin)
     w1 = w - 1
     for k in range(nb):
-        _block(blocks[k] // w1, blocks[k] % w1, U, V, Z, valid, zb, True)
+        _block(blocks[k] // w1, blocks[k] % w1, U, V, G, valid, zb, True)   # G = Z at valid corners
     return nb
 
 

@@ -278,7 +278,7 @@ class DepthToColour:
                                  [self.tol_abs, self.tol_rel, self.h, self.w, jscale]]).astype(np.float32)
         h, w = self.h, self.w
         f32 = np.float32
-        scratch = (np.empty((h, w), f32), np.empty((h, w), f32), np.empty((h, w), f32),   # Z, D, G
+        scratch = (np.empty((h, w), f32), np.empty((h, w), f32),   # D, G
                    np.empty((h, w), np.int32), np.empty((h - 1, w - 1), np.int8),       # near, flags
                    np.zeros((h, w), np.int32), np.zeros((h, w), np.int32), np.zeros((h, w), np.bool_),  # U, V, valid
                    np.empty((h - 1) * (w - 1), np.int32), np.empty((3, c.width), f32))  # blocks, row
@@ -292,12 +292,12 @@ class DepthToColour:
             raise ValueError(f"clean depth {clean_depth.shape} is not the colour image's {(c.height, c.width)}")
         if self._g is None:
             self._gather_setup()
-        q, consts, (Z, D, G, near, flags, U, V, valid, blocks, row) = self._g
+        q, consts, (D, G, near, flags, U, V, valid, blocks, row) = self._g
         z = np.ascontiguousarray(depth_m, np.float32)
         zb = np.zeros((c.height, c.width), np.float32)
         nb = _gather.prepare(z, self.rr[0], self.rr[1], self.rr[2], self.t, *self._lut_args(), c.fx, c.fy, c.cx,
                              c.cy, self.lut is not None, c.height, c.width, 3.0, self.smooth_rel,
-                             self.see_through_px, self.t[0] < 0, Z, D, G, near, flags, U, V, valid, blocks, zb)
+                             self.see_through_px, self.t[0] < 0, D, G, near, flags, U, V, valid, blocks, zb)
         _gather.gather(np.ascontiguousarray(clean_depth, np.float32), *q, consts, G.reshape(-1), zb, row)
         self.last = {"rasterised_blocks": int(nb)}
         return zb
