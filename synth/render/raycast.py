@@ -17,9 +17,13 @@ for any lens, however distorted. A second pass shades each pixel's nearest trian
 instance id, its interpolated vertex normal (unit, turned to face the camera, as the OpenGL
 programs do) and its 850 nm reflectivity: the material's ``reflectivity_ir``, else the view's
 curve (:class:`synth.scene.IRCurve`) of the texture's visible albedo - hue, value scale, sRGB
-squared, channel mean, exactly the OpenGL programs' statements - sampled bilinearly in the mip
-level of the pixel's footprint (OpenGL's LINEAR_MIPMAP_NEAREST; the level from the analytic
-texel footprint of the pixel's ray step on the surface, not from 2x2 finite differences).
+squared, channel mean, the OpenGL programs' statements - at the texel of the mip level of the
+pixel's footprint (the level as OpenGL picks it, from the analytic texel footprint of the pixel's
+ray step on the surface instead of 2x2 finite differences; the nearest texel of that level, as
+NEAREST_MIPMAP_NEAREST, where the OpenGL programs filter bilinearly: the 850 nm signal of a texel
+of 0.7-1.4 pixels needs no filtering, and it saves a sixth of the pass). Without a hue shift the
+albedo comes from a linear-light pyramid (mean of the squared sRGB channels, box-filtered level to
+level), so a level's texel is the mean linear albedo of its footprint.
 
 Written by hand because no library renders per-ray views of textured triangle meshes in process
 (Open3D's ray casting has no textures, and is a 10x slower dependency to start): on 640x576
@@ -281,50 +285,26 @@ def shade(tri, x, y, step, E, NRM, FLAT, UV, GRAD, NG, item, it_tex, it_repeat, 
                     off = levels[tx, lev, 0]
                     w = levels[tx, lev, 1]
                     h = levels[tx, lev, 2]
-                    rep = it_repeat[k]
-                    su = u * w - 0.5
-                    sv = v * h - 0.5
-                    if rep:                                     # wrap into [0, w) once (no integer modulo)
+                    # the texel the ray's point falls in (OpenGL's NEAREST_MIPMAP_NEAREST: at a level
+                    # whose texels are 0.7-1.4 pixel footprints, the 850 nm signal needs no filtering)
+                    su = u * w
+                    sv = v * h
+                    if it_repeat[k]:                            # wrap into [0, w) (no integer modulo)
                         su -= np.floor(su * ilevels[tx, lev, 0]) * w
                         sv -= np.floor(sv * ilevels[tx, lev, 1]) * h
-                    fc = np.floor(su)
-                    fr = np.floor(sv)
-                    ax_ = su - fc
-                    ay_ = sv - fr
-                    c0 = int(fc)
-                    r0 = int(fr)
-                    if rep:
-                        c0 = min(c0, w - 1)
-                        r0 = min(r0, h - 1)
-                        c1 = c0 + 1 if c0 + 1 < w else 0
-                        r1 = r0 + 1 if r0 + 1 < h else 0
-                    else:
-                        c1 = min(max(c0 + 1, 0), w - 1)
-                        r1 = min(max(r0 + 1, 0), h - 1)
-                        c0 = min(max(c0, 0), w - 1)
-                        r0 = min(max(r0, 0), h - 1)
-                    w00 = (1 - ax_) * (1 - ay_)
-                    w01 = ax_ * (1 - ay_)
-                    w10 = (1 - ax_) * ay_
-                    w11 = ax_ * ay_
+                    c0 = min(max(int(su), 0), w - 1)
+                    r0 = min(max(int(sv), 0), h - 1)
                     q00 = off + r0 * w + c0
-                    q01 = off + r0 * w + c1
-                    q10 = off + r1 * w + c0
-                    q11 = off + r1 * w + c1
                     vs = it_vs[k]
                     if it_hue[k, 0, 0] == 1.0 and it_hue[k, 1, 1] == 1.0 and it_hue[k, 2, 2] == 1.0:
-                        # no hue shift: the linear-light albedo map, filtered in linear light
-                        m = (w00 * albbuf[q00] + w01 * albbuf[q01] + w10 * albbuf[q10] + w11 * albbuf[q11]) * (
-                            1.0 / 65535.0)
+                        # no hue shift: the linear-light albedo map (its levels box-filtered in linear light)
+                        m = albbuf[q00] * (1.0 / 65535.0)
                         acc = min(m * vs * vs, 1.0)
                     else:
-                        q00, q01, q10, q11 = 3 * q00, 3 * q01, 3 * q10, 3 * q11
-                        cr = (w00 * rgbbuf[q00] + w01 * rgbbuf[q01] + w10 * rgbbuf[q10] + w11 * rgbbuf[q11]) * (
-                            1.0 / 255.0)
-                        cg = (w00 * rgbbuf[q00 + 1] + w01 * rgbbuf[q01 + 1] + w10 * rgbbuf[q10 + 1]
-                              + w11 * rgbbuf[q11 + 1]) * (1.0 / 255.0)
-                        cb = (w00 * rgbbuf[q00 + 2] + w01 * rgbbuf[q01 + 2] + w10 * rgbbuf[q10 + 2]
-                              + w11 * rgbbuf[q11 + 2]) * (1.0 / 255.0)
+                        q00 *= 3
+                        cr = rgbbuf[q00] * (1.0 / 255.0)
+                        cg = rgbbuf[q00 + 1] * (1.0 / 255.0)
+                        cb = rgbbuf[q00 + 2] * (1.0 / 255.0)
                         acc = _albedo(cr, cg, cb, it_hue, k, vs)
                 else:
                     acc = _albedo(it_col[k, 0], it_col[k, 1], it_col[k, 2], it_hue, k, it_vs[k])
