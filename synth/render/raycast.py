@@ -221,29 +221,73 @@ def _albedo(cr, cg, cb, hue, k, vs):
 @njit(cache=True, nogil=True)
 def shade(tri, x, y, step, E, NRM, FLAT, UV, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_ir,
           it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
-    """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module)."""
+    """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module).
+    A triangle's constants are set up when the pixel's triangle changes (runs along a row share
+    one): with sum(E) = A x + B y + C, Z = det / sum(E), and every interpolated quantity (normal,
+    texture coordinates) is (its linear numerator in the ray) / sum(E)."""
     H, W = tri.shape
     floor_, ceil_, gamma = curve[0], curve[1], curve[2]
+    cur = -1
+    A = B = C = det = two_a = 0.0
+    flat = False
+    k = tx = 0
+    nxa = nxb = nxc = nya = nyb = nyc = nza = nzb = nzc = 0.0
+    ua = ub = uc = va = vb = vc = 0.0
+    g00 = g01 = g02 = g10 = g11 = g12 = gnx = gny = 0.0
+    refl0 = vs = 0.0
+    rep = plain = False
+    top = 0
     for i in range(H):
         for j in range(W):
             t = tri[i, j]
             if t < 0:                                  # the outputs come zeroed
                 continue
+            if t != cur:
+                cur = t
+                e = E[t]
+                A, B, C = e[0] + e[3] + e[6], e[1] + e[4] + e[7], e[2] + e[5] + e[8]
+                det, two_a = e[9], e[10]
+                flat = FLAT[t]
+                if flat:                               # one normal (already unit): a plane, a box face
+                    nxc, nyc, nzc = NRM[t, 0, 0], NRM[t, 0, 1], NRM[t, 0, 2]
+                else:                                  # sum_i E_i n_i, linear in the ray
+                    nxa = e[0] * NRM[t, 0, 0] + e[3] * NRM[t, 1, 0] + e[6] * NRM[t, 2, 0]
+                    nxb = e[1] * NRM[t, 0, 0] + e[4] * NRM[t, 1, 0] + e[7] * NRM[t, 2, 0]
+                    nxc = e[2] * NRM[t, 0, 0] + e[5] * NRM[t, 1, 0] + e[8] * NRM[t, 2, 0]
+                    nya = e[0] * NRM[t, 0, 1] + e[3] * NRM[t, 1, 1] + e[6] * NRM[t, 2, 1]
+                    nyb = e[1] * NRM[t, 0, 1] + e[4] * NRM[t, 1, 1] + e[7] * NRM[t, 2, 1]
+                    nyc = e[2] * NRM[t, 0, 1] + e[5] * NRM[t, 1, 1] + e[8] * NRM[t, 2, 1]
+                    nza = e[0] * NRM[t, 0, 2] + e[3] * NRM[t, 1, 2] + e[6] * NRM[t, 2, 2]
+                    nzb = e[1] * NRM[t, 0, 2] + e[4] * NRM[t, 1, 2] + e[7] * NRM[t, 2, 2]
+                    nzc = e[2] * NRM[t, 0, 2] + e[5] * NRM[t, 1, 2] + e[8] * NRM[t, 2, 2]
+                k = item[t]
+                refl0 = it_ir[k]
+                tx = it_tex[k]
+                vs = it_vs[k]
+                plain = it_hue[k, 0, 0] == 1.0 and it_hue[k, 1, 1] == 1.0 and it_hue[k, 2, 2] == 1.0
+                if refl0 < 0.0 and tx >= 0:
+                    ua = e[0] * UV[t, 0, 0] + e[3] * UV[t, 1, 0] + e[6] * UV[t, 2, 0]
+                    ub = e[1] * UV[t, 0, 0] + e[4] * UV[t, 1, 0] + e[7] * UV[t, 2, 0]
+                    uc = e[2] * UV[t, 0, 0] + e[5] * UV[t, 1, 0] + e[8] * UV[t, 2, 0]
+                    va = e[0] * UV[t, 0, 1] + e[3] * UV[t, 1, 1] + e[6] * UV[t, 2, 1]
+                    vb = e[1] * UV[t, 0, 1] + e[4] * UV[t, 1, 1] + e[7] * UV[t, 2, 1]
+                    vc = e[2] * UV[t, 0, 1] + e[5] * UV[t, 1, 1] + e[8] * UV[t, 2, 1]
+                    g00, g01, g02 = GRAD[t, 0, 0], GRAD[t, 0, 1], GRAD[t, 0, 2]
+                    g10, g11, g12 = GRAD[t, 1, 0], GRAD[t, 1, 1], GRAD[t, 1, 2]
+                    gnx, gny = NG[t, 0], NG[t, 1]
+                    rep = it_repeat[k]
+                    top = nlev[tx] - 1
             xx = x[i, j]
             yy = y[i, j]
-            e0 = E[t, 0] * xx + E[t, 1] * yy + E[t, 2]
-            e1 = E[t, 3] * xx + E[t, 4] * yy + E[t, 5]
-            e2 = E[t, 6] * xx + E[t, 7] * yy + E[t, 8]
-            inv = 1.0 / (e0 + e1 + e2)
-            z = E[t, 9] * inv
+            inv = 1.0 / (A * xx + B * yy + C)
+            z = det * inv
             Z[i, j] = np.float32(z)
-            l0, l1, l2 = e0 * inv, e1 * inv, e2 * inv
-            if FLAT[t]:                                # one normal (already unit): a plane, a box face
-                nx, ny, nz = NRM[t, 0, 0], NRM[t, 0, 1], NRM[t, 0, 2]
+            if flat:
+                nx, ny, nz = nxc, nyc, nzc
             else:
-                nx = l0 * NRM[t, 0, 0] + l1 * NRM[t, 1, 0] + l2 * NRM[t, 2, 0]
-                ny = l0 * NRM[t, 0, 1] + l1 * NRM[t, 1, 1] + l2 * NRM[t, 2, 1]
-                nz = l0 * NRM[t, 0, 2] + l1 * NRM[t, 1, 2] + l2 * NRM[t, 2, 2]
+                nx = nxa * xx + nxb * yy + nxc
+                ny = nya * xx + nyb * yy + nyc
+                nz = nza * xx + nzb * yy + nzc
                 nn = nx * nx + ny * ny + nz * nz
                 if nn > 0:
                     rn = 1.0 / np.sqrt(nn)
@@ -253,32 +297,30 @@ def shade(tri, x, y, step, E, NRM, FLAT, UV, GRAD, NG, item, it_tex, it_repeat, 
             N[i, j, 0] = np.float32(nx)
             N[i, j, 1] = np.float32(ny)
             N[i, j, 2] = np.float32(nz)
-            k = item[t]
             IDS[i, j] = it_id[k]
-            refl = it_ir[k]
+            refl = refl0
             if refl < 0.0:
-                tx = it_tex[k]
                 if tx >= 0:
-                    u = l0 * UV[t, 0, 0] + l1 * UV[t, 1, 0] + l2 * UV[t, 2, 0]
-                    v = l0 * UV[t, 0, 1] + l1 * UV[t, 1, 1] + l2 * UV[t, 2, 1]
-                    # footprint: the hit point's move for one ray step along x and along y, in texels
-                    gnx, gny, gnz = NG[t, 0], NG[t, 1], NG[t, 2]
-                    q = E[t, 10] * inv                 # 1 / (n . r) = 2 area / sum(E)
+                    u = (ua * xx + ub * yy + uc) * inv
+                    v = (va * xx + vb * yy + vc) * inv
+                    # footprint: the hit point moves by ps (e_x - r n_x q) for one ray step along x
+                    # (q = 1 / (n . r) = 2 area / sum(E)), likewise along y; in texels through GRAD
+                    q = two_a * inv
                     ps = z * step[i, j]
-                    # along x: (1 - x nx q, -y nx q, -nx q); along y: (-x ny q, 1 - y ny q, -ny q)
+                    gr0 = g00 * xx + g01 * yy + g02
+                    gr1 = g10 * xx + g11 * yy + g12
                     fx_ = gnx * q
                     fy_ = gny * q
-                    du = (GRAD[t, 0, 0] * (1.0 - xx * fx_) - GRAD[t, 0, 1] * yy * fx_ - GRAD[t, 0, 2] * fx_) * ps
-                    dv = (GRAD[t, 1, 0] * (1.0 - xx * fx_) - GRAD[t, 1, 1] * yy * fx_ - GRAD[t, 1, 2] * fx_) * ps
+                    du = g00 - gr0 * fx_
+                    dv = g10 - gr1 * fx_
                     rho2 = du * du + dv * dv
-                    du = (-GRAD[t, 0, 0] * xx * fy_ + GRAD[t, 0, 1] * (1.0 - yy * fy_) - GRAD[t, 0, 2] * fy_) * ps
-                    dv = (-GRAD[t, 1, 0] * xx * fy_ + GRAD[t, 1, 1] * (1.0 - yy * fy_) - GRAD[t, 1, 2] * fy_) * ps
-                    rho2 = max(rho2, du * du + dv * dv)
+                    du = g01 - gr0 * fy_
+                    dv = g11 - gr1 * fy_
+                    rho2 = max(rho2, du * du + dv * dv) * (ps * ps)
                     # OpenGL's nearest level ceil(lambda + 0.5) - 1 for lambda = log2(rho) > 0.5, else 0:
                     # the number of thresholds 2^(k + 0.5), k = 0, 1, ..., that rho exceeds
                     lev = 0
                     th2 = 2.0
-                    top = nlev[tx] - 1
                     while rho2 > th2 and lev < top:
                         lev += 1
                         th2 *= 4.0
@@ -289,25 +331,18 @@ def shade(tri, x, y, step, E, NRM, FLAT, UV, GRAD, NG, item, it_tex, it_repeat, 
                     # whose texels are 0.7-1.4 pixel footprints, the 850 nm signal needs no filtering)
                     su = u * w
                     sv = v * h
-                    if it_repeat[k]:                            # wrap into [0, w) (no integer modulo)
+                    if rep:                                     # wrap into [0, w) (no integer modulo)
                         su -= np.floor(su * ilevels[tx, lev, 0]) * w
                         sv -= np.floor(sv * ilevels[tx, lev, 1]) * h
-                    c0 = min(max(int(su), 0), w - 1)
-                    r0 = min(max(int(sv), 0), h - 1)
-                    q00 = off + r0 * w + c0
-                    vs = it_vs[k]
-                    if it_hue[k, 0, 0] == 1.0 and it_hue[k, 1, 1] == 1.0 and it_hue[k, 2, 2] == 1.0:
-                        # no hue shift: the linear-light albedo map (its levels box-filtered in linear light)
-                        m = albbuf[q00] * (1.0 / 65535.0)
-                        acc = min(m * vs * vs, 1.0)
+                    q00 = off + min(max(int(sv), 0), h - 1) * w + min(max(int(su), 0), w - 1)
+                    if plain:       # no hue shift: the linear-light albedo map (its levels box-filtered in linear light)
+                        acc = min(albbuf[q00] * (1.0 / 65535.0) * vs * vs, 1.0)
                     else:
                         q00 *= 3
-                        cr = rgbbuf[q00] * (1.0 / 255.0)
-                        cg = rgbbuf[q00 + 1] * (1.0 / 255.0)
-                        cb = rgbbuf[q00 + 2] * (1.0 / 255.0)
-                        acc = _albedo(cr, cg, cb, it_hue, k, vs)
+                        acc = _albedo(rgbbuf[q00] * (1.0 / 255.0), rgbbuf[q00 + 1] * (1.0 / 255.0),
+                                      rgbbuf[q00 + 2] * (1.0 / 255.0), it_hue, k, vs)
                 else:
-                    acc = _albedo(it_col[k, 0], it_col[k, 1], it_col[k, 2], it_hue, k, it_vs[k])
+                    acc = _albedo(it_col[k, 0], it_col[k, 1], it_col[k, 2], it_hue, k, vs)
                 refl = floor_ + (ceil_ - floor_) * (np.sqrt(acc) if gamma == 0.5 else acc ** gamma)
             IR[i, j] = np.float32(refl)
 
