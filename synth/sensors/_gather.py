@@ -38,9 +38,9 @@ BIG = 1e4   # depth and Z of an invalid depth pixel in the gather's table: any w
 def prepare(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorted, H, W, margin, smooth_rel,
             see_px, see_right, D, G, near, flags, U, V, valid, blocks, zb):
     """Per frame: the tables ``D``, ``G`` (measured depth-camera Z and colour-camera Z of every depth
-    pixel, BIG where invalid); ``near``: per pixel, the
-    distance along its row to the nearest invalid pixel on the see-through side (to the right
-    with ``see_right``, else to the left); block flags into ``flags`` ((h-1, w-1) int8; 0: fewer
+    pixel, BIG where invalid); ``near`` ((h, w) int8): 1 where an invalid pixel lies within
+    ``see_px`` along the row on the see-through side (to the right with ``see_right``, else to
+    the left), the pixel itself included; block flags into ``flags`` ((h-1, w-1) int8; 0: fewer
     than three valid corners, 1: smooth - four valid corners whose depth max - min <=
     ``smooth_rel`` x min, further than ``see_px`` from an invalid pixel -, 2: rasterised); the
     rasterised blocks drawn into ``zb`` ((H, W) float32 zeros), their corners projected exactly
@@ -58,19 +58,22 @@ def prepare(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, disto
             D[i, j] = z if (z > zero) & (z * r2[i, j] + t2 > zmin) else big
         for j in range(w):
             G[i, j] = depth[i, j] * r2[i, j] + t2 if D[i, j] < big else big
+    lim = np.float32(BIG / 2)
+    zero8 = np.int8(0)
+    for i in range(h):      # whether an invalid pixel lies within see_px on the see-through side (SIMD passes)
+        for j in range(w):
+            valid[i, j] = D[i, j] > lim            # scratch here: the invalid pixels
+        for j in range(w):
+            near[i, j] = np.int8(valid[i, j])
+        for k in range(1, see_px + 1):
+            if see_right:
+                for j in range(w - k):
+                    near[i, j] |= np.int8(valid[i, j + k])
+            else:
+                for j in range(k, w):
+                    near[i, j] |= np.int8(valid[i, j - k])
         for j in range(w):
             valid[i, j] = False
-    lim = np.float32(BIG / 2)
-    for i in range(h):      # distance (px) along the row to the nearest invalid pixel on the see-through side
-        n = np.int32(1 << 20)
-        if see_right:
-            for j in range(w - 1, -1, -1):
-                n = np.int32(0) if D[i, j] > lim else n + np.int32(1)
-                near[i, j] = n
-        else:
-            for j in range(w):
-                n = np.int32(0) if D[i, j] > lim else n + np.int32(1)
-                near[i, j] = n
     nb = 0
     for i in range(h - 1):
         for j in range(w - 1):
@@ -81,7 +84,7 @@ def prepare(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, disto
             n = np.int8(da < lim) + np.int8(db < lim) + np.int8(dc < lim) + np.int8(dd < lim)
             lo = min(min(da, db), min(dc, dd))
             hi = max(max(da, db), max(dc, dd))
-            far_ = min(near[i, j + see_right], near[i + 1, j + see_right]) > see_px
+            far_ = (near[i, j + see_right] | near[i + 1, j + see_right]) == zero8
             flags[i, j] = np.int8(0) if n < 3 else (np.int8(1) if (hi - lo <= smooth_rel * lo) & far_ else np.int8(2))
         for j in range(w - 1):
             if flags[i, j] == 2:
@@ -135,8 +138,8 @@ def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row):
     :func:`prepare` (BIG where invalid); ``row``: (3, W) float32 scratch. A gathered Z is kept
     where it (before and after the first-order step) is within tol_abs + tol_rel x Z of the clean
     point's colour-camera Z - the same test as on depth-camera Z to within the cameras' ~5 deg
-    relative tilt - and is nearer than what ``zb`` holds. Per colour row, three SIMD loops (each
-    storing one array: depth column, depth row, clean Z or -1 = none) and the scalar branch-free
+    relative tilt - and is nearer than what ``zb`` holds. Per colour row, two SIMD loops (each
+    storing one array: depth column and row interleaved, clean Z or -1 = none) and the scalar branch-free
     look-up (LLVM finds no profitable vector gathers on this CPU)."""
     H, W = clean.shape
     h, w = np.int64(c[17]), np.int64(c[18])
@@ -145,55 +148,49 @@ def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row):
     zero = np.float32(0)
     wm = np.float32(w - 1)
     hm = np.float32(h - 1)
-    PU, PV, ZC = row[0], row[1], row[2]
+    P = row[0:2].reshape(-1)     # depth column, row of each colour pixel (-1: outside)
+    ZC = row[2]
     uw = np.uint32(w)
     jscale = c[19]
     for v in range(H):
-        for u in range(W):
+        for u in range(W):        # one array stored (interleaved): it vectorises
             pu, pv, zd = _depth_xy(clean[v, u], q0[v, u], q1[v, u], q2[v, u], c)
-            PU[u] = pu if (pu >= zero) & (pu < wm) else -one
-        for u in range(W):
-            pu, pv, zd = _depth_xy(clean[v, u], q0[v, u], q1[v, u], q2[v, u], c)
-            PV[u] = pv if (pv >= zero) & (pv < hm) else -one
+            P[2 * u] = pu if (pu >= zero) & (pu < wm) else -one
+            P[2 * u + 1] = pv if (pv >= zero) & (pv < hm) else -one
         for u in range(W):
             zc = clean[v, u]
             zd = zc * q2[v, u] - c[2]
-            ok = (zc > zero) & (zd > np.float32(1e-3)) & (PU[u] >= zero) & (PV[u] >= zero)
+            ok = (zc > zero) & (zd > np.float32(1e-3)) & (P[2 * u] >= zero) & (P[2 * u + 1] >= zero)
             ZC[u] = zc if ok else -one      # no measured depth is within tolerance of -1
         for u in range(W):
             zc = ZC[u]
             if zc < zero:      # no clean point, or outside the depth image (long runs: predictable)
                 continue
-            pu = PU[u]
-            pv = PV[u]
+            pu = P[2 * u]
+            pv = P[2 * u + 1]
             j = np.uint32(pu)
             i = np.uint32(pv)
             fu = pu - np.float32(j)
             fv = pv - np.float32(i)
-            # the SDK's split along b-c: abc (corner a weighted e = 1 - fu - fv) where e >= 0, else bdc
-            # (corner d weighted -e); b and c weighted fu, fv (abc) or 1 - fv, 1 - fu (bdc). Arithmetic,
-            # not branches: the two cases alternate unpredictably
+            # the SDK's split along b-c: abc where fu + fv <= 1, else bdc; the triangle's Z is linear,
+            # g3 + gu au + gv av from its corner a (abc) or d (bdc), (au, av) = (fu, fv) or (fu - 1, fv - 1)
             e = one - fu - fv
             up = e < zero
             upf = np.float32(up)
             kb = i * uw + j + np.uint32(1)
             kc = kb + uw - np.uint32(1)
             k3 = kb - np.uint32(1) + np.uint32(up) * (uw + np.uint32(1))
-            w3 = abs(e)
-            wb = fu + upf * e
-            wc = fv + upf * e
             g3 = G[k3]
             gb = G[kb]
             gc = G[kc]
-            z0 = w3 * g3 + wb * gb + wc * gc
+            gu = g3 - gc if up else gb - g3
+            gv = g3 - gb if up else gc - g3
+            z0 = g3 + gu * (fu - upf) + gv * (fv - upf)
             # first order towards where the colour ray meets the measured surface: the measured point
             # at this position lies (z0 - zc) off the clean one, which moves its position along the
             # ray's epipolar curve by (z0 - zc) (ju, jv) / zc^2 (depth px); the triangle's gradient
             # carries the interpolated Z along (the SDK's forward draw takes it at that point)
-            gu = (g3 - gc) * upf + (gb - g3) * (one - upf)
-            gv = (g3 - gb) * upf + (gc - g3) * (one - upf)
-            sc = (z0 - zc) / (zc * zc)
-            z = z0 + sc * jscale * (gu * np.float32(ju[v, u]) + gv * np.float32(jv[v, u]))
+            z = z0 + (z0 - zc) / (zc * zc) * jscale * (gu * np.float32(ju[v, u]) + gv * np.float32(jv[v, u]))
             old = zb[v, u]
             tol = tol_abs + tol_rel * zc
             take = (abs(z0 - zc) <= tol) & (abs(z - zc) <= tol) & ((old == zero) | (z < old))

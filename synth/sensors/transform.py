@@ -279,7 +279,7 @@ class DepthToColour:
         h, w = self.h, self.w
         f32 = np.float32
         scratch = (np.empty((h, w), f32), np.empty((h, w), f32),   # D, G
-                   np.empty((h, w), np.int32), np.empty((h - 1, w - 1), np.int8),       # near, flags
+                   np.empty((h, w), np.int8), np.empty((h - 1, w - 1), np.int8),        # near, flags
                    np.zeros((h, w), np.int32), np.zeros((h, w), np.int32), np.zeros((h, w), np.bool_),  # U, V, valid
                    np.empty((h - 1) * (w - 1), np.int32), np.empty((3, c.width), f32))  # blocks, row
         self._g = (q + j, consts, scratch)
