@@ -59,12 +59,16 @@ def main(argv=None) -> int:
                     "bytes as the numpy formulations (ToF with three parameter sets, depth view, colour noise, mm) and "
                     "the transform's block rasteriser the per-triangle one")
     ap.add_argument("--dttd", type=int, default=0, help="replay the transform on N DTTD frames (gather vs forward)")
+    ap.add_argument("--steps", type=int, default=0, help="time every step of the pipeline's sensor stage on N "
+                    "frames of dttd_synthetic.yaml (the first 3 excluded), as FrameProducer.produce runs them")
     a = ap.parse_args(argv)
     if a.check:
         return check(a.sensor)
     cv2.setNumThreads(1)
     if a.dttd:
         return replay(a.sensor, a.dttd, a.runs, a.json)
+    if a.steps:
+        return steps(a.sensor, a.steps, a.json)
     sensor = create_sensor(a.sensor)
     renderer = create_renderer("raster")
     cam = colour_camera(1280)
@@ -102,6 +106,62 @@ def main(argv=None) -> int:
         with open(a.json, "w") as f:
             json.dump(res, f, indent=1)
     renderer.close()
+    return 0
+
+
+def steps(sensor_name: str, n: int, json_out) -> int:
+    """Median ms of each step of a frame with this sensor, in one process: the colour render and its
+    distortion (shared with the ideal sensor), then the sensor stage's own steps."""
+    from synth.pipeline import FrameProducer
+    from synth.render.base import render_views
+    from synth.sampling.rng import frame_rng
+    from synth.scene import Pass
+    from synth.sensors.base import depth_to_mm
+    from synth.spec.load import load_spec, with_overrides
+    try:
+        from render_farm.worker import keep_freed_memory
+        keep_freed_memory()                               # as a farm worker does
+    except ImportError:  # pragma: no cover
+        pass
+    spec = load_spec(os.path.join(os.path.dirname(__file__), "..", "scene_specs", "dttd_synthetic.yaml"))
+    spec = with_overrides(spec, "dttd_synthetic", sensor=sensor_name)
+    fp = FrameProducer(spec, "dttd_synthetic")
+    sensor, d = fp.sensor, fp.distorter
+    names = ("colour_render", "distortion", "depth_camera_view", "depth_view", "tof", "transform", "mm", "rgb")
+    times = {k: [] for k in names}
+    seed = spec.dataset.seed
+    for k in range(n):
+        s_, f = k // 10, k % 10
+        scene = fp.sampler.frame(s_, f)
+        t = [time.perf_counter()]
+        out = fp.renderer.render(scene, d.source, passes=frozenset({Pass.RGB}))
+        t.append(time.perf_counter())
+        rgb, clean_depth = d.colour(out.rgb), d.nearest(out.depth)
+        t.append(time.perf_counter())
+        rendered = render_views(fp.renderer, scene, sensor.views(scene))["depth_camera"]
+        t.append(time.perf_counter())
+        view = sensor.depth_view(rendered)
+        t.append(time.perf_counter())
+        tof = sensor.noisy_depth(view, frame_rng(seed, s_, f, "sensor"))
+        t.append(time.perf_counter())
+        zc = sensor.to_colour(tof.depth_m, scene.camera, fp.gl_context, clean_depth)
+        t.append(time.perf_counter())
+        depth_to_mm(zc)
+        t.append(time.perf_counter())
+        apply_rgb(scene, rgb, sensor.rgb, frame_rng(seed, s_, f, "rgb"), clean_depth)
+        t.append(time.perf_counter())
+        if k >= 3:
+            for name, a, b in zip(names, t, t[1:]):
+                times[name].append((b - a) * 1e3)
+    med = {k: round(float(np.median(v)), 2) for k, v in times.items()}
+    med["sensor_total"] = round(sum(med[k] for k in names[2:]), 2)
+    res = {"sensor": sensor_name, "cpu": cpu_model(), "date": time.strftime("%Y-%m-%d"), "frames": n,
+           "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS"), "median_ms": med}
+    print(json.dumps(res, indent=1))
+    if json_out:
+        with open(json_out, "w") as fh:
+            json.dump(res, fh, indent=1)
+    fp.close()
     return 0
 
 
