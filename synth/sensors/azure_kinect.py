@@ -88,7 +88,8 @@ class AzureKinectParams(ToFParams, RGBParams):
     fov_half_angle_deg: float = Field(60.0, gt=0, le=90)
     """WFOV: half angle of the circular mask (deg)"""
     render_scale: float = Field(1.0, gt=0, le=4)
-    """focal of the depth camera's pinhole render relative to the depth camera's (capped to 1600 px)"""
+    """focal of the depth camera's pinhole render relative to the depth camera's (capped to 1600 px; backends that
+    render the exact per-pixel rays, raster, do not use it)"""
     ir_floor: float = Field(DEFAULT_IR_CURVE.floor, ge=0, le=1)
     """850 nm reflectivity of a visibly black material: the curve ir_floor + (ir_ceiling - ir_floor) albedo^ir_gamma of
     the mean linear visible albedo, applied by the depth camera's IR pass to materials without reflectivity_ir (model
