@@ -149,13 +149,13 @@ def _box(P, t, znear, ext, table, H, W):
 
 
 @njit(cache=True, nogil=True)
-def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri):
+def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri, wnew):
     """Nearest triangle per pixel ray. ``P``: (T, 3, 3) camera-frame vertices; ``E``: (T, 11)
     edge-function coefficients (a_i, b_i, c_i for i = 0..2, then det, then twice the area);
     ``quad[t]``: triangles t = (v0, v1, v2) and t + 1 = (v0, v2, v3) are one planar convex quad (a
     surface), tested together: its four outer edges, then the diagonal picks the triangle.
     Writes 1/Z (``wbuf``, 0: nothing; 1/Z = sum(E) / det is linear in the ray, so the loop has no
-    division) and the triangle index (``tri``, -1: nothing)."""
+    division) and the triangle index (``tri``, -1: nothing). ``wnew``: (W,) scratch."""
     H, W = x.shape
     wnear, wfar = 1.0 / znear, 1.0 / zfar
     t = 0
@@ -186,23 +186,30 @@ def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri):
             d0, f0, g0 = a1, b1, c1
             d1, f1, g1 = a1, b1, c1
             da, db, dc = 0.0, 0.0, 1.0
+        ti = np.int32(t)
+        ui = np.int32(u)
+        n = k1 - k0 + 1
         for i in range(r0, r1 + 1):
-            xr = x[i]
-            yr = y[i]
-            wr = wbuf[i]
-            tr = tri[i]
-            for j in range(k0, k1 + 1):
+            xr = x[i, k0:k1 + 1]
+            yr = y[i, k0:k1 + 1]
+            wr = wbuf[i, k0:k1 + 1]
+            tr = tri[i, k0:k1 + 1]
+            # straight-line loops that store one array each, so that LLVM vectorises them
+            for j in range(n):                          # the new 1/Z, the old one where the ray misses
                 xx = xr[j]
                 yy = yr[j]
                 e0 = a0 * xx + b0 * yy + c0
                 e2 = a2 * xx + b2 * yy + c2
                 h0 = d0 * xx + f0 * yy + g0
                 h1 = d1 * xx + f1 * yy + g1
-                w = A * xx + B * yy + C                 # 1/Z of the hit
-                ok = (e0 >= 0.0) & (e2 >= 0.0) & (h0 >= 0.0) & (h1 >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
-                diag = da * xx + db * yy + dc
-                wr[j] = w if ok else wr[j]              # NaN rays fail every test
-                tr[j] = (t if diag >= 0.0 else u) if ok else tr[j]
+                w = A * xx + B * yy + C                 # 1/Z of the hit; NaN rays fail every test
+                ok = (min(min(e0, e2), min(h0, h1)) >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
+                wnew[j] = w if ok else wr[j]
+            for j in range(n):                          # the triangle of the pair where it is nearer
+                tid = ti if da * xr[j] + db * yr[j] + dc >= 0.0 else ui
+                tr[j] = tid if wnew[j] != wr[j] else tr[j]
+            for j in range(n):
+                wr[j] = wnew[j]
         t = u + 1
 
 
@@ -497,7 +504,8 @@ class RayCaster:
         length = np.linalg.norm(NRM[:, 0], axis=1)
         flat &= length > 0
         NRM[flat] /= length[flat, None, None]
-        raycast(P, E, np.concatenate(quad), g.x, g.y, g.ext, g.table, float(znear), float(zfar), wbuf, tri)
+        raycast(P, E, np.concatenate(quad), g.x, g.y, g.ext, g.table, float(znear), float(zfar), wbuf, tri,
+                np.empty(W))
         k = len(items)
         it_tex = np.array([i[0] for i in items], np.int64)
         it_rep = np.array([i[1] for i in items], np.bool_)
