@@ -175,6 +175,12 @@ def _egl_context(device: str):
     return moderngl.create_context(standalone=True, backend="egl")
 
 
+def _cached(store: dict, key, load):
+    if key not in store:
+        store[key] = load(key)
+    return store[key]
+
+
 class RasterRenderer:
     """Single-pass MRT rasteriser. One instance per worker process."""
 
@@ -238,9 +244,7 @@ class RasterRenderer:
 
     def _mesh_data(self, path: Path):
         """A model's arrays, loaded once for both the OpenGL upload and the per-ray renderer."""
-        if path not in self._loaded:
-            self._loaded[path] = load_mesh(path)
-        return self._loaded[path]
+        return _cached(self._loaded, path, load_mesh)
 
     def _surface_texture(self, path: Path):
         if path not in self._textures:
@@ -249,9 +253,7 @@ class RasterRenderer:
 
     def _image(self, path: Path):
         """A surface texture's pixels, decoded once for both the OpenGL upload and the per-ray renderer."""
-        if path not in self._images:
-            self._images[path] = load_texture(path)
-        return self._images[path]
+        return _cached(self._images, path, load_texture)
 
     def _env(self, path: Path):
         if path not in self._envs:

@@ -226,12 +226,13 @@ def _albedo(cr, cg, cb, hue, k, vs):
 
 
 @njit(cache=True, nogil=True)
-def shade(tri, x, y, step, E, NRM, FLAT, UV, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_ir,
+def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_ir,
           it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
     """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module).
     A triangle's constants are set up when the pixel's triangle changes (runs along a row share
     one): with sum(E) = A x + B y + C, Z = det / sum(E), and every interpolated quantity (normal,
-    texture coordinates) is (its linear numerator in the ray) / sum(E)."""
+    texture coordinates) is (its linear numerator in the ray) / sum(E): ``LIN`` (T, 5, 3) holds the
+    numerators' (x, y, 1) coefficients of n_x, n_y, n_z, u, v."""
     H, W = tri.shape
     floor_, ceil_, gamma = curve[0], curve[1], curve[2]
     cur = -1
@@ -258,27 +259,17 @@ def shade(tri, x, y, step, E, NRM, FLAT, UV, GRAD, NG, item, it_tex, it_repeat, 
                 if flat:                               # one normal (already unit): a plane, a box face
                     nxc, nyc, nzc = NRM[t, 0, 0], NRM[t, 0, 1], NRM[t, 0, 2]
                 else:                                  # sum_i E_i n_i, linear in the ray
-                    nxa = e[0] * NRM[t, 0, 0] + e[3] * NRM[t, 1, 0] + e[6] * NRM[t, 2, 0]
-                    nxb = e[1] * NRM[t, 0, 0] + e[4] * NRM[t, 1, 0] + e[7] * NRM[t, 2, 0]
-                    nxc = e[2] * NRM[t, 0, 0] + e[5] * NRM[t, 1, 0] + e[8] * NRM[t, 2, 0]
-                    nya = e[0] * NRM[t, 0, 1] + e[3] * NRM[t, 1, 1] + e[6] * NRM[t, 2, 1]
-                    nyb = e[1] * NRM[t, 0, 1] + e[4] * NRM[t, 1, 1] + e[7] * NRM[t, 2, 1]
-                    nyc = e[2] * NRM[t, 0, 1] + e[5] * NRM[t, 1, 1] + e[8] * NRM[t, 2, 1]
-                    nza = e[0] * NRM[t, 0, 2] + e[3] * NRM[t, 1, 2] + e[6] * NRM[t, 2, 2]
-                    nzb = e[1] * NRM[t, 0, 2] + e[4] * NRM[t, 1, 2] + e[7] * NRM[t, 2, 2]
-                    nzc = e[2] * NRM[t, 0, 2] + e[5] * NRM[t, 1, 2] + e[8] * NRM[t, 2, 2]
+                    nxa, nxb, nxc = LIN[t, 0, 0], LIN[t, 0, 1], LIN[t, 0, 2]
+                    nya, nyb, nyc = LIN[t, 1, 0], LIN[t, 1, 1], LIN[t, 1, 2]
+                    nza, nzb, nzc = LIN[t, 2, 0], LIN[t, 2, 1], LIN[t, 2, 2]
                 k = item[t]
                 refl0 = it_ir[k]
                 tx = it_tex[k]
                 vs = it_vs[k]
                 plain = it_hue[k, 0, 0] == 1.0 and it_hue[k, 1, 1] == 1.0 and it_hue[k, 2, 2] == 1.0
                 if refl0 < 0.0 and tx >= 0:
-                    ua = e[0] * UV[t, 0, 0] + e[3] * UV[t, 1, 0] + e[6] * UV[t, 2, 0]
-                    ub = e[1] * UV[t, 0, 0] + e[4] * UV[t, 1, 0] + e[7] * UV[t, 2, 0]
-                    uc = e[2] * UV[t, 0, 0] + e[5] * UV[t, 1, 0] + e[8] * UV[t, 2, 0]
-                    va = e[0] * UV[t, 0, 1] + e[3] * UV[t, 1, 1] + e[6] * UV[t, 2, 1]
-                    vb = e[1] * UV[t, 0, 1] + e[4] * UV[t, 1, 1] + e[7] * UV[t, 2, 1]
-                    vc = e[2] * UV[t, 0, 1] + e[5] * UV[t, 1, 1] + e[8] * UV[t, 2, 1]
+                    ua, ub, uc = LIN[t, 3, 0], LIN[t, 3, 1], LIN[t, 3, 2]
+                    va, vb, vc = LIN[t, 4, 0], LIN[t, 4, 1], LIN[t, 4, 2]
                     g00, g01, g02 = GRAD[t, 0, 0], GRAD[t, 0, 1], GRAD[t, 0, 2]
                     g10, g11, g12 = GRAD[t, 1, 0], GRAD[t, 1, 1], GRAD[t, 1, 2]
                     gnx, gny = NG[t, 0], NG[t, 1]
@@ -516,7 +507,10 @@ class RayCaster:
         it_id = np.array([i[6] for i in items], np.uint16)
         alb, rgb, table, itable, nlev = self._pack()
         curve = np.array([ir_curve.floor, ir_curve.ceiling, ir_curve.gamma], np.float64)
-        shade(tri, g.x, g.y, g.step, E, NRM, flat, UV, GRAD, NG, item, it_tex, it_rep, it_col, it_vs, it_hue, it_ir,
+        # the interpolants' numerators sum_i E_i(r) a_i: coefficients E^T a per triangle
+        Ec = E[:, :9].reshape(-1, 3, 3)                    # (T, vertex i, coefficient of x, y, 1)
+        LIN = np.ascontiguousarray(np.einsum("tic,tia->tac", Ec, np.concatenate([NRM, UV], 2)))
+        shade(tri, g.x, g.y, g.step, E, NRM, flat, LIN, GRAD, NG, item, it_tex, it_rep, it_col, it_vs, it_hue, it_ir,
               it_id, alb, rgb, table, itable, nlev, curve, Z, N, IR, IDS)
         return Z, IDS, N, IR
 
