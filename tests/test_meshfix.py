@@ -96,14 +96,18 @@ def bbox_rel_error(rep: dict) -> np.ndarray:
 # --------------------------------------------------------------- generated scans
 
 
+def repaired_scan(tmp_path_factory, name, make, seed, faces, points, **kw):
+    """A generated scan (``make``) in a fresh folder, repaired into its ``out`` folder: scan, out, report."""
+    folder = tmp_path_factory.mktemp(name)
+    scan = make(folder, np.random.default_rng(seed), **kw)
+    out = folder / "out"
+    return scan, out, repair(scan.path, out, "--target-faces", str(faces), "--texture-size", "512", "--points", str(points))
+
+
 @pytest.fixture(scope="module")
 def can_scan(tmp_path_factory):
     """Polycam-like can: mm, absolute texture paths, table, fragments, all defects."""
-    folder = tmp_path_factory.mktemp("can")
-    scan = make_can_scan(folder, np.random.default_rng(7), units="mm")
-    out = folder / "out"
-    rep = repair(scan.path, out, "--target-faces", "4000", "--texture-size", "512", "--points", "5000")
-    return scan, out, rep
+    return repaired_scan(tmp_path_factory, "can", make_can_scan, 7, 4000, 5000, units="mm")
 
 
 def test_can_scan_is_closed_manifold_and_textured(can_scan):
@@ -174,11 +178,7 @@ def test_can_deviation_cross_check(can_scan, tmp_path):
 @pytest.fixture(scope="module")
 def box_glb(tmp_path_factory):
     """Y-up GLB box, closed but for small holes; seams, duplicates, fins, bow-ties, fragments."""
-    folder = tmp_path_factory.mktemp("box")
-    scan = make_box_scan(folder, np.random.default_rng(3), fmt="glb")
-    out = folder / "out"
-    rep = repair(scan.path, out, "--target-faces", "3000", "--texture-size", "512", "--points", "2000")
-    return scan, out, rep
+    return repaired_scan(tmp_path_factory, "box", make_box_scan, 3, 3000, 2000, fmt="glb")
 
 
 def test_box_glb_y_up_to_z_up(box_glb):
