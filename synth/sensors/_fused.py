@@ -157,82 +157,123 @@ def tof_shadow(x, iz, baseline, tol, present, S, shadow):
     return n
 
 
-@njit(cache=True, nogil=True)
+_CHUNK = 2048      # pixels per block of tof_measure's loops (its scratch arrays stay in L1)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggle, sinw, have_wiggle, mp_bias, conc,
                 conc_k, big, big_k, have_big, have_mp, mp_invalid, cn, corr_norm, have_corr, pool, off, sign, n_px, amb, amp_noise, temporal,
                 expo_half, k_ref, k_mm, thr, have_thr, thr0, saturation, min_range, max_range, have_max, out, amp, counts):
     """Time of flight, last pass: measured amplitude (amplitude noise), temporal depth noise on
     the systematic error (offset, wiggling, multipath), the soft per-pixel validity threshold,
     saturation and range, quantisation to mm; ``counts``: present, low signal (outside the
-    shadow), saturated, range, multipath. Same float32 operations as the numpy formulation."""
-    H, W = S.shape
+    shadow), saturated, range, multipath. Same float32 operations as the numpy formulation.
+
+    Written for LLVM's loop vectoriser: C-contiguous arrays as 1-D views; every optional input is
+    a valid array of the frame's size (its flag says whether it is used), so each loop is
+    straight-line (flags select, nothing branches, counts are local sums); the work is split,
+    per block of ``_CHUNK`` pixels, into five loops that each store one array and read at most
+    eight (more would exceed LLVM's limit of eight run-time alias checks and leave it scalar)."""
+    n = S.size
+    s1 = S.reshape(n)
+    d1 = d.reshape(n)
+    do1 = d_out.reshape(n)
+    cr1 = cos_ray.reshape(n)
+    pr1 = present.reshape(n)
+    sh1 = shadow.reshape(n)
+    sw1 = sinw.reshape(n)
+    co1 = conc.reshape(n)
+    bg1 = big.reshape(n)
+    cn1 = cn.reshape(n)
+    th1 = thr.reshape(n)
+    o1 = out.reshape(n)
+    a1 = amp.reshape(n)
+    a_pool = pool[off + n_px:off + n_px + n]
+    t_pool = pool[off:off + n]
     eps = np.float32(1e-6)
-    k = 0
     milli = np.float32(1e-3)
     thousand = np.float32(1000.0)
-    for i in range(H):
-        for j in range(W):
-            s = S[i, j]
+    zero = np.float32(0.0)
+    onef = np.float32(1.0)
+    top = np.float32(65535.0)
+    cvs = np.empty(_CHUNK, np.float32)     # clipped concavity
+    ers = np.empty(_CHUNK, np.float32)     # depth error (mm)
+    bads = np.empty(_CHUNK, np.bool_)      # invalid (before the edge step)
+    c0 = 0
+    c1 = 0
+    c2 = 0
+    c3 = 0
+    c4 = 0
+    for b in range(0, n, _CHUNK):
+        m = min(_CHUNK, n - b)
+        e = b + m
+        sb = s1[b:e]
+        ab = a1[b:e]
+        apb = a_pool[b:e]
+        cob = co1[b:e]
+        bgb = bg1[b:e]
+        swb = sw1[b:e]
+        cnb = cn1[b:e]
+        tpb = t_pool[b:e]
+        thb = th1[b:e]
+        prb = pr1[b:e]
+        shb = sh1[b:e]
+        db = d1[b:e]
+        dob = do1[b:e]
+        crb = cr1[b:e]
+        ob = o1[b:e]
+        for j in range(m):                 # amplitude noise: the measured signal
+            s = sb[j]
             SB = np.sqrt(s + amb)
-            n1 = pool[off + n_px + k] * sign
-            Sm = s + (amp_noise * SB) * n1
-            amp[i, j] = Sm
-            if have_wiggle:
-                bias = bias0 + wiggle * sinw[i, j]
-            else:
-                bias = bias0
-            mpv = False
-            if have_mp:
-                cv = conc[i, j] * conc_k              # the concavity: box filters scaled, min, clip to [0, 1]
-                if have_big:
-                    cv = min(cv, big[i, j] * big_k)
-                cv = min(max(cv, np.float32(0.0)), np.float32(1.0))
-                bias = bias + mp_bias * cv
-                mpv = cv > mp_invalid
-            if temporal:
-                rel = SB / max(s, eps)
-                if expo_half:
-                    rel = np.sqrt(rel * k_ref)
-                sigma = k_mm * rel
-                if have_corr:
-                    nz = (sign * cn[i, j]) * corr_norm
-                else:
-                    nz = pool[off + k] * sign
-                err = bias + sigma * nz
-            else:
-                err = bias + np.float32(0.0)
-            dd = d_out[i, j]
-            zn = (dd + err * milli) * cos_ray[i, j]
-            if have_thr:
-                t = thr[i, j]
-            else:
-                t = thr0
+            ab[j] = s + (amp_noise * SB) * (apb[j] * sign)
+        for j in range(m):                 # the concavity: box filters scaled, min, clip to [0, 1]
+            cv = cob[j] * conc_k
+            cb = min(cv, bgb[j] * big_k)
+            cv = cb if have_big else cv
+            cvs[j] = min(max(cv, zero), onef)
+        for j in range(m):                 # systematic error + temporal noise (mm)
+            s = sb[j]
+            SB = np.sqrt(s + amb)
+            bw = bias0 + wiggle * swb[j]
+            bias = bw if have_wiggle else bias0
+            bm = bias + mp_bias * cvs[j]
+            bias = bm if have_mp else bias
+            rel = SB / max(s, eps)
+            rh = np.sqrt(rel * k_ref)
+            rel = rh if expo_half else rel
+            sigma = k_mm * rel
+            nzc = (sign * cnb[j]) * corr_norm
+            nzw = tpb[j] * sign
+            nz = nzc if have_corr else nzw
+            e2 = sigma * nz
+            ers[j] = bias + (e2 if temporal else zero)
+        for j in range(m):                 # validity and the reason counts
+            Sm = ab[j]
+            t = thb[j] if have_thr else thr0
             low = Sm < t
             sat = Sm > saturation
-            p = present[i, j]
-            dr = d[i, j]
-            rb = dr < min_range
-            if have_max:
-                rb = rb or dr > max_range
-            bad = (not p) or low or sat or rb or mpv
+            p = prb[j]
+            dr = db[j]
+            rb = (dr < min_range) | (have_max & (dr > max_range))
+            mpv = (cvs[j] > mp_invalid) & have_mp
+            bads[j] = (~p) | low | sat | rb | mpv
+            c0 += p
+            c1 += p & low & ~(have_shadow & shb[j])
+            c2 += p & sat
+            c3 += p & rb
+            c4 += p & mpv
+        for j in range(m):                 # depth along the ray, quantised to mm
+            zn = (dob[j] + ers[j] * milli) * crb[j]
             v = np.rint(zn * thousand)
-            if v < 0:
-                v = np.float32(0.0)
-            elif v > 65535:
-                v = np.float32(65535.0)
+            v = zero if v < zero else v
+            v = top if v > top else v
             v = v * milli
-            out[i, j] = np.float32(0.0) if bad else v
-            if p:
-                counts[0] += 1
-                if low and not (have_shadow and shadow[i, j]):
-                    counts[1] += 1
-                if sat:
-                    counts[2] += 1
-                if rb:
-                    counts[3] += 1
-                if mpv:
-                    counts[4] += 1
-            k += 1
+            ob[j] = zero if bads[j] else v
+    counts[0] += c0
+    counts[1] += c1
+    counts[2] += c2
+    counts[3] += c3
+    counts[4] += c4
 
 
 @njit(cache=True, nogil=True)
