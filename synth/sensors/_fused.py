@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+_CHUNK = 2048      # pixels per block of the ToF kernels' loops (their scratch arrays stay in L1)
+
 
 @njit(cache=True, nogil=True)
 def rgb_noise(rgb, lut, sig_lut, pool, off, sign, out):
@@ -92,36 +94,71 @@ def depth_view(depth, normals, ir_in, have_ir, idx_r, idx_c, xr, yr, rays, mask,
             Z[i, j] = z if mask[i, j] else np.float32(0.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def tof_signal(Z, normals, refl, mask, ray_norm, ux, uy, uz, sgeom, present, d, iz, S, nx, ny):
     """Time of flight, first pass (``synth.sensors.tof.simulate_tof``): presence, radial
     distance, 1/Z and the returned signal S = refl |cos i| / Z^2 x gain cos^2(ray) vignetting;
-    the normals' x and y as contiguous planes for the multipath filters."""
-    H, W = Z.shape
+    the normals' x and y as contiguous planes for the multipath filters. C-contiguous arrays;
+    per block of ``_CHUNK`` pixels one straight-line loop per output (vectorised, see
+    :func:`tof_measure`)."""
+    n = Z.size
+    z1 = Z.reshape(n)
+    n3 = normals.reshape(3 * n)
+    r1 = refl.reshape(n)
+    m1 = mask.reshape(n)
+    rn1 = ray_norm.reshape(n)
+    ux1 = ux.reshape(n)
+    uy1 = uy.reshape(n)
+    uz1 = uz.reshape(n)
+    sg1 = sgeom.reshape(n)
+    p1 = present.reshape(n)
+    d1 = d.reshape(n)
+    iz1 = iz.reshape(n)
+    S1 = S.reshape(n)
+    nx1 = nx.reshape(n)
+    ny1 = ny.reshape(n)
     eps = np.float32(1e-6)
     one = np.float32(1.0)
-    for i in range(H):
-        for j in range(W):
-            z = Z[i, j]
-            p = z > 0 and mask[i, j]
-            present[i, j] = p
-            d[i, j] = z * ray_norm[i, j]
-            a = normals[i, j, 0]
-            b = normals[i, j, 1]
-            c = normals[i, j, 2]
-            nx[i, j] = a
-            ny[i, j] = b
-            cosi = a * ux[i, j]
-            cosi = cosi + b * uy[i, j]
-            cosi = cosi + c * uz[i, j]
+    zero = np.float32(0.0)
+    for b in range(0, n, _CHUNK):
+        e = min(b + _CHUNK, n)
+        m = e - b
+        zb = z1[b:e]
+        nb = n3[3 * b:3 * e]
+        pb = p1[b:e]
+        izb = iz1[b:e]
+        mb = m1[b:e]
+        db = d1[b:e]
+        rnb = rn1[b:e]
+        nxb = nx1[b:e]
+        nyb = ny1[b:e]
+        Sb = S1[b:e]
+        rb = r1[b:e]
+        uxb = ux1[b:e]
+        uyb = uy1[b:e]
+        uzb = uz1[b:e]
+        sgb = sg1[b:e]
+        for j in range(m):
+            pb[j] = (zb[j] > 0) & mb[j]
+        for j in range(m):
+            db[j] = zb[j] * rnb[j]
+        for j in range(m):
+            v = one / max(zb[j], eps)
+            izb[j] = v * (one if pb[j] else zero)
+        for j in range(m):
+            nxb[j] = nb[3 * j]
+        for j in range(m):
+            nyb[j] = nb[3 * j + 1]
+        for j in range(m):
+            cosi = nb[3 * j] * uxb[j]
+            cosi = cosi + nb[3 * j + 1] * uyb[j]
+            cosi = cosi + nb[3 * j + 2] * uzb[j]
             cosi = abs(cosi)
-            v = one / max(z, eps)
-            v = v * (one if p else np.float32(0.0))
-            iz[i, j] = v
-            s = refl[i, j] * cosi
+            v = izb[j]
+            s = rb[j] * cosi
             s = s * v
             s = s * v
-            S[i, j] = s * sgeom[i, j]
+            Sb[j] = s * sgb[j]
 
 
 @njit(cache=True, nogil=True)
@@ -155,9 +192,6 @@ def tof_shadow(x, iz, baseline, tol, present, S, shadow):
                 if q > m:
                     m = q
     return n
-
-
-_CHUNK = 2048      # pixels per block of tof_measure's loops (its scratch arrays stay in L1)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -276,16 +310,19 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
     counts[4] += c4
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def tof_edge_mask(h2, v2, iz, thr, present, edge):
     """Edge pixels: max(|h2|, |v2|) > thr * 1/Z where there is a return (the second differences
-    of 1/Z from cv2.filter2D). Returns their count."""
-    H, W = iz.shape
-    n = 0
-    for i in range(H):
-        for j in range(W):
-            e = max(abs(h2[i, j]), abs(v2[i, j])) > thr * iz[i, j] and present[i, j]
-            edge[i, j] = e
-            if e:
-                n += 1
-    return n
+    of 1/Z from cv2.filter2D). Returns their count. C-contiguous arrays (one vectorised loop)."""
+    n = iz.size
+    h1 = h2.reshape(n)
+    v1 = v2.reshape(n)
+    i1 = iz.reshape(n)
+    p1 = present.reshape(n)
+    e1 = edge.reshape(n)
+    c = 0
+    for k in range(n):
+        e = (max(abs(h1[k]), abs(v1[k])) > thr * i1[k]) & p1[k]
+        e1[k] = e
+        c += e
+    return c

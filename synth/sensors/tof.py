@@ -380,6 +380,15 @@ def _concavity(nx, ny, present, edge, n_edge, p: ToFParams):
     return conc, np.float32(-k / np.sqrt(2.0)), big, np.float32(-K / np.sqrt(2.0)), p.multipath_scale_ratio > 1
 
 
+def _contiguous(geom: DepthGeometry, name: str) -> np.ndarray:
+    """``geom.<name>`` as a C-contiguous array (cached: a cropped geometry's planes are views)."""
+    key = name + "_c"
+    a = geom.cache.get(key)
+    if a is None:
+        a = geom.cache[key] = np.ascontiguousarray(getattr(geom, name))
+    return a
+
+
 def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: np.ndarray, p: ToFParams,
                         rng: np.random.Generator) -> ToFResult:
     """:func:`simulate_tof_numpy` with its per-pixel passes in three compiled kernels (signal,
@@ -387,16 +396,16 @@ def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray,
     H, W = Z.shape
     Z = np.ascontiguousarray(Z, np.float32)
     ux, uy, uz, sgeom = _constants(geom, p)
-    mask = geom.cache.get("mask_c")
-    if mask is None or mask.shape != Z.shape:
-        mask = geom.cache["mask_c"] = np.ascontiguousarray(geom.mask)
+    mask = _contiguous(geom, "mask")            # the kernels read C-contiguous arrays as 1-D views
+    ray_norm = _contiguous(geom, "ray_norm")
+    cos_ray = _contiguous(geom, "cos_ray")
     present = np.empty((H, W), bool)
     d = np.empty((H, W), np.float32)
     iz = np.empty((H, W), np.float32)
     S = np.empty((H, W), np.float32)
     nx = np.empty((H, W), np.float32)
     ny = np.empty((H, W), np.float32)
-    _fused.tof_signal(Z, np.asarray(normals, np.float32), np.asarray(refl, np.float32), mask, geom.ray_norm,
+    _fused.tof_signal(Z, np.ascontiguousarray(normals, np.float32), np.ascontiguousarray(refl, np.float32), mask, ray_norm,
                       ux, uy, uz, sgeom, present, d, iz, S, nx, ny)
     shadow = None
     n_shadow = 0
@@ -434,7 +443,7 @@ def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray,
     amp = np.empty((H, W), np.float32)
     counts = np.zeros(5, np.int64)
     f32 = np.float32
-    _fused.tof_measure(S, d, np.ascontiguousarray(d_out, np.float32), geom.cos_ray, present,
+    _fused.tof_measure(S, d, np.ascontiguousarray(d_out, np.float32), cos_ray, present,
                        shadow if shadow is not None else present, shadow is not None, f32(p.bias_mm),
                        f32(p.wiggle_mm), sinw, have_wiggle, f32(p.multipath_bias_mm), conc, conc_k, big, big_k, have_big, have_mp,
                        f32(p.multipath_invalid), cn, f32(norm), have_corr, pool, off, sign, n, f32(p.ambient),
