@@ -311,18 +311,73 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def tof_edge_mask(h2, v2, iz, thr, present, edge):
-    """Edge pixels: max(|h2|, |v2|) > thr * 1/Z where there is a return (the second differences
-    of 1/Z from cv2.filter2D). Returns their count. C-contiguous arrays (one vectorised loop)."""
-    n = iz.size
-    h1 = h2.reshape(n)
-    v1 = v2.reshape(n)
-    i1 = iz.reshape(n)
-    p1 = present.reshape(n)
-    e1 = edge.reshape(n)
+def tof_edge_mask(iz, thr, present, edge):
+    """Edge pixels: max(|h2|, |v2|) > thr * 1/Z where there is a return; h2, v2: the horizontal
+    and vertical second differences of 1/Z, computed here as ``cv2.filter2D`` with [1, -2, 1] and
+    BORDER_REPLICATE computes them: ``(left + -2 centre) + right`` gives cv2's bits (checked on DTTD
+    frames and random arrays over six decades; ``scripts/bench_sensor.py --check`` compares the whole
+    ToF output with the numpy formulation, which calls cv2). Returns their count. C-contiguous
+    arrays; one vectorised loop per row."""
+    H, W = iz.shape
+    m2 = np.float32(-2.0)
     c = 0
-    for k in range(n):
-        e = (max(abs(h1[k]), abs(v1[k])) > thr * i1[k]) & p1[k]
-        e1[k] = e
+    for i in range(H):
+        r = iz[i]
+        u = iz[max(i - 1, 0)]
+        dn = iz[min(i + 1, H - 1)]
+        pr = present[i]
+        er = edge[i]
+        if W == 1:
+            h = (r[0] + m2 * r[0]) + r[0]
+            v = (u[0] + m2 * r[0]) + dn[0]
+            e = (max(abs(h), abs(v)) > thr * r[0]) & pr[0]
+            er[0] = e
+            c += e
+            continue
+        h = (r[0] + m2 * r[0]) + r[1]
+        v = (u[0] + m2 * r[0]) + dn[0]
+        e = (max(abs(h), abs(v)) > thr * r[0]) & pr[0]
+        er[0] = e
+        c += e
+        for j in range(1, W - 1):
+            h = (r[j - 1] + m2 * r[j]) + r[j + 1]
+            v = (u[j] + m2 * r[j]) + dn[j]
+            e = (max(abs(h), abs(v)) > thr * r[j]) & pr[j]
+            er[j] = e
+            c += e
+        j = W - 1
+        h = (r[j - 1] + m2 * r[j]) + r[j]
+        v = (u[j] + m2 * r[j]) + dn[j]
+        e = (max(abs(h), abs(v)) > thr * r[j]) & pr[j]
+        er[j] = e
         c += e
     return c
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def tof_divergence(nx, ny, ok, div):
+    """The divergence of the normals for the multipath measure (``synth.sensors.tof._concavity``)
+    times ``ok`` (uint8 0/1): what ``cv2.filter2D`` with [-0.5, 0, 0.5] along x on nx plus along y
+    on ny (BORDER_REPLICATE), then ``*= ok`` computes, with cv2's bits (its sum is
+    ``(0 + -0.5 left) + 0.5 right``; checked on DTTD frames and random arrays with signed zeros and
+    subnormals - with non-finite normals only NaN payloads may differ; ``scripts/bench_sensor.py
+    --check`` compares the whole ToF output with the numpy formulation, which calls cv2).
+    C-contiguous arrays; one vectorised loop per row."""
+    H, W = nx.shape
+    h = np.float32(0.5)
+    m = np.float32(-0.5)
+    z = np.float32(0.0)
+    for i in range(H):
+        xr = nx[i]
+        yu = ny[max(i - 1, 0)]
+        yd = ny[min(i + 1, H - 1)]
+        okr = ok[i]
+        dr = div[i]
+        if W == 1:
+            dr[0] = (((z + m * xr[0]) + h * xr[0]) + ((z + m * yu[0]) + h * yd[0])) * np.float32(okr[0])
+            continue
+        dr[0] = (((z + m * xr[0]) + h * xr[1]) + ((z + m * yu[0]) + h * yd[0])) * np.float32(okr[0])
+        for j in range(1, W - 1):
+            dr[j] = (((z + m * xr[j - 1]) + h * xr[j + 1]) + ((z + m * yu[j]) + h * yd[j])) * np.float32(okr[j])
+        j = W - 1
+        dr[j] = (((z + m * xr[j - 1]) + h * xr[j]) + ((z + m * yu[j]) + h * yd[j])) * np.float32(okr[j])

@@ -352,25 +352,28 @@ def _edges(Z, d, iz, S, present, p: ToFParams, rng):
     """Mixed pixels at depth discontinuities (1/Z is affine on planes: its 2nd difference flags
     edges): the edge mask, its count, the invalidated flat indices and (phase_mix) the new d."""
     H, W = Z.shape
-    h2 = cv2.filter2D(iz, -1, _K2H, borderType=cv2.BORDER_REPLICATE)
-    v2 = cv2.filter2D(iz, -1, _K2V, borderType=cv2.BORDER_REPLICATE)
-    edge = np.empty((H, W), bool)
-    n_edge = _fused.tof_edge_mask(h2, v2, iz, np.float32(p.edge_rel_threshold), present, edge)
+    edge = np.empty((H, W), bool)           # the second differences (filter2D's bits) inside the kernel
+    n_edge = _fused.tof_edge_mask(iz, np.float32(p.edge_rel_threshold), present, edge)
     e = np.flatnonzero(edge) if n_edge else np.zeros(0, np.intp)
     edge_invalid, d_out = _mix_edge_pixels(e, Z, d, S, p, rng) if n_edge else (None, d)
     return edge, n_edge, edge_invalid, d_out
 
 
-def _concavity(nx, ny, present, edge, n_edge, p: ToFParams):
+def _concavity(nx, ny, present, edge, n_edge, p: ToFParams, fused: bool = False):
     """Multipath in concave corners: converging normals (negative divergence), box-filtered over
     the window and, for strong inter-reflection, over ``multipath_scale_ratio`` x the window:
-    the two box filters and their scales; the measurement kernel takes the min and clips."""
-    div = cv2.filter2D(nx, -1, _KDX, borderType=cv2.BORDER_REPLICATE)
-    div += cv2.filter2D(ny, -1, _KDY, borderType=cv2.BORDER_REPLICATE)
+    the two box filters and their scales; the measurement kernel takes the min and clips. ``fused``: the
+    divergence from the compiled kernel (the same bits as the cv2 calls, which are the reference)."""
     ok = cv2.erode(present.view(np.uint8), np.ones((3, 3), np.uint8))
     if edge is not None and n_edge:
         ok &= ~cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)) & 1
-    div *= ok
+    if fused and _fused is not None:        # the same bits in one compiled pass
+        div = np.empty(nx.shape, np.float32)
+        _fused.tof_divergence(nx, ny, ok, div)
+    else:
+        div = cv2.filter2D(nx, -1, _KDX, borderType=cv2.BORDER_REPLICATE)
+        div += cv2.filter2D(ny, -1, _KDY, borderType=cv2.BORDER_REPLICATE)
+        div *= ok
     k = int(p.multipath_window)
     conc = cv2.boxFilter(div, -1, (k, k), normalize=True, borderType=cv2.BORDER_REPLICATE)
     big, K = conc, k
@@ -423,7 +426,7 @@ def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray,
     have_wiggle = bool(p.wiggle_mm)
     sinw = np.sin(np.float32(2 * np.pi / p.wiggle_period_m) * d) if have_wiggle else d
     have_mp = bool(p.multipath and p.multipath_window > 1)
-    conc, conc_k, big, big_k, have_big = (_concavity(nx, ny, present, edge, n_edge, p) if have_mp
+    conc, conc_k, big, big_k, have_big = (_concavity(nx, ny, present, edge, n_edge, p, fused=True) if have_mp
                                           else (d, np.float32(1), d, np.float32(1), False))
     n = H * W
     pool, off, sign = pool_draw(rng, 3 * n)
