@@ -202,6 +202,7 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
     the systematic error (offset, wiggling, multipath), the soft per-pixel validity threshold,
     saturation and range, quantisation to mm; ``counts``: present, low signal (outside the
     shadow), saturated, range, multipath. Same float32 operations as the numpy formulation.
+    ``thr`` (with ``have_thr``): the per-pixel log-normal factor of the threshold median ``thr0``.
 
     Written for LLVM's loop vectoriser: C-contiguous arrays as 1-D views; every optional input is
     a valid array of the frame's size (its flag says whether it is used), so each loop is
@@ -283,7 +284,7 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
             ers[j] = bias + (e2 if temporal else zero)
         for j in range(m):                 # validity and the reason counts
             Sm = ab[j]
-            t = thb[j] if have_thr else thr0
+            t = (thb[j] * thr0) if have_thr else thr0      # thr: the log-normal factor of the median thr0
             low = Sm < t
             sat = Sm > saturation
             p = prb[j]

@@ -424,7 +424,11 @@ def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray,
     edge, n_edge, edge_invalid, d_out = (_edges(Z, d, iz, S, present, p, rng) if p.edge_filter
                                          else (None, 0, None, d))
     have_wiggle = bool(p.wiggle_mm)
-    sinw = np.sin(np.float32(2 * np.pi / p.wiggle_period_m) * d) if have_wiggle else d
+    if have_wiggle:
+        sinw = np.multiply(d, np.float32(2 * np.pi / p.wiggle_period_m), out=np.empty((H, W), np.float32))
+        np.sin(sinw, out=sinw)
+    else:
+        sinw = d
     have_mp = bool(p.multipath and p.multipath_window > 1)
     conc, conc_k, big, big_k, have_big = (_concavity(nx, ny, present, edge, n_edge, p, fused=True) if have_mp
                                           else (d, np.float32(1), d, np.float32(1), False))
@@ -438,8 +442,9 @@ def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray,
         cn, norm = d, np.float32(1.0)
     have_thr = p.validity_spread > 0
     if have_thr:                    # the per-pixel threshold, log-normal about its median
-        thr = np.exp(np.float32(p.validity_spread) * sign * pool[off + 2 * n:off + 3 * n].reshape(H, W))
-        thr *= np.float32(p.validity_threshold)
+        thr = np.multiply(pool[off + 2 * n:off + 3 * n].reshape(H, W), np.float32(p.validity_spread) * sign,
+                          out=np.empty((H, W), np.float32))
+        np.exp(thr, out=thr)        # x validity_threshold inside tof_measure (the same float32 product)
     else:
         thr = d
     out = np.empty((H, W), np.float32)
