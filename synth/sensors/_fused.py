@@ -311,6 +311,15 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
     counts[4] += c4
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _edge_px(r, u, dn, pr, jl, j, jr, thr):
+    """One pixel of :func:`tof_edge_mask` (columns jl, j, jr clamped to the row)."""
+    m2 = np.float32(-2.0)
+    h = (r[jl] + m2 * r[j]) + r[jr]
+    v = (u[j] + m2 * r[j]) + dn[j]
+    return (max(abs(h), abs(v)) > thr * r[j]) & pr[j]
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def tof_edge_mask(iz, thr, present, edge):
     """Edge pixels: max(|h2|, |v2|) > thr * 1/Z where there is a return; h2, v2: the horizontal
@@ -320,39 +329,27 @@ def tof_edge_mask(iz, thr, present, edge):
     ToF output with the numpy formulation, which calls cv2). Returns their count. C-contiguous
     arrays; one vectorised loop per row."""
     H, W = iz.shape
-    m2 = np.float32(-2.0)
     c = 0
     for i in range(H):
-        r = iz[i]
-        u = iz[max(i - 1, 0)]
-        dn = iz[min(i + 1, H - 1)]
+        r, u, dn, er = iz[i], iz[max(i - 1, 0)], iz[min(i + 1, H - 1)], edge[i]
         pr = present[i]
-        er = edge[i]
-        if W == 1:
-            h = (r[0] + m2 * r[0]) + r[0]
-            v = (u[0] + m2 * r[0]) + dn[0]
-            e = (max(abs(h), abs(v)) > thr * r[0]) & pr[0]
-            er[0] = e
-            c += e
-            continue
-        h = (r[0] + m2 * r[0]) + r[1]
-        v = (u[0] + m2 * r[0]) + dn[0]
-        e = (max(abs(h), abs(v)) > thr * r[0]) & pr[0]
-        er[0] = e
-        c += e
+        er[0] = _edge_px(r, u, dn, pr, 0, 0, min(1, W - 1), thr)
         for j in range(1, W - 1):
-            h = (r[j - 1] + m2 * r[j]) + r[j + 1]
-            v = (u[j] + m2 * r[j]) + dn[j]
-            e = (max(abs(h), abs(v)) > thr * r[j]) & pr[j]
-            er[j] = e
-            c += e
-        j = W - 1
-        h = (r[j - 1] + m2 * r[j]) + r[j]
-        v = (u[j] + m2 * r[j]) + dn[j]
-        e = (max(abs(h), abs(v)) > thr * r[j]) & pr[j]
-        er[j] = e
-        c += e
+            er[j] = _edge_px(r, u, dn, pr, j - 1, j, j + 1, thr)
+        if W > 1:
+            er[W - 1] = _edge_px(r, u, dn, pr, W - 2, W - 1, W - 1, thr)
+        for j in range(W):
+            c += er[j]
     return c
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _div_px(xr, yu, yd, okr, jl, j, jr):
+    """One pixel of :func:`tof_divergence` (columns jl, j, jr clamped to the row)."""
+    h = np.float32(0.5)
+    m = np.float32(-0.5)
+    z = np.float32(0.0)
+    return (((z + m * xr[jl]) + h * xr[jr]) + ((z + m * yu[j]) + h * yd[j])) * np.float32(okr[j])
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -365,20 +362,11 @@ def tof_divergence(nx, ny, ok, div):
     --check`` compares the whole ToF output with the numpy formulation, which calls cv2).
     C-contiguous arrays; one vectorised loop per row."""
     H, W = nx.shape
-    h = np.float32(0.5)
-    m = np.float32(-0.5)
-    z = np.float32(0.0)
     for i in range(H):
-        xr = nx[i]
-        yu = ny[max(i - 1, 0)]
-        yd = ny[min(i + 1, H - 1)]
+        xr, yu, yd, dr = nx[i], ny[max(i - 1, 0)], ny[min(i + 1, H - 1)], div[i]
         okr = ok[i]
-        dr = div[i]
-        if W == 1:
-            dr[0] = (((z + m * xr[0]) + h * xr[0]) + ((z + m * yu[0]) + h * yd[0])) * np.float32(okr[0])
-            continue
-        dr[0] = (((z + m * xr[0]) + h * xr[1]) + ((z + m * yu[0]) + h * yd[0])) * np.float32(okr[0])
+        dr[0] = _div_px(xr, yu, yd, okr, 0, 0, min(1, W - 1))
         for j in range(1, W - 1):
-            dr[j] = (((z + m * xr[j - 1]) + h * xr[j + 1]) + ((z + m * yu[j]) + h * yd[j])) * np.float32(okr[j])
-        j = W - 1
-        dr[j] = (((z + m * xr[j - 1]) + h * xr[j]) + ((z + m * yu[j]) + h * yd[j])) * np.float32(okr[j])
+            dr[j] = _div_px(xr, yu, yd, okr, j - 1, j, j + 1)
+        if W > 1:
+            dr[W - 1] = _div_px(xr, yu, yd, okr, W - 2, W - 1, W - 1)
