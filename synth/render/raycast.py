@@ -346,6 +346,28 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
 
 
 MAX_LEVELS = 16
+_SQUARES = (np.arange(256, dtype=np.float32) / np.float32(255.0)) ** 2      # sRGB value -> linear (gamma 2)
+
+
+class _Growing:
+    """An append-only 1-D array with doubling capacity (textures arrive one by one)."""
+
+    def __init__(self, dtype):
+        self._a = np.zeros(1 << 20, dtype)
+        self.size = 0
+
+    def extend(self, v: np.ndarray) -> None:
+        if self.size + v.size > self._a.size:
+            a = np.zeros(max(2 * self._a.size, self.size + v.size), self._a.dtype)
+            a[:self.size] = self._a[:self.size]
+            self._a = a
+        self._a[self.size:self.size + v.size] = v
+        self.size += v.size
+
+    def view(self) -> np.ndarray:
+        return self._a[:max(self.size, 1)]
+
+
 # a surface: the unit square of the OpenGL path's quad as triangles (0, 1, 2) and (0, 2, 3)
 _QUAD_F = np.array([[0, 1, 2], [0, 2, 3]], np.int64)
 _QUAD_P = np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0]], np.float64)[_QUAD_F]
@@ -371,8 +393,11 @@ class RayCaster:
         self._load_mesh, self._load_texture = load_mesh, load_texture
         self._meshes: dict = {}
         self._tex_index: dict = {}
-        self._tex_levels: list[list[np.ndarray]] = []
-        self._packed = None
+        self._tex_rgb: list[np.ndarray] = []     # level 0 of each texture (sRGB)
+        self._alb = _Growing(np.uint16)           # every albedo level, packed
+        self._levels = np.zeros((256, MAX_LEVELS, 3), np.int64)
+        self._nlev = np.ones(256, np.int64)
+        self._rgb = None
         self._grids: dict[int, tuple[np.ndarray, RayGrid]] = {}
         self._buf = None          # the ray pass's own 1/Z and triangle images, reused frame to frame
         self._size_rows: dict[int, np.ndarray] = {}
@@ -381,48 +406,58 @@ class RayCaster:
         """(n, 2) level-0 size (w, h) of texture ``tex`` (1, 1 without one), per triangle."""
         row = self._size_rows.get(tex)
         if row is None:
-            lv = self._tex_levels[tex][0][0] if tex >= 0 else None
+            lv = self._tex_rgb[tex] if tex >= 0 else None
             row = self._size_rows[tex] = np.array([(lv.shape[1], lv.shape[0]) if lv is not None else (1, 1)], float)
         return np.broadcast_to(row, (n, 2))
 
     # --- resources -----------------------------------------------------------------------
     def _texture(self, key, img: np.ndarray) -> int:
         """Index of a texture: its linear-light albedo pyramid (mean of the squared sRGB channels,
-        box-filtered level to level like OpenGL's, uint16) and its sRGB one (for hue shifts)."""
+        box-filtered level to level like OpenGL's, uint16), appended to the packed buffer; its sRGB
+        pyramid is built only once a hue shift needs it (:meth:`_rgb_buffer`)."""
         if key not in self._tex_index:
             import cv2
-            rgb = [np.ascontiguousarray(img[..., :3], np.uint8)]
-            alb = [np.mean(np.square(rgb[0] / np.float32(255.0), dtype=np.float32), -1, dtype=np.float32)]
-            while max(rgb[-1].shape[:2]) > 1 and len(rgb) < MAX_LEVELS:
-                h, w = rgb[-1].shape[:2]
-                size = (max(1, w // 2), max(1, h // 2))
-                rgb.append(cv2.resize(rgb[-1], size, interpolation=cv2.INTER_AREA))
-                alb.append(cv2.resize(alb[-1], size, interpolation=cv2.INTER_AREA))
-            alb = [np.rint(np.clip(a, 0, 1) * 65535).astype(np.uint16) for a in alb]
-            self._tex_index[key] = len(self._tex_levels)
-            self._tex_levels.append((alb, rgb))
-            self._packed = None
+            rgb0 = np.ascontiguousarray(img[..., :3], np.uint8)
+            alb = [cv2.transform(_SQUARES[rgb0], np.full((1, 3), 1.0 / 3.0, np.float32))]
+            while max(alb[-1].shape[:2]) > 1 and len(alb) < MAX_LEVELS:
+                h, w = alb[-1].shape[:2]
+                alb.append(cv2.resize(alb[-1], (max(1, w // 2), max(1, h // 2)), interpolation=cv2.INTER_AREA))
+            t = len(self._tex_rgb)
+            if t == len(self._nlev):                       # more textures than the tables hold
+                self._levels = np.concatenate([self._levels, np.zeros_like(self._levels)])
+                self._nlev = np.concatenate([self._nlev, np.ones_like(self._nlev)])
+            for k, a in enumerate(alb):
+                self._levels[t, k] = (self._alb.size, a.shape[1], a.shape[0])        # offset in texels
+                self._alb.extend(np.rint(np.clip(a, 0, 1) * 65535).astype(np.uint16).reshape(-1))
+            self._nlev[t] = len(alb)
+            self._tex_rgb.append(rgb0)
+            self._tex_index[key] = t
         return self._tex_index[key]
 
-    def _pack(self):
-        if self._packed is None:
-            n = max(1, len(self._tex_levels))
-            table = np.zeros((n, MAX_LEVELS, 3), np.int64)
-            nlev = np.ones(n, np.int64)
-            albs, rgbs, off = [], [], 0
-            for t, (alb, rgb) in enumerate(self._tex_levels):
-                nlev[t] = len(alb)
-                for k, (a, c) in enumerate(zip(alb, rgb)):
-                    table[t, k] = (off, a.shape[1], a.shape[0])      # offset in texels
-                    albs.append(a.reshape(-1))
-                    rgbs.append(c.reshape(-1))
-                    off += a.size
-            itable = np.ones((n, MAX_LEVELS, 2))
-            itable[..., 0] = 1.0 / np.maximum(table[..., 1], 1)
-            itable[..., 1] = 1.0 / np.maximum(table[..., 2], 1)
-            self._packed = (np.concatenate(albs) if albs else np.zeros(1, np.uint16),
-                            np.concatenate(rgbs) if rgbs else np.zeros(3, np.uint8), table, itable, nlev)
-        return self._packed
+    def _rgb_buffer(self) -> np.ndarray:
+        """The sRGB pyramids of every texture, packed like the albedo ones (built on first need)."""
+        n = len(self._tex_rgb)
+        if self._rgb is None or self._rgb[0] != n:
+            import cv2
+            buf = np.zeros(3 * self._alb.size, np.uint8)
+            for t, img in enumerate(self._tex_rgb):
+                lv = img
+                for k in range(self._nlev[t]):
+                    off, w, h = self._levels[t, k]
+                    if k:
+                        lv = cv2.resize(lv, (int(w), int(h)), interpolation=cv2.INTER_AREA)
+                    buf[3 * off:3 * (off + w * h)] = lv.reshape(-1)
+            self._rgb = (n, buf)
+        return self._rgb[1]
+
+    def _tables(self):
+        """Per texture and level: (texel offset, width, height), their inverse sizes, level counts."""
+        n = max(1, len(self._tex_rgb))
+        table = self._levels[:n]
+        itable = np.ones((n, MAX_LEVELS, 2))
+        itable[..., 0] = 1.0 / np.maximum(table[..., 1], 1)
+        itable[..., 1] = 1.0 / np.maximum(table[..., 2], 1)
+        return table, itable, self._nlev[:n]
 
     def _mesh(self, path):
         """A model as per-triangle arrays (gathered once): vertices, normals and OpenGL-convention
@@ -505,13 +540,15 @@ class RayCaster:
         it_hue = np.array([i[4] for i in items], np.float64).reshape(k, 3, 3)
         it_ir = np.array([i[5] for i in items], np.float64)
         it_id = np.array([i[6] for i in items], np.uint16)
-        alb, rgb, table, itable, nlev = self._pack()
+        table, itable, nlev = self._tables()
+        hue = any(it_tex[q] >= 0 and not np.array_equal(it_hue[q], np.eye(3)) for q in range(k))
+        rgb = self._rgb_buffer() if hue else np.zeros(3, np.uint8)
         curve = np.array([ir_curve.floor, ir_curve.ceiling, ir_curve.gamma], np.float64)
         # the interpolants' numerators sum_i E_i(r) a_i: coefficients E^T a per triangle
         Ec = E[:, :9].reshape(-1, 3, 3)                    # (T, vertex i, coefficient of x, y, 1)
         LIN = np.ascontiguousarray(np.einsum("tic,tia->tac", Ec, np.concatenate([NRM, UV], 2)))
         shade(tri, g.x, g.y, g.step, E, NRM, flat, LIN, GRAD, NG, item, it_tex, it_rep, it_col, it_vs, it_hue, it_ir,
-              it_id, alb, rgb, table, itable, nlev, curve, Z, N, IR, IDS)
+              it_id, self._alb.view(), rgb, table, itable, nlev, curve, Z, N, IR, IDS)
         return Z, IDS, N, IR
 
 
