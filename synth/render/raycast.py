@@ -25,11 +25,12 @@ of 0.7-1.4 pixels needs no filtering, and it saves a sixth of the pass). Without
 albedo comes from a linear-light pyramid (mean of the squared sRGB channels, box-filtered level to
 level), so a level's texel is the mean linear albedo of its footprint.
 
-Written by hand because no library renders per-ray views of textured triangle meshes in process
-(Open3D's ray casting has no textures, and is a 10x slower dependency to start): on 640x576
-Azure Kinect NFOV frames of the DTTD scenes it takes ~22 ms on one core (ray tests ~7, shading ~11,
-set-up ~4) where llvmpipe's pinhole render of the same view (780x703 pixels) plus the resampling
-took ~32 (same process, alternating; BENCHMARKS.md "Sensor speed, part 4").
+Written by hand: Open3D's RaycastingScene (Embree) could cast the rays, but it returns hit ids
+only - the shading (texture pyramids, mip levels, the IR curve, facing normals) would still be
+ours - and the ray tests here are the small part (~3-4 ms of ~14 ms on one core for a 640x576
+Azure Kinect NFOV frame of the DTTD scenes: ray tests ~3-4, shading ~7, set-up ~3), where
+llvmpipe's pinhole render of the same view (780x703 pixels) plus the resampling took ~32-37 (same
+process, alternating; BENCHMARKS.md "Sensor speed, part 5").
 """
 
 from __future__ import annotations
