@@ -411,7 +411,7 @@ class RasterRenderer:
             from synth.render.raycast import RayCaster
             self._rays = RayCaster(self._mesh_data, self._image)
         T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
-        Z, ids, N, ir = self._rays.render(scene, rays, invert(T_wc), ir_curve, self.znear, self.zfar, hue_matrix)
+        Z, ids, N, ir = self._rays.render(scene, rays, invert(T_wc), ir_curve, self.znear, self.zfar)
         out = RenderOutput(None, Z, ids, rays=rays)
         if Pass.NORMALS in passes:
             out.normals = N

@@ -40,6 +40,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from synth.render.base import hue_matrix
+
 CELL_PX = 2.0          # ray-table cell size, in pixels at the lens centre
 
 
@@ -49,7 +51,6 @@ class RayGrid:
     def __init__(self, rays: np.ndarray):
         """``rays``: (H, W, 2) normalised undistorted coordinates (x, y) of each pixel's ray;
         NaN where the view needs no ray (outside a sensor's mask)."""
-        self.rays = rays
         x = np.ascontiguousarray(rays[..., 0], np.float64)
         y = np.ascontiguousarray(rays[..., 1], np.float64)
         self.x, self.y = x, y
@@ -227,8 +228,8 @@ def _albedo(cr, cg, cb, hue, k, vs):
 
 
 @njit(cache=True, nogil=True)
-def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_ir,
-          it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
+def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_plain,
+          it_ir, it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
     """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module).
     A triangle's constants are set up when the pixel's triangle changes (runs along a row share
     one): with sum(E) = A x + B y + C, Z = det / sum(E), and every interpolated quantity (normal,
@@ -267,7 +268,7 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                 refl0 = it_ir[k]
                 tx = it_tex[k]
                 vs = it_vs[k]
-                plain = it_hue[k, 0, 0] == 1.0 and it_hue[k, 1, 1] == 1.0 and it_hue[k, 2, 2] == 1.0
+                plain = it_plain[k]
                 if refl0 < 0.0 and tx >= 0:
                     ua, ub, uc = LIN[t, 3, 0], LIN[t, 3, 1], LIN[t, 3, 2]
                     va, vb, vc = LIN[t, 4, 0], LIN[t, 4, 1], LIN[t, 4, 2]
@@ -481,7 +482,7 @@ class RayCaster:
         return hit[1]
 
     # --- one view ------------------------------------------------------------------------
-    def render(self, scene, rays: np.ndarray, T_cw: np.ndarray, ir_curve, znear: float, zfar: float, hue_matrix):
+    def render(self, scene, rays: np.ndarray, T_cw: np.ndarray, ir_curve, znear: float, zfar: float):
         """Z (float32, 0: nothing), ids (uint16), normals (H, W, 3) and 850 nm reflectivity of
         ``scene`` along ``rays`` seen from camera pose ``T_cw`` (world -> camera)."""
         g = self.grid(rays)
@@ -539,17 +540,18 @@ class RayCaster:
         it_col = np.array([i[2] for i in items], np.float64).reshape(k, 3)
         it_vs = np.array([i[3] for i in items], np.float64)
         it_hue = np.array([i[4] for i in items], np.float64).reshape(k, 3, 3)
+        # no hue shift (an identity diagonal): the albedo from the linear-light pyramid
+        it_plain = np.all(it_hue[:, [0, 1, 2], [0, 1, 2]] == 1.0, axis=1)
         it_ir = np.array([i[5] for i in items], np.float64)
         it_id = np.array([i[6] for i in items], np.uint16)
         table, itable, nlev = self._tables()
-        hue = any(it_tex[q] >= 0 and not np.array_equal(it_hue[q], np.eye(3)) for q in range(k))
-        rgb = self._rgb_buffer() if hue else np.zeros(3, np.uint8)
+        rgb = self._rgb_buffer() if np.any((it_tex >= 0) & ~it_plain) else np.zeros(3, np.uint8)
         curve = np.array([ir_curve.floor, ir_curve.ceiling, ir_curve.gamma], np.float64)
         # the interpolants' numerators sum_i E_i(r) a_i: coefficients E^T a per triangle
         Ec = E[:, :9].reshape(-1, 3, 3)                    # (T, vertex i, coefficient of x, y, 1)
         LIN = np.ascontiguousarray(np.einsum("tic,tia->tac", Ec, np.concatenate([NRM, UV], 2)))
-        shade(tri, g.x, g.y, g.step, E, NRM, flat, LIN, GRAD, NG, item, it_tex, it_rep, it_col, it_vs, it_hue, it_ir,
-              it_id, self._alb.view(), rgb, table, itable, nlev, curve, Z, N, IR, IDS)
+        shade(tri, g.x, g.y, g.step, E, NRM, flat, LIN, GRAD, NG, item, it_tex, it_rep, it_col, it_vs, it_hue, it_plain,
+              it_ir, it_id, self._alb.view(), rgb, table, itable, nlev, curve, Z, N, IR, IDS)
         return Z, IDS, N, IR
 
 

@@ -308,10 +308,7 @@ def normals_from_depth(depth: np.ndarray, cam: CameraModel) -> np.ndarray:
     a normals pass: cross product of the back-projected neighbours' differences."""
     H, W = depth.shape
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    P = np.dstack([(u - cam.cx) / cam.fx * depth, (v - cam.cy) / cam.fy * depth, depth]).astype(np.float32)
-    n = point_normals(P)
-    n[depth <= 0] = 0
-    return n.astype(np.float32)
+    return normals_from_rays(depth, np.dstack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)]))
 
 
 def normals_from_rays(Z: np.ndarray, rays: np.ndarray) -> np.ndarray:

@@ -272,9 +272,7 @@ class DepthToColour:
         j = [(pos[1][k] - pos[0][k]) / 2e-3 for k in range(2)]
         jscale = max(float(np.abs(j[0]).max()), float(np.abs(j[1]).max()), 1e-6) / 32000   # int16 fixed point
         j = tuple(np.rint(x / jscale).astype(np.int16) for x in j)
-        dist = np.zeros(8)
-        dist[:len(dc.distortion)] = dc.distortion
-        consts = np.concatenate([self.R.T @ self.t.astype(np.float64), dist, [dc.fx, dc.fy, dc.cx, dc.cy],
+        consts = np.concatenate([self.R.T @ self.t.astype(np.float64), dc._dist8(), [dc.fx, dc.fy, dc.cx, dc.cy],
                                  [self.tol_abs, self.tol_rel, self.h, self.w, jscale]]).astype(np.float32)
         h, w = self.h, self.w
         f32 = np.float32
