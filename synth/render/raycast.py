@@ -250,7 +250,13 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
     for i in range(H):
         for j in range(W):
             t = tri[i, j]
-            if t < 0:                                  # the outputs come zeroed
+            if t < 0:
+                Z[i, j] = 0
+                N[i, j, 0] = 0
+                N[i, j, 1] = 0
+                N[i, j, 2] = 0
+                IR[i, j] = 0
+                IDS[i, j] = 0
                 continue
             if t != cur:
                 cur = t
@@ -403,6 +409,7 @@ class RayCaster:
         self._grids: dict[int, tuple[np.ndarray, RayGrid]] = {}
         self._buf = None          # the ray pass's own 1/Z and triangle images, reused frame to frame
         self._size_rows: dict[int, np.ndarray] = {}
+        self._items = None        # (key, _Items) of the last scene
 
     def _sizes(self, tex: int, n: int) -> np.ndarray:
         """(n, 2) level-0 size (w, h) of texture ``tex`` (1, 1 without one), per triangle."""
@@ -482,88 +489,164 @@ class RayCaster:
         return hit[1]
 
     # --- one view ------------------------------------------------------------------------
-    def render(self, scene, rays: np.ndarray, T_cw: np.ndarray, ir_curve, znear: float, zfar: float):
-        """Z (float32, 0: nothing), ids (uint16), normals (H, W, 3) and 850 nm reflectivity of
-        ``scene`` along ``rays`` seen from camera pose ``T_cw`` (world -> camera)."""
-        g = self.grid(rays)
-        P, NRM, UV, item, items, quad, sizes = [], [], [], [], [], [], []
+    def _static(self, scene) -> "_Items | None":
+        """The frame's items in model space and their per-item tables, kept while the scene's items
+        (models, surfaces, their materials and tiling) stay the same - the frames of one scene
+        differ only in the poses, which :meth:`render` applies per frame."""
+        key = (tuple((o.mesh_path, o.instance_id, o.material) for o in scene.objects),
+               tuple((s.texture, tuple(s.size), s.tile_m, s.material) for s in scene.surfaces))
+        if self._items is not None and self._items[0] == key:
+            return self._items[1]
+        V, NM, UV, item, quad, sizes, rows = [], [], [], [], [], [], []
 
-        def add(geo, M, repeat, colour, inst, material, uv=None):
-            A = M[:3, :3].T
+        def add(geo, repeat, colour, inst, material, uv=None):
             n = len(geo.V)
-            P.append(geo.V @ A + M[:3, 3])
-            NRM.append(geo.N @ A)
+            V.append(geo.V)
+            NM.append(geo.N)
             UV.append(geo.UV if uv is None else uv)
-            item.append(np.full(n, len(items), np.int64))
+            item.append(np.full(n, len(rows), np.int64))
             quad.append(_PAIR if uv is not None else np.zeros(n, np.bool_))
-            items.append((geo.tex, repeat, colour, material.value_scale, hue_matrix(material.hue_shift),
-                          -1.0 if material.reflectivity_ir is None else material.reflectivity_ir, inst))
+            rows.append((geo.tex, repeat, colour, material.value_scale, hue_matrix(material.hue_shift),
+                         -1.0 if material.reflectivity_ir is None else material.reflectivity_ir, inst))
             sizes.append(self._sizes(geo.tex, n))
 
         for o in scene.objects:
             geo = self._mesh(o.mesh_path)
-            add(geo, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]), False, geo.colour,
-                o.instance_id, o.material)
+            add(geo, False, geo.colour, o.instance_id, o.material)
         for s in scene.surfaces:
             tex = self._texture(("surface", s.texture), self._load_texture(s.texture)) if s.texture else -1
             su, sv = s.size[0] / s.tile_m, s.size[1] / s.tile_m
-            add(_Geometry(_QUAD_P, _QUAD_NF, None, tex, (0.6, 0.6, 0.6)),
-                T_cw @ s.T_world_surface @ np.diag([s.size[0], s.size[1], 1.0, 1.0]), True, (0.6, 0.6, 0.6), 0,
+            add(_Geometry(_QUAD_P, _QUAD_NF, None, tex, (0.6, 0.6, 0.6)), True, (0.6, 0.6, 0.6), 0,
                 s.material, uv=(_QUAD_UVF * (su, -sv) + (0.0, 1.0)))
+        items = None
+        if rows:
+            k = len(rows)
+            it_hue = np.array([r[4] for r in rows], np.float64).reshape(k, 3, 3)
+            it_tex = np.array([r[0] for r in rows], np.int64)
+            # no hue shift (an identity diagonal): the albedo from the linear-light pyramid
+            it_plain = np.all(it_hue[:, [0, 1, 2], [0, 1, 2]] == 1.0, axis=1)
+            items = _Items(np.ascontiguousarray(np.concatenate(V)), np.ascontiguousarray(np.concatenate(NM)),
+                           np.ascontiguousarray(np.concatenate(UV)), np.concatenate(item), np.concatenate(quad),
+                           np.ascontiguousarray(np.concatenate(sizes)), it_tex,
+                           np.array([r[1] for r in rows], np.bool_),
+                           np.array([r[2] for r in rows], np.float64).reshape(k, 3),
+                           np.array([r[3] for r in rows], np.float64), it_hue, it_plain,
+                           np.array([r[5] for r in rows], np.float64), np.array([r[6] for r in rows], np.uint16),
+                           bool(np.any((it_tex >= 0) & ~it_plain)))
+        self._items = (key, items)
+        return items
+
+    def render(self, scene, rays: np.ndarray, T_cw: np.ndarray, ir_curve, znear: float, zfar: float):
+        """Z (float32, 0: nothing), ids (uint16), normals (H, W, 3) and 850 nm reflectivity of
+        ``scene`` along ``rays`` seen from camera pose ``T_cw`` (world -> camera)."""
+        g = self.grid(rays)
+        it = self._static(scene)
         H, W = g.H, g.W
+        if it is None:
+            return (np.zeros((H, W), np.float32), np.zeros((H, W), np.uint16), np.zeros((H, W, 3), np.float32),
+                    np.zeros((H, W), np.float32))
+        # per item, model -> camera: the same products as the OpenGL path's model-view matrices
+        M = np.empty((len(it.tex), 4, 4))
+        k = 0
+        for o in scene.objects:
+            M[k] = T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
+            k += 1
+        for s in scene.surfaces:
+            M[k] = T_cw @ s.T_world_surface @ np.diag([s.size[0], s.size[1], 1.0, 1.0])
+            k += 1
+        T = len(it.item)
+        P = np.empty((T, 3, 3))
+        NRM = np.empty((T, 3, 3))
+        E = np.zeros((T, 11))
+        GRAD = np.zeros((T, 2, 3))
+        NG = np.zeros((T, 3))
+        LIN = np.empty((T, 5, 3))
+        flat = np.empty(T, np.bool_)
+        _camera_triangles(it.V, it.N, it.UV, it.item, M, it.sizes, P, NRM, E, GRAD, NG, LIN, flat)
         if self._buf is None or self._buf[0].shape != (H, W):
             self._buf = (np.zeros((H, W)), np.full((H, W), -1, np.int32))
         else:
             self._buf[0].fill(0.0)
             self._buf[1].fill(-1)
         wbuf, tri = self._buf
-        Z = np.zeros((H, W), np.float32)
-        N = np.zeros((H, W, 3), np.float32)
-        IR = np.zeros((H, W), np.float32)
-        IDS = np.zeros((H, W), np.uint16)
-        if not P:
-            return Z, IDS, N, IR
-        P = np.ascontiguousarray(np.concatenate(P))
-        NRM = np.ascontiguousarray(np.concatenate(NRM))
-        UV = np.ascontiguousarray(np.concatenate(UV))
-        item = np.concatenate(item)
-        E, GRAD, NG = _triangle_constants(P, UV, np.concatenate(sizes))
-        flat = (np.abs(NRM[:, 1] - NRM[:, 0]).max(1) < 1e-12) & (np.abs(NRM[:, 2] - NRM[:, 0]).max(1) < 1e-12)
-        length = np.linalg.norm(NRM[:, 0], axis=1)
-        flat &= length > 0
-        NRM[flat] /= length[flat, None, None]
-        raycast(P, E, np.concatenate(quad), g.x, g.y, g.ext, g.table, float(znear), float(zfar), wbuf, tri,
-                np.empty(W))
-        k = len(items)
-        it_tex = np.array([i[0] for i in items], np.int64)
-        it_rep = np.array([i[1] for i in items], np.bool_)
-        it_col = np.array([i[2] for i in items], np.float64).reshape(k, 3)
-        it_vs = np.array([i[3] for i in items], np.float64)
-        it_hue = np.array([i[4] for i in items], np.float64).reshape(k, 3, 3)
-        # no hue shift (an identity diagonal): the albedo from the linear-light pyramid
-        it_plain = np.all(it_hue[:, [0, 1, 2], [0, 1, 2]] == 1.0, axis=1)
-        it_ir = np.array([i[5] for i in items], np.float64)
-        it_id = np.array([i[6] for i in items], np.uint16)
+        raycast(P, E, it.quad, g.x, g.y, g.ext, g.table, float(znear), float(zfar), wbuf, tri, np.empty(W))
         table, itable, nlev = self._tables()
-        rgb = self._rgb_buffer() if np.any((it_tex >= 0) & ~it_plain) else np.zeros(3, np.uint8)
+        rgb = self._rgb_buffer() if it.need_rgb else np.zeros(3, np.uint8)
         curve = np.array([ir_curve.floor, ir_curve.ceiling, ir_curve.gamma], np.float64)
-        # the interpolants' numerators sum_i E_i(r) a_i: coefficients E^T a per triangle
-        Ec = E[:, :9].reshape(-1, 3, 3)                    # (T, vertex i, coefficient of x, y, 1)
-        LIN = np.ascontiguousarray(np.einsum("tic,tia->tac", Ec, np.concatenate([NRM, UV], 2)))
-        shade(tri, g.x, g.y, g.step, E, NRM, flat, LIN, GRAD, NG, item, it_tex, it_rep, it_col, it_vs, it_hue, it_plain,
-              it_ir, it_id, self._alb.view(), rgb, table, itable, nlev, curve, Z, N, IR, IDS)
+        Z = np.empty((H, W), np.float32)             # shade writes every pixel (0 where no triangle)
+        N = np.empty((H, W, 3), np.float32)
+        IR = np.empty((H, W), np.float32)
+        IDS = np.empty((H, W), np.uint16)
+        shade(tri, g.x, g.y, g.step, E, NRM, flat, LIN, GRAD, NG, it.item, it.tex, it.rep, it.col, it.vs, it.hue,
+              it.plain, it.ir, it.ids, self._alb.view(), rgb, table, itable, nlev, curve, Z, N, IR, IDS)
         return Z, IDS, N, IR
 
 
+@dataclass
+class _Items:
+    """A scene's items for the ray pass: model-space triangles (T, 3, k) with their item index and
+    texture sizes, and per item (k,) its texture, tiling, colour, value scale, hue matrix, whether
+    the hue is unshifted, its 850 nm override (-1: none) and instance id."""
+    V: np.ndarray
+    N: np.ndarray
+    UV: np.ndarray
+    item: np.ndarray
+    quad: np.ndarray
+    sizes: np.ndarray
+    tex: np.ndarray
+    rep: np.ndarray
+    col: np.ndarray
+    vs: np.ndarray
+    hue: np.ndarray
+    plain: np.ndarray
+    ir: np.ndarray
+    ids: np.ndarray
+    need_rgb: bool                 # a textured item with a hue shift: the sRGB pyramids are read
+
+
 @njit(cache=True, nogil=True)
-def _triangle_constants(P, UV, size):
+def _camera_triangles(V, NM, UV, item, M, size, P, NRM, E, GRAD, NG, LIN, FLAT):
+    """Per triangle: its camera-frame vertices and vertex normals (``M[item]`` applied; a normal
+    whose three vertices agree is a face normal - ``FLAT`` - and is made unit), then
+    :func:`_triangle_constants` and ``LIN`` (T, 5, 3): the (x, y, 1) coefficients of the
+    interpolants' numerators sum_i E_i(r) a_i for a = n_x, n_y, n_z, u, v."""
+    T = V.shape[0]
+    for t in range(T):
+        m = M[item[t]]
+        for v in range(3):
+            x, y, z = V[t, v, 0], V[t, v, 1], V[t, v, 2]
+            a, b, c = NM[t, v, 0], NM[t, v, 1], NM[t, v, 2]
+            for r in range(3):
+                P[t, v, r] = x * m[r, 0] + y * m[r, 1] + z * m[r, 2] + m[r, 3]
+                NRM[t, v, r] = a * m[r, 0] + b * m[r, 1] + c * m[r, 2]
+        same = True
+        for v in range(1, 3):
+            for r in range(3):
+                if not abs(NRM[t, v, r] - NRM[t, 0, r]) < 1e-12:
+                    same = False
+        n0, n1, n2 = NRM[t, 0, 0], NRM[t, 0, 1], NRM[t, 0, 2]
+        ln = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        FLAT[t] = same and ln > 0
+        if FLAT[t]:
+            for v in range(3):
+                for r in range(3):
+                    NRM[t, v, r] /= ln
+    _triangle_constants(P, UV, size, E, GRAD, NG)
+    for t in range(T):
+        for a in range(5):
+            for c in range(3):
+                s = 0.0
+                for i in range(3):
+                    s += E[t, 3 * i + c] * (NRM[t, i, a] if a < 3 else UV[t, i, a - 3])
+                LIN[t, a, c] = s
+
+
+@njit(cache=True, nogil=True)
+def _triangle_constants(P, UV, size, E, GRAD, NG):
     """Per triangle: edge-function coefficients (T, 11: e_0, e_1, e_2 = v_j x v_k, det, 2 area), the
     texel-coordinate gradient on its plane (T, 2, 3; texels of the texture's level 0 per metre:
     GRAD [a b n] = [dT_1 dT_2 0] for its edges a, b and unit normal n) and its unit normal."""
     T = P.shape[0]
-    E = np.zeros((T, 11))
-    GRAD = np.zeros((T, 2, 3))
-    NG = np.zeros((T, 3))
     for t in range(T):
         x0, y0, z0 = P[t, 0, 0], P[t, 0, 1], P[t, 0, 2]
         x1, y1, z1 = P[t, 1, 0], P[t, 1, 1], P[t, 1, 2]
@@ -593,4 +676,3 @@ def _triangle_constants(P, UV, size):
             GRAD[t, c, 0] = d1 * i0[0] + d2 * i1[0]
             GRAD[t, c, 1] = d1 * i0[1] + d2 * i1[1]
             GRAD[t, c, 2] = d1 * i0[2] + d2 * i1[2]
-    return E, GRAD, NG
