@@ -27,10 +27,11 @@ level), so a level's texel is the mean linear albedo of its footprint.
 
 Written by hand: Open3D's RaycastingScene (Embree) could cast the rays, but it returns hit ids
 only - the shading (texture pyramids, mip levels, the IR curve, facing normals) would still be
-ours - and the ray tests here are the small part (~3-4 ms of ~14 ms on one core for a 640x576
-Azure Kinect NFOV frame of the DTTD scenes: ray tests ~3-4, shading ~7, set-up ~3), where
+ours - and the ray tests here are the small part (~3 ms of ~10.5 ms on one core for a 640x576
+Azure Kinect NFOV frame of the DTTD scenes: ray tests ~3, shading ~6, set-up ~1.5: a scene's items
+are gathered once and each frame only moves them into the camera, in one compiled pass), where
 llvmpipe's pinhole render of the same view (780x703 pixels) plus the resampling took ~32-37 (same
-process, alternating; BENCHMARKS.md "Sensor speed, part 5").
+process, alternating; BENCHMARKS.md "Sensor speed, parts 5 and 8").
 """
 
 from __future__ import annotations
