@@ -17,7 +17,8 @@ _CHUNK = 2048      # pixels per block of the ToF kernels' loops (their scratch a
 
 @njit(cache=True, nogil=True)
 def rgb_noise(rgb, lut, sig_lut, pool, off, sign, out):
-    """out = clip(lut[rgb] + sig_lut[lut[rgb]] * pool[off:] * sign + 0.5, 0, 255) as uint8:
+    """out = clip(lut[rgb] + sig_lut[lut[rgb]] * pool[off:] * sign + 0.5, 0, 255) as uint8 (``pool``:
+    int16 normals x 4096, ``sign`` +-1/4096, :func:`synth.sensors.tof.pool_draw`):
     the colour pipeline's exposure / white-balance table, then shot + read noise from the
     tabulated standard deviation (``synth.sensors.rgb.apply_rgb``). C-contiguous (H, W, 3)."""
     H, W, C = rgb.shape
@@ -31,7 +32,7 @@ def rgb_noise(rgb, lut, sig_lut, pool, off, sign, out):
         k = off + q * C
         for c in range(C):
             v = lut[f[q, c], c]
-            x = np.float32(v) + sig_lut[v] * (pool[k + c] * sign)
+            x = np.float32(v) + sig_lut[v] * (np.float32(pool[k + c]) * sign)
             x = x + half
             o[q, c] = np.uint8(min(max(x, lo), hi))
     return out
@@ -260,7 +261,7 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
         for j in range(m):                 # amplitude noise: the measured signal
             s = sb[j]
             SB = np.sqrt(s + amb)
-            ab[j] = s + (amp_noise * SB) * (apb[j] * sign)
+            ab[j] = s + (amp_noise * SB) * (np.float32(apb[j]) * sign)
         for j in range(m):                 # the concavity: box filters scaled, min, clip to [0, 1]
             cv = cob[j] * conc_k
             cb = min(cv, bgb[j] * big_k)
@@ -278,7 +279,7 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
             rel = rh if expo_half else rel
             sigma = k_mm * rel
             nzc = (sign * cnb[j]) * corr_norm
-            nzw = tpb[j] * sign
+            nzw = np.float32(tpb[j]) * sign
             nz = nzc if have_corr else nzw
             e2 = sigma * nz
             ers[j] = bias + (e2 if temporal else zero)

@@ -219,27 +219,40 @@ class ToFResult:
 
 
 _POOL_SIZE = 1 << 23
+_POOL_SCALE = 4096      # the pool holds normals x 4096 as int16: +-8 sigma, steps of 0.00024 sigma
 _POOL: np.ndarray | None = None
 
 
 def _normal_pool() -> np.ndarray:
     """A fixed pool of standard normals (seeded constant): per frame the generator picks a random
     offset and sign, which is several times cheaper than drawing fresh normals per pixel and gives
-    independent values per pixel and per repetition."""
+    independent values per pixel and per repetition. Stored as int16 in units of 1/4096 (16 MB,
+    half the float32 pool's memory and reads; the kernels that stream it - colour noise, 2.8 M
+    values a frame - run ~30 % faster), made in blocks (no full-size float temporary)."""
     global _POOL
     if _POOL is None:
-        _POOL = np.random.default_rng(0x5EED).standard_normal(_POOL_SIZE, dtype=np.float32)
+        g = np.random.default_rng(0x5EED)
+        pool = np.empty(_POOL_SIZE, np.int16)
+        step = 1 << 20
+        for b in range(0, _POOL_SIZE, step):
+            x = g.standard_normal(min(step, _POOL_SIZE - b), dtype=np.float32)
+            x *= np.float32(_POOL_SCALE)
+            np.rint(x, out=x)
+            np.clip(x, -32767, 32767, out=x)
+            pool[b:b + x.size] = x
+        _POOL = pool
     return _POOL
 
 
 def pool_draw(rng: np.random.Generator, n: int) -> tuple[np.ndarray, int, np.float32] | None:
-    """The pool, offset and sign of ``n`` normals (what :func:`normals_from` multiplies out), for
-    compiled kernels that read the pool directly; None when ``n`` is too large for the pool."""
+    """The pool, offset and scaled sign of ``n`` normals, for compiled kernels that read the pool
+    directly: normal k is ``float32(pool[off + k]) * sign`` (exact: the sign is +-1/4096, a power of
+    two, what :func:`normals_from` multiplies out); None when ``n`` is too large for the pool."""
     pool = _normal_pool()
     if n > pool.size // 2:
         return None
     off = int(rng.integers(0, pool.size - n))
-    sign = np.float32(1.0 if rng.random() < 0.5 else -1.0)
+    sign = np.float32((1.0 if rng.random() < 0.5 else -1.0) / _POOL_SCALE)
     return pool, off, sign
 
 
@@ -249,7 +262,9 @@ def normals_from(rng: np.random.Generator, shape) -> np.ndarray:
     if d is None:
         return rng.standard_normal(shape, dtype=np.float32)
     pool, off, sign = d
-    return (pool[off:off + n] * sign).reshape(shape)
+    x = pool[off:off + n].astype(np.float32)
+    x *= sign
+    return x.reshape(shape)
 
 
 def illuminator_shadow(geom: DepthGeometry, iz: np.ndarray, baseline_m: float) -> np.ndarray:
@@ -437,13 +452,15 @@ def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray,
     have_corr = bool(p.temporal_noise and p.noise_correlation_px > 0)
     if have_corr:
         k, g, norm = _gauss_kernel(p.noise_correlation_px)
-        cn = cv2.sepFilter2D(pool[off:off + n].reshape(H, W), -1, g, g, borderType=cv2.BORDER_REFLECT)
+        # on the pool's integers (float32, exact): the sign's 1/4096 is applied with it in tof_measure
+        cn = cv2.sepFilter2D(pool[off:off + n].reshape(H, W).astype(np.float32), -1, g, g,
+                             borderType=cv2.BORDER_REFLECT)
     else:
         cn, norm = d, np.float32(1.0)
     have_thr = p.validity_spread > 0
     if have_thr:                    # the per-pixel threshold, log-normal about its median
-        thr = np.multiply(pool[off + 2 * n:off + 3 * n].reshape(H, W), np.float32(p.validity_spread) * sign,
-                          out=np.empty((H, W), np.float32))
+        thr = pool[off + 2 * n:off + 3 * n].reshape(H, W).astype(np.float32)
+        thr *= np.float32(p.validity_spread) * sign
         np.exp(thr, out=thr)        # x validity_threshold inside tof_measure (the same float32 product)
     else:
         thr = d
