@@ -27,8 +27,8 @@ level), so a level's texel is the mean linear albedo of its footprint.
 
 Written by hand: Open3D's RaycastingScene (Embree) could cast the rays, but it returns hit ids
 only - the shading (texture pyramids, mip levels, the IR curve, facing normals) would still be
-ours - and the ray tests here are the small part (~3 ms of ~10.5 ms on one core for a 640x576
-Azure Kinect NFOV frame of the DTTD scenes: ray tests ~3, shading ~6, set-up ~1.5: a scene's items
+ours - and the ray tests here are the small part (~3 ms of ~9 ms on one core for a 640x576
+Azure Kinect NFOV frame of the DTTD scenes: ray tests ~3, shading ~5, set-up ~1.5: a scene's items
 are gathered once and each frame only moves them into the camera, in one compiled pass), where
 llvmpipe's pinhole render of the same view (780x703 pixels) plus the resampling took ~32-37 (same
 process, alternating; BENCHMARKS.md "Sensor speed, parts 5 and 8").
@@ -228,29 +228,30 @@ def _albedo(cr, cg, cb, hue, k, vs):
     return (r * r + g * g + b * b) * 0.3333
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_plain,
-          it_ir, it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
-    """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module).
-    A triangle's constants are set up when the pixel's triangle changes (runs along a row share
+           it_ir, it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
+    """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module);
+    0 where none. Each row is taken in runs of pixels on one triangle (runs along a row share
     one): with sum(E) = A x + B y + C, Z = det / sum(E), and every interpolated quantity (normal,
     texture coordinates) is (its linear numerator in the ray) / sum(E): ``LIN`` (T, 5, 3) holds the
-    numerators' (x, y, 1) coefficients of n_x, n_y, n_z, u, v."""
+    numerators' (x, y, 1) coefficients of n_x, n_y, n_z, u, v. A run is shaded in straight-line
+    loops (each storing one array, so LLVM vectorises them): 1/sum(E), Z, normals, the mip level
+    of each pixel's footprint, the texture coordinates, the texel index - with one level's
+    constants where the whole run has that level, the common case -, then the texel reads."""
     H, W = tri.shape
     floor_, ceil_, gamma = curve[0], curve[1], curve[2]
-    cur = -1
-    A = B = C = det = two_a = 0.0
-    flat = False
-    k = tx = 0
-    nxa = nxb = nxc = nya = nyb = nyc = nza = nzb = nzc = 0.0
-    ua = ub = uc = va = vb = vc = 0.0
-    g00 = g01 = g02 = g10 = g11 = g12 = gnx = gny = 0.0
-    refl0 = vs = 0.0
-    rep = plain = False
-    top = 0
+    span = ceil_ - floor_
+    INV = np.empty(W)
+    LEV = np.empty(W, np.int64)
+    Q = np.empty(W, np.int64)
+    U = np.empty(W)
+    V = np.empty(W)
     for i in range(H):
-        for j in range(W):
-            t = tri[i, j]
+        trow = tri[i]
+        j = 0
+        while j < W:
+            t = trow[j]
             if t < 0:
                 Z[i, j] = 0
                 N[i, j, 0] = 0
@@ -258,62 +259,75 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                 N[i, j, 2] = 0
                 IR[i, j] = 0
                 IDS[i, j] = 0
+                j += 1
                 continue
-            if t != cur:
-                cur = t
-                e = E[t]
-                A, B, C = e[0] + e[3] + e[6], e[1] + e[4] + e[7], e[2] + e[5] + e[8]
-                det, two_a = e[9], e[10]
-                flat = FLAT[t]
-                if flat:                               # one normal (already unit): a plane, a box face
-                    nxc, nyc, nzc = NRM[t, 0, 0], NRM[t, 0, 1], NRM[t, 0, 2]
-                else:                                  # sum_i E_i n_i, linear in the ray
-                    nxa, nxb, nxc = LIN[t, 0, 0], LIN[t, 0, 1], LIN[t, 0, 2]
-                    nya, nyb, nyc = LIN[t, 1, 0], LIN[t, 1, 1], LIN[t, 1, 2]
-                    nza, nzb, nzc = LIN[t, 2, 0], LIN[t, 2, 1], LIN[t, 2, 2]
-                k = item[t]
-                refl0 = it_ir[k]
-                tx = it_tex[k]
+            j1 = j + 1
+            while j1 < W and trow[j1] == t:
+                j1 += 1
+            n = j1 - j
+            e = E[t]
+            A, B, C = e[0] + e[3] + e[6], e[1] + e[4] + e[7], e[2] + e[5] + e[8]
+            det, two_a = e[9], e[10]
+            k = item[t]
+            xr = x[i, j:j1]
+            yr = y[i, j:j1]
+            for m in range(n):
+                INV[m] = 1.0 / (A * xr[m] + B * yr[m] + C)
+            zr = Z[i, j:j1]
+            for m in range(n):
+                zr[m] = np.float32(det * INV[m])
+            nr = N[i, j:j1]
+            if FLAT[t]:
+                nxc, nyc, nzc = NRM[t, 0, 0], NRM[t, 0, 1], NRM[t, 0, 2]
+                for m in range(n):
+                    s = -1.0 if nxc * xr[m] + nyc * yr[m] + nzc > 0.0 else 1.0
+                    nr[m, 0] = np.float32(s * nxc)
+                    nr[m, 1] = np.float32(s * nyc)
+                    nr[m, 2] = np.float32(s * nzc)
+            else:
+                nxa, nxb, nxc = LIN[t, 0, 0], LIN[t, 0, 1], LIN[t, 0, 2]
+                nya, nyb, nyc = LIN[t, 1, 0], LIN[t, 1, 1], LIN[t, 1, 2]
+                nza, nzb, nzc = LIN[t, 2, 0], LIN[t, 2, 1], LIN[t, 2, 2]
+                for m in range(n):
+                    xx = xr[m]
+                    yy = yr[m]
+                    nx = nxa * xx + nxb * yy + nxc
+                    ny = nya * xx + nyb * yy + nyc
+                    nz = nza * xx + nzb * yy + nzc
+                    nn = nx * nx + ny * ny + nz * nz
+                    rn = 1.0 / np.sqrt(nn) if nn > 0 else 1.0
+                    nx, ny, nz = nx * rn, ny * rn, nz * rn
+                    s = -1.0 if nx * xx + ny * yy + nz > 0.0 else 1.0
+                    nr[m, 0] = np.float32(s * nx)
+                    nr[m, 1] = np.float32(s * ny)
+                    nr[m, 2] = np.float32(s * nz)
+            IDS[i, j:j1] = it_id[k]
+            refl0 = it_ir[k]
+            tx = it_tex[k]
+            ir = IR[i, j:j1]
+            if refl0 >= 0.0:
+                ir[:] = np.float32(refl0)
+            elif tx < 0:
+                acc = _albedo(it_col[k, 0], it_col[k, 1], it_col[k, 2], it_hue, k, it_vs[k])
+                ir[:] = np.float32(floor_ + (ceil_ - floor_) * (np.sqrt(acc) if gamma == 0.5 else acc ** gamma))
+            else:
                 vs = it_vs[k]
                 plain = it_plain[k]
-                if refl0 < 0.0 and tx >= 0:
-                    ua, ub, uc = LIN[t, 3, 0], LIN[t, 3, 1], LIN[t, 3, 2]
-                    va, vb, vc = LIN[t, 4, 0], LIN[t, 4, 1], LIN[t, 4, 2]
-                    g00, g01, g02 = GRAD[t, 0, 0], GRAD[t, 0, 1], GRAD[t, 0, 2]
-                    g10, g11, g12 = GRAD[t, 1, 0], GRAD[t, 1, 1], GRAD[t, 1, 2]
-                    gnx, gny = NG[t, 0], NG[t, 1]
-                    rep = it_repeat[k]
-                    top = nlev[tx] - 1
-            xx = x[i, j]
-            yy = y[i, j]
-            inv = 1.0 / (A * xx + B * yy + C)
-            z = det * inv
-            Z[i, j] = np.float32(z)
-            if flat:
-                nx, ny, nz = nxc, nyc, nzc
-            else:
-                nx = nxa * xx + nxb * yy + nxc
-                ny = nya * xx + nyb * yy + nyc
-                nz = nza * xx + nzb * yy + nzc
-                nn = nx * nx + ny * ny + nz * nz
-                if nn > 0:
-                    rn = 1.0 / np.sqrt(nn)
-                    nx, ny, nz = nx * rn, ny * rn, nz * rn
-            if nx * xx + ny * yy + nz > 0.0:          # facing the camera: dot(n, -P) >= 0
-                nx, ny, nz = -nx, -ny, -nz
-            N[i, j, 0] = np.float32(nx)
-            N[i, j, 1] = np.float32(ny)
-            N[i, j, 2] = np.float32(nz)
-            IDS[i, j] = it_id[k]
-            refl = refl0
-            if refl < 0.0:
-                if tx >= 0:
-                    u = (ua * xx + ub * yy + uc) * inv
-                    v = (va * xx + vb * yy + vc) * inv
-                    # footprint: the hit point moves by ps (e_x - r n_x q) for one ray step along x
-                    # (q = 1 / (n . r) = 2 area / sum(E)), likewise along y; in texels through GRAD
+                ua, ub, uc = LIN[t, 3, 0], LIN[t, 3, 1], LIN[t, 3, 2]
+                va, vb, vc = LIN[t, 4, 0], LIN[t, 4, 1], LIN[t, 4, 2]
+                g00, g01, g02 = GRAD[t, 0, 0], GRAD[t, 0, 1], GRAD[t, 0, 2]
+                g10, g11, g12 = GRAD[t, 1, 0], GRAD[t, 1, 1], GRAD[t, 1, 2]
+                gnx, gny = NG[t, 0], NG[t, 1]
+                rep = it_repeat[k]
+                top = nlev[tx] - 1
+                sr = step[i, j:j1]
+                for m in range(n):          # the footprint's mip level (OpenGL's rule, as in shade)
+                    xx = xr[m]
+                    yy = yr[m]
+                    inv = INV[m]
+                    z = det * inv
                     q = two_a * inv
-                    ps = z * step[i, j]
+                    ps = z * sr[m]
                     gr0 = g00 * xx + g01 * yy + g02
                     gr1 = g10 * xx + g11 * yy + g12
                     fx_ = gnx * q
@@ -324,34 +338,66 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                     du = g01 - gr0 * fy_
                     dv = g11 - gr1 * fy_
                     rho2 = max(rho2, du * du + dv * dv) * (ps * ps)
-                    # OpenGL's nearest level ceil(lambda + 0.5) - 1 for lambda = log2(rho) > 0.5, else 0:
-                    # the number of thresholds 2^(k + 0.5), k = 0, 1, ..., that rho exceeds
                     lev = 0
                     th2 = 2.0
-                    while rho2 > th2 and lev < top:
-                        lev += 1
+                    for _ in range(MAX_LEVELS - 1):
+                        lev += 1 if rho2 > th2 else 0
                         th2 *= 4.0
-                    off = levels[tx, lev, 0]
-                    w = levels[tx, lev, 1]
-                    h = levels[tx, lev, 2]
-                    # the texel the ray's point falls in (OpenGL's NEAREST_MIPMAP_NEAREST: at a level
-                    # whose texels are 0.7-1.4 pixel footprints, the 850 nm signal needs no filtering)
-                    su = u * w
-                    sv = v * h
-                    if rep:                                     # wrap into [0, w) (no integer modulo)
-                        su -= np.floor(su * ilevels[tx, lev, 0]) * w
-                        sv -= np.floor(sv * ilevels[tx, lev, 1]) * h
-                    q00 = off + min(max(int(sv), 0), h - 1) * w + min(max(int(su), 0), w - 1)
-                    if plain:       # no hue shift: the linear-light albedo map (its levels box-filtered in linear light)
-                        acc = min(albbuf[q00] * (1.0 / 65535.0) * vs * vs, 1.0)
+                    LEV[m] = min(lev, top)
+                for m in range(n):
+                    U[m] = (ua * xr[m] + ub * yr[m] + uc) * INV[m]
+                for m in range(n):
+                    V[m] = (va * xr[m] + vb * yr[m] + vc) * INV[m]
+                l0 = LEV[0]
+                same = True
+                for m in range(n):
+                    same &= LEV[m] == l0
+                if same:
+                    off = levels[tx, l0, 0]
+                    w = levels[tx, l0, 1]
+                    h = levels[tx, l0, 2]
+                    fw = np.float64(w)
+                    fh = np.float64(h)
+                    iw = ilevels[tx, l0, 0]
+                    ih = ilevels[tx, l0, 1]
+                    w1 = w - 1
+                    h1 = h - 1
+                    for m in range(n):
+                        su = U[m] * w
+                        sv = V[m] * h
+                        if rep:
+                            su -= np.floor(su * iw) * w
+                            sv -= np.floor(sv * ih) * h
+                        Q[m] = off + min(max(int(sv), 0), h1) * w + min(max(int(su), 0), w1)
+                else:
+                    for m in range(n):
+                        lev = LEV[m]
+                        off = levels[tx, lev, 0]
+                        w = levels[tx, lev, 1]
+                        h = levels[tx, lev, 2]
+                        su = U[m] * w
+                        sv = V[m] * h
+                        if rep:
+                            su -= np.floor(su * ilevels[tx, lev, 0]) * w
+                            sv -= np.floor(sv * ilevels[tx, lev, 1]) * h
+                        Q[m] = off + min(max(int(sv), 0), h - 1) * w + min(max(int(su), 0), w - 1)
+                if plain:
+                    sc = (1.0 / 65535.0)
+                    if gamma == 0.5:
+                        for m in range(n):
+                            acc = min(albbuf[Q[m]] * sc * vs * vs, 1.0)
+                            ir[m] = np.float32(floor_ + span * np.sqrt(acc))
                     else:
-                        q00 *= 3
+                        for m in range(n):
+                            acc = min(albbuf[Q[m]] * sc * vs * vs, 1.0)
+                            ir[m] = np.float32(floor_ + span * acc ** gamma)
+                else:
+                    for m in range(n):
+                        q00 = Q[m] * 3
                         acc = _albedo(rgbbuf[q00] * (1.0 / 255.0), rgbbuf[q00 + 1] * (1.0 / 255.0),
                                       rgbbuf[q00 + 2] * (1.0 / 255.0), it_hue, k, vs)
-                else:
-                    acc = _albedo(it_col[k, 0], it_col[k, 1], it_col[k, 2], it_hue, k, vs)
-                refl = floor_ + (ceil_ - floor_) * (np.sqrt(acc) if gamma == 0.5 else acc ** gamma)
-            IR[i, j] = np.float32(refl)
+                        ir[m] = np.float32(floor_ + span * (np.sqrt(acc) if gamma == 0.5 else acc ** gamma))
+            j = j1
 
 
 MAX_LEVELS = 16
