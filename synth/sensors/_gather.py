@@ -148,50 +148,76 @@ def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row):
     zero = np.float32(0)
     wm = np.float32(w - 1)
     hm = np.float32(h - 1)
-    P = row[0:2].reshape(-1)     # depth column, row of each colour pixel (-1: outside)
-    ZC = row[2]
-    uw = np.uint32(w)
+    F = row[0:4].reshape(-1)     # per colour pixel: fu, fv, kb, k3 (flat indices into G as exact floats; kb -1: none)
+    Q = row[4:7].reshape(-1)     # per colour pixel: G at k3, kb, kc
+    fw = np.float32(w)
+    fw1 = np.float32(w + 1)
     jscale = c[19]
     for v in range(H):
         for u in range(W):        # one array stored (interleaved): it vectorises
-            pu, pv, zd = _depth_xy(clean[v, u], q0[v, u], q1[v, u], q2[v, u], c)
-            P[2 * u] = pu if (pu >= zero) & (pu < wm) else -one
-            P[2 * u + 1] = pv if (pv >= zero) & (pv < hm) else -one
-        for u in range(W):
             zc = clean[v, u]
-            zd = zc * q2[v, u] - c[2]
-            ok = (zc > zero) & (zd > np.float32(1e-3)) & (P[2 * u] >= zero) & (P[2 * u + 1] >= zero)
-            ZC[u] = zc if ok else -one      # no measured depth is within tolerance of -1
-        for u in range(W):
-            zc = ZC[u]
-            if zc < zero:      # no clean point, or outside the depth image (long runs: predictable)
+            pu, pv, zd = _depth_xy(zc, q0[v, u], q1[v, u], q2[v, u], c)
+            ok = (zc > zero) & (zd > np.float32(1e-3)) & (pu >= zero) & (pu < wm) & (pv >= zero) & (pv < hm)
+            pu = pu if ok else zero
+            pv = pv if ok else zero
+            j = np.float32(np.int32(pu))
+            i = np.float32(np.int32(pv))
+            fu = pu - j
+            fv = pv - i
+            # the SDK's split along b-c: abc where fu + fv <= 1, else bdc (its third corner a or d)
+            upf = np.float32(one - (fu + fv) < zero)
+            kb = i * fw + j + one
+            F[4 * u] = fu
+            F[4 * u + 1] = fv
+            F[4 * u + 2] = kb if ok else -one
+            F[4 * u + 3] = kb - one + upf * fw1
+        lo = W
+        hi = 0
+        for u in range(W):        # the look-ups (scalar; long runs of none at the row's ends: predictable)
+            kbf = F[4 * u + 2]
+            if kbf < zero:
                 continue
-            pu = P[2 * u]
-            pv = P[2 * u + 1]
-            j = np.uint32(pu)
-            i = np.uint32(pv)
-            fu = pu - np.float32(j)
-            fv = pv - np.float32(i)
-            # the SDK's split along b-c: abc where fu + fv <= 1, else bdc; the triangle's Z is linear,
-            # g3 + gu au + gv av from its corner a (abc) or d (bdc), (au, av) = (fu, fv) or (fu - 1, fv - 1)
-            e = one - fu - fv
-            up = e < zero
-            upf = np.float32(up)
-            kb = i * uw + j + np.uint32(1)
-            kc = kb + uw - np.uint32(1)
-            k3 = kb - np.uint32(1) + np.uint32(up) * (uw + np.uint32(1))
-            g3 = G[k3]
-            gb = G[kb]
-            gc = G[kc]
-            gu = g3 - gc if up else gb - g3
-            gv = g3 - gb if up else gc - g3
-            z0 = g3 + gu * (fu - upf) + gv * (fv - upf)
-            # first order towards where the colour ray meets the measured surface: the measured point
-            # at this position lies (z0 - zc) off the clean one, which moves its position along the
-            # ray's epipolar curve by (z0 - zc) (ju, jv) / zc^2 (depth px); the triangle's gradient
-            # carries the interpolated Z along (the SDK's forward draw takes it at that point)
-            z = z0 + (z0 - zc) / (zc * zc) * jscale * (gu * np.float32(ju[v, u]) + gv * np.float32(jv[v, u]))
-            old = zb[v, u]
-            tol = tol_abs + tol_rel * zc
-            take = (abs(z0 - zc) <= tol) & (abs(z - zc) <= tol) & ((old == zero) | (z < old))
-            zb[v, u] = z if take else old
+            lo = min(lo, u)
+            hi = u + 1
+            kb = np.int64(kbf)
+            Q[3 * u] = G[np.int64(F[4 * u + 3])]
+            Q[3 * u + 1] = G[kb]
+            Q[3 * u + 2] = G[kb + w - 1]
+        if lo < hi:      # slices: a loop from 0 vectorises (from lo, numba's index wrap-around defeats it)
+            _row_z(clean[v, lo:hi], F[4 * lo:4 * hi], Q[3 * lo:3 * hi], ju[v, lo:hi], jv[v, lo:hi], zb[v, lo:hi],
+                   jscale, tol_abs, tol_rel)
+
+
+@njit(cache=True, fastmath={"nnan", "ninf", "nsz", "contract", "afn"}, error_model="numpy")
+def _row_z(clean, F, Q, ju, jv, zb, jscale, tol_abs, tol_rel):
+    """One row's span of :func:`gather`: the triangle's Z, its first-order step, the test, the z-buffer.
+    Without fastmath's 'arcp' (vectorised, LLVM would divide by a reciprocal estimate) and 'reassoc'
+    (the products associate as written): the same bytes as the scalar loop of fastmath=True before."""
+    zero = np.float32(0)
+    one = np.float32(1)
+    for u in range(clean.shape[0]):        # one array stored: it vectorises
+        zc = clean[u]
+        fu = F[4 * u]
+        fv = F[4 * u + 1]
+        kbf = F[4 * u + 2]
+        act = kbf >= zero
+        up = F[4 * u + 3] > kbf
+        upf = np.float32(up)
+        g3 = Q[3 * u]
+        gb = Q[3 * u + 1]
+        gc = Q[3 * u + 2]
+        # the triangle's Z is linear, g3 + gu au + gv av from its corner a (abc) or d (bdc),
+        # (au, av) = (fu, fv) or (fu - 1, fv - 1)
+        gu = g3 - gc if up else gb - g3
+        gv = g3 - gb if up else gc - g3
+        z0 = g3 + gu * (fu - upf) + gv * (fv - upf)
+        # first order towards where the colour ray meets the measured surface: the measured point
+        # at this position lies (z0 - zc) off the clean one, which moves its position along the
+        # ray's epipolar curve by (z0 - zc) (ju, jv) / zc^2 (depth px); the triangle's gradient
+        # carries the interpolated Z along (the SDK's forward draw takes it at that point)
+        zz = zc * zc if act else one
+        z = z0 + jscale * (gu * np.float32(ju[u]) + gv * np.float32(jv[u])) * (z0 - zc) / zz
+        old = zb[u]
+        tol = tol_abs + tol_rel * zc
+        take = act & (abs(z0 - zc) <= tol) & (abs(z - zc) <= tol) & ((old == zero) | (z < old))
+        zb[u] = z if take else old

@@ -279,7 +279,7 @@ class DepthToColour:
         scratch = (np.empty((h, w), f32), np.empty((h, w), f32),   # D, G
                    np.empty((h, w), np.int8), np.empty((h - 1, w - 1), np.int8),        # near, flags
                    np.zeros((h, w), np.int32), np.zeros((h, w), np.int32), np.zeros((h, w), np.bool_),  # U, V, valid
-                   np.empty((h - 1) * (w - 1), np.int32), np.empty((3, c.width), f32))  # blocks, row
+                   np.empty((h - 1) * (w - 1), np.int32), np.zeros((7, c.width), f32))  # blocks, row
         self._g = (q + j, consts, scratch)
 
     def _gathered(self, depth_m: np.ndarray, clean_depth: np.ndarray) -> np.ndarray:
