@@ -42,6 +42,7 @@ import numpy as np
 from numba import njit
 
 from synth.render.base import hue_matrix
+from synth.sensors.camera import row_blocks
 
 CELL_PX = 2.0          # ray-table cell size, in pixels at the lens centre
 
@@ -55,23 +56,41 @@ class RayGrid:
         x = np.ascontiguousarray(rays[..., 0], np.float64)
         y = np.ascontiguousarray(rays[..., 1], np.float64)
         self.x, self.y = x, y
-        self.H, self.W = x.shape
+        self.H, self.W = H, W = x.shape
         ok = np.isfinite(x) & np.isfinite(y)
         if not ok.any():
             raise ValueError("a ray view needs at least one finite ray")
-        x0, x1, y0, y1 = x[ok].min(), x[ok].max(), y[ok].min(), y[ok].max()
+        # The set-up works in row blocks (a fresh worker pays for every MB of new memory): the
+        # extent, the finite row steps for their median, and the per-pixel step (np.gradient of
+        # each block with a row of halo: the same differences as over the whole image).
+        blocks = row_blocks(H, W)
+        x0 = y0 = np.inf
+        x1 = y1 = -np.inf
+        steps = []
+        for b in blocks:
+            xb, yb, okb = x[b], y[b], ok[b]
+            if okb.any():
+                xs, ys = xb[okb], yb[okb]
+                x0, x1, y0, y1 = min(x0, xs.min()), max(x1, xs.max()), min(y0, ys.min()), max(y1, ys.max())
+            dx = np.abs(np.diff(np.where(okb, xb, np.nan), axis=1))
+            steps.append(dx[np.isfinite(dx)])
+        steps = np.concatenate(steps)
         # cell size: CELL_PX pixels of the finest ray spacing along the rows
-        dx = np.abs(np.diff(np.where(ok, x, np.nan), axis=1))
-        step = float(np.nanmedian(dx)) if np.isfinite(dx).any() else (x1 - x0 + 1e-9)
+        step = float(np.median(steps, overwrite_input=True)) if steps.size else (x1 - x0 + 1e-9)
+        del steps
         cell = CELL_PX * step
         nx = max(1, int(np.ceil((x1 - x0) / cell)) + 1)
         ny = max(1, int(np.ceil((y1 - y0) / cell)) + 1)
         self.ext = np.array([x0, y0, cell, nx, ny], np.float64)
         self.table = _bin_rays(x, y, ok, x0, y0, cell, nx, ny)
         # the ray step per pixel (normalised units, for the texture footprint)
-        gx = np.gradient(np.where(ok, x, 0.0), axis=1)
-        gy = np.gradient(np.where(ok, y, 0.0), axis=0)
-        self.step = np.ascontiguousarray(np.where(ok, np.maximum(np.abs(gx), np.abs(gy)), 0.0), np.float64)
+        self.step = np.empty((H, W), np.float64)
+        for b in blocks:
+            a, e = max(b.start - 1, 0), min(b.stop + 1, H)
+            okb = ok[b]
+            gx = np.gradient(np.where(okb, x[b], 0.0), axis=1)
+            gy = np.gradient(np.where(ok[a:e], y[a:e], 0.0), axis=0)[b.start - a:b.stop - a]
+            self.step[b] = np.where(okb, np.maximum(np.abs(gx), np.abs(gy)), 0.0)
 
 
 @njit(cache=True, nogil=True)

@@ -25,6 +25,19 @@ AZURE_KINECT_720P = dict(
 
 CAMERA_PRESETS = {"azure_kinect_720p": AZURE_KINECT_720P}
 
+SETUP_CHUNK = 1 << 15   # elements per block of the per-pixel set-up computations (float64 temporaries of 256 KiB)
+
+
+def _blocks(n: int, size: int | None = None):
+    """Slices covering range(n) in blocks of ``size`` (default :data:`SETUP_CHUNK`) elements."""
+    size = size or SETUP_CHUNK
+    return [slice(i, min(n, i + size)) for i in range(0, n, size)]
+
+
+def row_blocks(height: int, width: int):
+    """Row slices of an image in blocks of about :data:`SETUP_CHUNK` pixels (at least one row)."""
+    return _blocks(height, max(1, SETUP_CHUNK // max(width, 1)))
+
 
 @dataclass(frozen=True)
 class CameraModel:
@@ -53,7 +66,23 @@ class CameraModel:
                            (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.distortion)
 
     def distort_normalized(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Apply the distortion model to normalised pinhole coordinates."""
+        """Apply the distortion model to normalised pinhole coordinates. Large arrays (same shape)
+        are done in blocks of :data:`SETUP_CHUNK` elements: the formula is element-wise, so the
+        bytes are those of one pass, without its ~25 full-size temporaries (fresh memory is what a
+        new worker's set-up pays for)."""
+        x, y = np.asarray(x), np.asarray(y)
+        if x.shape != y.shape or x.size <= SETUP_CHUNK:
+            return self._distort(x, y)
+        xf, yf = x.reshape(-1), y.reshape(-1)
+        xd = yd = None
+        for s in _blocks(xf.size):
+            a, b = self._distort(xf[s], yf[s])
+            if xd is None:
+                xd, yd = np.empty(xf.size, a.dtype), np.empty(xf.size, b.dtype)
+            xd[s], yd[s] = a, b
+        return xd.reshape(x.shape), yd.reshape(x.shape)
+
+    def _distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = np.zeros(8)
         d[: len(self.distortion)] = self.distortion
         k1, k2, p1, p2, k3, k4, k5, k6 = d
@@ -66,25 +95,40 @@ class CameraModel:
         return xd, yd
 
     def undistort_normalized(self, xd: np.ndarray, yd: np.ndarray, iters: int = 20) -> tuple[np.ndarray, np.ndarray]:
-        """Exact inverse of :meth:`distort_normalized` by Newton iteration (numerical Jacobian)."""
-        pts = np.stack([xd, yd], -1).reshape(-1, 1, 2).astype(np.float64)
-        und = cv2.undistortPointsIter(pts, np.eye(3), np.asarray(self._dist8()), None, None,
-                                      (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))
-        x, y = und[:, 0, 0].copy(), und[:, 0, 1].copy()
-        xd, yd = np.ravel(xd).astype(np.float64), np.ravel(yd).astype(np.float64)
+        """Exact inverse of :meth:`distort_normalized` by Newton iteration (numerical Jacobian), flat
+        float64. OpenCV's iterative undistortion gives the start (per point), then all points take
+        the same number of Newton steps (until the largest error is below 1e-13); both run in
+        blocks of :data:`SETUP_CHUNK` points, so only the inputs and the results are full size."""
+        xd, yd = np.ravel(xd).astype(np.float64, copy=False), np.ravel(yd).astype(np.float64, copy=False)
+        n = xd.size
+        x, y = np.empty(n), np.empty(n)
+        dist = np.asarray(self._dist8())
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        for s in _blocks(n):
+            pts = np.stack([xd[s], yd[s]], -1).reshape(-1, 1, 2)
+            und = cv2.undistortPointsIter(pts, np.eye(3), dist, None, None, crit)
+            x[s], y[s] = und[:, 0, 0], und[:, 0, 1]
         h = 1e-7
         for _ in range(iters):
-            fx_, fy_ = self.distort_normalized(x, y)
-            ex, ey = fx_ - xd, fy_ - yd
-            if max(np.abs(ex).max(), np.abs(ey).max()) < 1e-13:
+            ex_max = ey_max = -np.inf         # np.maximum: a NaN anywhere stays NaN, as in one pass
+            for s in _blocks(n):
+                fx_, fy_ = self._distort(x[s], y[s])
+                ex_max = np.maximum(ex_max, np.abs(fx_ - xd[s]).max())
+                ey_max = np.maximum(ey_max, np.abs(fy_ - yd[s]).max())
+            if max(ex_max, ey_max) < 1e-13:
                 break
-            ax, ay = self.distort_normalized(x + h, y)
-            bx, by = self.distort_normalized(x, y + h)
-            j11, j21 = (ax - fx_) / h, (ay - fy_) / h
-            j12, j22 = (bx - fx_) / h, (by - fy_) / h
-            det = j11 * j22 - j12 * j21
-            x = x - (j22 * ex - j12 * ey) / det
-            y = y - (-j21 * ex + j11 * ey) / det
+            for s in _blocks(n):
+                xs, ys = x[s], y[s]
+                fx_, fy_ = self._distort(xs, ys)
+                ex, ey = fx_ - xd[s], fy_ - yd[s]
+                ax, ay = self._distort(xs + h, ys)
+                bx, by = self._distort(xs, ys + h)
+                j11, j21 = (ax - fx_) / h, (ay - fy_) / h
+                j12, j22 = (bx - fx_) / h, (by - fy_) / h
+                det = j11 * j22 - j12 * j21
+                nx = xs - (j22 * ex - j12 * ey) / det
+                ny = ys - (-j21 * ex + j11 * ey) / det
+                x[s], y[s] = nx, ny
         return x, y
 
     def _dist8(self) -> list[float]:
@@ -111,10 +155,12 @@ class CameraModel:
 
 
 def _source_coords(cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
-    """For every output pixel, its normalised undistorted coordinates."""
-    u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
-    x, y = cam.undistort_normalized((u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy)
-    return x.reshape(u.shape), y.reshape(u.shape)
+    """For every output pixel, its normalised undistorted coordinates (flat, float64)."""
+    xd = np.empty((cam.height, cam.width))
+    yd = np.empty((cam.height, cam.width))
+    xd[:] = (np.arange(cam.width, dtype=np.float64) - cam.cx) / cam.fx
+    yd[:] = ((np.arange(cam.height, dtype=np.float64) - cam.cy) / cam.fy)[:, None]
+    return cam.undistort_normalized(xd, yd)
 
 
 _SETUP_CACHE: dict[CameraModel, tuple[CameraModel, np.ndarray, np.ndarray]] = {}
@@ -124,12 +170,22 @@ def _render_setup(cam: CameraModel, margin: int = 2):
     hit = _SETUP_CACHE.get(cam)
     if hit is None:
         x, y = _source_coords(cam)
-        us, vs = cam.fx * x + cam.cx, cam.fy * y + cam.cy
-        u0, v0 = int(np.floor(us.min())) - margin, int(np.floor(vs.min())) - margin
-        w = int(np.ceil(us.max())) + margin - u0 + 1
-        h = int(np.ceil(vs.max())) + margin - v0 + 1
+        blocks = _blocks(x.size)
+        umin = vmin = np.inf
+        umax = vmax = -np.inf
+        for s in blocks:
+            us, vs = cam.fx * x[s] + cam.cx, cam.fy * y[s] + cam.cy
+            umin, umax = min(umin, us.min()), max(umax, us.max())
+            vmin, vmax = min(vmin, vs.min()), max(vmax, vs.max())
+        u0, v0 = int(np.floor(umin)) - margin, int(np.floor(vmin)) - margin
+        w = int(np.ceil(umax)) + margin - u0 + 1
+        h = int(np.ceil(vmax)) + margin - v0 + 1
         pin = CameraModel(w, h, cam.fx, cam.fy, cam.cx - u0, cam.cy - v0, ())
-        hit = (pin, (us - u0).astype(np.float32), (vs - v0).astype(np.float32))
+        mx, my = np.empty(x.size, np.float32), np.empty(x.size, np.float32)
+        for s in blocks:
+            mx[s] = cam.fx * x[s] + cam.cx - u0
+            my[s] = cam.fy * y[s] + cam.cy - v0
+        hit = (pin, mx.reshape(cam.height, cam.width), my.reshape(cam.height, cam.width))
         _SETUP_CACHE[cam] = hit
     return hit
 

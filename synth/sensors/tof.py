@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from pydantic import Field
 
-from synth.sensors.camera import CameraModel
+from synth.sensors.camera import CameraModel, row_blocks
 from synth.sensors.params import SensorParams
 
 try:  # compiled single-pass kernels (synth.sensors._fused)
@@ -41,7 +41,7 @@ class DepthGeometry:
     camera: CameraModel
     rays: np.ndarray          # (H, W, 3) float32, (x, y, 1) undistorted
     ray_norm: np.ndarray      # (H, W) float32, |(x, y, 1)|: radial distance = Z * ray_norm
-    unit: np.ndarray          # (H, W, 3) float32 unit rays
+    unit: np.ndarray          # (H, W, 3) float32 unit rays (depth_geometry: a view of three contiguous planes)
     cos_ray: np.ndarray       # (H, W) float32, cos of the angle to the optical axis
     mask: np.ndarray          # (H, W) bool: illuminated and inside the lens model's validity
     render_camera: CameraModel
@@ -67,41 +67,77 @@ def hexagon_mask(x: np.ndarray, y: np.ndarray, h_fov_deg: float, v_fov_deg: floa
 def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float, top_fraction: float,
                    metric_radius: float, render_scale: float = 1.0, max_render: int = 1600,
                    hexagon_fov_deg: tuple[float, float] = (88.0, 80.0)) -> DepthGeometry:
+    """Per-pixel constants of ``camera`` (row blocks of float64 work written into float32 planes:
+    a fresh worker pays for every MB of new memory)."""
     W, H = camera.width, camera.height
-    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    xd, yd = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
-    inside_model = np.hypot(xd, yd) <= metric_radius
+    xn = (np.arange(W, dtype=np.float64) - camera.cx) / camera.fx
+    yn = (np.arange(H, dtype=np.float64) - camera.cy) / camera.fy
+    blocks = row_blocks(H, W)
+
+    def block(s):
+        xd = np.empty((s.stop - s.start, W))
+        yd = np.empty_like(xd)
+        xd[:] = xn
+        yd[:] = yn[s, None]
+        return xd, yd
+
+    inside_model = np.empty((H, W), bool)
+    for s in blocks:
+        inside_model[s] = np.hypot(*block(s)) <= metric_radius
     # The rational model is only fitted inside the metric radius: undistort there only.
-    x = np.zeros_like(xd)
-    y = np.zeros_like(yd)
+    sel = [(xd[inside_model[s]], yd[inside_model[s]]) for s in blocks for xd, yd in [block(s)]]
+    xd, yd = np.concatenate([a for a, _ in sel]), np.concatenate([b for _, b in sel])
+    del sel
+    x = np.zeros((H, W))
+    y = np.zeros((H, W))
     with np.errstate(all="ignore"):
-        xi, yi = camera.undistort_normalized(xd[inside_model], yd[inside_model])
+        xi, yi = camera.undistort_normalized(xd, yd)
+    del xd, yd
     bad = ~(np.isfinite(xi) & np.isfinite(yi))
     xi[bad], yi[bad] = 0.0, 0.0
     x[inside_model], y[inside_model] = xi, yi
     inside_model[inside_model] = ~bad
-    rn = np.sqrt(x * x + y * y + 1.0)
-    ang = np.degrees(np.arccos(1.0 / rn))
-    if mask_kind == "hexagon":
-        mask = hexagon_mask(x, y, hexagon_fov_deg[0], hexagon_fov_deg[1], top_fraction)
-    else:
-        mask = ang <= half_angle_deg
-    mask &= inside_model
+    del xi, yi, bad
+    mask = np.empty((H, W), bool)
+    x0 = y0 = np.inf
+    x1 = y1 = -np.inf
+    for s in blocks:
+        xs, ys = x[s], y[s]
+        if mask_kind == "hexagon":
+            m = hexagon_mask(xs, ys, hexagon_fov_deg[0], hexagon_fov_deg[1], top_fraction)
+        else:
+            rn = np.sqrt(xs * xs + ys * ys + 1.0)
+            m = np.degrees(np.arccos(1.0 / rn)) <= half_angle_deg
+        m &= inside_model[s]
+        mask[s] = m
+        if m.any():
+            xm, ym = xs[m], ys[m]
+            x0, x1, y0, y1 = min(x0, xm.min()), max(x1, xm.max()), min(y0, ym.min()), max(y1, ym.max())
+    if not np.isfinite(x0):
+        raise ValueError(f"depth camera {W}x{H}: no pixel inside both the illumination mask and the lens model")
     # A pinhole camera covering every masked pixel; nearest-neighbour maps into it.
     f = render_scale * min(camera.fx, camera.fy)
-    xs, ys = x[mask], y[mask]
-    x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
     f = min(f, (max_render - 4) / max(x1 - x0, y1 - y0))
     rw = int(np.ceil((x1 - x0) * f)) + 4
     rh = int(np.ceil((y1 - y0) * f)) + 4
     rcx, rcy = -x0 * f + 2, -y0 * f + 2
     pin = CameraModel(rw, rh, f, f, rcx, rcy, ())
-    mx = np.where(mask, x * f + rcx, -10).astype(np.float32)
-    my = np.where(mask, y * f + rcy, -10).astype(np.float32)
-    rays = np.dstack([x, y, np.ones_like(x)]).astype(np.float32)
-    unit = (rays / rn[..., None]).astype(np.float32)
-    return DepthGeometry(camera, rays, rn.astype(np.float32), unit, (1.0 / rn).astype(np.float32), mask, pin,
-                         np.round(mx), np.round(my))
+    f32 = np.float32
+    mx, my = np.empty((H, W), f32), np.empty((H, W), f32)
+    rays = np.empty((H, W, 3), f32)
+    unit = np.empty((3, H, W), f32).transpose(1, 2, 0)   # planes: unit[..., i] is contiguous (no copies for the kernels)
+    ray_norm, cos_ray = np.empty((H, W), f32), np.empty((H, W), f32)
+    for s in blocks:
+        xs, ys, ms = x[s], y[s], mask[s]
+        mx[s] = np.where(ms, xs * f + rcx, -10)
+        my[s] = np.where(ms, ys * f + rcy, -10)
+        rn = np.sqrt(xs * xs + ys * ys + 1.0)
+        r = rays[s]
+        r[..., 0], r[..., 1], r[..., 2] = xs, ys, 1.0
+        unit[s] = r / rn[..., None]
+        ray_norm[s] = rn
+        cos_ray[s] = 1.0 / rn
+    return DepthGeometry(camera, rays, ray_norm, unit, cos_ray, mask, pin, np.round(mx, out=mx), np.round(my, out=my))
 
 
 def crop(geom: DepthGeometry, r0: int, r1: int, c0: int, c1: int) -> DepthGeometry:

@@ -41,7 +41,7 @@ import os
 import cv2
 import numpy as np
 
-from synth.sensors.camera import CameraModel
+from synth.sensors.camera import CameraModel, _blocks, row_blocks
 
 VERT = """
 #version 330
@@ -75,9 +75,18 @@ class _DistortLUT:
         self.fx, self.fy = pin.fx, pin.fy
         self.cx, self.cy = pin.cx + m, pin.cy + m
         w, h = pin.width + 2 * m, pin.height + 2 * m
-        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        xd, yd = cam.distort_normalized((u - self.cx) / self.fx, (v - self.cy) / self.fy)
-        self.map = np.dstack([cam.fx * xd + cam.cx, cam.fy * yd + cam.cy]).astype(np.float32)
+        # in row blocks straight into the float32 table (no full-size float64 planes)
+        xn = (np.arange(w, dtype=np.float64) - self.cx) / self.fx
+        yn = (np.arange(h, dtype=np.float64) - self.cy) / self.fy
+        self.map = np.empty((h, w, 2), np.float32)
+        for s in row_blocks(h, w):
+            X = np.empty((s.stop - s.start, w))
+            Y = np.empty_like(X)
+            X[:] = xn
+            Y[:] = yn[s, None]
+            xd, yd = cam.distort_normalized(X, Y)
+            self.map[s, :, 0] = cam.fx * xd + cam.cx
+            self.map[s, :, 1] = cam.fy * yd + cam.cy
         self.size = (w, h)
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -133,8 +142,14 @@ class DepthToColour:
         self.last = {}           # the last gather call's block and pixel counts
         self.R = R = np.asarray(R_colour_depth, np.float64)
         self.t = np.asarray(t_colour_depth, np.float64).astype(np.float32)
-        rr = rays.reshape(-1, 3).astype(np.float64) @ R.T
-        self.rr = [np.ascontiguousarray(rr[:, i].reshape(self.h, self.w), np.float32) for i in range(3)]
+        # the rays rotated into the colour frame, in blocks (the same float64 product, no full-size copies)
+        flat = rays.reshape(-1, 3)
+        self.rr = [np.empty((self.h, self.w), np.float32) for _ in range(3)]
+        rr_flat = [a.reshape(-1) for a in self.rr]
+        for s in _blocks(len(flat)):
+            rr = flat[s].astype(np.float64) @ R.T
+            for i in range(3):
+                rr_flat[i][s] = rr[:, i]
         if colour.is_pinhole:
             self.lut = None
         else:
@@ -256,22 +271,43 @@ class DepthToColour:
         """Per colour pixel, everything that does not depend on depth: its undistorted ray rotated
         into the depth frame (a colour-frame point Z * ray is Z * q - s there); the depth lens;
         per-frame scratch."""
-        from synth.sensors.camera import undistorted_grid
+        from synth.sensors.camera import _render_setup, undistorted_grid
         c, dc = self.colour, self.depth_camera
-        x, y = undistorted_grid(c)
+        n = c.width * c.height
         Rt = self.R.T.astype(np.float32)
-        q = tuple(np.ascontiguousarray(Rt[k, 0] * x + Rt[k, 1] * y + Rt[k, 2], np.float32) for k in range(3))
+        q = tuple(np.empty((c.height, c.width), np.float32) for _ in range(3))
         # d(depth position)/d(colour Z) along each colour ray, x colour Z^2 (about constant along the
-        # ray): central difference of the exact projection at 1 m
+        # ray): central difference of the exact projection at 1 m. In blocks of pixels (the float64
+        # Jacobian is kept whole: its scale is its maximum)
         s_ = self.R.T @ self.t.astype(np.float64)
-        pos = []
-        for zc in (1.0 - 1e-3, 1.0 + 1e-3):
-            P = [zc * q[k].astype(np.float64) - s_[k] for k in range(3)]
-            xd, yd = dc.distort_normalized(P[0] / P[2], P[1] / P[2])
-            pos.append((dc.fx * xd, dc.fy * yd))
-        j = [(pos[1][k] - pos[0][k]) / 2e-3 for k in range(2)]
+        j = [np.empty(n), np.empty(n)]
+        qf = [a.reshape(-1) for a in q]
+        if c.is_pinhole:
+            xs, ys = (a.reshape(-1) for a in undistorted_grid(c))
+        else:                                    # undistorted_grid(c), a block at a time
+            pin, mx, my = _render_setup(c)
+            mx, my = mx.reshape(-1), my.reshape(-1)
+        for s in _blocks(n):
+            if c.is_pinhole:
+                x, y = xs[s], ys[s]
+            else:
+                x = (mx[s] - np.float32(pin.cx)) / np.float32(pin.fx)
+                y = (my[s] - np.float32(pin.cy)) / np.float32(pin.fy)
+            for k in range(3):
+                qf[k][s] = Rt[k, 0] * x + Rt[k, 1] * y + Rt[k, 2]
+            pos = []
+            for zc in (1.0 - 1e-3, 1.0 + 1e-3):
+                P = [zc * qf[k][s].astype(np.float64) - s_[k] for k in range(3)]
+                xd, yd = dc.distort_normalized(P[0] / P[2], P[1] / P[2])
+                pos.append((dc.fx * xd, dc.fy * yd))
+            for k in range(2):
+                j[k][s] = (pos[1][k] - pos[0][k]) / 2e-3
         jscale = max(float(np.abs(j[0]).max()), float(np.abs(j[1]).max()), 1e-6) / 32000   # int16 fixed point
-        j = tuple(np.rint(x / jscale).astype(np.int16) for x in j)
+        j16 = tuple(np.empty((c.height, c.width), np.int16) for _ in range(2))
+        for k in range(2):
+            for s in _blocks(n):
+                j16[k].reshape(-1)[s] = np.rint(j[k][s] / jscale)
+        j = j16
         consts = np.concatenate([self.R.T @ self.t.astype(np.float64), dc._dist8(), [dc.fx, dc.fy, dc.cx, dc.cy],
                                  [self.tol_abs, self.tol_rel, self.h, self.w, jscale]]).astype(np.float32)
         h, w = self.h, self.w

@@ -1,0 +1,114 @@
+"""The per-pixel set-up computations run in blocks (``synth.sensors.camera.SETUP_CHUNK``) so that a
+fresh worker does not pay for full-size float64 temporaries; the claim checked here is that the
+bytes are those of one pass over the whole image, for every set-up array of the Azure Kinect path
+(lens model, depth-camera geometry, depth -> colour transform, ray table), with the hexagon and
+the circle masks and with block sizes that split rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from synth.render.raycast import RayGrid
+from synth.sensors import camera as camera_mod
+from synth.sensors import create_sensor
+from synth.sensors import transform as transform_mod
+from synth.sensors.camera import AZURE_KINECT_720P, CameraModel
+
+ONE_PASS = 1 << 40
+DEFAULT_CHUNK = camera_mod.SETUP_CHUNK
+
+
+def _one_pass_distort(cam: CameraModel, x, y):
+    """The formula over the whole arrays at once (what distort_normalized computed before blocks)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = cam._dist8()
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    r6 = r4 * r2
+    radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+    return x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+
+
+def _setup_arrays(name: str) -> dict[str, np.ndarray]:
+    """Every set-up array of sensor ``name`` into the 720p colour camera, built from scratch."""
+    camera_mod._SETUP_CACHE.clear()
+    transform_mod._LUTS.clear()
+    s = create_sensor(name)
+    g = s.geometry
+    out = {f: np.asarray(getattr(g, f)) for f in ("rays", "ray_norm", "unit", "cos_ray", "mask", "map_x", "map_y")}
+    rc = g.render_camera
+    out["render_camera"] = np.array([rc.width, rc.height, rc.fx, rc.cx, rc.cy])
+    grid = RayGrid(s._view_rays())
+    out.update({f"grid.{f}": getattr(grid, f) for f in ("x", "y", "ext", "table", "step")})
+    colour = CameraModel(**AZURE_KINECT_720P)
+    pin, mx, my = camera_mod._render_setup(colour)
+    out.update(colour_pin=np.array([pin.width, pin.height, pin.cx, pin.cy]), colour_mx=mx, colour_my=my)
+    tr = s.transform_for(colour)
+    out.update({f"rr{i}": a for i, a in enumerate(tr.rr)}, lut=tr.lut.map)
+    tr._gather_setup()
+    q, consts, _ = tr._g
+    out.update({f"gather{i}": a for i, a in enumerate(q)}, consts=consts)
+    return out
+
+
+def _assert_same_bytes(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+        assert a[k].tobytes() == b[k].tobytes(), k
+
+
+def test_blocked_distortion_is_the_one_pass_formula_on_a_large_grid():
+    cam = CameraModel(**AZURE_KINECT_720P)
+    rng = np.random.default_rng(7)
+    x, y = rng.uniform(-1.3, 1.3, (911, 1237)), rng.uniform(-1.0, 1.0, (911, 1237))   # 35 blocks, a ragged last one
+    assert x.size > 30 * camera_mod.SETUP_CHUNK
+    for dt in (np.float64, np.float32):
+        xd, yd = cam.distort_normalized(x.astype(dt), y.astype(dt))
+        rx, ry = _one_pass_distort(cam, x.astype(dt), y.astype(dt))
+        assert xd.dtype == rx.dtype and xd.shape == x.shape
+        assert xd.tobytes() == rx.tobytes() and yd.tobytes() == ry.tobytes()
+
+
+def test_blocked_undistortion_takes_the_same_newton_steps(monkeypatch):
+    """All points take the same number of Newton steps (set by the largest error over all blocks):
+    the result of a blocked run is that of one pass, NaN inputs (which never converge) included."""
+    cam = CameraModel(**AZURE_KINECT_720P)
+    rng = np.random.default_rng(3)
+    xd, yd = rng.uniform(-0.9, 0.9, 200_000), rng.uniform(-0.6, 0.6, 200_000)
+    xd[12345] = np.nan
+    res = {}
+    for chunk in (ONE_PASS, 4096, 1000):
+        monkeypatch.setattr(camera_mod, "SETUP_CHUNK", chunk)
+        with np.errstate(all="ignore"):
+            res[chunk] = cam.undistort_normalized(xd, yd)
+    for chunk in (4096, 1000):
+        for a, b in zip(res[ONE_PASS], res[chunk]):
+            assert a.tobytes() == b.tobytes()
+    x, y = res[ONE_PASS]
+    fx, fy = cam.distort_normalized(x, y)
+    ok = np.isfinite(xd)
+    assert np.abs(fx - xd)[ok].max() < 1e-12 and np.abs(fy - yd)[ok].max() < 1e-12
+
+
+@pytest.mark.parametrize("name", ["azure_kinect_nfov_unbinned", "azure_kinect_nfov_binned",
+                                  "azure_kinect_wfov_binned"])   # hexagon and circle masks (wfov_unbinned: ~25 s)
+def test_blocked_setup_arrays_equal_one_pass(monkeypatch, name):
+    monkeypatch.setattr(camera_mod, "SETUP_CHUNK", ONE_PASS)
+    ref = _setup_arrays(name)
+    for chunk in (DEFAULT_CHUNK, 3000):   # blocks of whole rows; blocks that split rows (flat blocks)
+        monkeypatch.setattr(camera_mod, "SETUP_CHUNK", chunk)
+        _assert_same_bytes(ref, _setup_arrays(name))
+    camera_mod._SETUP_CACHE.clear()
+    transform_mod._LUTS.clear()
+
+
+def test_unit_rays_are_contiguous_planes():
+    """The unit rays are stored as three planes: the ToF kernels read them without copies."""
+    g = create_sensor("azure_kinect_nfov_unbinned").geometry
+    assert g.unit.shape == (576, 640, 3)
+    for i in range(3):
+        assert g.unit[..., i].flags.c_contiguous
+    assert np.allclose(np.linalg.norm(g.unit, axis=-1), 1.0, atol=1e-6)
+
