@@ -112,3 +112,64 @@ def test_unit_rays_are_contiguous_planes():
         assert g.unit[..., i].flags.c_contiguous
     assert np.allclose(np.linalg.norm(g.unit, axis=-1), 1.0, atol=1e-6)
 
+
+@pytest.fixture()
+def pool_cache(monkeypatch, tmp_path):
+    """The normal pool's cache in an empty folder, the in-process pool forgotten (and restored after)."""
+    from synth.sensors import tof
+    monkeypatch.setenv("SYNTH_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(tof, "_POOL", None)
+    monkeypatch.setattr(tof, "POOL_CACHE", True)
+    return tof, tmp_path / "normal_pool"
+
+
+def _reference_pool(tof) -> np.ndarray:
+    """The pool made in one pass: normals x 4096, rounded, clipped, int16 (the generator's stream
+    does not depend on the block size)."""
+    x = np.random.default_rng(tof._POOL_SEED).standard_normal(tof._POOL_SIZE, dtype=np.float32)
+    return np.clip(np.rint(x * np.float32(tof._POOL_SCALE)), -32767, 32767).astype(np.int16)
+
+
+def test_normal_pool_cache_is_written_once_and_mapped_with_the_same_bytes(pool_cache):
+    tof, folder = pool_cache
+    ref = _reference_pool(tof)
+    first = tof._normal_pool()                      # generated, then written
+    files = sorted(folder.iterdir())
+    assert len(files) == 1 and files[0].name.endswith(".npy") and f"numpy{np.__version__}" in files[0].name
+    assert first.dtype == np.int16 and first.tobytes() == ref.tobytes()
+    tof._POOL = None
+    second = tof._normal_pool()                     # read back: a mapping of the file, not a copy
+    assert second.tobytes() == ref.tobytes()
+    assert type(second) is np.ndarray and second.flags.writeable and second.base is not None
+    assert sorted(folder.iterdir()) == files        # nothing rewritten, no temporaries left
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "header"])
+def test_damaged_normal_pool_cache_is_replaced(pool_cache, damage):
+    tof, folder = pool_cache
+    ref = _reference_pool(tof)
+    tof._normal_pool()
+    path = next(folder.iterdir())
+    data = bytearray(path.read_bytes())
+    if damage == "flip":
+        data[len(data) // 2] ^= 0x40                # one value in the middle: only the CRC sees it
+    elif damage == "truncate":
+        data = data[: len(data) - 4096]
+    else:
+        data[:6] = b"xxxxxx"                        # not an npy file
+    path.write_bytes(bytes(data))
+    tof._POOL = None
+    assert tof._normal_pool().tobytes() == ref.tobytes()      # regenerated, not the damaged file's
+    files = list(folder.iterdir())
+    assert len(files) == 1 and files[0].stat().st_size > 2 * tof._POOL_SIZE            # rewritten whole
+    loaded = tof._load_pool()
+    assert loaded is not None and loaded.tobytes() == ref.tobytes()
+
+
+def test_unwritable_normal_pool_cache_only_costs_the_generation(pool_cache, tmp_path, monkeypatch):
+    tof, _ = pool_cache
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("SYNTH_CACHE_DIR", str(blocker))       # normal_pool/ cannot be made under a file
+    assert tof._normal_pool().tobytes() == _reference_pool(tof).tobytes()
+    assert blocker.read_text() == "not a folder"
