@@ -2,13 +2,22 @@
 """Benchmark the main job: frames/s and per-stage milliseconds for a spec at full resolution.
 
     .venv/bin/python scripts/bench_generate.py [--spec scene_specs/dttd_synthetic.yaml]
-        [--frames 300] [--runs 3] [--workers 1 2] [--backend raster]
+        [--frames 300] [--runs 3] [--workers 1 2] [--backend raster] [--sensor NAME]
+    .venv/bin/python scripts/bench_generate.py --compare ideal azure_kinect_nfov_unbinned
+        [--frames 800] [--pairs 4] [--workers 2] [--target 0.70]
 
 Each run renders the first N frames of the spec into a fresh folder through the real CLI
 (`synth generate ... --frames N --workers W`), all four files per frame written. Prints the
 median over runs of frames/s (wall clock of the whole command, start-up included, and of the
 rendering loop alone) and of the per-stage medians the workers report (sampling, render,
 distortion, sensor, encode, write), then the time 20,000 frames would take.
+
+``--compare A B``: the throughput of sensor B relative to sensor A in the same run (issue 15's
+target: the Azure Kinect model at >= 70 % of the ideal-depth throughput). First a short warm-up
+run of each (numba compiles or loads its kernels' cache, the page cache holds the assets), then
+``--pairs`` pairs A, B alternating (the machine's speed drifts between runs, so a pair's two runs
+are neighbours): each pair's ratio of rendering-loop frames/s and of whole-command frames/s,
+their medians, and whether the median loop ratio meets ``--target`` (exit status 1 when not).
 """
 
 from __future__ import annotations
@@ -67,7 +76,12 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--backend")
     ap.add_argument("--sensor")
+    ap.add_argument("--compare", nargs=2, metavar=("A", "B"), help="sensor B's throughput relative to A's")
+    ap.add_argument("--pairs", type=int, default=4)
+    ap.add_argument("--target", type=float, default=0.70, help="--compare: the median loop ratio to meet")
     args = ap.parse_args()
+    if args.compare:
+        raise SystemExit(compare(args))
     extra = ["--sensor", args.sensor] if args.sensor else []
     print(f"# {args.spec}, first {args.frames} frames, {args.runs} runs each; {cpu_name()}, "
           f"{__import__('os').cpu_count()} cores; {time.strftime('%Y-%m-%d')}")
@@ -80,6 +94,28 @@ def main() -> None:
               f"{', '.join('%.2f' % r['loop_fps'] for r in runs)}), {med('wall_fps'):.2f} frames/s whole command; "
               f"20,000 frames ~ {per20k:.1f} min; {med('bytes_per_frame') / 1e6:.2f} MB/frame")
         print("  per-frame ms in a worker (median): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
+
+
+def compare(args) -> int:
+    a, b = args.compare
+    w = args.workers[-1]                              # the default [1, 2]: 2
+    print(f"# {args.spec}, first {args.frames} frames, {w} workers, {args.pairs} pairs {a} / {b}; {cpu_name()}, "
+          f"{__import__('os').cpu_count()} cores; {time.strftime('%Y-%m-%d %H:%M')}")
+    for s in (a, b):                                   # warm-up: kernels compiled or loaded, assets cached
+        run_once(args.spec, 8, w, args.backend, ["--sensor", s])
+    loop, whole = [], []
+    for i in range(args.pairs):
+        ra, rb = (run_once(args.spec, args.frames, w, args.backend, ["--sensor", s]) for s in (a, b))
+        loop.append(rb["loop_fps"] / ra["loop_fps"])
+        whole.append(rb["wall_fps"] / ra["wall_fps"])
+        print(f"pair {i + 1}: {a} {ra['loop_fps']:.2f}, {b} {rb['loop_fps']:.2f} frames/s rendering loop = "
+              f"{loop[-1]:.3f} (whole command {ra['wall_fps']:.2f} / {rb['wall_fps']:.2f} = {whole[-1]:.3f}); "
+              f"{b} worker ms: " + ", ".join(f"{k} {v:.1f}" for k, v in rb["stages"].items()))
+    ml, mw = statistics.median(loop), statistics.median(whole)
+    ok = ml >= args.target
+    print(f"median ratio {b} / {a}: {ml:.3f} rendering loop (pairs {min(loop):.3f}-{max(loop):.3f}), {mw:.3f} whole "
+          f"command; target {args.target:.2f}: {'met' if ok else 'NOT met'}")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
