@@ -375,8 +375,6 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                     off = levels[tx, l0, 0]
                     w = levels[tx, l0, 1]
                     h = levels[tx, l0, 2]
-                    fw = np.float64(w)
-                    fh = np.float64(h)
                     iw = ilevels[tx, l0, 0]
                     ih = ilevels[tx, l0, 1]
                     w1 = w - 1
