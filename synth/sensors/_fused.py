@@ -165,45 +165,92 @@ def tof_signal(Z, normals, refl, mask, ray_norm, ux, uy, uz, sgeom, present, d, 
 @njit(cache=True, nogil=True)
 def tof_shadow(x, iz, baseline, tol, present, S, shadow):
     """The illuminator shadow (``synth.sensors.tof.illuminator_shadow``) along each row, masked by
-    presence; the signal of shadowed pixels set to 0. Returns the number of shadowed pixels."""
+    presence; the signal of shadowed pixels set to 0. Returns the number of shadowed pixels.
+
+    Per block of four rows: the emitter-side coordinates q = x - b/Z and q -+ tol in straight
+    (vectorised) loops, then the four rows' scans side by side (each scan is a chain of compares:
+    four independent chains overlap), then the shadow rows, their count and S = 0 in straight
+    loops. The same float32 operations and comparisons as the one-row scan."""
     H, W = iz.shape
     b = np.float32(baseline)
+    right = baseline > 0            # occluders to the right: running minimum from the right
+    zero = np.float32(0.0)
+    q = np.empty((4, W), np.float32)
+    qt = np.empty((4, W), np.float32)
+    hs = np.empty((4, W), np.bool_)
+    q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
+    t0, t1, t2, t3 = qt[0], qt[1], qt[2], qt[3]
+    h0, h1, h2, h3 = hs[0], hs[1], hs[2], hs[3]
     n = 0
-    for i in range(H):
-        if baseline > 0:            # occluders to the right: running minimum from the right
-            m = np.float32(np.inf)
+    for i in range(0, H, 4):
+        nr = min(4, H - i)          # rows past the image repeat its last row into the scratch only
+        for g in range(4):
+            ii = min(i + g, H - 1)
+            xr = x[ii]
+            zr = iz[ii]
+            qr = q[g]
+            tr = qt[g]
+            if right:
+                for j in range(W):
+                    v = xr[j] - b * zr[j]
+                    qr[j] = v
+                    tr[j] = v - tol
+            else:
+                for j in range(W):
+                    v = xr[j] - b * zr[j]
+                    qr[j] = v
+                    tr[j] = v + tol
+        p0 = present[i]
+        p1 = present[min(i + 1, H - 1)]
+        p2 = present[min(i + 2, H - 1)]
+        p3 = present[min(i + 3, H - 1)]
+        if right:
+            m0 = m1 = m2 = m3 = np.float32(np.inf)
             for j in range(W - 1, -1, -1):
-                q = x[i, j] - b * iz[i, j]
-                s = m < q - tol and present[i, j]
-                shadow[i, j] = s
-                if s:
-                    S[i, j] = 0
-                    n += 1
-                if q < m:
-                    m = q
+                h0[j] = (m0 < t0[j]) & p0[j]
+                h1[j] = (m1 < t1[j]) & p1[j]
+                h2[j] = (m2 < t2[j]) & p2[j]
+                h3[j] = (m3 < t3[j]) & p3[j]
+                m0 = q0[j] if q0[j] < m0 else m0
+                m1 = q1[j] if q1[j] < m1 else m1
+                m2 = q2[j] if q2[j] < m2 else m2
+                m3 = q3[j] if q3[j] < m3 else m3
         else:
-            m = np.float32(-np.inf)
+            m0 = m1 = m2 = m3 = np.float32(-np.inf)
             for j in range(W):
-                q = x[i, j] - b * iz[i, j]
-                s = m > q + tol and present[i, j]
-                shadow[i, j] = s
-                if s:
-                    S[i, j] = 0
-                    n += 1
-                if q > m:
-                    m = q
+                h0[j] = (m0 > t0[j]) & p0[j]
+                h1[j] = (m1 > t1[j]) & p1[j]
+                h2[j] = (m2 > t2[j]) & p2[j]
+                h3[j] = (m3 > t3[j]) & p3[j]
+                m0 = q0[j] if q0[j] > m0 else m0
+                m1 = q1[j] if q1[j] > m1 else m1
+                m2 = q2[j] if q2[j] > m2 else m2
+                m3 = q3[j] if q3[j] > m3 else m3
+        for g in range(nr):
+            hr = hs[g]
+            sr = shadow[i + g]
+            Sr = S[i + g]
+            c = 0
+            for j in range(W):
+                v = hr[j]
+                sr[j] = v
+                Sr[j] = zero if v else Sr[j]
+                c += v
+            n += c
     return n
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggle, sinw, have_wiggle, mp_bias, conc,
                 conc_k, big, big_k, have_big, have_mp, mp_invalid, cn, corr_norm, have_corr, pool, off, sign, n_px, amb, amp_noise, temporal,
-                expo_half, k_ref, k_mm, thr, have_thr, thr0, saturation, min_range, max_range, have_max, out, amp, counts):
+                expo_half, k_ref, k_mm, thr_lut, have_thr, thr0, saturation, min_range, max_range, have_max, out, amp, counts):
     """Time of flight, last pass: measured amplitude (amplitude noise), temporal depth noise on
     the systematic error (offset, wiggling, multipath), the soft per-pixel validity threshold,
     saturation and range, quantisation to mm; ``counts``: present, low signal (outside the
     shadow), saturated, range, multipath. Same float32 operations as the numpy formulation.
-    ``thr`` (with ``have_thr``): the per-pixel log-normal factor of the threshold median ``thr0``.
+    ``thr_lut`` (with ``have_thr``): the per-pixel log-normal factor of the threshold median ``thr0``
+    as a table over the pool's int16 values (index value + 32768; the frame's third block of
+    ``n_px`` pool values, ``synth.sensors.tof._threshold_table``).
 
     Written for LLVM's loop vectoriser: C-contiguous arrays as 1-D views; every optional input is
     a valid array of the frame's size (its flag says whether it is used), so each loop is
@@ -221,11 +268,11 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
     co1 = conc.reshape(n)
     bg1 = big.reshape(n)
     cn1 = cn.reshape(n)
-    th1 = thr.reshape(n)
     o1 = out.reshape(n)
     a1 = amp.reshape(n)
     a_pool = pool[off + n_px:off + n_px + n]
     t_pool = pool[off:off + n]
+    h_pool = pool[off + 2 * n_px:off + 2 * n_px + n]
     eps = np.float32(1e-6)
     milli = np.float32(1e-3)
     thousand = np.float32(1000.0)
@@ -235,6 +282,7 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
     cvs = np.empty(_CHUNK, np.float32)     # clipped concavity
     ers = np.empty(_CHUNK, np.float32)     # depth error (mm)
     bads = np.empty(_CHUNK, np.bool_)      # invalid (before the edge step)
+    ths = np.empty(_CHUNK, np.float32)     # the threshold's log-normal factor (table look-up)
     c0 = 0
     c1 = 0
     c2 = 0
@@ -251,7 +299,7 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
         swb = sw1[b:e]
         cnb = cn1[b:e]
         tpb = t_pool[b:e]
-        thb = th1[b:e]
+        hpb = h_pool[b:e]
         prb = pr1[b:e]
         shb = sh1[b:e]
         db = d1[b:e]
@@ -283,9 +331,12 @@ def tof_measure(S, d, d_out, cos_ray, present, shadow, have_shadow, bias0, wiggl
             nz = nzc if have_corr else nzw
             e2 = sigma * nz
             ers[j] = bias + (e2 if temporal else zero)
+        if have_thr:
+            for j in range(m):             # the look-up on its own (a gather: the loops below stay vectorised)
+                ths[j] = thr_lut[np.int32(hpb[j]) + 32768]
         for j in range(m):                 # validity and the reason counts
             Sm = ab[j]
-            t = (thb[j] * thr0) if have_thr else thr0      # thr: the log-normal factor of the median thr0
+            t = (ths[j] * thr0) if have_thr else thr0      # the log-normal factor x the median thr0
             low = Sm < t
             sat = Sm > saturation
             p = prb[j]
@@ -371,3 +422,57 @@ def tof_divergence(nx, ny, ok, div):
             dr[j] = _div_px(xr, yu, yd, okr, j - 1, j, j + 1)
         if W > 1:
             dr[W - 1] = _div_px(xr, yu, yd, okr, W - 2, W - 1, W - 1)
+
+
+_NB_DR = np.array([0, 0, 1, -1, 1, -1, 1, -1], np.int64)     # the 8-neighbours in _mix_edge_pixels' order
+_NB_DC = np.array([1, -1, 0, 0, 1, -1, -1, 1], np.int64)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def tof_mix_edges(e, Z, d, S, f, phase_mix, d_out, gapm, de):
+    """The sparse edge step of ``synth.sensors.tof._mix_edge_pixels`` at the flat indices ``e``
+    (unique): each pixel's most different 8-neighbour (signed gap, first of the largest in the
+    order right, left, down, up, down-right, up-left, down-left, up-right; nothing behind: an
+    infinite gap), its footprint mix with share ``f`` (drawn by the caller) written into ``S``
+    and (``phase_mix``) the mixed depth into ``d_out``; per edge pixel the gap |best| (0 when
+    nothing is behind) into ``gapm`` and its radial distance into ``de``. The same float32
+    operations in the same order as the numpy version (the drop probability's exp and pow stay
+    in numpy: its vectorised transcendental functions are not libm's)."""
+    H, W = Z.shape
+    zf = Z.reshape(H * W)
+    d1 = d.reshape(H * W)
+    S1 = S.reshape(H * W)
+    do1 = d_out.reshape(H * W)
+    inf = np.float32(np.inf)
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    tiny = np.float32(1e-12)
+    for q in range(e.shape[0]):
+        idx = e[q]
+        r = idx // W
+        c = idx - r * W
+        z0 = zf[idx]
+        best = zero
+        for k in range(8):
+            dr = _NB_DR[k]
+            dc = _NB_DC[k]
+            rr = min(max(r + dr, 0), H - 1)
+            cc = min(max(c + dc, 0), W - 1)
+            zn = zf[rr * W + cc]
+            gap = (zn - z0) if zn > 0 else inf
+            if abs(gap) > abs(best):
+                best = gap
+        empty = not np.isfinite(best)
+        dq = d1[idx]
+        Sq = S1[idx]
+        ratio = one if empty else (z0 + best) / z0
+        A_o = zero if empty else Sq / (ratio * ratio)
+        fq = f[q]
+        g = one - fq
+        if phase_mix:
+            d_other = dq * ratio
+            w = (g * A_o) / ((fq * Sq + g * A_o) + tiny)
+            do1[idx] = dq + w * (d_other - dq)
+        S1[idx] = fq * Sq + g * A_o
+        gapm[q] = zero if empty else abs(best)
+        de[q] = dq

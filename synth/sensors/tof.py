@@ -481,8 +481,24 @@ def _edges(Z, d, iz, S, present, p: ToFParams, rng):
     edge = np.empty((H, W), bool)           # the second differences (filter2D's bits) inside the kernel
     n_edge = _fused.tof_edge_mask(iz, np.float32(p.edge_rel_threshold), present, edge)
     e = np.flatnonzero(edge) if n_edge else np.zeros(0, np.intp)
-    edge_invalid, d_out = _mix_edge_pixels(e, Z, d, S, p, rng) if n_edge else (None, d)
+    edge_invalid, d_out = _mix_edge_pixels_fused(e, Z, d, S, p, rng) if n_edge else (None, d)
     return edge, n_edge, edge_invalid, d_out
+
+
+def _mix_edge_pixels_fused(e, Z, d, S, p: ToFParams, rng):
+    """:func:`_mix_edge_pixels` with its per-pixel neighbour search and mix in one compiled pass
+    (``_fused.tof_mix_edges``); the generator's draws (the footprint shares, then the drop
+    uniforms) and the drop probability's exp / pow stay in numpy, in the same order: same bytes."""
+    n_edge = len(e)
+    f = rng.uniform(0.5, 1.0, n_edge).astype(np.float32)      # footprint share of the pixel's own surface
+    phase_mix = p.mixed_depth == "phase_mix"
+    d_out = d.copy() if phase_mix else d
+    gapm = np.empty(n_edge, np.float32)
+    de = np.empty(n_edge, np.float32)
+    _fused.tof_mix_edges(e, Z, d, S, f, phase_mix, d_out, gapm, de)
+    dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
+    p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
+    return e[rng.random(n_edge) < p_inv], d_out
 
 
 def _concavity(nx, ny, present, edge, n_edge, p: ToFParams, fused: bool = False):
@@ -507,6 +523,21 @@ def _concavity(nx, ny, present, edge, n_edge, p: ToFParams, fused: bool = False)
         K = int(p.multipath_scale_ratio) * k
         big = cv2.boxFilter(div, -1, (K, K), normalize=True, borderType=cv2.BORDER_REPLICATE)
     return conc, np.float32(-k / np.sqrt(2.0)), big, np.float32(-K / np.sqrt(2.0)), p.multipath_scale_ratio > 1
+
+
+def _threshold_table(geom: DepthGeometry, spread: float, sign: np.float32) -> np.ndarray:
+    """exp(float32(v) x (float32(spread) x sign)) for every int16 pool value v (index v + 32768):
+    the per-pixel log-normal threshold factor as numpy computes it (the same float32 product and
+    np.exp on the same values: same bits), 65536 exps once per spread and sign instead of one per
+    pixel and frame (cached in ``geom.cache``)."""
+    key = ("thr_table", spread, float(sign))
+    t = geom.cache.get(key)
+    if t is None:
+        t = np.arange(-32768, 32768, dtype=np.int16).astype(np.float32)
+        t *= np.float32(spread) * sign
+        np.exp(t, out=t)
+        geom.cache[key] = t
+    return t
 
 
 def _contiguous(geom: DepthGeometry, name: str) -> np.ndarray:
@@ -568,13 +599,8 @@ def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray,
                              borderType=cv2.BORDER_REFLECT)
     else:
         cn, norm = d, np.float32(1.0)
-    have_thr = p.validity_spread > 0
-    if have_thr:                    # the per-pixel threshold, log-normal about its median
-        thr = pool[off + 2 * n:off + 3 * n].reshape(H, W).astype(np.float32)
-        thr *= np.float32(p.validity_spread) * sign
-        np.exp(thr, out=thr)        # x validity_threshold inside tof_measure (the same float32 product)
-    else:
-        thr = d
+    have_thr = p.validity_spread > 0     # the per-pixel threshold, log-normal about its median
+    thr = _threshold_table(geom, p.validity_spread if have_thr else 0.0, sign)
     out = np.empty((H, W), np.float32)
     amp = np.empty((H, W), np.float32)
     counts = np.zeros(5, np.int64)
