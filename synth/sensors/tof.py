@@ -594,8 +594,11 @@ def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray,
     have_corr = bool(p.temporal_noise and p.noise_correlation_px > 0)
     if have_corr:
         k, g, norm = _gauss_kernel(p.noise_correlation_px)
-        # on the pool's integers (float32, exact): the sign's 1/4096 is applied with it in tof_measure
-        cn = cv2.sepFilter2D(pool[off:off + n].reshape(H, W).astype(np.float32), -1, g, g,
+        # on the pool's integers (exact in float32): the sign's 1/4096 is applied with it in tof_measure.
+        # From 7 taps cv2 filters the int16 values with the float32 values' bits (no converted copy);
+        # its 3- and 5-tap float32 kernels round differently, so they get the float32 copy.
+        src = pool[off:off + n].reshape(H, W)
+        cn = cv2.sepFilter2D(src if k > 5 else src.astype(np.float32), cv2.CV_32F, g, g,
                              borderType=cv2.BORDER_REFLECT)
     else:
         cn, norm = d, np.float32(1.0)
