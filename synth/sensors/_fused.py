@@ -404,26 +404,6 @@ def _div_px(xr, yu, yd, okr, jl, j, jr):
     return (((z + m * xr[jl]) + h * xr[jr]) + ((z + m * yu[j]) + h * yd[j])) * np.float32(okr[j])
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def tof_divergence(nx, ny, ok, div):
-    """The divergence of the normals for the multipath measure (``synth.sensors.tof._concavity``)
-    times ``ok`` (uint8 0/1): what ``cv2.filter2D`` with [-0.5, 0, 0.5] along x on nx plus along y
-    on ny (BORDER_REPLICATE), then ``*= ok`` computes, with cv2's bits (its sum is
-    ``(0 + -0.5 left) + 0.5 right``; checked on DTTD frames and random arrays with signed zeros and
-    subnormals - with non-finite normals only NaN payloads may differ; ``scripts/bench_sensor.py
-    --check`` compares the whole ToF output with the numpy formulation, which calls cv2).
-    C-contiguous arrays; one vectorised loop per row."""
-    H, W = nx.shape
-    for i in range(H):
-        xr, yu, yd, dr = nx[i], ny[max(i - 1, 0)], ny[min(i + 1, H - 1)], div[i]
-        okr = ok[i]
-        dr[0] = _div_px(xr, yu, yd, okr, 0, 0, min(1, W - 1))
-        for j in range(1, W - 1):
-            dr[j] = _div_px(xr, yu, yd, okr, j - 1, j, j + 1)
-        if W > 1:
-            dr[W - 1] = _div_px(xr, yu, yd, okr, W - 2, W - 1, W - 1)
-
-
 _NB_DR = np.array([0, 0, 1, -1, 1, -1, 1, -1], np.int64)     # the 8-neighbours in _mix_edge_pixels' order
 _NB_DC = np.array([1, -1, 0, 0, 1, -1, -1, 1], np.int64)
 
@@ -476,3 +456,48 @@ def tof_mix_edges(e, Z, d, S, f, phase_mix, d_out, gapm, de):
         S1[idx] = fq * Sq + g * A_o
         gapm[q] = zero if empty else abs(best)
         de[q] = dq
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ok_px(vp, ve, jl, j, jr, one):
+    """One pixel of :func:`tof_divergence`'s mask (columns jl, j, jr clamped to the row)."""
+    return ((vp[jl] & vp[j]) & vp[jr]) & (((ve[jl] | ve[j]) | ve[jr]) ^ one)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def tof_divergence(nx, ny, present, edge, have_edge, div):
+    """The divergence of the normals for the multipath measure (``synth.sensors.tof._concavity``)
+    times its mask ``ok``: what ``cv2.filter2D`` with [-0.5, 0, 0.5] along x on nx plus along y
+    on ny (BORDER_REPLICATE), then ``*= ok`` computes, with cv2's bits (its sum is
+    ``(0 + -0.5 left) + 0.5 right``; checked on DTTD frames and random arrays with signed zeros and
+    subnormals - with non-finite normals only NaN payloads may differ; ``scripts/bench_sensor.py
+    --check`` compares the whole ToF output with the numpy formulation, which calls cv2).
+    ``ok`` is made here too: ``present`` eroded by 3x3 and, with ``have_edge``, not ``edge``
+    dilated by 3x3, as ``cv2.erode`` / ``cv2.dilate`` with their default border (pixels outside
+    the image ignored) give it; a clamped row or column index repeats an image pixel, which the
+    3x3 AND / OR ignores just as cv2 ignores the outside. C-contiguous arrays; vectorised loops
+    per row."""
+    H, W = nx.shape
+    vp = np.empty(W, np.uint8)      # the column's 3 rows ANDed (present) / ORed (edge), 0/1
+    ve = np.zeros(W, np.uint8)
+    okr = np.empty(W, np.uint8)
+    one = np.uint8(1)
+    for i in range(H):
+        pu, pc, pd = present[max(i - 1, 0)], present[i], present[min(i + 1, H - 1)]
+        for j in range(W):
+            vp[j] = (np.uint8(pu[j]) & np.uint8(pc[j])) & np.uint8(pd[j])
+        if have_edge:
+            eu, ec, ed = edge[max(i - 1, 0)], edge[i], edge[min(i + 1, H - 1)]
+            for j in range(W):
+                ve[j] = (np.uint8(eu[j]) | np.uint8(ec[j])) | np.uint8(ed[j])
+        okr[0] = _ok_px(vp, ve, 0, 0, min(1, W - 1), one)
+        for j in range(1, W - 1):
+            okr[j] = _ok_px(vp, ve, j - 1, j, j + 1, one)
+        if W > 1:
+            okr[W - 1] = _ok_px(vp, ve, W - 2, W - 1, W - 1, one)
+        xr, yu, yd, dr = nx[i], ny[max(i - 1, 0)], ny[min(i + 1, H - 1)], div[i]
+        dr[0] = _div_px(xr, yu, yd, okr, 0, 0, min(1, W - 1))
+        for j in range(1, W - 1):
+            dr[j] = _div_px(xr, yu, yd, okr, j - 1, j, j + 1)
+        if W > 1:
+            dr[W - 1] = _div_px(xr, yu, yd, okr, W - 2, W - 1, W - 1)

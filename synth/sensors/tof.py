@@ -506,13 +506,14 @@ def _concavity(nx, ny, present, edge, n_edge, p: ToFParams, fused: bool = False)
     the window and, for strong inter-reflection, over ``multipath_scale_ratio`` x the window:
     the two box filters and their scales; the measurement kernel takes the min and clips. ``fused``: the
     divergence from the compiled kernel (the same bits as the cv2 calls, which are the reference)."""
-    ok = cv2.erode(present.view(np.uint8), np.ones((3, 3), np.uint8))
-    if edge is not None and n_edge:
-        ok &= ~cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)) & 1
-    if fused and _fused is not None:        # the same bits in one compiled pass
+    have_edge = bool(edge is not None and n_edge)
+    if fused and _fused is not None:        # the same bits (mask and divergence) in one compiled pass
         div = np.empty(nx.shape, np.float32)
-        _fused.tof_divergence(nx, ny, ok, div)
+        _fused.tof_divergence(nx, ny, present, edge if have_edge else present, have_edge, div)
     else:
+        ok = cv2.erode(present.view(np.uint8), np.ones((3, 3), np.uint8))
+        if have_edge:
+            ok &= ~cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)) & 1
         div = cv2.filter2D(nx, -1, _KDX, borderType=cv2.BORDER_REPLICATE)
         div += cv2.filter2D(ny, -1, _KDY, borderType=cv2.BORDER_REPLICATE)
         div *= ok
