@@ -505,7 +505,7 @@ def _concavity(nx, ny, present, edge, n_edge, p: ToFParams, fused: bool = False)
     """Multipath in concave corners: converging normals (negative divergence), box-filtered over
     the window and, for strong inter-reflection, over ``multipath_scale_ratio`` x the window:
     the two box filters and their scales; the measurement kernel takes the min and clips. ``fused``: the
-    divergence from the compiled kernel (the same bits as the cv2 calls, which are the reference)."""
+    divergence and its mask from the compiled kernel (the same bits as the cv2 calls, which are the reference)."""
     have_edge = bool(edge is not None and n_edge)
     if fused and _fused is not None:        # the same bits (mask and divergence) in one compiled pass
         div = np.empty(nx.shape, np.float32)
@@ -552,8 +552,9 @@ def _contiguous(geom: DepthGeometry, name: str) -> np.ndarray:
 
 def _simulate_tof_fused(geom: DepthGeometry, Z: np.ndarray, normals: np.ndarray, refl: np.ndarray, p: ToFParams,
                         rng: np.random.Generator) -> ToFResult:
-    """:func:`simulate_tof_numpy` with its per-pixel passes in three compiled kernels (signal,
-    shadow scan, measurement); the filters (cv2) and the sparse edge step (numpy) are shared."""
+    """:func:`simulate_tof_numpy` with its per-pixel passes in compiled kernels (signal, shadow
+    scan, edge mask, the edge step's neighbour search, divergence with its mask, measurement with
+    the threshold table); the box and noise filters (cv2) and the generator's draws are shared."""
     H, W = Z.shape
     Z = np.ascontiguousarray(Z, np.float32)
     ux, uy, uz, sgeom = _constants(geom, p)
