@@ -248,6 +248,21 @@ def _albedo(cr, cg, cb, hue, k, vs):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _texel_index(U, V, Q, off, w, h, iw, ih, rep):
+    """Flat texel index ``Q`` of texture coordinates ``U``, ``V`` at one mip level (offset ``off``,
+    size ``w`` x ``h``, inverse sizes ``iw``, ``ih``; ``rep``: wrapped into [0, w) x [0, h) first)."""
+    w1 = w - 1
+    h1 = h - 1
+    for m in range(U.shape[0]):
+        su = U[m] * w
+        sv = V[m] * h
+        if rep:                                     # wrap into [0, w) (no integer modulo)
+            su -= np.floor(su * iw) * w
+            sv -= np.floor(sv * ih) * h
+        Q[m] = off + min(max(int(sv), 0), h1) * w + min(max(int(su), 0), w1)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_plain,
            it_ir, it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
     """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module);
@@ -256,8 +271,8 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
     texture coordinates) is (its linear numerator in the ray) / sum(E): ``LIN`` (T, 5, 3) holds the
     numerators' (x, y, 1) coefficients of n_x, n_y, n_z, u, v. A run is shaded in straight-line
     loops (each storing one array, so LLVM vectorises them): 1/sum(E), Z, normals, the mip level
-    of each pixel's footprint, the texture coordinates, the texel index - with one level's
-    constants where the whole run has that level, the common case -, then the texel reads."""
+    of each pixel's footprint, the texture coordinates, the texel index (per segment of one
+    level, with that level's constants), then the texel reads."""
     H, W = tri.shape
     floor_, ceil_, gamma = curve[0], curve[1], curve[2]
     span = ceil_ - floor_
@@ -367,37 +382,15 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                     U[m] = (ua * xr[m] + ub * yr[m] + uc) * INV[m]
                 for m in range(n):
                     V[m] = (va * xr[m] + vb * yr[m] + vc) * INV[m]
-                l0 = LEV[0]
-                same = True
-                for m in range(n):
-                    same &= LEV[m] == l0
-                if same:
-                    off = levels[tx, l0, 0]
-                    w = levels[tx, l0, 1]
-                    h = levels[tx, l0, 2]
-                    iw = ilevels[tx, l0, 0]
-                    ih = ilevels[tx, l0, 1]
-                    w1 = w - 1
-                    h1 = h - 1
-                    for m in range(n):
-                        su = U[m] * w
-                        sv = V[m] * h
-                        if rep:
-                            su -= np.floor(su * iw) * w
-                            sv -= np.floor(sv * ih) * h
-                        Q[m] = off + min(max(int(sv), 0), h1) * w + min(max(int(su), 0), w1)
-                else:
-                    for m in range(n):
-                        lev = LEV[m]
-                        off = levels[tx, lev, 0]
-                        w = levels[tx, lev, 1]
-                        h = levels[tx, lev, 2]
-                        su = U[m] * w
-                        sv = V[m] * h
-                        if rep:
-                            su -= np.floor(su * ilevels[tx, lev, 0]) * w
-                            sv -= np.floor(sv * ilevels[tx, lev, 1]) * h
-                        Q[m] = off + min(max(int(sv), 0), h - 1) * w + min(max(int(su), 0), w - 1)
+                m0 = 0
+                while m0 < n:               # segments of one level: its constants, a straight loop
+                    l0 = LEV[m0]
+                    m1 = m0 + 1
+                    while m1 < n and LEV[m1] == l0:
+                        m1 += 1
+                    _texel_index(U[m0:m1], V[m0:m1], Q[m0:m1], levels[tx, l0, 0], levels[tx, l0, 1],
+                                 levels[tx, l0, 2], ilevels[tx, l0, 0], ilevels[tx, l0, 1], rep)
+                    m0 = m1
                 if plain:
                     sc = (1.0 / 65535.0)
                     if gamma == 0.5:
