@@ -286,16 +286,16 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
         j = 0
         while j < W:
             t = trow[j]
-            if t < 0:
-                Z[i, j] = 0
-                N[i, j, 0] = 0
-                N[i, j, 1] = 0
-                N[i, j, 2] = 0
-                IR[i, j] = 0
-                IDS[i, j] = 0
-                j += 1
-                continue
             j1 = j + 1
+            if t < 0:                               # a run without a triangle: zeros
+                while j1 < W and trow[j1] < 0:
+                    j1 += 1
+                Z[i, j:j1] = 0
+                N[i, j:j1] = 0
+                IR[i, j:j1] = 0
+                IDS[i, j:j1] = 0
+                j = j1
+                continue
             while j1 < W and trow[j1] == t:
                 j1 += 1
             n = j1 - j
