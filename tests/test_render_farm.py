@@ -132,7 +132,12 @@ def test_kill9_coordinator_workers_die_and_rerun_is_identical(farm_spec, referen
     out = tmp_path / "out"
     proc = popen(farm_spec, out, "--executor", executor, "--workers", "2")
     wait_frames(out, 4, proc)
-    workers = ledger(out, "SELECT pid FROM workers WHERE state IN ('idle', 'busy')")
+    # both workers up (a Ray worker can start after the first one has written its frames)
+    end = time.time() + 120
+    while len(workers := ledger(out, "SELECT pid FROM workers WHERE state IN ('idle', 'busy')")) < 2 \
+            and time.time() < end:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
     assert len(workers) == 2
     noted = descendants(proc.pid)                 # workers, and Ray's own processes
     assert {w[0] for w in workers} <= set(noted)
