@@ -28,7 +28,7 @@ CAMERA_PRESETS = {"azure_kinect_720p": AZURE_KINECT_720P}
 SETUP_CHUNK = 1 << 15   # elements per block of the per-pixel set-up computations (float64 temporaries of 256 KiB)
 
 
-def _blocks(n: int, size: int | None = None):
+def flat_blocks(n: int, size: int | None = None):
     """Slices covering range(n) in blocks of ``size`` (default :data:`SETUP_CHUNK`) elements."""
     size = size or SETUP_CHUNK
     return [slice(i, min(n, i + size)) for i in range(0, n, size)]
@@ -36,7 +36,19 @@ def _blocks(n: int, size: int | None = None):
 
 def row_blocks(height: int, width: int):
     """Row slices of an image in blocks of about :data:`SETUP_CHUNK` pixels (at least one row)."""
-    return _blocks(height, max(1, SETUP_CHUNK // max(width, 1)))
+    return flat_blocks(height, max(1, SETUP_CHUNK // max(width, 1)))
+
+
+def normalised_rows(width: int, height: int, fx: float, fy: float, cx: float, cy: float,
+                    rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised pinhole coordinates ((u - cx) / fx, (v - cy) / fy) of the pixel centres of the
+    image rows ``rows`` (all by default): two float64 (rows, width) arrays."""
+    r = range(height)[rows]
+    x = np.empty((len(r), width))
+    y = np.empty_like(x)
+    x[:] = (np.arange(width, dtype=np.float64) - cx) / fx
+    y[:] = ((np.arange(r.start, r.stop, dtype=np.float64) - cy) / fy)[:, None]
+    return x, y
 
 
 @dataclass(frozen=True)
@@ -75,7 +87,7 @@ class CameraModel:
             return self._distort(x, y)
         xf, yf = x.reshape(-1), y.reshape(-1)
         xd = yd = None
-        for s in _blocks(xf.size):
+        for s in flat_blocks(xf.size):
             a, b = self._distort(xf[s], yf[s])
             if xd is None:
                 xd, yd = np.empty(xf.size, a.dtype), np.empty(xf.size, b.dtype)
@@ -104,20 +116,20 @@ class CameraModel:
         x, y = np.empty(n), np.empty(n)
         dist = np.asarray(self._dist8())
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-        for s in _blocks(n):
+        for s in flat_blocks(n):
             pts = np.stack([xd[s], yd[s]], -1).reshape(-1, 1, 2)
             und = cv2.undistortPointsIter(pts, np.eye(3), dist, None, None, crit)
             x[s], y[s] = und[:, 0, 0], und[:, 0, 1]
         h = 1e-7
         for _ in range(iters):
             ex_max = ey_max = -np.inf         # np.maximum: a NaN anywhere stays NaN, as in one pass
-            for s in _blocks(n):
+            for s in flat_blocks(n):
                 fx_, fy_ = self._distort(x[s], y[s])
                 ex_max = np.maximum(ex_max, np.abs(fx_ - xd[s]).max())
                 ey_max = np.maximum(ey_max, np.abs(fy_ - yd[s]).max())
             if max(ex_max, ey_max) < 1e-13:
                 break
-            for s in _blocks(n):
+            for s in flat_blocks(n):
                 xs, ys = x[s], y[s]
                 fx_, fy_ = self._distort(xs, ys)
                 ex, ey = fx_ - xd[s], fy_ - yd[s]
@@ -156,11 +168,7 @@ class CameraModel:
 
 def _source_coords(cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
     """For every output pixel, its normalised undistorted coordinates (flat, float64)."""
-    xd = np.empty((cam.height, cam.width))
-    yd = np.empty((cam.height, cam.width))
-    xd[:] = (np.arange(cam.width, dtype=np.float64) - cam.cx) / cam.fx
-    yd[:] = ((np.arange(cam.height, dtype=np.float64) - cam.cy) / cam.fy)[:, None]
-    return cam.undistort_normalized(xd, yd)
+    return cam.undistort_normalized(*normalised_rows(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy))
 
 
 _SETUP_CACHE: dict[CameraModel, tuple[CameraModel, np.ndarray, np.ndarray]] = {}
@@ -170,7 +178,7 @@ def _render_setup(cam: CameraModel, margin: int = 2):
     hit = _SETUP_CACHE.get(cam)
     if hit is None:
         x, y = _source_coords(cam)
-        blocks = _blocks(x.size)
+        blocks = flat_blocks(x.size)
         umin = vmin = np.inf
         umax = vmax = -np.inf
         for s in blocks:

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from pydantic import Field
 
-from synth.sensors.camera import CameraModel, row_blocks
+from synth.sensors.camera import CameraModel, normalised_rows, row_blocks
 from synth.sensors.params import SensorParams
 
 try:  # compiled single-pass kernels (synth.sensors._fused)
@@ -70,16 +70,10 @@ def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float
     """Per-pixel constants of ``camera`` (row blocks of float64 work written into float32 planes:
     a fresh worker pays for every MB of new memory)."""
     W, H = camera.width, camera.height
-    xn = (np.arange(W, dtype=np.float64) - camera.cx) / camera.fx
-    yn = (np.arange(H, dtype=np.float64) - camera.cy) / camera.fy
     blocks = row_blocks(H, W)
 
     def block(s):
-        xd = np.empty((s.stop - s.start, W))
-        yd = np.empty_like(xd)
-        xd[:] = xn
-        yd[:] = yn[s, None]
-        return xd, yd
+        return normalised_rows(W, H, camera.fx, camera.fy, camera.cx, camera.cy, s)
 
     inside_model = np.empty((H, W), bool)
     for s in blocks:
@@ -469,9 +463,16 @@ def _mix_edge_pixels(e, Z, d, S, p: ToFParams, rng):
         d_out.ravel()[e] = de + w * (d_other - de)
     S.ravel()[e] = f * Se + (1 - f) * A_o
     gapm = np.where(other_empty, 0.0, np.abs(best))
+    return _edge_drops(e, gapm, de, p, rng), d_out
+
+
+def _edge_drops(e, gapm, de, p: ToFParams, rng):
+    """The edge pixels ``e`` whose mix is invalidated: with probability 1 - exp(-(gap / g(d))^power),
+    g(d) = edge_gap_m (1 m / d)^edge_distance_exponent, for each one's gap to the other surface and
+    its own distance (one uniform draw per pixel)."""
     dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
     p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
-    return e[rng.random(n_edge) < p_inv], d_out
+    return e[rng.random(len(e)) < p_inv]
 
 
 def _edges(Z, d, iz, S, present, p: ToFParams, rng):
@@ -496,9 +497,7 @@ def _mix_edge_pixels_fused(e, Z, d, S, p: ToFParams, rng):
     gapm = np.empty(n_edge, np.float32)
     de = np.empty(n_edge, np.float32)
     _fused.tof_mix_edges(e, Z, d, S, f, phase_mix, d_out, gapm, de)
-    dc_ = p.edge_gap_m * (1.0 / np.maximum(de, 1e-3)) ** p.edge_distance_exponent
-    p_inv = 1.0 - np.exp(-(gapm / dc_) ** p.edge_gap_power)
-    return e[rng.random(n_edge) < p_inv], d_out
+    return _edge_drops(e, gapm, de, p, rng), d_out
 
 
 def _concavity(nx, ny, present, edge, n_edge, p: ToFParams, fused: bool = False):

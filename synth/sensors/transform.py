@@ -41,7 +41,7 @@ import os
 import cv2
 import numpy as np
 
-from synth.sensors.camera import CameraModel, _blocks, row_blocks
+from synth.sensors.camera import CameraModel, flat_blocks, normalised_rows, row_blocks
 
 VERT = """
 #version 330
@@ -76,15 +76,9 @@ class _DistortLUT:
         self.cx, self.cy = pin.cx + m, pin.cy + m
         w, h = pin.width + 2 * m, pin.height + 2 * m
         # in row blocks straight into the float32 table (no full-size float64 planes)
-        xn = (np.arange(w, dtype=np.float64) - self.cx) / self.fx
-        yn = (np.arange(h, dtype=np.float64) - self.cy) / self.fy
         self.map = np.empty((h, w, 2), np.float32)
         for s in row_blocks(h, w):
-            X = np.empty((s.stop - s.start, w))
-            Y = np.empty_like(X)
-            X[:] = xn
-            Y[:] = yn[s, None]
-            xd, yd = cam.distort_normalized(X, Y)
+            xd, yd = cam.distort_normalized(*normalised_rows(w, h, self.fx, self.fy, self.cx, self.cy, s))
             self.map[s, :, 0] = cam.fx * xd + cam.cx
             self.map[s, :, 1] = cam.fy * yd + cam.cy
         self.size = (w, h)
@@ -146,7 +140,7 @@ class DepthToColour:
         flat = rays.reshape(-1, 3)
         self.rr = [np.empty((self.h, self.w), np.float32) for _ in range(3)]
         rr_flat = [a.reshape(-1) for a in self.rr]
-        for s in _blocks(len(flat)):
+        for s in flat_blocks(len(flat)):
             rr = flat[s].astype(np.float64) @ R.T
             for i in range(3):
                 rr_flat[i][s] = rr[:, i]
@@ -287,7 +281,7 @@ class DepthToColour:
         else:                                    # undistorted_grid(c), a block at a time
             pin, mx, my = _render_setup(c)
             mx, my = mx.reshape(-1), my.reshape(-1)
-        for s in _blocks(n):
+        for s in flat_blocks(n):
             if c.is_pinhole:
                 x, y = xs[s], ys[s]
             else:
@@ -305,7 +299,7 @@ class DepthToColour:
         jscale = max(float(np.abs(j[0]).max()), float(np.abs(j[1]).max()), 1e-6) / 32000   # int16 fixed point
         j16 = tuple(np.empty((c.height, c.width), np.int16) for _ in range(2))
         for k in range(2):
-            for s in _blocks(n):
+            for s in flat_blocks(n):
                 j16[k].reshape(-1)[s] = np.rint(j[k][s] / jscale)
         j = j16
         consts = np.concatenate([self.R.T @ self.t.astype(np.float64), dc._dist8(), [dc.fx, dc.fy, dc.cx, dc.cy],
