@@ -247,6 +247,13 @@ def _albedo(cr, cg, cb, hue, k, vs):
     return (r * r + g * g + b * b) * 0.3333
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _ir_curve(acc, floor_, span, gamma):
+    """The view's visible-albedo -> 850 nm curve: floor + (ceiling - floor) acc^gamma (a square root
+    for the default gamma 0.5; the plain-albedo loops of :func:`shade` spell it out per gamma)."""
+    return floor_ + span * (np.sqrt(acc) if gamma == 0.5 else acc ** gamma)
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _texel_index(U, V, Q, off, w, h, iw, ih, rep):
     """Flat texel index ``Q`` of texture coordinates ``U``, ``V`` at one mip level (offset ``off``,
@@ -342,8 +349,8 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
             if refl0 >= 0.0:
                 ir[:] = np.float32(refl0)
             elif tx < 0:
-                acc = _albedo(it_col[k, 0], it_col[k, 1], it_col[k, 2], it_hue, k, it_vs[k])
-                ir[:] = np.float32(floor_ + (ceil_ - floor_) * (np.sqrt(acc) if gamma == 0.5 else acc ** gamma))
+                ir[:] = np.float32(_ir_curve(_albedo(it_col[k, 0], it_col[k, 1], it_col[k, 2], it_hue, k, it_vs[k]),
+                                             floor_, span, gamma))
             else:
                 vs = it_vs[k]
                 plain = it_plain[k]
@@ -355,7 +362,7 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                 rep = it_repeat[k]
                 top = nlev[tx] - 1
                 sr = step[i, j:j1]
-                for m in range(n):          # the footprint's mip level (OpenGL's rule, as in shade)
+                for m in range(n):          # the footprint's mip level (OpenGL's rule, see the module)
                     xx = xr[m]
                     yy = yr[m]
                     inv = INV[m]
@@ -406,7 +413,7 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                         q00 = Q[m] * 3
                         acc = _albedo(rgbbuf[q00] * (1.0 / 255.0), rgbbuf[q00 + 1] * (1.0 / 255.0),
                                       rgbbuf[q00 + 2] * (1.0 / 255.0), it_hue, k, vs)
-                        ir[m] = np.float32(floor_ + span * (np.sqrt(acc) if gamma == 0.5 else acc ** gamma))
+                        ir[m] = np.float32(_ir_curve(acc, floor_, span, gamma))
             j = j1
 
 
