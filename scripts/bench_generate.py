@@ -113,7 +113,7 @@ def compare(args) -> int:
               f"{b} worker ms: " + ", ".join(f"{k} {v:.1f}" for k, v in rb["stages"].items()))
     ml, mw = statistics.median(loop), statistics.median(whole)
     ok = ml >= args.target
-    print(f"median ratio {b} / {a}: {ml:.3f} rendering loop (pairs {min(loop):.3f}-{max(loop):.3f}), {mw:.3f} whole "
+    print(f"median ratio {b} / {a}: {ml:.4f} rendering loop (pairs {min(loop):.3f}-{max(loop):.3f}), {mw:.4f} whole "
           f"command; target {args.target:.2f}: {'met' if ok else 'NOT met'}")
     return 0 if ok else 1
 
