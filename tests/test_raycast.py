@@ -78,3 +78,30 @@ def test_per_ray_view_is_exact_on_a_tilted_plane(renderer):
     assert np.abs(b.Z[hit] - Z[hit]).max() < 1e-5
     assert np.allclose(b.ir[hit], 0.5)
     assert np.abs(np.abs(b.normals[hit] @ n) - 1).max() < 1e-5
+
+
+def test_texture_pyramid_is_the_squared_mean_box_filtered_and_appends_past_its_reservation():
+    """A texture's albedo pyramid, built in row blocks into the packed buffer, equals the whole-image
+    formula (mean of the squared sRGB channels, INTER_AREA halving, uint16); a buffer whose
+    reservation is too small doubles and keeps what it held."""
+    import cv2
+
+    from synth.render.raycast import _SQUARES, RayCaster, _Growing
+    rng = np.random.default_rng(3)
+    imgs = [rng.integers(0, 256, (300, 200, 3), dtype=np.uint8), rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)]
+    rc = RayCaster(None, None)
+    rc._alb = _Growing(np.uint16, reserve=1000)          # smaller than the first level: it has to grow
+    for k, img in enumerate(imgs):
+        assert rc._texture(("t", k), img) == k
+        assert rc._texture(("t", k), img) == k           # once per key
+    buf = rc._alb.view()
+    for t, img in enumerate(imgs):
+        lv = cv2.transform(_SQUARES[img], np.full((1, 3), 1 / 3, np.float32))
+        for k in range(rc._nlev[t]):
+            off, w, h = rc._levels[t, k]
+            if k:
+                lv = cv2.resize(lv, (int(w), int(h)), interpolation=cv2.INTER_AREA)
+            want = np.rint(np.clip(lv, 0, 1) * 65535).astype(np.uint16)
+            assert np.array_equal(buf[off:off + w * h].reshape(h, w), want), (t, k)
+    assert rc._nlev[0] == 9 and rc._levels[0, 8, 1:].tolist() == [1, 1]     # 300x200 ... 1x1
+    assert buf.size == sum(int(rc._levels[t, k, 1] * rc._levels[t, k, 2]) for t in range(2) for k in range(rc._nlev[t]))

@@ -422,10 +422,18 @@ _SQUARES = (np.arange(256, dtype=np.float32) / np.float32(255.0)) ** 2      # sR
 
 
 class _Growing:
-    """An append-only 1-D array with doubling capacity (textures arrive one by one)."""
+    """An append-only 1-D array (textures arrive one by one).
 
-    def __init__(self, dtype):
-        self._a = np.zeros(1 << 20, dtype)
+    Its capacity is reserved up front as address space (``np.zeros`` of that size is one lazily
+    mapped region: a page costs memory only once written), so appending never copies what is
+    there. Growing by doubling instead cost 130-220 ms at each step that copied 8-32 MB into fresh
+    pages (BENCHMARKS.md part 10), paid at scene starts when a new model's texture arrived. Past
+    the reservation it doubles as before."""
+
+    RESERVE = 1 << 28                            # texels: 512 MiB of address space as uint16
+
+    def __init__(self, dtype, reserve: int = RESERVE):
+        self._a = np.zeros(reserve, dtype)
         self.size = 0
 
     def extend(self, v: np.ndarray) -> None:
@@ -433,7 +441,7 @@ class _Growing:
             a = np.zeros(max(2 * self._a.size, self.size + v.size), self._a.dtype)
             a[:self.size] = self._a[:self.size]
             self._a = a
-        self._a[self.size:self.size + v.size] = v
+        self._a[self.size:self.size + v.size] = v            # (cast to the buffer's dtype, as astype does)
         self.size += v.size
 
     def view(self) -> np.ndarray:
@@ -491,7 +499,13 @@ class RayCaster:
         if key not in self._tex_index:
             import cv2
             rgb0 = np.ascontiguousarray(img[..., :3], np.uint8)
-            alb = [cv2.transform(_SQUARES[rgb0], np.full((1, 3), 1.0 / 3.0, np.float32))]
+            # level 0 in row blocks: the squared channels as float32 are 12 bytes a texel, and a
+            # 1024x1024 texture's 12 MB temporary in fresh pages cost ~150 ms (BENCHMARKS.md part 10)
+            h, w = rgb0.shape[:2]
+            alb = [np.empty((h, w), np.float32)]
+            third, step = np.full((1, 3), 1.0 / 3.0, np.float32), max(1, (1 << 15) // w)
+            for r in range(0, h, step):
+                alb[0][r:r + step] = cv2.transform(_SQUARES[rgb0[r:r + step]], third).reshape(-1, w)
             while max(alb[-1].shape[:2]) > 1 and len(alb) < MAX_LEVELS:
                 h, w = alb[-1].shape[:2]
                 alb.append(cv2.resize(alb[-1], (max(1, w // 2), max(1, h // 2)), interpolation=cv2.INTER_AREA))
@@ -499,9 +513,11 @@ class RayCaster:
             if t == len(self._nlev):                       # more textures than the tables hold
                 self._levels = np.concatenate([self._levels, np.zeros_like(self._levels)])
                 self._nlev = np.concatenate([self._nlev, np.ones_like(self._nlev)])
-            for k, a in enumerate(alb):
+            for k, a in enumerate(alb):                    # to uint16 in place (the levels are built)
                 self._levels[t, k] = (self._alb.size, a.shape[1], a.shape[0])        # offset in texels
-                self._alb.extend(np.rint(np.clip(a, 0, 1) * 65535).astype(np.uint16).reshape(-1))
+                np.clip(a, 0, 1, out=a)
+                a *= 65535
+                self._alb.extend(np.rint(a, out=a).reshape(-1))
             self._nlev[t] = len(alb)
             self._tex_rgb.append(rgb0)
             self._tex_index[key] = t
