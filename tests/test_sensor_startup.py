@@ -12,7 +12,7 @@ import pytest
 
 from synth.render.raycast import RayGrid
 from synth.sensors import camera as camera_mod
-from synth.sensors import create_sensor
+from synth.sensors import create_sensor, table_cache
 from synth.sensors import transform as transform_mod
 from synth.sensors.camera import AZURE_KINECT_720P, CameraModel
 
@@ -95,6 +95,7 @@ def test_blocked_undistortion_takes_the_same_newton_steps(monkeypatch):
 @pytest.mark.parametrize("name", ["azure_kinect_nfov_unbinned", "azure_kinect_nfov_binned",
                                   "azure_kinect_wfov_binned"])   # hexagon and circle masks (wfov_unbinned: ~25 s)
 def test_blocked_setup_arrays_equal_one_pass(monkeypatch, name):
+    monkeypatch.setattr(table_cache, "ENABLED", False)        # every table built, none read from a file
     monkeypatch.setattr(camera_mod, "SETUP_CHUNK", ONE_PASS)
     ref = _setup_arrays(name)
     for chunk in (DEFAULT_CHUNK, 3000):   # blocks of whole rows; blocks that split rows (flat blocks)
@@ -172,4 +173,73 @@ def test_unwritable_normal_pool_cache_only_costs_the_generation(pool_cache, tmp_
     blocker.write_text("not a folder")
     monkeypatch.setenv("SYNTH_CACHE_DIR", str(blocker))       # normal_pool/ cannot be made under a file
     assert tof._normal_pool().tobytes() == _reference_pool(tof).tobytes()
+    assert blocker.read_text() == "not a folder"
+
+
+@pytest.fixture()
+def table_folder(monkeypatch, tmp_path):
+    """The set-up tables' file cache in an empty folder."""
+    monkeypatch.setenv("SYNTH_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(table_cache, "ENABLED", True)
+    return tmp_path / "sensor_tables"
+
+
+@pytest.fixture(scope="module")
+def built_tables():
+    """The set-up arrays built in memory (no cache file read or written)."""
+    enabled, table_cache.ENABLED = table_cache.ENABLED, False
+    try:
+        return _setup_arrays("azure_kinect_nfov_unbinned")
+    finally:
+        table_cache.ENABLED = enabled
+
+
+def test_setup_tables_are_cached_in_files_and_mapped_with_the_same_bytes(table_folder, built_tables):
+    first = _setup_arrays("azure_kinect_nfov_unbinned")          # built, then written
+    files = sorted(table_folder.iterdir())
+    assert [f.name.split("-")[0] for f in files] == ["depth_geometry", "distort_lut", "gather"]
+    _assert_same_bytes(built_tables, first)
+    second = _setup_arrays("azure_kinect_nfov_unbinned")         # read back: mappings of the files
+    _assert_same_bytes(built_tables, second)
+    for k in ("rays", "mask", "map_x", "lut", "gather0", "consts"):
+        assert type(second[k]) is np.ndarray and second[k].flags.writeable and second[k].base is not None, k
+    assert sorted(table_folder.iterdir()) == files               # nothing rewritten, no temporaries left
+    assert sum(f.stat().st_size for f in files) < 40e6
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "header"])
+def test_damaged_table_file_is_rebuilt(table_folder, built_tables, damage):
+    _setup_arrays("azure_kinect_nfov_unbinned")
+    path = next(table_folder.glob("gather-*"))
+    size = path.stat().st_size
+    data = bytearray(path.read_bytes())
+    if damage == "flip":
+        data[len(data) // 2] ^= 0x40                # one value in the middle: only the CRC sees it
+    elif damage == "truncate":
+        data = data[: len(data) - 4096]
+    else:
+        data[:8] = b"xxxxxxxx"
+    path.write_bytes(bytes(data))
+    assert table_cache.load(path) is None and not path.exists()      # refused and removed
+    _assert_same_bytes(built_tables, _setup_arrays("azure_kinect_nfov_unbinned"))
+    assert path.stat().st_size == size and table_cache.load(path) is not None   # rewritten whole
+
+
+def test_table_key_follows_the_inputs_and_the_source_code(table_folder, tmp_path):
+    src = tmp_path / "code.py"
+    src.write_text("x = 1\n")
+    a = table_cache.path_for("t", (1.0, 2), (str(src),))
+    assert table_cache.path_for("t", (1.0, 2), (str(src),)) == a
+    assert table_cache.path_for("t", (1.0 + 1e-15, 2), (str(src),)) != a     # every input digit counts
+    src.write_text("x = 2\n")                                               # an edit of the code that builds it
+    table_cache._source_digest.cache_clear()
+    assert table_cache.path_for("t", (1.0, 2), (str(src),)) != a
+    table_cache._source_digest.cache_clear()
+
+
+def test_unwritable_table_cache_only_costs_the_build(table_folder, built_tables, tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("SYNTH_CACHE_DIR", str(blocker))       # sensor_tables/ cannot be made under a file
+    _assert_same_bytes(built_tables, _setup_arrays("azure_kinect_nfov_unbinned"))
     assert blocker.read_text() == "not a folder"

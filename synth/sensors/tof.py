@@ -16,6 +16,7 @@ or above ``saturation`` (IR saturated). See ``synth/sensors/README.md`` for ever
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Literal, Optional
 
@@ -68,7 +69,23 @@ def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float
                    metric_radius: float, render_scale: float = 1.0, max_render: int = 1600,
                    hexagon_fov_deg: tuple[float, float] = (88.0, 80.0)) -> DepthGeometry:
     """Per-pixel constants of ``camera`` (row blocks of float64 work written into float32 planes:
-    a fresh worker pays for every MB of new memory)."""
+    a fresh worker pays for every MB of new memory), kept in the table cache
+    (:mod:`synth.sensors.table_cache`)."""
+    from synth.sensors import table_cache
+    args = (camera, mask_kind, half_angle_deg, top_fraction, metric_radius, render_scale, max_render,
+            tuple(hexagon_fov_deg))
+    t = table_cache.cached("depth_geometry", args, (__file__, os.path.join(os.path.dirname(__file__), "camera.py")),
+                           lambda: _depth_geometry_tables(*args))
+    rw, rh = (int(v) for v in t["render_size"])
+    f, rcx, rcy = (float(v) for v in t["render_f_c"])
+    pin = CameraModel(rw, rh, f, f, rcx, rcy, ())
+    return DepthGeometry(camera, t["rays"], t["ray_norm"], t["unit_planes"].transpose(1, 2, 0), t["cos_ray"],
+                         t["mask"], pin, t["map_x"], t["map_y"])
+
+
+def _depth_geometry_tables(camera: CameraModel, mask_kind: str, half_angle_deg: float, top_fraction: float,
+                           metric_radius: float, render_scale: float, max_render: int,
+                           hexagon_fov_deg: tuple[float, float]) -> dict[str, np.ndarray]:
     W, H = camera.width, camera.height
     blocks = row_blocks(H, W)
 
@@ -115,7 +132,6 @@ def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float
     rw = int(np.ceil((x1 - x0) * f)) + 4
     rh = int(np.ceil((y1 - y0) * f)) + 4
     rcx, rcy = -x0 * f + 2, -y0 * f + 2
-    pin = CameraModel(rw, rh, f, f, rcx, rcy, ())
     f32 = np.float32
     mx, my = np.empty((H, W), f32), np.empty((H, W), f32)
     rays = np.empty((H, W, 3), f32)
@@ -131,7 +147,9 @@ def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float
         unit[s] = r / rn[..., None]
         ray_norm[s] = rn
         cos_ray[s] = 1.0 / rn
-    return DepthGeometry(camera, rays, ray_norm, unit, cos_ray, mask, pin, np.round(mx, out=mx), np.round(my, out=my))
+    return {"rays": rays, "ray_norm": ray_norm, "unit_planes": unit.transpose(2, 0, 1), "cos_ray": cos_ray,
+            "mask": mask, "map_x": np.round(mx, out=mx), "map_y": np.round(my, out=my),
+            "render_size": np.array([rw, rh], np.int64), "render_f_c": np.array([f, rcx, rcy], np.float64)}
 
 
 def crop(geom: DepthGeometry, r0: int, r1: int, c0: int, c1: int) -> DepthGeometry:

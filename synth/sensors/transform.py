@@ -41,6 +41,7 @@ import os
 import cv2
 import numpy as np
 
+from synth.sensors import table_cache
 from synth.sensors.camera import CameraModel, flat_blocks, normalised_rows, row_blocks
 
 VERT = """
@@ -63,6 +64,7 @@ out float f_z;
 void main() { f_z = v_z; }
 """
 
+_SOURCES = (__file__, os.path.join(os.path.dirname(__file__), "camera.py"))   # what computes the cached tables
 LUT_MARGIN = 24   # pinhole pixels beyond the colour image's cover where the lookup table still holds
 
 
@@ -75,13 +77,17 @@ class _DistortLUT:
         self.fx, self.fy = pin.fx, pin.fy
         self.cx, self.cy = pin.cx + m, pin.cy + m
         w, h = pin.width + 2 * m, pin.height + 2 * m
+        self.map = table_cache.cached("distort_lut", (cam, m), _SOURCES, lambda: {"map": self._table(cam, w, h)})["map"]
+        self.size = (w, h)
+
+    def _table(self, cam: CameraModel, w: int, h: int) -> np.ndarray:
         # in row blocks straight into the float32 table (no full-size float64 planes)
-        self.map = np.empty((h, w, 2), np.float32)
+        out = np.empty((h, w, 2), np.float32)
         for s in row_blocks(h, w):
             xd, yd = cam.distort_normalized(*normalised_rows(w, h, self.fx, self.fy, self.cx, self.cy, s))
-            self.map[s, :, 0] = cam.fx * xd + cam.cx
-            self.map[s, :, 1] = cam.fy * yd + cam.cy
-        self.size = (w, h)
+            out[s, :, 0] = cam.fx * xd + cam.cx
+            out[s, :, 1] = cam.fy * yd + cam.cy
+        return out
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Normalised pinhole coordinates (2-D arrays) -> (H, W, 2) distorted pixels, NaN outside."""
@@ -265,6 +271,18 @@ class DepthToColour:
         """Per colour pixel, everything that does not depend on depth: its undistorted ray rotated
         into the depth frame (a colour-frame point Z * ray is Z * q - s there); the depth lens;
         per-frame scratch."""
+        c, dc = self.colour, self.depth_camera
+        key = (c, dc, self.R.tolist(), self.t.tolist(), self.tol_abs, self.tol_rel, self.h, self.w)
+        t = table_cache.cached("gather", key, _SOURCES, self._gather_tables)
+        h, w = self.h, self.w
+        f32 = np.float32
+        scratch = (np.empty((h, w), f32), np.empty((h, w), f32),   # D, G
+                   np.empty((h, w), np.int8), np.empty((h - 1, w - 1), np.int8),        # near, flags
+                   np.zeros((h, w), np.int32), np.zeros((h, w), np.int32), np.zeros((h, w), np.bool_),  # U, V, valid
+                   np.empty((h - 1) * (w - 1), np.int32), np.zeros((7, c.width), f32))  # blocks, row
+        self._g = ((t["q0"], t["q1"], t["q2"], t["j0"], t["j1"]), t["consts"], scratch)
+
+    def _gather_tables(self) -> dict[str, np.ndarray]:
         from synth.sensors.camera import _render_setup, undistorted_grid
         c, dc = self.colour, self.depth_camera
         n = c.width * c.height
@@ -301,16 +319,9 @@ class DepthToColour:
         for k in range(2):
             for s in flat_blocks(n):
                 j16[k].reshape(-1)[s] = np.rint(j[k][s] / jscale)
-        j = j16
         consts = np.concatenate([self.R.T @ self.t.astype(np.float64), dc._dist8(), [dc.fx, dc.fy, dc.cx, dc.cy],
                                  [self.tol_abs, self.tol_rel, self.h, self.w, jscale]]).astype(np.float32)
-        h, w = self.h, self.w
-        f32 = np.float32
-        scratch = (np.empty((h, w), f32), np.empty((h, w), f32),   # D, G
-                   np.empty((h, w), np.int8), np.empty((h - 1, w - 1), np.int8),        # near, flags
-                   np.zeros((h, w), np.int32), np.zeros((h, w), np.int32), np.zeros((h, w), np.bool_),  # U, V, valid
-                   np.empty((h - 1) * (w - 1), np.int32), np.zeros((7, c.width), f32))  # blocks, row
-        self._g = (q + j, consts, scratch)
+        return {"q0": q[0], "q1": q[1], "q2": q[2], "j0": j16[0], "j1": j16[1], "consts": consts}
 
     def _gathered(self, depth_m: np.ndarray, clean_depth: np.ndarray) -> np.ndarray:
         """The hybrid path (:mod:`synth.sensors._gather`): smooth blocks gathered per colour pixel
