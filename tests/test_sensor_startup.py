@@ -121,7 +121,8 @@ def pool_cache(monkeypatch, tmp_path):
     monkeypatch.setenv("SYNTH_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(tof, "_POOL", None)
     monkeypatch.setattr(tof, "POOL_CACHE", True)
-    return tof, tmp_path / "normal_pool"
+    monkeypatch.setattr(table_cache, "ENABLED", True)
+    return tof, tmp_path / "sensor_tables"
 
 
 def _reference_pool(tof) -> np.ndarray:
@@ -131,12 +132,23 @@ def _reference_pool(tof) -> np.ndarray:
     return np.clip(np.rint(x * np.float32(tof._POOL_SCALE)), -32767, 32767).astype(np.int16)
 
 
+def _damage(path, how: str) -> None:
+    data = bytearray(path.read_bytes())
+    if how == "flip":
+        data[len(data) // 2] ^= 0x40                # one value in the middle: only the CRC sees it
+    elif how == "truncate":
+        data = data[: len(data) - 4096]
+    else:
+        data[:8] = b"xxxxxxxx"                      # not a table file
+    path.write_bytes(bytes(data))
+
+
 def test_normal_pool_cache_is_written_once_and_mapped_with_the_same_bytes(pool_cache):
     tof, folder = pool_cache
     ref = _reference_pool(tof)
     first = tof._normal_pool()                      # generated, then written
     files = sorted(folder.iterdir())
-    assert len(files) == 1 and files[0].name.endswith(".npy") and f"numpy{np.__version__}" in files[0].name
+    assert len(files) == 1 and files[0].name.startswith("normal_pool-") and files[0].name.endswith(".tbl")
     assert first.dtype == np.int16 and first.tobytes() == ref.tobytes()
     tof._POOL = None
     second = tof._normal_pool()                     # read back: a mapping of the file, not a copy
@@ -151,27 +163,20 @@ def test_damaged_normal_pool_cache_is_replaced(pool_cache, damage):
     ref = _reference_pool(tof)
     tof._normal_pool()
     path = next(folder.iterdir())
-    data = bytearray(path.read_bytes())
-    if damage == "flip":
-        data[len(data) // 2] ^= 0x40                # one value in the middle: only the CRC sees it
-    elif damage == "truncate":
-        data = data[: len(data) - 4096]
-    else:
-        data[:6] = b"xxxxxx"                        # not an npy file
-    path.write_bytes(bytes(data))
+    _damage(path, damage)
     tof._POOL = None
     assert tof._normal_pool().tobytes() == ref.tobytes()      # regenerated, not the damaged file's
     files = list(folder.iterdir())
     assert len(files) == 1 and files[0].stat().st_size > 2 * tof._POOL_SIZE            # rewritten whole
-    loaded = tof._load_pool()
-    assert loaded is not None and loaded.tobytes() == ref.tobytes()
+    loaded = table_cache.load(files[0])
+    assert loaded is not None and loaded["pool"].tobytes() == ref.tobytes()
 
 
 def test_unwritable_normal_pool_cache_only_costs_the_generation(pool_cache, tmp_path, monkeypatch):
     tof, _ = pool_cache
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    monkeypatch.setenv("SYNTH_CACHE_DIR", str(blocker))       # normal_pool/ cannot be made under a file
+    monkeypatch.setenv("SYNTH_CACHE_DIR", str(blocker))       # sensor_tables/ cannot be made under a file
     assert tof._normal_pool().tobytes() == _reference_pool(tof).tobytes()
     assert blocker.read_text() == "not a folder"
 
@@ -212,14 +217,7 @@ def test_damaged_table_file_is_rebuilt(table_folder, built_tables, damage):
     _setup_arrays("azure_kinect_nfov_unbinned")
     path = next(table_folder.glob("gather-*"))
     size = path.stat().st_size
-    data = bytearray(path.read_bytes())
-    if damage == "flip":
-        data[len(data) // 2] ^= 0x40                # one value in the middle: only the CRC sees it
-    elif damage == "truncate":
-        data = data[: len(data) - 4096]
-    else:
-        data[:8] = b"xxxxxxxx"
-    path.write_bytes(bytes(data))
+    _damage(path, damage)
     assert table_cache.load(path) is None and not path.exists()      # refused and removed
     _assert_same_bytes(built_tables, _setup_arrays("azure_kinect_nfov_unbinned"))
     assert path.stat().st_size == size and table_cache.load(path) is not None   # rewritten whole

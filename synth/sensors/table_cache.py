@@ -1,6 +1,6 @@
 """A file cache of per-pixel set-up tables: arrays that depend only on a camera's calibration and a
 sensor's parameters (the depth camera's rays and mask, the colour lens's distortion table, the
-depth -> colour gather's per-colour-pixel constants).
+depth -> colour gather's per-colour-pixel constants), and the noise models' pool of normals.
 
 A fresh worker building them pays ~0.6 s before its first Azure Kinect frame, most of it for new
 memory (on these VMs every MB of fresh anonymous memory costs ~10 ms, BENCHMARKS.md part 10). A

@@ -270,8 +270,7 @@ _POOL_SIZE = 1 << 23
 _POOL_SCALE = 4096      # the pool holds normals x 4096 as int16: +-8 sigma, steps of 0.00024 sigma
 _POOL_SEED = 0x5EED
 _POOL_BLOCK = 1 << 20
-_POOL_CHECK = 1 << 12   # leading values regenerated to check a cached pool against this numpy
-_POOL_RECIPE = 1        # version of _pool_values in the cache file's name: change it with the recipe
+_POOL_RECIPE = 1        # version of _pool_values in the cache key: change it with the recipe
 _POOL: np.ndarray | None = None
 POOL_CACHE = True       # False: always make the pool in memory (no cache file read or written)
 
@@ -283,23 +282,28 @@ def _normal_pool() -> np.ndarray:
     half the float32 pool's memory and reads; the kernels that stream it - colour noise, 2.8 M
     values a frame - run ~30 % faster), made in blocks (no full-size float temporary).
 
-    The pool is cached in a file (:func:`_pool_file`) and mapped copy-on-write: a fresh worker
-    then reads the page cache, shared by every worker of the machine, instead of drawing 8 M
-    normals into new memory (BENCHMARKS.md, sensor speed part 8). Same bytes either way; a cache
-    file that is missing, damaged or made by another numpy is (re)written, an unwritable cache
-    folder is skipped."""
+    The pool is kept in the table cache (:mod:`synth.sensors.table_cache`, keyed by the bit
+    generator, seed, size, scale, recipe version and numpy's version) and mapped copy-on-write: a
+    fresh worker then reads the page cache, shared by every worker of the machine, instead of
+    drawing 8 M normals into new memory (BENCHMARKS.md, sensor speed part 8). Same bytes either
+    way; ``POOL_CACHE = False`` always makes it in memory."""
     global _POOL
     if _POOL is None:
-        pool = _load_pool() if POOL_CACHE else None
-        if pool is None:
-            g = np.random.default_rng(_POOL_SEED)
-            pool = np.empty(_POOL_SIZE, np.int16)
-            for b in range(0, _POOL_SIZE, _POOL_BLOCK):
-                pool[b:b + _POOL_BLOCK] = _pool_values(g, min(_POOL_BLOCK, _POOL_SIZE - b))
-            if POOL_CACHE:
-                _store_pool(pool)
-        _POOL = pool
+        if POOL_CACHE:
+            from synth.sensors import table_cache
+            key = ("pcg64", _POOL_SEED, _POOL_SIZE, _POOL_SCALE, _POOL_RECIPE)
+            _POOL = table_cache.cached("normal_pool", key, (), lambda: {"pool": _make_pool()})["pool"]
+        else:
+            _POOL = _make_pool()
     return _POOL
+
+
+def _make_pool() -> np.ndarray:
+    g = np.random.default_rng(_POOL_SEED)
+    pool = np.empty(_POOL_SIZE, np.int16)
+    for b in range(0, _POOL_SIZE, _POOL_BLOCK):
+        pool[b:b + _POOL_BLOCK] = _pool_values(g, min(_POOL_BLOCK, _POOL_SIZE - b))
+    return pool
 
 
 def _pool_values(g: np.random.Generator, n: int) -> np.ndarray:
@@ -309,62 +313,6 @@ def _pool_values(g: np.random.Generator, n: int) -> np.ndarray:
     np.rint(x, out=x)
     np.clip(x, -32767, 32767, out=x)
     return x
-
-
-def _pool_file():
-    """The cache folder and file stem: versioned by everything that decides the bytes (bit
-    generator, seed, size, scale, recipe version, numpy version); the data's CRC-32 ends the name
-    (``-crc<8 hex>.npy``)."""
-    from synth.assets.registry import cache_dir
-    return (cache_dir() / "normal_pool",
-            f"pcg64-{_POOL_SEED:x}-{_POOL_SIZE}-int16x{_POOL_SCALE}-r{_POOL_RECIPE}-numpy{np.__version__}")
-
-
-def _load_pool() -> np.ndarray | None:
-    """The cached pool, checked: npy header (int16, size), CRC-32 of the data against its name,
-    the leading values against the generator; None when there is no valid one (a damaged file is
-    removed)."""
-    import zlib
-    try:
-        folder, stem = _pool_file()
-        names = sorted(folder.glob(stem + "-crc*.npy"))
-    except (OSError, RuntimeError):
-        return None
-    for path in names:
-        try:
-            crc = int(path.name[len(stem) + 4:-4], 16)
-            pool = np.load(path, mmap_mode="c", allow_pickle=False)
-            if (pool.dtype == np.int16 and pool.shape == (_POOL_SIZE,) and zlib.crc32(memoryview(pool)) == crc
-                    and np.array_equal(pool[:_POOL_CHECK],
-                                       _pool_values(np.random.default_rng(_POOL_SEED), _POOL_CHECK))):
-                return np.asarray(pool)          # a plain ndarray view of the mapping (the kernels' types)
-        except (OSError, ValueError):
-            pass
-        try:
-            path.unlink()
-        except OSError:
-            pass
-    return None
-
-
-def _store_pool(pool: np.ndarray) -> None:
-    """Write the pool atomically (a temporary in the same folder, renamed into place); an
-    unwritable cache only costs the next worker the generation."""
-    import os
-    import zlib
-    from synth.dataset.io import _tmp
-    tmp = None
-    try:
-        folder, stem = _pool_file()
-        path = folder / f"{stem}-crc{zlib.crc32(memoryview(pool)):08x}.npy"
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = _tmp(path)
-        with open(tmp, "wb") as f:
-            np.save(f, pool, allow_pickle=False)
-        os.replace(tmp, path)
-    except (OSError, RuntimeError):
-        if tmp is not None:
-            tmp.unlink(missing_ok=True)
 
 
 def pool_draw(rng: np.random.Generator, n: int) -> tuple[np.ndarray, int, np.float32] | None:
