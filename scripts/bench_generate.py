@@ -10,7 +10,7 @@ Each run renders the first N frames of the spec into a fresh folder through the 
 (`synth generate ... --frames N --workers W`), all four files per frame written. Prints the
 median over runs of frames/s (wall clock of the whole command, start-up included, and of the
 rendering loop alone) and of the per-stage medians the workers report (sampling, render,
-distortion, sensor, encode, write), then the time 20,000 frames would take.
+distortion, sensor, record, encode, write), then the time 20,000 frames would take.
 
 ``--compare A B``: the throughput of sensor B relative to sensor A in the same run (issue 15's
 target: the Azure Kinect model at >= 70 % of the ideal-depth throughput). First a short warm-up

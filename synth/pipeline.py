@@ -33,7 +33,7 @@ from synth.errors import SynthError
 from synth.scene import Pass
 from synth.spec import Spec
 
-STAGES = ("sampling", "render", "distortion", "sensor", "encode", "write")
+STAGES = ("sampling", "render", "distortion", "sensor", "record", "encode", "write")
 
 
 def load_library(spec: Spec, name: str) -> AssetLibrary:
@@ -116,7 +116,8 @@ class FrameProducer:
                                       frame_rng(spec.dataset.seed, s, f, "rgb"), gl_context=self.gl_context)
         t4 = time.perf_counter()
         rec = self._record(scene, sensed.rgb, sensed.depth_mm, ids, amodal, fractions, sensed.extra)
-        t.update(sampling=t1 - t0, render=t2 - t1, distortion=t3 - t2, sensor=t4 - t3)
+        t.update(sampling=t1 - t0, render=t2 - t1, distortion=t3 - t2, sensor=t4 - t3,
+                 record=time.perf_counter() - t4)     # labels, pixel counts, boxes, the truth record
         return rec
 
     def _record(self, scene, rgb, depth_mm, ids, amodal, fractions, sensor_extra) -> FrameRecord:
