@@ -15,9 +15,10 @@ distortion, sensor, record, encode, write), then the time 20,000 frames would ta
 ``--compare A B``: the throughput of sensor B relative to sensor A in the same run (issue 15's
 target: the Azure Kinect model at >= 70 % of the ideal-depth throughput). First a short warm-up
 run of each (numba compiles or loads its kernels' cache, the page cache holds the assets), then
-``--pairs`` pairs A, B alternating (the machine's speed drifts between runs, so a pair's two runs
-are neighbours): each pair's ratio of rendering-loop frames/s and of whole-command frames/s,
-their medians, and whether the median loop ratio meets ``--target`` (exit status 1 when not).
+``--pairs`` pairs of runs, A B, B A, A B, ... (the machine's speed drifts between runs, so a pair's
+two runs are neighbours, and the alternating order cancels a steady drift): each pair's ratio of
+rendering-loop frames/s and of whole-command frames/s, their medians, and whether the median loop
+ratio meets ``--target`` (exit status 1 when not).
 """
 
 from __future__ import annotations
@@ -105,10 +106,14 @@ def compare(args) -> int:
         run_once(args.spec, 8, w, args.backend, ["--sensor", s])
     loop, whole = [], []
     for i in range(args.pairs):
-        ra, rb = (run_once(args.spec, args.frames, w, args.backend, ["--sensor", s]) for s in (a, b))
+        # the order alternates (A B, B A, ...): a drift of the machine's speed during the set biases
+        # the A-first pairs one way and the B-first pairs the other, instead of every pair the same way
+        order = (a, b) if i % 2 == 0 else (b, a)
+        runs = {s: run_once(args.spec, args.frames, w, args.backend, ["--sensor", s]) for s in order}
+        ra, rb = runs[a], runs[b]
         loop.append(rb["loop_fps"] / ra["loop_fps"])
         whole.append(rb["wall_fps"] / ra["wall_fps"])
-        print(f"pair {i + 1}: {a} {ra['loop_fps']:.2f}, {b} {rb['loop_fps']:.2f} frames/s rendering loop = "
+        print(f"pair {i + 1} ({'A B' if i % 2 == 0 else 'B A'}): {a} {ra['loop_fps']:.2f}, {b} {rb['loop_fps']:.2f} frames/s rendering loop = "
               f"{loop[-1]:.3f} (whole command {ra['wall_fps']:.2f} / {rb['wall_fps']:.2f} = {whole[-1]:.3f}); "
               f"{b} worker ms: " + ", ".join(f"{k} {v:.1f}" for k, v in rb["stages"].items()))
     ml, mw = statistics.median(loop), statistics.median(whole)
