@@ -170,6 +170,9 @@ def _box(P, t, znear, ext, table, H, W):
     return r0, r1, c0, c1
 
 
+TILE_ROWS = 16   # rows of the surfaces' tiled pass: x, y, 1/Z and triangle rows of a tile stay in L2
+
+
 @njit(cache=True, nogil=True)
 def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri, wnew):
     """Nearest triangle per pixel ray. ``P``: (T, 3, 3) camera-frame vertices; ``E``: (T, 11)
@@ -177,62 +180,110 @@ def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri, wnew):
     ``quad[t]``: triangles t = (v0, v1, v2) and t + 1 = (v0, v2, v3) are one planar convex quad (a
     surface), tested together: its four outer edges, then the diagonal picks the triangle.
     Writes 1/Z (``wbuf``, 0: nothing; 1/Z = sum(E) / det is linear in the ray, so the loop has no
-    division) and the triangle index (``tri``, -1: nothing). ``wnew``: (W,) scratch."""
+    division) and the triangle index (``tri``, -1: nothing). ``wnew``: (W,) scratch.
+
+    The models' triangles are drawn one after another; the surfaces (the trailing quads: walls,
+    floor, table, each covering much of the view) in row tiles of ``TILE_ROWS``, every quad per
+    tile, so that the rows they share are read from memory once instead of once per quad. Each
+    pixel still meets the triangles in index order: the same result as one after another."""
     H, W = x.shape
     wnear, wfar = 1.0 / znear, 1.0 / zfar
-    t = 0
     T = P.shape[0]
+    q0 = T                                  # the trailing quads start here
+    while q0 >= 2 and quad[q0 - 2]:
+        q0 -= 2
+    t = 0
+    while t < q0:
+        u, c, r0, r1, k0, k1 = _unit(P, E, quad, t, T, znear, ext, table, H, W)
+        if u >= 0:
+            _rows(c, t, u, r0, r1, k0, k1, x, y, wbuf, tri, wnew, wnear, wfar)
+        t = max(u, t) + 1
+    # the quads: their set-up once, then tile by tile
+    n = 0
+    units = np.empty((T - q0, 6), np.int64)
+    coef = np.empty((T - q0, 18))
+    t = q0
     while t < T:
-        det = E[t, 9]
-        pair = quad[t] and t + 1 < T and E[t + 1, 9] != 0.0 and (E[t + 1, 9] > 0) == (det > 0)
-        if det == 0.0:
-            t += 1
-            continue
-        s = 1.0 / det                                  # edge values / det: >= 0 inside, in front
-        a0, b0, c0 = s * E[t, 0], s * E[t, 1], s * E[t, 2]
-        a1, b1, c1 = s * E[t, 3], s * E[t, 4], s * E[t, 5]
-        a2, b2, c2 = s * E[t, 6], s * E[t, 7], s * E[t, 8]
-        A, B, C = a0 + a1 + a2, b0 + b1 + b2, c0 + c1 + c2
-        r0, r1, k0, k1 = _box(P, t, znear, ext, table, H, W)
-        u = t
-        if pair:
-            # the quad: outer edges v1v2 (e0 of t), v0v1 (e2 of t), v2v3 (e0 of t+1), v3v0 (e1 of t+1);
-            # the diagonal v2v0 (e1 of t) >= 0: triangle t, else t + 1
-            u = t + 1
-            d0, f0, g0 = s * E[u, 0], s * E[u, 1], s * E[u, 2]
-            d1, f1, g1 = s * E[u, 3], s * E[u, 4], s * E[u, 5]
-            q0, q1, p0, p1 = _box(P, u, znear, ext, table, H, W)
-            r0, r1, k0, k1 = min(r0, q0), max(r1, q1), min(k0, p0), max(k1, p1)
-            da, db, dc = a1, b1, c1
-        else:                                          # a triangle: its third edge twice, no diagonal
-            d0, f0, g0 = a1, b1, c1
-            d1, f1, g1 = a1, b1, c1
-            da, db, dc = 0.0, 0.0, 1.0
-        ti = np.int32(t)
-        ui = np.int32(u)
-        n = k1 - k0 + 1
-        for i in range(r0, r1 + 1):
-            xr = x[i, k0:k1 + 1]
-            yr = y[i, k0:k1 + 1]
-            wr = wbuf[i, k0:k1 + 1]
-            tr = tri[i, k0:k1 + 1]
-            # straight-line loops that store one array each, so that LLVM vectorises them
-            for j in range(n):                          # the new 1/Z, the old one where the ray misses
-                xx = xr[j]
-                yy = yr[j]
-                e0 = a0 * xx + b0 * yy + c0
-                e2 = a2 * xx + b2 * yy + c2
-                h0 = d0 * xx + f0 * yy + g0
-                h1 = d1 * xx + f1 * yy + g1
-                w = A * xx + B * yy + C                 # 1/Z of the hit; NaN rays fail every test
-                ok = (min(min(e0, e2), min(h0, h1)) >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
-                wnew[j] = w if ok else wr[j]
-            for j in range(n):                          # the triangle of the pair where it is nearer
-                tid = ti if da * xr[j] + db * yr[j] + dc >= 0.0 else ui
-                tr[j] = tid if wnew[j] != wr[j] else tr[j]
-            for j in range(n):
-                wr[j] = wnew[j]
-        t = u + 1
+        u, c, r0, r1, k0, k1 = _unit(P, E, quad, t, T, znear, ext, table, H, W)
+        if u >= 0 and r0 <= r1 and k0 <= k1:
+            units[n, 0], units[n, 1], units[n, 2], units[n, 3], units[n, 4], units[n, 5] = t, u, r0, r1, k0, k1
+            for m in range(18):
+                coef[n, m] = c[m]
+            n += 1
+        t = max(u, t) + 1
+    for a in range(0, H, TILE_ROWS):
+        b = min(H, a + TILE_ROWS) - 1
+        for m in range(n):
+            r0 = max(units[m, 2], a)
+            r1 = min(units[m, 3], b)
+            if r0 <= r1:
+                c = coef[m]
+                _rows((c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13],
+                       c[14], c[15], c[16], c[17]), units[m, 0], units[m, 1], r0, r1, units[m, 4], units[m, 5],
+                      x, y, wbuf, tri, wnew, wnear, wfar)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _unit(P, E, quad, t, T, znear, ext, table, H, W):
+    """Triangle ``t`` (or the quad t, t + 1) for :func:`_rows`: the index of its last triangle
+    (-1: degenerate, skip t), its 18 coefficients, its box r0..r1 x k0..k1."""
+    det = E[t, 9]
+    if det == 0.0:
+        z = 0.0
+        return -1, (z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z), 1, 0, 1, 0
+    pair = quad[t] and t + 1 < T and E[t + 1, 9] != 0.0 and (E[t + 1, 9] > 0) == (det > 0)
+    s = 1.0 / det                                  # edge values / det: >= 0 inside, in front
+    a0, b0, c0 = s * E[t, 0], s * E[t, 1], s * E[t, 2]
+    a1, b1, c1 = s * E[t, 3], s * E[t, 4], s * E[t, 5]
+    a2, b2, c2 = s * E[t, 6], s * E[t, 7], s * E[t, 8]
+    A, B, C = a0 + a1 + a2, b0 + b1 + b2, c0 + c1 + c2
+    r0, r1, k0, k1 = _box(P, t, znear, ext, table, H, W)
+    u = t
+    if pair:
+        # the quad: outer edges v1v2 (e0 of t), v0v1 (e2 of t), v2v3 (e0 of t+1), v3v0 (e1 of t+1);
+        # the diagonal v2v0 (e1 of t) >= 0: triangle t, else t + 1
+        u = t + 1
+        d0, f0, g0 = s * E[u, 0], s * E[u, 1], s * E[u, 2]
+        d1, f1, g1 = s * E[u, 3], s * E[u, 4], s * E[u, 5]
+        q0, q1, p0, p1 = _box(P, u, znear, ext, table, H, W)
+        r0, r1, k0, k1 = min(r0, q0), max(r1, q1), min(k0, p0), max(k1, p1)
+        da, db, dc = a1, b1, c1
+    else:                                          # a triangle: its third edge twice, no diagonal
+        d0, f0, g0 = a1, b1, c1
+        d1, f1, g1 = a1, b1, c1
+        da, db, dc = 0.0, 0.0, 1.0
+    return u, (a0, b0, c0, a2, b2, c2, d0, f0, g0, d1, f1, g1, A, B, C, da, db, dc), r0, r1, k0, k1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _rows(c, t, u, r0, r1, k0, k1, x, y, wbuf, tri, wnew, wnear, wfar):
+    """Triangle (or quad) ``t``..``u`` with coefficients ``c`` (:func:`_unit`) over rows r0..r1,
+    columns k0..k1."""
+    a0, b0, c0, a2, b2, c2, d0, f0, g0, d1, f1, g1, A, B, C, da, db, dc = c
+    ti = np.int32(t)
+    ui = np.int32(u)
+    n = k1 - k0 + 1
+    for i in range(r0, r1 + 1):
+        xr = x[i, k0:k1 + 1]
+        yr = y[i, k0:k1 + 1]
+        wr = wbuf[i, k0:k1 + 1]
+        tr = tri[i, k0:k1 + 1]
+        # straight-line loops that store one array each, so that LLVM vectorises them
+        for j in range(n):                          # the new 1/Z, the old one where the ray misses
+            xx = xr[j]
+            yy = yr[j]
+            e0 = a0 * xx + b0 * yy + c0
+            e2 = a2 * xx + b2 * yy + c2
+            h0 = d0 * xx + f0 * yy + g0
+            h1 = d1 * xx + f1 * yy + g1
+            w = A * xx + B * yy + C                 # 1/Z of the hit; NaN rays fail every test
+            ok = (min(min(e0, e2), min(h0, h1)) >= 0.0) & (w <= wnear) & (w >= wfar) & (w > wr[j])
+            wnew[j] = w if ok else wr[j]
+        for j in range(n):                          # the triangle of the pair where it is nearer
+            tid = ti if da * xr[j] + db * yr[j] + dc >= 0.0 else ui
+            tr[j] = tid if wnew[j] != wr[j] else tr[j]
+        for j in range(n):
+            wr[j] = wnew[j]
 
 
 @njit(cache=True, nogil=True, inline="always")
