@@ -120,7 +120,6 @@ def pool_cache(monkeypatch, tmp_path):
     from synth.sensors import tof
     monkeypatch.setenv("SYNTH_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(tof, "_POOL", None)
-    monkeypatch.setattr(tof, "POOL_CACHE", True)
     monkeypatch.setattr(table_cache, "ENABLED", True)
     return tof, tmp_path / "sensor_tables"
 

@@ -193,8 +193,9 @@ def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri, wnew):
     while q0 >= 2 and quad[q0 - 2]:
         q0 -= 2
     t = 0
+    c = np.empty(18)                        # one triangle's coefficients (_unit)
     while t < q0:
-        u, c, r0, r1, k0, k1 = _unit(P, E, quad, t, T, znear, ext, table, H, W)
+        u, r0, r1, k0, k1 = _unit(P, E, quad, t, T, znear, ext, table, H, W, c)
         if u >= 0:
             _rows(c, t, u, r0, r1, k0, k1, x, y, wbuf, tri, wnew, wnear, wfar)
         t = max(u, t) + 1
@@ -204,11 +205,9 @@ def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri, wnew):
     coef = np.empty((T - q0, 18))
     t = q0
     while t < T:
-        u, c, r0, r1, k0, k1 = _unit(P, E, quad, t, T, znear, ext, table, H, W)
+        u, r0, r1, k0, k1 = _unit(P, E, quad, t, T, znear, ext, table, H, W, coef[n])
         if u >= 0 and r0 <= r1 and k0 <= k1:
             units[n, 0], units[n, 1], units[n, 2], units[n, 3], units[n, 4], units[n, 5] = t, u, r0, r1, k0, k1
-            for m in range(18):
-                coef[n, m] = c[m]
             n += 1
         t = max(u, t) + 1
     for a in range(0, H, TILE_ROWS):
@@ -217,26 +216,22 @@ def raycast(P, E, quad, x, y, ext, table, znear, zfar, wbuf, tri, wnew):
             r0 = max(units[m, 2], a)
             r1 = min(units[m, 3], b)
             if r0 <= r1:
-                c = coef[m]
-                _rows((c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13],
-                       c[14], c[15], c[16], c[17]), units[m, 0], units[m, 1], r0, r1, units[m, 4], units[m, 5],
-                      x, y, wbuf, tri, wnew, wnear, wfar)
+                _rows(coef[m], units[m, 0], units[m, 1], r0, r1, units[m, 4], units[m, 5], x, y, wbuf, tri, wnew,
+                      wnear, wfar)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _unit(P, E, quad, t, T, znear, ext, table, H, W):
+def _unit(P, E, quad, t, T, znear, ext, table, H, W, c):
     """Triangle ``t`` (or the quad t, t + 1) for :func:`_rows`: the index of its last triangle
-    (-1: degenerate, skip t), its 18 coefficients, its box r0..r1 x k0..k1."""
+    (-1: degenerate, skip t) and its box r0..r1 x k0..k1; its 18 coefficients into ``c``."""
     det = E[t, 9]
     if det == 0.0:
-        z = 0.0
-        return -1, (z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z), 1, 0, 1, 0
+        return -1, 1, 0, 1, 0
     pair = quad[t] and t + 1 < T and E[t + 1, 9] != 0.0 and (E[t + 1, 9] > 0) == (det > 0)
     s = 1.0 / det                                  # edge values / det: >= 0 inside, in front
     a0, b0, c0 = s * E[t, 0], s * E[t, 1], s * E[t, 2]
     a1, b1, c1 = s * E[t, 3], s * E[t, 4], s * E[t, 5]
     a2, b2, c2 = s * E[t, 6], s * E[t, 7], s * E[t, 8]
-    A, B, C = a0 + a1 + a2, b0 + b1 + b2, c0 + c1 + c2
     r0, r1, k0, k1 = _box(P, t, znear, ext, table, H, W)
     u = t
     if pair:
@@ -252,14 +247,19 @@ def _unit(P, E, quad, t, T, znear, ext, table, H, W):
         d0, f0, g0 = a1, b1, c1
         d1, f1, g1 = a1, b1, c1
         da, db, dc = 0.0, 0.0, 1.0
-    return u, (a0, b0, c0, a2, b2, c2, d0, f0, g0, d1, f1, g1, A, B, C, da, db, dc), r0, r1, k0, k1
+    c[0], c[1], c[2], c[3], c[4], c[5] = a0, b0, c0, a2, b2, c2
+    c[6], c[7], c[8], c[9], c[10], c[11] = d0, f0, g0, d1, f1, g1
+    c[12], c[13], c[14] = a0 + a1 + a2, b0 + b1 + b2, c0 + c1 + c2      # A, B, C: 1/Z's
+    c[15], c[16], c[17] = da, db, dc
+    return u, r0, r1, k0, k1
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _rows(c, t, u, r0, r1, k0, k1, x, y, wbuf, tri, wnew, wnear, wfar):
     """Triangle (or quad) ``t``..``u`` with coefficients ``c`` (:func:`_unit`) over rows r0..r1,
     columns k0..k1."""
-    a0, b0, c0, a2, b2, c2, d0, f0, g0, d1, f1, g1, A, B, C, da, db, dc = c
+    a0, b0, c0, a2, b2, c2, d0, f0, g0 = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]
+    d1, f1, g1, A, B, C, da, db, dc = c[9], c[10], c[11], c[12], c[13], c[14], c[15], c[16], c[17]
     ti = np.int32(t)
     ui = np.int32(u)
     n = k1 - k0 + 1

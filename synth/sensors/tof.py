@@ -16,7 +16,6 @@ or above ``saturation`` (IR saturated). See ``synth/sensors/README.md`` for ever
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from typing import Literal, Optional
 
@@ -24,6 +23,7 @@ import cv2
 import numpy as np
 from pydantic import Field
 
+from synth.sensors import camera as _camera
 from synth.sensors.camera import CameraModel, normalised_rows, row_blocks
 from synth.sensors.params import SensorParams
 
@@ -74,8 +74,7 @@ def depth_geometry(camera: CameraModel, mask_kind: str, *, half_angle_deg: float
     from synth.sensors import table_cache
     args = (camera, mask_kind, half_angle_deg, top_fraction, metric_radius, render_scale, max_render,
             tuple(hexagon_fov_deg))
-    t = table_cache.cached("depth_geometry", args, (__file__, os.path.join(os.path.dirname(__file__), "camera.py")),
-                           lambda: _depth_geometry_tables(*args))
+    t = table_cache.cached("depth_geometry", args, (__file__, _camera.__file__), lambda: _depth_geometry_tables(*args))
     rw, rh = (int(v) for v in t["render_size"])
     f, rcx, rcy = (float(v) for v in t["render_f_c"])
     pin = CameraModel(rw, rh, f, f, rcx, rcy, ())
@@ -272,7 +271,6 @@ _POOL_SEED = 0x5EED
 _POOL_BLOCK = 1 << 20
 _POOL_RECIPE = 1        # version of _pool_values in the cache key: change it with the recipe
 _POOL: np.ndarray | None = None
-POOL_CACHE = True       # False: always make the pool in memory (no cache file read or written)
 
 
 def _normal_pool() -> np.ndarray:
@@ -286,15 +284,12 @@ def _normal_pool() -> np.ndarray:
     generator, seed, size, scale, recipe version and numpy's version) and mapped copy-on-write: a
     fresh worker then reads the page cache, shared by every worker of the machine, instead of
     drawing 8 M normals into new memory (BENCHMARKS.md, sensor speed part 8). Same bytes either
-    way; ``POOL_CACHE = False`` always makes it in memory."""
+    way (with the table cache off, it is made in memory)."""
     global _POOL
     if _POOL is None:
-        if POOL_CACHE:
-            from synth.sensors import table_cache
-            key = ("pcg64", _POOL_SEED, _POOL_SIZE, _POOL_SCALE, _POOL_RECIPE)
-            _POOL = table_cache.cached("normal_pool", key, (), lambda: {"pool": _make_pool()})["pool"]
-        else:
-            _POOL = _make_pool()
+        from synth.sensors import table_cache
+        key = ("pcg64", _POOL_SEED, _POOL_SIZE, _POOL_SCALE, _POOL_RECIPE)
+        _POOL = table_cache.cached("normal_pool", key, (), lambda: {"pool": _make_pool()})["pool"]
     return _POOL
 
 

@@ -41,6 +41,7 @@ import os
 import cv2
 import numpy as np
 
+from synth.sensors import camera as _camera
 from synth.sensors import table_cache
 from synth.sensors.camera import CameraModel, flat_blocks, normalised_rows, row_blocks
 
@@ -64,7 +65,7 @@ out float f_z;
 void main() { f_z = v_z; }
 """
 
-_SOURCES = (__file__, os.path.join(os.path.dirname(__file__), "camera.py"))   # what computes the cached tables
+_SOURCES = (__file__, _camera.__file__)   # the code that computes the cached tables
 LUT_MARGIN = 24   # pinhole pixels beyond the colour image's cover where the lookup table still holds
 
 
