@@ -8,6 +8,7 @@ shared by the assertions below, plus the CLI, determinism, colour effects and iP
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -202,6 +203,44 @@ def test_rgb_noise_follows_lighting(renderer):
     assert extra["motion_blur"]["length_px"] == 9
     assert out[:, 100:200].std(axis=1).mean() < 0.5 * bars[:, 100:200].std(axis=1).mean()   # smeared along rows
     assert np.allclose(out[:, 100:200].std(axis=0), out[:, 100:200].std(axis=0)[0], atol=2)  # not along columns
+
+
+@pytest.mark.parametrize("gain, jitter", [(1.0, 0.05), (6.5, 0.2)])
+def test_rgb_noise_kernel_equals_numpy_tables(gain, jitter):
+    """The compiled colour pass (arithmetic, vectorised) gives the numpy path's bytes (tables of the
+    same float32 arithmetic through cv2.LUT) on every 8-bit value of every channel, and its noise
+    has the model's standard deviation: sigma_lin / (2 sqrt(lin)) in 8 bits."""
+    import synth.sensors.rgb as rgbm
+    from synth.sensors.rgb import apply_rgb, rgb_tables
+    from synth.sensors.tof import _POOL_SCALE
+    if rgbm._fused is None:
+        pytest.skip("numba is not installed")
+    s = create_sensor("azure_kinect_nfov_unbinned", exposure_jitter=jitter, wb_jitter=jitter)
+    scene = SimpleNamespace(lights=(), environment=SimpleNamespace(ambient=1.25 / gain), lighting_preset="normal",
+                            T_cam_next=None)          # what apply_rgb reads of a frame: its light
+    img = np.ascontiguousarray(np.broadcast_to(np.arange(256, dtype=np.uint8)[:, None, None], (256, 601, 3)))
+    img[:, :, 1] = img[::-1, :, 1]                   # every value in every channel, in another order in one
+    fused, extra = apply_rgb(scene, img, s.rgb, np.random.default_rng(3))
+    kernel = rgbm._fused
+    rgbm._fused = None
+    try:
+        ref, extra2 = apply_rgb(scene, img, s.rgb, np.random.default_rng(3))
+    finally:
+        rgbm._fused = kernel
+    assert extra == extra2 and abs(extra["analogue_gain"] - gain) < 1e-3
+    assert np.array_equal(fused, ref)
+    # the noise about each value's exposed level: its std is the tabulated sigma (601 samples a value)
+    wb = np.array(extra["white_balance"])
+    gains = np.sqrt(extra["exposure"] * wb).astype(np.float32)
+    lut, sig = rgb_tables(gains, np.float32(s.rgb.full_well_e / extra["analogue_gain"]), np.float32(9.0))
+    for c in range(3):
+        for x in (40, 128, 200):
+            y = lut[x, c]
+            if 10 < y < 245:
+                got = fused[img[:, 0, c] == x, :, c].astype(float)
+                # (the gains from the rounded record: y may be one off where x gain is near a half)
+                assert abs(got.mean() - x * gains[c]) < 0.6 and abs(got.std() / sig[y] - 1) < 0.2, (c, x, y, sig[y])
+    assert _POOL_SCALE == 4096
 
 
 def test_iphone_lidar_is_low_resolution_and_aligned(renderer):

@@ -28,6 +28,10 @@ def compare(tr, depth, clean):
     tr.force_forward = False
     gat = tr(depth, clean)
     assert tr.last["rasterised_blocks"] > 0
+    from synth.sensors.base import depth_to_mm      # the millimetres the gather writes row by row
+    mm = tr(depth, clean, mm=True)
+    assert mm.dtype == np.uint16 and np.array_equal(mm, depth_to_mm(gat))
+    assert np.array_equal(tr(depth, mm=True), depth_to_mm(fwd))
     vf, vg = fwd > 0, gat > 0
     both = vf & vg
     assert both.mean() > 0.2

@@ -15,42 +15,84 @@ from numba import njit
 _CHUNK = 2048      # pixels per block of the ToF kernels' loops (their scratch arrays stay in L1)
 
 
-@njit(cache=True, nogil=True)
-def rgb_noise(rgb, lut, sig_lut, pool, off, sign, out):
-    """out = clip(lut[rgb] + sig_lut[lut[rgb]] * pool[off:] * sign + 0.5, 0, 255) as uint8 (``pool``:
-    int16 normals x 4096, ``sign`` +-1/4096, :func:`synth.sensors.tof.pool_draw`):
-    the colour pipeline's exposure / white-balance table, then shot + read noise from the
-    tabulated standard deviation (``synth.sensors.rgb.apply_rgb``). C-contiguous (H, W, 3)."""
-    H, W, C = rgb.shape
-    n = H * W
-    f = rgb.reshape(n, C)
-    o = out.reshape(n, C)
-    half = np.float32(0.5)
-    lo = np.float32(0.0)
-    hi = np.float32(255.0)
-    for q in range(n):
-        k = off + q * C
-        for c in range(C):
-            v = lut[f[q, c], c]
-            x = np.float32(v) + sig_lut[v] * (np.float32(pool[k + c]) * sign)
-            x = x + half
-            o[q, c] = np.uint8(min(max(x, lo), hi))
+RGB_BLOCK = 48     # values per block of the colour noise loop: 16 pixels of 3 channels (a whole number of both)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"nnan", "ninf", "nsz"})
+def rgb_noise(rgb, gain, fw, read2, pool, off, sign, out):
+    """The colour pipeline's exposure / white balance and shot + read noise in one pass
+    (``synth.sensors.rgb.apply_rgb``; :func:`rgb_value` and :func:`rgb_sigma` are the arithmetic,
+    which its numpy path tabulates with the same float32 operations: ``synth.sensors.rgb.rgb_tables``): y = rint(min(x gain[c], 255)), then
+    out = uint8(clip(y + sigma(y) pool[off + k] sign + 0.5, 0, 255)) (``pool``: int16 normals x 4096,
+    ``sign`` +-1/4096, :func:`synth.sensors.tof.pool_draw`). C-contiguous (H, W, 3) uint8.
+
+    Arithmetic instead of table look-ups: over blocks of ``RGB_BLOCK`` values (whole pixels) LLVM
+    vectorises it, square roots and division included (the look-ups stayed scalar: LLVM emits no
+    gathers here). fastmath only drops NaN / infinity / signed-zero handling (every value is
+    finite): every operation is still IEEE float32, in numpy's order, so the numpy path's tables
+    give the same bytes."""
+    n = rgb.size
+    f = rgb.reshape(n)
+    o = out.reshape(n)
+    p = pool[off:off + n]
+    B = RGB_BLOCK
+    g = np.empty(B, np.float32)
+    for k in range(B):
+        g[k] = gain[k % 3]
+    nb = n // B
+    for b in range(nb):
+        fb = f[b * B:(b + 1) * B]
+        ob = o[b * B:(b + 1) * B]
+        pb = p[b * B:(b + 1) * B]
+        for k in range(B):
+            ob[k] = _noisy(rgb_value(fb[k], g[k]), np.float32(pb[k]) * sign, fw, read2)
+    for q in range(nb * B, n):
+        o[q] = _noisy(rgb_value(f[q], gain[q % 3]), np.float32(p[q]) * sign, fw, read2)
     return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def rgb_value(x, gain):
+    """The exposure / white balance of 8-bit sRGB value ``x`` (gamma 2): sqrt(lin x gain^2) in
+    8 bits, rint(min(x gain, 255)) (``gain``: float32 sqrt of the linear-light gain)."""
+    return np.rint(min(np.float32(x) * gain, np.float32(255.0)))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def rgb_sigma(y, fw, read2):
+    """Shot + read noise std at 8-bit value ``y`` (float32): electrons e = lin fw (``fw``: full well /
+    gain), sigma_lin = sqrt(e + read^2) / fw, in 8-bit sRGB sigma_lin / (2 sqrt(lin)) (the gamma's
+    slope, held below 1 at black by the square root of sigma_lin), at most 255."""
+    v = y * np.float32(1.0 / 255.0)
+    sl = np.sqrt(v * v * fw + read2) / fw
+    den = max(max(v, np.float32(0.5) * np.sqrt(sl)), np.float32(1e-6))
+    return min(sl / (np.float32(2.0) * den), np.float32(1.0)) * np.float32(255.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _noisy(y, z, fw, read2):
+    x = y + rgb_sigma(y, fw, read2) * z + np.float32(0.5)
+    return np.uint8(min(max(x, np.float32(0.0)), np.float32(255.0)))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def mm_row(z, out):
+    """One row of :func:`depth_mm` (``z`` float32 metres -> ``out`` uint16 millimetres)."""
+    k = np.float32(1000.0)
+    for j in range(z.shape[0]):
+        m = np.rint(z[j] * k)
+        if m <= 65535 and np.isfinite(m):
+            out[j] = np.uint16(np.int32(m) & 0xFFFF)   # negatives wrap as numpy's cast does
+        else:
+            out[j] = np.uint16(0)
 
 
 @njit(cache=True, nogil=True)
 def depth_mm(z, out):
     """Metres -> uint16 millimetres, rounded (``synth.sensors.base.depth_to_mm``): 0 stays 0,
     beyond 65.535 m or not finite becomes 0."""
-    H, W = z.shape
-    k = np.float32(1000.0)
-    for i in range(H):
-        for j in range(W):
-            m = np.rint(z[i, j] * k)
-            if m <= 65535 and np.isfinite(m):
-                out[i, j] = np.uint16(np.int32(m) & 0xFFFF)   # negatives wrap as numpy's cast does
-            else:
-                out[i, j] = np.uint16(0)
+    for i in range(z.shape[0]):
+        mm_row(z[i], out[i])
     return out
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from synth.sensors._fused import mm_row
 from synth.sensors._quad_raster import _block, _project
 
 
@@ -126,7 +127,7 @@ def _depth_xy(zc, q0, q1, q2, c):
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
-def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row):
+def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row, mm, have_mm):
     """Gather every triangle of valid corners into ``zb`` (already holding the rasterised blocks).
 
     ``clean``: (H, W) clean colour-camera Z (0 = nothing); ``q0, q1, q2``: (H, W) each colour
@@ -135,7 +136,9 @@ def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row):
     ``c[19]``; ``c`` (float32): s = R^T t (3; a colour-frame point P is R^T P - s in the depth
     frame), the depth lens's 8 OpenCV rational coefficients, its fx, fy, cx, cy, tol_abs, tol_rel,
     the depth image's h, w, the unit of ju, jv. ``G``: (h w,) the colour-camera Z table of
-    :func:`prepare` (BIG where invalid); ``row``: (3, W) float32 scratch. A gathered Z is kept
+    :func:`prepare` (BIG where invalid); ``row``: (7, W) float32 scratch; with ``have_mm``, each
+    finished row of ``zb`` is also written to ``mm`` ((H, W) uint16) as millimetres
+    (:func:`synth.sensors.base.depth_to_mm`'s arithmetic) while it is in cache. A gathered Z is kept
     where it (before and after the first-order step) is within tol_abs + tol_rel x Z of the clean
     point's colour-camera Z - the same test as on depth-camera Z to within the cameras' ~5 deg
     relative tilt - and is nearer than what ``zb`` holds. Per colour row, two SIMD loops (each
@@ -186,6 +189,8 @@ def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row):
         if lo < hi:      # slices: a loop from 0 vectorises (from lo, numba's index wrap-around defeats it)
             _row_z(clean[v, lo:hi], F[4 * lo:4 * hi], Q[3 * lo:3 * hi], ju[v, lo:hi], jv[v, lo:hi], zb[v, lo:hi],
                    jscale, tol_abs, tol_rel)
+        if have_mm:
+            mm_row(zb[v], mm[v])
 
 
 @njit(cache=True, fastmath={"nnan", "ninf", "nsz", "contract", "afn"}, error_model="numpy")

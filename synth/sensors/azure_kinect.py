@@ -279,17 +279,16 @@ class AzureKinect:
         return simulate_tof(self.geometry, view.Z, view.normals, view.ir, self.tof, rng_depth)
 
     def to_colour(self, depth_m: np.ndarray, colour: CameraModel, gl_context=None,
-                  clean_depth: np.ndarray | None = None) -> np.ndarray:
+                  clean_depth: np.ndarray | None = None, *, mm: bool = False) -> np.ndarray:
         """``clean_depth``: the frame's clean colour-camera depth (``CleanFrame.depth``): with it the
         transform gathers smooth blocks instead of rasterising them (same result, faster); without
-        it every block is rasterised."""
-        return self.transform_for(colour, gl_context)(depth_m, clean_depth)
+        it every block is rasterised. ``mm``: uint16 millimetres instead of metres (``depth_to_mm``)."""
+        return self.transform_for(colour, gl_context)(depth_m, clean_depth, mm=mm)
 
     def process(self, scene: FrameScene, clean: CleanFrame, view: DepthView, rng_depth, rng_rgb,
                 rgb: bool = True, gl_context=None) -> SensorOutput:
         tof = self.noisy_depth(view, rng_depth)
-        zc = self.to_colour(tof.depth_m, scene.camera, gl_context, clean.depth)
-        depth_mm = depth_to_mm(zc)
+        depth_mm = self.to_colour(tof.depth_m, scene.camera, gl_context, clean.depth, mm=True)
         out_rgb, rgb_extra = apply_rgb(scene, clean.rgb, self.rgb, rng_rgb, clean.depth) if rgb else (clean.rgb, {})
         extra = {"model": self.name, "depth_mode": self.mode, "exposure_ms": MODES[self.mode]["exposure_ms"],
                  "depth_camera": self.depth_camera.to_json(),

@@ -25,7 +25,7 @@ try:  # compiled single-pass colour noise (synth.sensors._fused)
 except ImportError:  # pragma: no cover - numba is a pinned dependency
     _fused = None
 
-_IDENTITY_LUT = np.repeat(np.arange(256, dtype=np.uint8)[:, None], 3, axis=1)
+_UNIT_GAINS = np.ones(3, np.float32)     # the noise kernel's gains where the exposure was applied before a blur
 
 
 class RGBParams(SensorParams):
@@ -133,12 +133,29 @@ def camera_motion_blur(img: np.ndarray, depth: np.ndarray, cam: CameraModel, T_c
     return acc.astype(img.dtype), info
 
 
+def rgb_tables(gains: np.ndarray, fw: np.float32, read2: np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """The colour pipeline's tables in numpy: (256, 3) uint8 exposure values y = rint(min(x gains[c],
+    255)) (``gains``: float32 square roots of the linear-light gains) and the (256,) float32 noise
+    std of each 8-bit value y: sigma_lin = sqrt(y'^2 fw + read2) / fw (y' = y / 255, ``fw`` the full
+    well over the gain), then sigma_lin / (2 max(y', sqrt(sigma_lin) / 2, 1e-6)), at most 1, x 255.
+    The same float32 operations in the same order as the compiled kernel
+    (``synth.sensors._fused.rgb_noise``), so both paths give the same bytes."""
+    f = np.float32
+    x = np.arange(256, dtype=np.float32)
+    lut = np.rint(np.minimum(x[:, None] * gains.astype(np.float32)[None, :], f(255.0))).astype(np.uint8)
+    v = x * f(1.0 / 255.0)
+    sl = np.sqrt(v * v * fw + read2) / fw
+    den = np.maximum(np.maximum(v, f(0.5) * np.sqrt(sl)), f(1e-6))
+    sig = np.minimum(sl / (f(2.0) * den), f(1.0)) * f(255.0)
+    return np.ascontiguousarray(lut), sig.astype(np.float32)
+
+
 def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.Generator,
               depth: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
-    """Exposure/white balance through per-channel lookup tables (in linear light), optional motion
-    blur (along the camera's path where the frame has one and ``depth`` is given, else a linear
-    kernel), then shot + read noise whose per-value standard deviation is also tabulated: the
-    8-bit image needs one table lookup per step instead of full-precision arithmetic."""
+    """Exposure/white balance (per channel, in linear light), optional motion blur (along the
+    camera's path where the frame has one and ``depth`` is given, else a linear kernel), then shot +
+    read noise from each 8-bit value's standard deviation: one compiled pass where there is no blur
+    (the arithmetic of :func:`rgb_tables`, vectorised), else the tables through ``cv2.LUT``."""
     if not p.enabled:
         return rgb, {}
     from synth.sensors.tof import normals_from, pool_draw
@@ -148,14 +165,19 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
     wb[1] = 1.0
     extra = {"analogue_gain": round(gain, 4), "exposure": round(expo, 4),
              "white_balance": [round(float(x), 4) for x in wb]}
-    v = np.arange(256, dtype=np.float64) / 255.0
-    lin = v[:, None] ** 2 * (expo * wb)[None, :]                   # (256, 3) linear light per channel
-    lut = np.rint(np.sqrt(np.clip(lin, 0, 1)) * 255).astype(np.uint8).reshape(256, 1, 3)
+    # The exposure and white balance act on linear light (gamma 2): y = sqrt(lin x gain) in 8 bits =
+    # rint(min(x sqrt(gain), 255)); the noise of each value y is tabulated from the same float32
+    # arithmetic as the compiled kernel (rgb_tables: the same bytes either way).
+    gains = np.sqrt(expo * wb).astype(np.float32)
+    fw = np.float32(p.full_well_e / gain)
+    read2 = np.float32(p.read_noise_e ** 2)
     fused = _fused is not None and rgb.ndim == 3 and rgb.shape[2] == 3 and rgb.dtype == np.uint8
     blur = (p.motion_blur_shutter > 0 and scene.T_cam_next is not None and depth is not None) or \
         bool(p.motion_blur_px and p.motion_blur_px > 0)
-    # Without blur the exposure table is applied inside the fused noise kernel (one pass).
-    img = cv2.LUT(np.ascontiguousarray(rgb), lut) if (blur or not fused) else np.ascontiguousarray(rgb)
+    lut, sig_lut = rgb_tables(gains, fw, read2) if (blur or not fused) else (None, None)
+    # Without blur the exposure is applied inside the fused noise kernel (one pass).
+    img = cv2.LUT(np.ascontiguousarray(rgb), lut.reshape(256, 1, 3)) if (blur or not fused) else \
+        np.ascontiguousarray(rgb)
     if p.motion_blur_shutter > 0 and scene.T_cam_next is not None and depth is not None:
         img, extra["motion_blur"] = camera_motion_blur(img, depth, scene.camera, scene.T_cam_next,
                                                        p.motion_blur_shutter)
@@ -173,26 +195,22 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
         img = cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
         extra["motion_blur"] = {"length_px": p.motion_blur_px, "angle_deg": round(ang, 2)}
     # shot + read noise: electrons e = lin * full_well / gain; sigma_e = sqrt(e + read^2); in 8-bit sRGB
-    # the standard deviation at value x is sigma_lin * d(sRGB)/d(lin) = sigma_lin / (2 sqrt(lin)).
-    fw = p.full_well_e / gain
-    l2 = v ** 2
-    sig_lin = np.sqrt(l2 * fw + p.read_noise_e ** 2) / fw
-    sig8 = np.minimum(sig_lin / (2 * np.maximum(np.maximum(v, 0.5 * np.sqrt(sig_lin)), 1e-6)), 1.0) * 255.0
-    sig_lut = sig8.astype(np.float32).reshape(256, 1)
+    # the standard deviation at value y is sigma_lin * d(sRGB)/d(lin) = sigma_lin / (2 sqrt(lin)).
     draw = pool_draw(rng, img.size) if fused else None
     if draw is not None:
-        # one compiled pass: table, noise, rounding offset, clip, uint8 (the numpy steps below, fused)
-        tab = _IDENTITY_LUT if blur else np.ascontiguousarray(lut.reshape(256, 3))
+        # one compiled pass: exposure, noise, rounding offset, clip, uint8 (the numpy steps below, fused)
         pool, off, sign = draw
-        out = _fused.rgb_noise(np.ascontiguousarray(img), tab, sig_lut.reshape(256), pool, off, sign,
-                               np.empty(img.shape, np.uint8))
+        out = _fused.rgb_noise(np.ascontiguousarray(img), _UNIT_GAINS if blur else gains, fw, read2, pool, off,
+                               sign, np.empty(img.shape, np.uint8))
     else:
+        if lut is None:
+            lut, sig_lut = rgb_tables(gains, fw, read2)
         if fused:                                # pool too small for the image: fresh normals
-            img = img if blur else cv2.LUT(img, lut)
-        sd = cv2.LUT(img, sig_lut)
+            img = img if blur else cv2.LUT(img, lut.reshape(256, 1, 3))
+        sd = cv2.LUT(img, sig_lut.reshape(256, 1))
         noise = rng.standard_normal(img.shape, dtype=np.float32) if fused else normals_from(rng, img.shape)
         out = img + sd * noise
-        out += 0.5
+        out += np.float32(0.5)
         np.clip(out, 0, 255, out=out)
         out = out.astype(np.uint8)
     if p.jpeg_quality:

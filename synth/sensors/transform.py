@@ -43,6 +43,7 @@ import numpy as np
 
 from synth.sensors import camera as _camera
 from synth.sensors import table_cache
+from synth.sensors.base import depth_to_mm
 from synth.sensors.camera import CameraModel, flat_blocks, normalised_rows, row_blocks
 
 VERT = """
@@ -99,6 +100,9 @@ class _DistortLUT:
 
 
 _LUTS: dict[CameraModel, _DistortLUT] = {}
+
+
+_NO_MM = np.zeros((1, 1), np.uint16)      # the gather's millimetre output when only metres are asked for
 
 
 def _own_context():
@@ -240,18 +244,20 @@ class DepthToColour:
                     out.append(np.stack([x[m] for x in tri], -1))
         return np.concatenate(out) if len(out) > 1 else out[0]
 
-    def __call__(self, depth_m: np.ndarray, clean_depth: np.ndarray | None = None) -> np.ndarray:
+    def __call__(self, depth_m: np.ndarray, clean_depth: np.ndarray | None = None, *, mm: bool = False) -> np.ndarray:
         """Depth-camera Z (metres, 0 = invalid) -> colour-camera Z (metres, 0 = no depth).
         ``clean_depth``: the frame's clean colour-camera Z (the colour render's, distorted into the
         colour image; 0 = nothing): with it (and the depth camera model) smooth blocks are gathered;
-        without it every block is rasterised."""
+        without it every block is rasterised. ``mm``: return uint16 millimetres instead
+        (:func:`~synth.sensors.base.depth_to_mm` of the metres; the gather writes them row by row)."""
         if _compiled is not None and not self.force_gl:
             if clean_depth is not None and self.depth_camera is not None and not self.force_forward:
-                return self._gathered(depth_m, clean_depth)
-            return self._compiled(depth_m)
-        verts, valid = self.vertices(depth_m)
-        tris = self.triangles(valid)
-        return self._draw(verts, tris)
+                return self._gathered(depth_m, clean_depth, mm)
+            z = self._compiled(depth_m)
+        else:
+            verts, valid = self.vertices(depth_m)
+            z = self._draw(verts, self.triangles(valid))
+        return depth_to_mm(z) if mm else z
 
     def _compiled(self, depth_m: np.ndarray) -> np.ndarray:
         """The same transformation as the OpenGL draw, rasterised by compiled code (numba)."""
@@ -324,7 +330,7 @@ class DepthToColour:
                                  [self.tol_abs, self.tol_rel, self.h, self.w, jscale]]).astype(np.float32)
         return {"q0": q[0], "q1": q[1], "q2": q[2], "j0": j16[0], "j1": j16[1], "consts": consts}
 
-    def _gathered(self, depth_m: np.ndarray, clean_depth: np.ndarray) -> np.ndarray:
+    def _gathered(self, depth_m: np.ndarray, clean_depth: np.ndarray, mm: bool = False) -> np.ndarray:
         """The hybrid path (:mod:`synth.sensors._gather`): smooth blocks gathered per colour pixel
         from the clean colour depth, every other block rasterised; nearest wins."""
         c = self.colour
@@ -338,9 +344,10 @@ class DepthToColour:
         nb = _gather.prepare(z, self.rr[0], self.rr[1], self.rr[2], self.t, *self._lut_args(), c.fx, c.fy, c.cx,
                              c.cy, self.lut is not None, c.height, c.width, 3.0, self.smooth_rel,
                              self.see_through_px, self.t[0] < 0, D, G, near, flags, U, V, valid, blocks, zb)
-        _gather.gather(np.ascontiguousarray(clean_depth, np.float32), *q, consts, G.reshape(-1), zb, row)
+        out = np.empty((c.height, c.width), np.uint16) if mm else _NO_MM
+        _gather.gather(np.ascontiguousarray(clean_depth, np.float32), *q, consts, G.reshape(-1), zb, row, out, mm)
         self.last = {"rasterised_blocks": int(nb)}
-        return zb
+        return out if mm else zb
 
     def _draw(self, verts, tris) -> np.ndarray:
         import moderngl
