@@ -105,3 +105,32 @@ def test_texture_pyramid_is_the_squared_mean_box_filtered_and_appends_past_its_r
             assert np.array_equal(buf[off:off + w * h].reshape(h, w), want), (t, k)
     assert rc._nlev[0] == 9 and rc._levels[0, 8, 1:].tolist() == [1, 1]     # 300x200 ... 1x1
     assert buf.size == sum(int(rc._levels[t, k, 1] * rc._levels[t, k, 2]) for t in range(2) for k in range(rc._nlev[t]))
+
+
+def test_ray_pass_buffers_come_back_clean_and_an_interrupted_view_does_not_leak():
+    """shade resets the ray pass's 1/Z and triangle rows once it has read them, so the next view
+    starts clean without a fill: a caster that rendered other views (or was interrupted after its
+    ray pass, leaving the buffers dirty) gives a fresh caster's bytes."""
+    from synth.render import create_renderer
+    sensor = create_sensor("azure_kinect_nfov_unbinned")
+    scenes = list(dttd_scenes(3))
+    r1, r2 = create_renderer("raster"), create_renderer("raster")
+    try:
+        def view(r, sc):
+            v = sensor.views(sc)[DEPTH_VIEW]
+            return render_views(r, sc, {DEPTH_VIEW: v})[DEPTH_VIEW]
+        for sc in scenes[:2]:
+            view(r1, sc)
+        caster = r1._rays
+        wbuf, tri = caster._buf
+        assert caster._buf_clean and not wbuf.any() and (tri == -1).all()
+        wbuf[::7] = 1e9                                  # as after an exception between the passes
+        tri[::5] = 3
+        caster._buf_clean = False
+        a, b = view(r1, scenes[2]), view(r2, scenes[2])
+        for x, y in ((a.depth, b.depth), (a.normals, b.normals), (a.ir, b.ir), (a.ids, b.ids)):
+            assert np.array_equal(x, y)
+        assert (a.depth > 0).mean() > 0.85
+    finally:
+        r1.close()
+        r2.close()

@@ -31,6 +31,10 @@ def compare(tr, depth, clean):
     from synth.sensors.base import depth_to_mm      # the millimetres the gather writes row by row
     mm = tr(depth, clean, mm=True)
     assert mm.dtype == np.uint16 and np.array_equal(mm, depth_to_mm(gat))
+    assert tr._zb_clean and not tr._zb.any()         # its scratch z-buffer comes back zeroed
+    tr._zb[::3] = 7.0                                # as after an interrupted call
+    tr._zb_clean = False
+    assert np.array_equal(tr(depth, clean, mm=True), mm)
     assert np.array_equal(tr(depth, mm=True), depth_to_mm(fwd))
     vf, vg = fwd > 0, gat > 0
     both = vf & vg

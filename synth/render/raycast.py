@@ -322,7 +322,7 @@ def _texel_index(U, V, Q, off, w, h, iw, ih, rep):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_plain,
-           it_ir, it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS):
+           it_ir, it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS, wbuf):
     """Per pixel with a triangle: Z, id, facing unit normal and 850 nm reflectivity (see module);
     0 where none. Each row is taken in runs of pixels on one triangle (runs along a row share
     one): with sum(E) = A x + B y + C, Z = det / sum(E), and every interpolated quantity (normal,
@@ -330,7 +330,8 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
     numerators' (x, y, 1) coefficients of n_x, n_y, n_z, u, v. A run is shaded in straight-line
     loops (each storing one array, so LLVM vectorises them): 1/sum(E), Z, normals, the mip level
     of each pixel's footprint, the texture coordinates, the texel index (per segment of one
-    level, with that level's constants), then the texel reads."""
+    level, with that level's constants), then the texel reads. Each row of ``tri`` and of the ray
+    pass's 1/Z buffer ``wbuf`` is reset (-1, 0) once shaded, for the next view."""
     H, W = tri.shape
     floor_, ceil_, gamma = curve[0], curve[1], curve[2]
     span = ceil_ - floor_
@@ -466,6 +467,11 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                                       rgbbuf[q00 + 2] * (1.0 / 255.0), it_hue, k, vs)
                         ir[m] = np.float32(_ir_curve(acc, floor_, span, gamma))
             j = j1
+        wrow = wbuf[i]
+        for j in range(W):
+            trow[j] = -1
+        for j in range(W):
+            wrow[j] = 0.0
 
 
 MAX_LEVELS = 16
@@ -531,6 +537,7 @@ class RayCaster:
         self._rgb = None
         self._grids: dict[int, tuple[np.ndarray, RayGrid]] = {}
         self._buf = None          # the ray pass's own 1/Z and triangle images, reused frame to frame
+        self._buf_clean = False   # shade left them reset (-1, 0): the next view need not fill them
         self._size_rows: dict[int, np.ndarray] = {}
         self._items = None        # (key, _Items) of the last scene
 
@@ -694,12 +701,15 @@ class RayCaster:
         LIN = np.empty((T, 5, 3))
         flat = np.empty(T, np.bool_)
         _camera_triangles(it.V, it.N, it.UV, it.item, M, it.sizes, P, NRM, E, GRAD, NG, LIN, flat)
+        # the ray pass's buffers: shade resets each row once it has read it (while the row is in
+        # cache), so they come back clean; after an interrupted call they are reset here
         if self._buf is None or self._buf[0].shape != (H, W):
             self._buf = (np.zeros((H, W)), np.full((H, W), -1, np.int32))
-        else:
+        elif not self._buf_clean:
             self._buf[0].fill(0.0)
             self._buf[1].fill(-1)
         wbuf, tri = self._buf
+        self._buf_clean = False
         raycast(P, E, it.quad, g.x, g.y, g.ext, g.table, float(znear), float(zfar), wbuf, tri, np.empty(W))
         table, itable, nlev = self._tables()
         rgb = self._rgb_buffer() if it.need_rgb else np.zeros(3, np.uint8)
@@ -709,7 +719,8 @@ class RayCaster:
         IR = np.empty((H, W), np.float32)
         IDS = np.empty((H, W), np.uint16)
         shade(tri, g.x, g.y, g.step, E, NRM, flat, LIN, GRAD, NG, it.item, it.tex, it.rep, it.col, it.vs, it.hue,
-              it.plain, it.ir, it.ids, self._alb.view(), rgb, table, itable, nlev, curve, Z, N, IR, IDS)
+              it.plain, it.ir, it.ids, self._alb.view(), rgb, table, itable, nlev, curve, Z, N, IR, IDS, wbuf)
+        self._buf_clean = True
         return Z, IDS, N, IR
 
 

@@ -137,8 +137,9 @@ def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row, mm, have_mm):
     frame), the depth lens's 8 OpenCV rational coefficients, its fx, fy, cx, cy, tol_abs, tol_rel,
     the depth image's h, w, the unit of ju, jv. ``G``: (h w,) the colour-camera Z table of
     :func:`prepare` (BIG where invalid); ``row``: (7, W) float32 scratch; with ``have_mm``, each
-    finished row of ``zb`` is also written to ``mm`` ((H, W) uint16) as millimetres
-    (:func:`synth.sensors.base.depth_to_mm`'s arithmetic) while it is in cache. A gathered Z is kept
+    finished row of ``zb`` is instead written to ``mm`` ((H, W) uint16) as millimetres
+    (:func:`synth.sensors.base.depth_to_mm`'s arithmetic) while it is in cache, and reset to 0
+    (``zb`` is then the caller's scratch, clean for its next frame). A gathered Z is kept
     where it (before and after the first-order step) is within tol_abs + tol_rel x Z of the clean
     point's colour-camera Z - the same test as on depth-camera Z to within the cameras' ~5 deg
     relative tilt - and is nearer than what ``zb`` holds. Per colour row, two SIMD loops (each
@@ -189,8 +190,11 @@ def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row, mm, have_mm):
         if lo < hi:      # slices: a loop from 0 vectorises (from lo, numba's index wrap-around defeats it)
             _row_z(clean[v, lo:hi], F[4 * lo:4 * hi], Q[3 * lo:3 * hi], ju[v, lo:hi], jv[v, lo:hi], zb[v, lo:hi],
                    jscale, tol_abs, tol_rel)
-        if have_mm:
-            mm_row(zb[v], mm[v])
+        if have_mm:                # zb is scratch: written out, then reset for the next frame
+            zr = zb[v]
+            mm_row(zr, mm[v])
+            for u in range(W):
+                zr[u] = zero
 
 
 @njit(cache=True, fastmath={"nnan", "ninf", "nsz", "contract", "afn"}, error_model="numpy")

@@ -145,6 +145,8 @@ class DepthToColour:
         self.depth_camera = depth_camera
         self._g = None           # the gather path's per-colour-pixel constants and scratch (first use)
         self.last = {}           # the last gather call's block and pixel counts
+        self._zb = None          # the gather's z-buffer when only millimetres are asked for (kept zeroed)
+        self._zb_clean = False
         self.R = R = np.asarray(R_colour_depth, np.float64)
         self.t = np.asarray(t_colour_depth, np.float64).astype(np.float32)
         # the rays rotated into the colour frame, in blocks (the same float64 product, no full-size copies)
@@ -340,12 +342,22 @@ class DepthToColour:
             self._gather_setup()
         q, consts, (D, G, near, flags, U, V, valid, blocks, row) = self._g
         z = np.ascontiguousarray(depth_m, np.float32)
-        zb = np.zeros((c.height, c.width), np.float32)
+        if mm:      # the z-buffer is scratch: the gather leaves it zeroed (reset here after an interruption)
+            if self._zb is None:
+                self._zb = np.zeros((c.height, c.width), np.float32)
+            elif not self._zb_clean:
+                self._zb.fill(0.0)
+            zb = self._zb
+            self._zb_clean = False
+        else:
+            zb = np.zeros((c.height, c.width), np.float32)
         nb = _gather.prepare(z, self.rr[0], self.rr[1], self.rr[2], self.t, *self._lut_args(), c.fx, c.fy, c.cx,
                              c.cy, self.lut is not None, c.height, c.width, 3.0, self.smooth_rel,
                              self.see_through_px, self.t[0] < 0, D, G, near, flags, U, V, valid, blocks, zb)
         out = np.empty((c.height, c.width), np.uint16) if mm else _NO_MM
         _gather.gather(np.ascontiguousarray(clean_depth, np.float32), *q, consts, G.reshape(-1), zb, row, out, mm)
+        if mm:
+            self._zb_clean = True
         self.last = {"rasterised_blocks": int(nb)}
         return out if mm else zb
 
