@@ -134,3 +134,36 @@ def test_ray_pass_buffers_come_back_clean_and_an_interrupted_view_does_not_leak(
     finally:
         r1.close()
         r2.close()
+
+
+def test_mip_level_from_exponent_bits_equals_the_threshold_comparisons():
+    """shade's mip level from rho2's exponent bits counts the same thresholds 2 x 4^(k-1) that
+    rho2 exceeds as the comparisons do: at every power of two, its neighbours, random values over
+    140 decades, 0, -0, negatives, infinities and NaN, for several top levels."""
+    import math
+    from numba import njit
+    from synth.render.raycast import MAX_LEVELS, _mip_level
+
+    @njit
+    def both(vals, tops, out):
+        bits = vals.view(np.int64)
+        for i in range(vals.size):
+            for t in range(tops.size):
+                lev, th2 = 0, 2.0
+                for _ in range(MAX_LEVELS - 1):
+                    lev += 1 if vals[i] > th2 else 0
+                    th2 *= 4.0
+                out[i, t, 0] = min(lev, tops[t])
+                out[i, t, 1] = _mip_level(bits[i], tops[t])
+
+    rng = np.random.default_rng(0)
+    vals = [np.exp(rng.uniform(-160, 160, 20000))]
+    for k in range(-1074, 1024):
+        x = math.ldexp(1.0, k)
+        vals.append([x, np.nextafter(x, 0), np.nextafter(x, np.inf), -x])
+    vals.append([0.0, -0.0, np.inf, -np.inf, np.nan])
+    vals = np.concatenate([np.asarray(v, np.float64).ravel() for v in vals])
+    out = np.empty((vals.size, 5, 2), np.int64)
+    both(vals, np.array([0, 3, 10, 15, 20]), out)
+    assert np.array_equal(out[..., 0], out[..., 1])
+    assert set(np.unique(out[..., 0])) == set(range(16))

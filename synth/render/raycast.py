@@ -320,6 +320,21 @@ def _texel_index(U, V, Q, off, w, h, iw, ih, rep):
         Q[m] = off + min(max(int(sv), 0), h1) * w + min(max(int(su), 0), w1)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _mip_level(bits, top):
+    """The mip level of a footprint whose squared size rho2 (float64) has the bits ``bits``: the
+    number of thresholds 2 x 4^(k-1), k = 1 .. MAX_LEVELS - 1, that rho2 exceeds, at most ``top``.
+    The thresholds are powers of two, so the count follows from rho2's exponent E (rho2 in
+    [2^E, 2^(E+1))): rho2 > 2^(2k-1) for every k <= E // 2, and for k = (E + 1) / 2 (E odd) where the
+    mantissa is not zero - the same count as the comparisons, in a few integer operations that
+    vectorise."""
+    E = ((bits >> 52) & 0x7FF) - 1023
+    mant = (bits & 0xFFFFFFFFFFFFF) != 0
+    lev = (E >> 1) + np.int64((E & 1) == 1 and mant)
+    lev = 0 if (E == 1024 and mant) or bits < 0 else lev    # NaN, negative: no comparison holds
+    return max(min(lev, min(top, MAX_LEVELS - 1)), 0)
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat, it_col, it_vs, it_hue, it_plain,
            it_ir, it_id, albbuf, rgbbuf, levels, ilevels, nlev, curve, Z, N, IR, IDS, wbuf):
@@ -337,6 +352,8 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
     span = ceil_ - floor_
     INV = np.empty(W)
     LEV = np.empty(W, np.int64)
+    RHO = np.empty(W)                       # the footprints' squared sizes, and their bits
+    RB = RHO.view(np.int64)
     Q = np.empty(W, np.int64)
     U = np.empty(W)
     V = np.empty(W)
@@ -430,13 +447,9 @@ def shade(tri, x, y, step, E, NRM, FLAT, LIN, GRAD, NG, item, it_tex, it_repeat,
                     rho2 = du * du + dv * dv
                     du = g01 - gr0 * fy_
                     dv = g11 - gr1 * fy_
-                    rho2 = max(rho2, du * du + dv * dv) * (ps * ps)
-                    lev = 0
-                    th2 = 2.0
-                    for _ in range(MAX_LEVELS - 1):
-                        lev += 1 if rho2 > th2 else 0
-                        th2 *= 4.0
-                    LEV[m] = min(lev, top)
+                    RHO[m] = max(rho2, du * du + dv * dv) * (ps * ps)
+                for m in range(n):          # the level from rho2's exponent bits (see _mip_level)
+                    LEV[m] = _mip_level(RB[m], top)
                 for m in range(n):
                     U[m] = (ua * xr[m] + ub * yr[m] + uc) * INV[m]
                 for m in range(n):
