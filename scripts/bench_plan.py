@@ -30,6 +30,12 @@ SPEC = {"version": 1, "dataset": {"name": "t", "frames_per_scene": 1, "seed": 11
         "camera_motion": {"mode": "random_views", "distance": [0.6, 0.9], "elevation_deg": [30, 60]}}
 
 
+def _sigint_default() -> None:
+    """The child's Ctrl-C as in an interactive shell, even when this script was started with SIGINT
+    ignored (in the background of a non-interactive shell): each run ends with one."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def once(repo: Path, scenes: int, timeout_s: float = 240.0) -> dict:
     """One start of a SCENES x 1 frame plan: seconds until 2 frames are complete, the
     coordinator's peak RSS (MB), the ledger's tasks, planned frames and bytes."""
@@ -40,7 +46,8 @@ def once(repo: Path, scenes: int, timeout_s: float = 240.0) -> dict:
         out = d / "out"
         t0 = time.perf_counter()
         p = subprocess.Popen([sys.executable, "-m", "synth.cli", "generate", str(spec), "--out", str(out), "--quiet",
-                              "--workers", "1"], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              "--workers", "1"], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=_sigint_default)
         try:
             while len(list(out.glob("data/*/data/*_meta.json"))) < 2:
                 if p.poll() is not None or time.perf_counter() - t0 > timeout_s:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,14 @@ import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
+
+# A suite started in the background of a non-interactive shell (`bash .ci/run &`, nohup) inherits
+# SIGINT ignored, and so would every synth process it starts: the tests that interrupt one as a
+# shell's Ctrl-C does would watch it carry on. Catching SIGINT here, as an interactive run does,
+# gives the processes the tests start the default disposition again (a caught signal is reset to
+# the default across exec; an ignored one stays ignored).
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # A small, fast spec: 320x180 with DTTD's real lens distortion, 2 tabletop scenes x 3 frames.
 SMALL = {
