@@ -116,7 +116,6 @@ def steps(sensor_name: str, n: int, json_out) -> int:
     from synth.render.base import render_views
     from synth.sampling.rng import frame_rng
     from synth.scene import Pass
-    from synth.sensors.base import depth_to_mm
     from synth.spec.load import load_spec, with_overrides
     try:
         from render_farm.worker import keep_freed_memory
@@ -127,7 +126,7 @@ def steps(sensor_name: str, n: int, json_out) -> int:
     spec = with_overrides(spec, "dttd_synthetic", sensor=sensor_name)
     fp = FrameProducer(spec, "dttd_synthetic")
     sensor, d = fp.sensor, fp.distorter
-    names = ("colour_render", "distortion", "depth_camera_view", "depth_view", "tof", "transform", "mm", "rgb")
+    names = ("colour_render", "distortion", "depth_camera_view", "depth_view", "tof", "transform_mm", "rgb")
     times = {k: [] for k in names}
     seed = spec.dataset.seed
     for k in range(n):
@@ -144,9 +143,8 @@ def steps(sensor_name: str, n: int, json_out) -> int:
         t.append(time.perf_counter())
         tof = sensor.noisy_depth(view, frame_rng(seed, s_, f, "sensor"))
         t.append(time.perf_counter())
-        zc = sensor.to_colour(tof.depth_m, scene.camera, fp.gl_context, clean_depth)
-        t.append(time.perf_counter())
-        depth_to_mm(zc)
+        # the transform and the millimetres in one step, as AzureKinect.process runs them
+        sensor.to_colour(tof.depth_m, scene.camera, fp.gl_context, clean_depth, mm=True)
         t.append(time.perf_counter())
         apply_rgb(scene, rgb, sensor.rgb, frame_rng(seed, s_, f, "rgb"), clean_depth)
         t.append(time.perf_counter())

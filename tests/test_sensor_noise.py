@@ -232,7 +232,8 @@ def test_rgb_noise_kernel_equals_numpy_tables(gain, jitter):
     # the noise about each value's exposed level: its std is the tabulated sigma (601 samples a value)
     wb = np.array(extra["white_balance"])
     gains = np.sqrt(extra["exposure"] * wb).astype(np.float32)
-    lut, sig = rgb_tables(gains, np.float32(s.rgb.full_well_e / extra["analogue_gain"]), np.float32(9.0))
+    lut, sig = rgb_tables(gains, np.float32(s.rgb.full_well_e / extra["analogue_gain"]),
+                          np.float32(s.rgb.read_noise_e ** 2))
     for c in range(3):
         for x in (40, 128, 200):
             y = lut[x, c]

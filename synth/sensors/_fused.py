@@ -21,10 +21,11 @@ RGB_BLOCK = 48     # values per block of the colour noise loop: 16 pixels of 3 c
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"nnan", "ninf", "nsz"})
 def rgb_noise(rgb, gain, fw, read2, pool, off, sign, out):
     """The colour pipeline's exposure / white balance and shot + read noise in one pass
-    (``synth.sensors.rgb.apply_rgb``; :func:`rgb_value` and :func:`rgb_sigma` are the arithmetic,
-    which its numpy path tabulates with the same float32 operations: ``synth.sensors.rgb.rgb_tables``): y = rint(min(x gain[c], 255)), then
+    (``synth.sensors.rgb.apply_rgb``): y = rint(min(x gain[c], 255)), then
     out = uint8(clip(y + sigma(y) pool[off + k] sign + 0.5, 0, 255)) (``pool``: int16 normals x 4096,
     ``sign`` +-1/4096, :func:`synth.sensors.tof.pool_draw`). C-contiguous (H, W, 3) uint8.
+    :func:`rgb_value` and :func:`rgb_sigma` are the arithmetic; the numpy path tabulates the same
+    float32 operations (``synth.sensors.rgb.rgb_tables``).
 
     Arithmetic instead of table look-ups: over blocks of ``RGB_BLOCK`` values (whole pixels) LLVM
     vectorises it, square roots and division included (the look-ups stayed scalar: LLVM emits no

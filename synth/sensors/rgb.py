@@ -174,10 +174,10 @@ def apply_rgb(scene: FrameScene, rgb: np.ndarray, p: RGBParams, rng: np.random.G
     fused = _fused is not None and rgb.ndim == 3 and rgb.shape[2] == 3 and rgb.dtype == np.uint8
     blur = (p.motion_blur_shutter > 0 and scene.T_cam_next is not None and depth is not None) or \
         bool(p.motion_blur_px and p.motion_blur_px > 0)
-    lut, sig_lut = rgb_tables(gains, fw, read2) if (blur or not fused) else (None, None)
-    # Without blur the exposure is applied inside the fused noise kernel (one pass).
-    img = cv2.LUT(np.ascontiguousarray(rgb), lut.reshape(256, 1, 3)) if (blur or not fused) else \
-        np.ascontiguousarray(rgb)
+    # Without blur the exposure is applied inside the fused noise kernel (one pass); else first, by table.
+    expose_first = blur or not fused
+    lut, sig_lut = rgb_tables(gains, fw, read2) if expose_first else (None, None)
+    img = cv2.LUT(np.ascontiguousarray(rgb), lut.reshape(256, 1, 3)) if expose_first else np.ascontiguousarray(rgb)
     if p.motion_blur_shutter > 0 and scene.T_cam_next is not None and depth is not None:
         img, extra["motion_blur"] = camera_motion_blur(img, depth, scene.camera, scene.T_cam_next,
                                                        p.motion_blur_shutter)
