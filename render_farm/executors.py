@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait as mp_wait
 
 from render_farm.worker import TaskResult, TaskSpec, WorkerConfig, _retire_reason, local_worker_main
+from synth.determinism import pinned_env
 from synth.errors import SynthError
 
 
@@ -281,6 +282,11 @@ class RayExecutor(Executor):
     def _spawn(self, opts: dict) -> None:
         self.counter += 1
         wid = f"ray-{self.counter}"
+        # the numeric pins (synth/determinism.py) reach workers on other nodes, whose environment is
+        # their own `ray start`'s, before the actor's process loads numpy
+        pins = pinned_env()
+        if pins:
+            opts = dict(opts, runtime_env={"env_vars": pins})
         actor = self.Actor.options(**opts).remote(self.cfg)
         self.actors[wid], self.placement[wid] = actor, opts
         self.pending[actor.info.remote()] = ("ready", wid, None)

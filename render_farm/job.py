@@ -72,10 +72,12 @@ class RunSummary:
     hosts: list[str] = field(default_factory=list)
     quarantined: list[dict] = field(default_factory=list)   # scene, frames, attempts, error, variant
     worker_s: float = 0.0         # the summed time workers spent on its tasks
+    # frames written twice whose files differ beyond the dataset's guarantee (synth.dataset.reproducible)
+    conflicts: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        return not self.quarantined
+        return not self.quarantined and not self.conflicts
 
 
 # --- inputs and the run record ---------------------------------------------------------------
@@ -586,7 +588,8 @@ def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, ba
                 p = by_label[task.variant] if task is not None else None
                 if ev.kind == "done":
                     res = ev.result
-                    ledger.frames_written(run, task.id, ev.worker, res.host, res.frames, task.variant)
+                    job.conflicts += ledger.frames_written(run, task.id, ev.worker, res.host, res.frames, task.variant,
+                                                           p.spec.backend)
                     ledger.task_done(task, len(res.frames), ev.worker, res.rss_mb)
                     tasks.pop(task.id, None)
                     job.written += len(res.frames)
@@ -616,7 +619,8 @@ def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, ba
                     raise SynthError(ev.error)
                 kept = _frames_on_disk(p.writer, task.scene_name, task.frames)
                 if kept:                     # frames the failed attempt completed stay
-                    ledger.frames_written(run, task.id, ev.worker, up.get(ev.worker, ev).host, kept, task.variant)
+                    job.conflicts += ledger.frames_written(run, task.id, ev.worker, up.get(ev.worker, ev).host, kept,
+                                                           task.variant, p.spec.backend)
                     job.written += len(kept)
                     p.summary.written += len(kept)
                     done_f = {k["frame"] for k in kept}

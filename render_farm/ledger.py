@@ -7,7 +7,7 @@ every worker. Only the coordinator writes it; any other process may read it whil
 blocking the writer. Readers on the coordinator's host only - SQLite's WAL needs shared memory,
 so the ledger is not for network filesystems; workers on other machines never touch it.
 
-Schema (version 2; ``meta.schema_version``) - a stable contract for other readers:
+Schema (version 3; ``meta.schema_version``) - a stable contract for other readers:
 
 One ledger holds one job: a dataset (its folder's ``synth_ledger.sqlite``) or every variant of a
 sweep (``SWEEP_DIR/synth_ledger.sqlite``; the variants' sub-folders hold none). ``variant`` is
@@ -41,9 +41,15 @@ started, finished, frames_done, error, rss_mb, variant)``
     frames a later run planned again. ``rss_mb``: the worker's resident memory when it finished.
 ``attempts(task, attempt, worker, host, started, finished, error)``
     Every try of every task; ``error`` NULL for a success.
-``frames(scene, frame, run, task, worker, host, written, objects, files, variant)``
+``frames(scene, frame, run, task, worker, host, written, objects, files, variant, colour)``
     Every complete frame known to the ledger (key: variant, scene, frame): ``objects`` the JSON
-    list of ids in its label image, ``files`` JSON ``{file name: sha256}``.
+    list of ids in its label image, ``files`` JSON ``{file name: sha256}``, ``colour`` the colour
+    image's fingerprint (``synth.dataset.reproducible.fingerprint``) for backends whose colour is
+    guaranteed within a tolerance only (Blender), else NULL.
+``conflicts(run, variant, scene, frame, file, reason, first_worker, first_host, worker, host, recorded)``
+    A frame written a second time (a retry after a worker thought lost, a resume) whose files
+    differ beyond what the dataset guarantees (``synth.dataset.reproducible``): one row per
+    file, ``reason`` saying how; the run exits non-zero naming them.
 ``workers(id, run, executor, host, node, pid, device, started, last_seen, frames, rss_mb, state,
 reason)``
     ``node``: the Ray node id (the host name for local workers); ``device``: ``cpu`` or
@@ -51,8 +57,9 @@ reason)``
     memory), ``lost`` (died; its task is retried) or ``stopped``. A worker renders tasks of any
     variant of its job.
 
-Version 1 (before sweeps were one job) had no ``variant`` columns and no ``variants`` table;
-the coordinator upgrades such a ledger in place when it resumes the folder.
+Version 1 (before sweeps were one job) had no ``variant`` columns and no ``variants`` table,
+version 2 no ``frames.colour`` and no ``conflicts``; the coordinator upgrades such a ledger in
+place when it resumes the folder.
 """
 
 from __future__ import annotations
@@ -63,8 +70,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from synth.dataset.reproducible import differences
+
 LEDGER_FILE = "synth_ledger.sqlite"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -82,8 +91,11 @@ CREATE TABLE IF NOT EXISTS attempts (
     error TEXT, PRIMARY KEY (task, attempt));
 CREATE TABLE IF NOT EXISTS frames (
     scene TEXT NOT NULL, frame INTEGER NOT NULL, run INTEGER, task INTEGER, worker TEXT, host TEXT,
-    written REAL, objects TEXT NOT NULL, files TEXT NOT NULL, variant TEXT NOT NULL DEFAULT '',
+    written REAL, objects TEXT NOT NULL, files TEXT NOT NULL, variant TEXT NOT NULL DEFAULT '', colour TEXT,
     PRIMARY KEY (variant, scene, frame));
+CREATE TABLE IF NOT EXISTS conflicts (
+    run INTEGER NOT NULL, variant TEXT NOT NULL, scene TEXT NOT NULL, frame INTEGER NOT NULL, file TEXT NOT NULL,
+    reason TEXT NOT NULL, first_worker TEXT, first_host TEXT, worker TEXT, host TEXT, recorded REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS variants (
     run INTEGER NOT NULL, variant TEXT NOT NULL, folder TEXT NOT NULL, planned INTEGER NOT NULL,
     skipped INTEGER NOT NULL, written INTEGER NOT NULL DEFAULT 0, state TEXT NOT NULL, started REAL,
@@ -117,6 +129,9 @@ INSERT INTO frames_v2 (scene, frame, run, task, worker, host, written, objects, 
 DROP TABLE frames;
 ALTER TABLE frames_v2 RENAME TO frames;
 COMMIT;""")
+    cols = {r[1] for r in conn.execute("PRAGMA table_info(frames)")}
+    if "colour" not in cols:                    # version 2: no colour fingerprints
+        conn.execute("ALTER TABLE frames ADD COLUMN colour TEXT")
 
 
 @dataclass
@@ -245,15 +260,39 @@ class Ledger:
         task.attempts += 1
 
     def frames_written(self, run: int, task: int | None, worker: str | None, host: str | None,
-                       frames: list[dict], variant: str = "") -> None:
-        """``frames``: dicts with scene, frame, objects, files (name -> sha256)."""
+                       frames: list[dict], variant: str = "", backend: str = "") -> list[str]:
+        """``frames``: dicts with scene, frame, objects, files (name -> sha256), optionally colour
+        (the colour fingerprint). A frame the ledger knows already is compared with its earlier
+        write under the dataset's guarantee (``synth.dataset.reproducible``, by ``backend``):
+        returns the conflicts, one line per file, and records them."""
         now = time.time()
+        conflicts = []
         with self._tx():
             for fr in frames:
+                old = self.db.execute("SELECT files, colour, worker, host FROM frames WHERE variant=? AND scene=? "
+                                      "AND frame=?", (variant, fr["scene"], fr["frame"])).fetchone()
+                if old is not None:
+                    for line in differences(json.loads(old[0]), fr["files"], backend, old[1], fr.get("colour")):
+                        name, reason = line.split(": ", 1)
+                        self.db.execute("INSERT INTO conflicts VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                                        (run, variant, fr["scene"], fr["frame"], name, reason, old[2], old[3],
+                                         worker, host, now))
+                        where = f"sweep variant {variant}: " if variant else ""
+                        conflicts.append(f"{where}{fr['scene']}/{name}: {reason} (first by {old[2]} on {old[3]}, "
+                                         f"again by {worker} on {host})")
                 self.db.execute("INSERT OR REPLACE INTO frames (scene, frame, run, task, worker, host, written, "
-                                "objects, files, variant) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                                "objects, files, variant, colour) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                                 (fr["scene"], fr["frame"], run, task, worker, host, fr.get("written", now),
-                                 json.dumps(fr["objects"]), json.dumps(fr["files"], sort_keys=True), variant))
+                                 json.dumps(fr["objects"]), json.dumps(fr["files"], sort_keys=True), variant,
+                                 fr.get("colour") or (old[1] if old is not None else None)))
+        return conflicts
+
+    def conflicts(self, run: int | None = None) -> list[dict]:
+        """Recorded conflicts (of one run, or all)."""
+        cur = self.db.execute("SELECT run, variant, scene, frame, file, reason, first_worker, first_host, worker, "
+                              "host FROM conflicts WHERE (? IS NULL OR run=?) ORDER BY rowid", (run, run))
+        keys = ("run", "variant", "scene", "frame", "file", "reason", "first_worker", "first_host", "worker", "host")
+        return [dict(zip(keys, r)) for r in cur]
 
     def task_done(self, task: TaskRow, frames_done: int, worker: str, rss_mb: float | None) -> None:
         now = time.time()

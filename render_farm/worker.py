@@ -21,10 +21,13 @@ import hashlib
 import json
 import os
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
 
+from synth import determinism
+from synth.dataset.reproducible import TOLERANT_COLOUR, fingerprint
 from synth.errors import SynthError
 
 # Test hook: "scene:frame[,scene:frame...]" frames whose rendering raises (a task that always
@@ -130,6 +133,10 @@ class BatchRenderer:
 
     def __init__(self, cfg: WorkerConfig):
         keep_freed_memory()                                   # a worker is a process of its own
+        numerics = determinism.status()
+        if not numerics["pinned"]:         # its frames may differ from other machines' (synth/determinism.py)
+            print(f"synth: warning: worker numerics not pinned to {numerics['profile']}: "
+                  + "; ".join(numerics["notes"]), file=sys.stderr, flush=True)
         os.environ["LP_NUM_THREADS"] = str(cfg.threads)       # llvmpipe: one thread per worker
         import cv2
         cv2.setNumThreads(cfg.threads)
@@ -203,8 +210,11 @@ class BatchRenderer:
             t1 = time.perf_counter()
             part.writer.write_frame(rec, files)
             t["encode"], t["write"] = t1 - t0, time.perf_counter() - t1
-            frames.append({"scene": name, "frame": f, "objects": rec.objects(), "written": time.time(),
-                           "files": {n: hashlib.sha256(data).hexdigest() for n, data in files}})
+            entry = {"scene": name, "frame": f, "objects": rec.objects(), "written": time.time(),
+                     "files": {n: hashlib.sha256(data).hexdigest() for n, data in files}}
+            if part.spec.backend in TOLERANT_COLOUR:   # colour exact only within a tolerance: its fingerprint
+                entry["colour"] = fingerprint(rec.color)
+            frames.append(entry)
             timings.append(t)
             self.frames_done += 1
         return TaskResult(task.id, frames, timings, rss_mb(), self.host, os.getpid(), self.frames_done,

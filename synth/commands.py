@@ -88,6 +88,14 @@ def _report(s) -> int:
              + f", first up after {s.startup_s:.1f} s") if s.workers else ""
     tqdm.write(f"synth: wrote {s.written} frames ({s.skipped} already complete) to {s.out} in {s.seconds:.1f} s"
                f" = {fps:.2f} frames/s{where}" + (f"; per frame ms: {stages}" if stages else ""))
+    status = 0
+    if getattr(s, "conflicts", None):
+        tqdm.write(f"synth: FAILED: {len(s.conflicts)} file(s) written twice with different content beyond the "
+                   f"determinism guarantee (README, 'Determinism'; the ledger's conflicts table lists them):",
+                   file=sys.stderr)
+        for c in s.conflicts:
+            tqdm.write(f"  {c}", file=sys.stderr)
+        status = 1
     if s.quarantined:
         lost = sum(len(q["frames"]) for q in s.quarantined)
         tqdm.write(f"synth: FAILED: {len(s.quarantined)} task(s) quarantined after repeated failures, {lost} frame(s) "
@@ -98,7 +106,7 @@ def _report(s) -> int:
             tqdm.write(f"  {where}{q['scene']} frames {fr[0]}-{fr[-1]} ({q['attempts']} attempts): {q['error']}",
                        file=sys.stderr)
         return 1
-    return 0
+    return status
 
 
 def cmd_status(args) -> int:

@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+import synth  # noqa: F401  (first: pins the numeric libraries' CPU dispatch before numpy loads)
+
 REPO = Path(__file__).resolve().parents[1]
 
 # A suite started in the background of a non-interactive shell (`bash .ci/run &`, nohup) inherits

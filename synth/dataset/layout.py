@@ -40,6 +40,7 @@ if TYPE_CHECKING:  # the assets package reads classes.txt through this module
     from synth.assets.model_info import ModelInfo
 
 CAM_SCALE = 0.001
+COLOR_SUFFIX = "_color.jpg"      # a frame's colour image: NNNNN_color.jpg
 DTTD_KEYS = ("objects", "object_poses", "intrinsic", "distortion")
 
 
@@ -464,7 +465,7 @@ class DTTDWriter:
         """The frame's files in write order; meta last (its presence marks the frame complete)."""
         stem = frame_stem(rec.frame)
         files = [
-            (f"{stem}_color.jpg", encode_jpeg(rec.color, rec.jpeg_quality)),
+            (f"{stem}{COLOR_SUFFIX}", encode_jpeg(rec.color, rec.jpeg_quality)),
             (f"{stem}_depth.png", encode_png(rec.depth_mm)),
             (f"{stem}_label.png", encode_png(rec.label, sparse=True)),
         ]

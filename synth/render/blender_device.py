@@ -15,15 +15,26 @@ def _cpu_threads() -> int:
     return int(budget) if budget and budget.isdigit() and int(budget) > 0 else (os.cpu_count() or 1)
 
 
+# Test hook: ``sse42`` makes Cycles run its SSE4.2 CPU kernels on an AVX2 machine, as an older
+# CPU would (tests/test_cross_cpu.py measures what that changes: colour within tolerance).
+CPU_KERNEL_ENV = "SYNTH_CYCLES_CPU_KERNEL"
+
+
 def _cpu_label() -> str:
     n = _cpu_threads()
-    return f"CPU ({n} thread{'s' if n != 1 else ''})"
+    kernel = ", SSE4.2 kernels" if os.environ.get(CPU_KERNEL_ENV) == "sse42" else ""
+    return f"CPU ({n} thread{'s' if n != 1 else ''}{kernel})"
 
 
 def choose_device(bpy, want: str) -> str:
     """Enable a GPU in Cycles' preferences when wanted/available; returns a description."""
     scene = bpy.context.scene
     scene.cycles.device = "CPU"
+    if os.environ.get(CPU_KERNEL_ENV) == "sse42":
+        scene.cycles.debug_use_cpu_avx2 = False
+        prefs = bpy.context.preferences              # Cycles reads its debug flags only with these on
+        prefs.view.show_developer_ui = True
+        prefs.experimental.use_cycles_debug = True
     if want == "cpu":
         return _cpu_label()
     try:

@@ -18,7 +18,7 @@ _CHUNK = 2048      # pixels per block of the ToF kernels' loops (their scratch a
 RGB_BLOCK = 48     # values per block of the colour noise loop: 16 pixels of 3 channels (a whole number of both)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"nnan", "ninf", "nsz"})
+@njit(cache=True, nogil=True, error_model="numpy")
 def rgb_noise(rgb, gain, fw, read2, pool, off, sign, out):
     """The colour pipeline's exposure / white balance and shot + read noise in one pass
     (``synth.sensors.rgb.apply_rgb``): y = rint(min(x gain[c], 255)), then
@@ -29,9 +29,8 @@ def rgb_noise(rgb, gain, fw, read2, pool, off, sign, out):
 
     Arithmetic instead of table look-ups: over blocks of ``RGB_BLOCK`` values (whole pixels) LLVM
     vectorises it, square roots and division included (the look-ups stayed scalar: LLVM emits no
-    gathers here). fastmath only drops NaN / infinity / signed-zero handling (every value is
-    finite): every operation is still IEEE float32, in numpy's order, so the numpy path's tables
-    give the same bytes."""
+    gathers here). No fastmath (synth/determinism.py): every operation is IEEE float32, in numpy's
+    order, so the numpy path's tables give the same bytes, on every instruction set."""
     n = rgb.size
     f = rgb.reshape(n)
     o = out.reshape(n)

@@ -35,7 +35,7 @@ from synth.sensors._quad_raster import _block, _project
 BIG = 1e4   # depth and Z of an invalid depth pixel in the gather's table: any weight on it fails the test
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def prepare(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorted, H, W, margin, smooth_rel,
             see_px, see_right, D, G, near, flags, U, V, valid, blocks, zb):
     """Per frame: the tables ``D``, ``G`` (measured depth-camera Z and colour-camera Z of every depth
@@ -107,7 +107,7 @@ def prepare(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, disto
     return nb
 
 
-@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _depth_xy(zc, q0, q1, q2, c):
     """A colour pixel's clean point (Z ``zc``, depth-frame ray ``q*``) -> the depth camera's
     distorted pixel coordinates and its depth-camera Z (``c``: see :func:`gather`)."""
@@ -126,7 +126,7 @@ def _depth_xy(zc, q0, q1, q2, c):
     return pu, pv, zd
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row, mm, have_mm):
     """Gather every triangle of valid corners into ``zb`` (already holding the rasterised blocks).
 
@@ -197,11 +197,11 @@ def gather(clean, q0, q1, q2, ju, jv, c, G, zb, row, mm, have_mm):
                 zr[u] = zero
 
 
-@njit(cache=True, fastmath={"nnan", "ninf", "nsz", "contract", "afn"}, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _row_z(clean, F, Q, ju, jv, zb, jscale, tol_abs, tol_rel):
     """One row's span of :func:`gather`: the triangle's Z, its first-order step, the test, the z-buffer.
-    Without fastmath's 'arcp' (vectorised, LLVM would divide by a reciprocal estimate) and 'reassoc'
-    (the products associate as written): the same bytes as the scalar loop of fastmath=True before."""
+    No fastmath (as in every kernel: synth/determinism.py): LLVM vectorises it with IEEE division
+    and no FMA contraction, so the bytes are the scalar loop's on every instruction set."""
     zero = np.float32(0)
     one = np.float32(1)
     for u in range(clean.shape[0]):        # one array stored: it vectorises

@@ -228,7 +228,7 @@ def _project(z, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorte
     return np.int32(0), np.int32(0), Zc, False
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def project_depth(depth, r0, r1, r2, t, lut, lfx, lfy, lcx, lcy, fx, fy, cx, cy, distorted, H, W, margin):
     """Depth-camera Z -> colour-camera pixel (u, v) and Z for every depth pixel, and validity.
 
