@@ -20,11 +20,13 @@ import shutil
 import sys
 from pathlib import Path
 
-import numpy as np
-from PIL import Image, ImageDraw, ImageFilter, ImageFont
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import synth  # noqa: E402,F401  (first: the numeric pins, so the model info is every CPU's)
+
+import numpy as np  # noqa: E402
+from PIL import Image, ImageDraw, ImageFilter, ImageFont  # noqa: E402
 from synth.assets.mesh import sample_surface  # noqa: E402
 from synth.assets.model_info import compute_model_info  # noqa: E402
 from synth.dataset.layout import DTTDWriter  # noqa: E402

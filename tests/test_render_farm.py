@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO, synth, write_spec
+from render_farm.ledger import SCHEMA_VERSION
 
 FARM = {"dataset": {"scenes": 3, "frames_per_scene": 8}, "camera": {"resolution": [160, 90]}}
 N = 24
@@ -359,7 +360,7 @@ def test_version1_ledger_is_upgraded_when_resumed(farm_spec, reference, tmp_path
     p = synth("generate", farm_spec, "--out", out, "--workers", "2", "--quiet")
     assert f"wrote {N - 5} frames (5 already complete)" in p.stdout
     assert_same(reference, out)
-    assert ledger(out, "SELECT value FROM meta WHERE key='schema_version'") == [("2",)]
+    assert ledger(out, "SELECT value FROM meta WHERE key='schema_version'") == [(str(SCHEMA_VERSION),)]
     assert ledger(out, "SELECT variant, COUNT(*), COUNT(DISTINCT run) FROM frames GROUP BY variant") == [("", N, 2)]
     assert ledger(out, "SELECT variant, planned, skipped, written, state FROM variants") == [("", N, 5, N - 5, "done")]
     st = json.loads(synth("status", out, "--json").stdout)
