@@ -22,14 +22,12 @@ are settled, so its folder is a complete dataset while the next variants render.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import operator
 import os
-import socket
+import shutil
 import time
 from collections import deque
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -37,10 +35,17 @@ from typing import Callable
 import numpy as np
 
 from render_farm.executors import Event, create_executor
-from render_farm.ledger import Ledger, TaskRow
+from render_farm.finalise import complete_in_plan, finalise, frames_on_disk
+from render_farm.inputs import run_fingerprint
+from render_farm.ledger import LEDGER_FILE, Ledger, TaskRow
+from render_farm.preflight import check_spec
 from render_farm.worker import FAULT_ENV, TaskSpec, WorkerConfig, parse_faults
-from synth import __version__
+from synth.fileio import HOST
+from synth.dataset.layout import DTTDWriter, camera_name, scene_name, write_object_table
 from synth.errors import SynthError
+from synth.pipeline import STAGES
+from synth.sampling.placement import asset_scales
+from synth.spec.plan import FramePlan, plan_frames
 
 
 @dataclass
@@ -80,112 +85,7 @@ class RunSummary:
         return not self.quarantined and not self.conflicts
 
 
-# --- inputs and the run record ---------------------------------------------------------------
-
-def input_files(library, sampler) -> list[Path]:
-    """Every file whose content decides the frames or objects/: each asset's model, material,
-    textures, points and model info; the background textures; the environment maps."""
-    files: list[Path] = []
-    for a in library:
-        files.append(a.mesh_path)
-        if a.mesh_path.suffix.lower() == ".obj":
-            mtl = a.mesh_path.with_suffix(".mtl")
-            if mtl.is_file():
-                files.append(mtl)
-                for line in mtl.read_text(errors="replace").splitlines():
-                    parts = line.split()
-                    if parts and parts[0].lower().startswith("map_") and (a.mesh_path.parent / parts[-1]).is_file():
-                        files.append(a.mesh_path.parent / parts[-1])
-        for extra in (a.points_path, a.mesh_path.parent / "model_info.json"):
-            if extra is not None and extra.is_file():
-                files.append(extra)
-    for pool in sampler.pools.values():
-        files.extend(pool)
-    files.extend(sampler.envs)
-    seen, out = set(), []
-    for f in files:
-        r = Path(f).resolve()
-        if r not in seen:
-            seen.add(r)
-            out.append(r)
-    return out
-
-
-def _input_key(path: Path) -> str:
-    from synth.assets.registry import BUNDLED
-    try:
-        return "bundled:" + path.relative_to(BUNDLED.resolve()).as_posix()
-    except ValueError:
-        return str(path)
-
-
-def hash_inputs(files: list[Path]) -> dict[str, str]:
-    out = {}
-    for f in files:
-        h = hashlib.sha256()
-        with open(f, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
-        out[_input_key(f)] = h.hexdigest()
-    return dict(sorted(out.items()))
-
-
-def run_fingerprint(spec, name: str, library, sampler) -> dict:
-    from synth.spec import content_fingerprint
-    return {"content": content_fingerprint(spec), "spec": name, "synth": __version__,
-            "spec_json": spec.model_dump(mode="json"), "inputs": hash_inputs(input_files(library, sampler))}
-
-
 # --- planning --------------------------------------------------------------------------------
-
-class FramePlan:
-    """The frames a run covers, in order: the first ``n`` of the set, (scene, frame) by
-    arithmetic - a sequence (``len``, indexing, iteration) that is never built as a list, so a
-    plan of a million frames costs no more memory than one of two."""
-
-    def __init__(self, frames_per_scene: int, n: int):
-        self.F, self.n = frames_per_scene, n
-
-    def __len__(self) -> int:
-        return self.n
-
-    def __getitem__(self, g: int) -> tuple[int, int]:
-        g = operator.index(g)            # numpy integers too (the contact sheet indexes with them)
-        if g < 0:
-            g += self.n
-        if not 0 <= g < self.n:
-            raise IndexError(g)
-        return g // self.F, g % self.F
-
-    def __iter__(self):
-        return (divmod(g, self.F) for g in range(self.n))
-
-
-def plan_frames(spec, frames: int | None) -> FramePlan:
-    F = spec.dataset.frames_per_scene
-    total = spec.dataset.scenes * F
-    n = total if frames is None else min(frames, total)
-    return FramePlan(F, n)
-
-
-def complete_in_plan(root: str | Path, spec, plan: FramePlan) -> int:
-    """How many frames of ``plan`` are complete on disk: one pass over the scene folders that
-    exist (cost scales with what is on disk, not with the plan)."""
-    from synth.pipeline import scene_index
-    data = Path(root) / "data"
-    if not data.is_dir():
-        return 0
-    n = 0
-    for d in data.iterdir():
-        s = scene_index(spec, d.name) if d.is_dir() else None
-        if s is None or s * plan.F >= plan.n:
-            continue
-        for p in (d / "data").glob("[0-9][0-9][0-9][0-9][0-9]_meta.json"):
-            f = int(p.name[:5])
-            if f < plan.F and s * plan.F + f < plan.n:
-                n += 1
-    return n
-
 
 def default_batch(spec, todo: int, workers: int) -> int:
     """Frames per task: a scene (the sampler's per-scene setup is then built once), at most
@@ -207,60 +107,6 @@ def plan_tasks(todo, batch: int):
             cur = (s, [f])
     if cur is not None:
         yield cur
-
-
-# --- finalising from disk --------------------------------------------------------------------
-
-def finalise(root: str | Path, spec, ledger: Ledger | None = None, variant: str = "") -> tuple[int, int]:
-    """Lists and ``scene_meta.yaml`` for every complete frame in the folder (any writer, any
-    run): lists name every complete frame; a scene's ``num_frames`` counts its complete frames
-    from 00000 without a gap. Objects come from the ledger, else from each frame's meta.
-    ``variant``: the folder's variant in a sweep's ledger. Returns (scenes, frames) indexed."""
-    from synth.dataset.layout import DTTDWriter, list_line
-    from synth.pipeline import camera_name, is_test_scene, scene_index
-    writer = DTTDWriter(root)
-    known = ledger.frame_objects(variant) if ledger is not None else {}
-    data = Path(root) / "data"
-    train, test = [], []
-    n_frames = n_scenes = 0
-    scenes = sorted(p.name for p in data.iterdir() if p.is_dir()) if data.is_dir() else []
-    for sc in scenes:
-        s_index = scene_index(spec, sc)
-        if s_index is None:
-            continue
-        fdir = writer.frame_dir(sc)
-        complete = sorted(int(p.name[:5]) for p in fdir.glob("[0-9][0-9][0-9][0-9][0-9]_meta.json"))
-        if not complete:
-            continue
-        objs: set[int] = set()
-        for f in complete:
-            o = known.get((sc, f))
-            if o is None:
-                o = json.loads((fdir / f"{f:05d}_meta.json").read_text())["objects"]
-            objs.update(int(i) for i in o)
-        n = 0
-        while n < len(complete) and complete[n] == n:
-            n += 1
-        writer.write_scene_meta(sc, camera_name(spec), n, sorted(objs))
-        (test if is_test_scene(spec, s_index) else train).extend(list_line(sc, f) for f in complete)
-        n_scenes += 1
-        n_frames += len(complete)
-    writer.write_lists(train, test)
-    return n_scenes, n_frames
-
-
-def _frames_on_disk(writer, scene_name: str, frames: list[int]) -> list[dict]:
-    """Ledger entries for frames complete on disk (read back: objects and file hashes)."""
-    out = []
-    d = writer.frame_dir(scene_name)
-    for f in frames:
-        if not writer.is_complete(scene_name, f):
-            continue
-        stem = f"{f:05d}"
-        files = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.glob(f"{stem}_*"))}
-        objects = json.loads((d / f"{stem}_meta.json").read_text())["objects"]
-        out.append({"scene": scene_name, "frame": f, "objects": objects, "files": files})
-    return out
 
 
 # --- the job ---------------------------------------------------------------------------------
@@ -299,11 +145,6 @@ def run_parts(name: str, parts: list[Part], root: str | Path, frames: int | None
     settled, then ``on_part_done(part)`` is called (``part.summary`` is its result: frames
     written/skipped, quarantined tasks; ``seconds`` its span from first task to last, and
     ``worker_s`` the summed worker time of its tasks). Returns label -> RunSummary."""
-    from contextlib import ExitStack
-    from synth.dataset.io import HOST
-    from synth.dataset.layout import DTTDWriter, write_object_table
-    from synth.pipeline import camera_name, check_spec, scene_name
-    from synth.sampling.placement import asset_scales
     root = Path(root)
     if max_attempts < 1:
         raise SynthError("--max-attempts: must be >= 1")
@@ -386,7 +227,6 @@ def _rel(folder: Path, root: Path) -> str:
 def _ledger_undone_if_start_fails(root: Path, parts: list[Part]):
     """A sweep whose start fails before any frame of any variant leaves no ledger behind (the
     variants' folders are undone by :func:`_undone_if_start_fails`)."""
-    from render_farm.ledger import LEDGER_FILE
     existed = (root / LEDGER_FILE).exists()
     try:
         yield
@@ -405,7 +245,6 @@ def _finish_part(p: Part, ledger: Ledger, run: int, job: RunSummary, on_done, co
                  whole: bool = False) -> None:
     """Finalise a part's folder from disk and complete its summary: its frames are settled
     (``complete``: each written or quarantined), or the job is ending by an error or Ctrl-C."""
-    from synth.pipeline import STAGES
     p.finalised = True
     s = p.summary
     s.workers, s.startup_s, s.hosts = job.workers, job.startup_s, list(job.hosts)
@@ -459,7 +298,6 @@ def _undone_if_start_fails(writer, out: Path, snapshot: tuple[Path | None, set[s
 
 def _undo_start(out: Path, created: Path | None, before: set[str]) -> None:
     """Remove what a failed start wrote (best effort: the run's own error is what gets reported)."""
-    import shutil
     try:
         if created is not None:
             shutil.rmtree(created, ignore_errors=True)
@@ -476,7 +314,6 @@ def _undo_start(out: Path, created: Path | None, before: set[str]) -> None:
 
 def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, batch, max_attempts, backoff_s,
               recycle_frames, memory_limit_mb, progress, job: RunSummary, total: int, on_part_done) -> None:
-    from synth.pipeline import scene_name
     t_start = time.perf_counter()
     n_quarantined = 0
     early = len(parts) > 1                # a sweep: each variant is finalised as soon as its frames settle
@@ -617,7 +454,7 @@ def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, ba
                     continue
                 if ev.kind == "failed" and ev.fatal:
                     raise SynthError(ev.error)
-                kept = _frames_on_disk(p.writer, task.scene_name, task.frames)
+                kept = frames_on_disk(p.writer, task.scene_name, task.frames)
                 if kept:                     # frames the failed attempt completed stay
                     job.conflicts += ledger.frames_written(run, task.id, ev.worker, up.get(ev.worker, ev).host, kept,
                                                            task.variant, p.spec.backend)

@@ -34,7 +34,7 @@ def _variant_of(root: Path) -> tuple[Path, str] | None:
 
 
 def _latest_run(db, root: Path):
-    from synth.dataset.io import HOST, pid_alive
+    from synth.fileio import HOST, pid_alive
     run = db.execute("SELECT * FROM runs ORDER BY id DESC LIMIT 1").fetchone()
     if run is None:
         raise SynthError(f"{root}: the ledger holds no run yet")

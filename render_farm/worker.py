@@ -17,18 +17,27 @@ earlier one for a retry, costs no new start-up in the common case.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import os
+import signal
 import socket
 import sys
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
+import cv2
+
 from synth import determinism
+from synth.dataset.layout import DTTDWriter, scene_name
 from synth.dataset.reproducible import TOLERANT_COLOUR, fingerprint
 from synth.errors import SynthError
+from synth.pipeline import FrameProducer, load_library, renderer_for, renderer_key
+from synth.sensors import create_sensor
+from synth.spec import parse_spec
 
 # Test hook: "scene:frame[,scene:frame...]" frames whose rendering raises (a task that always
 # fails). The coordinator reads it and passes it to the workers (they may run on other hosts).
@@ -112,7 +121,6 @@ def keep_freed_memory() -> bool:
     ~750 for an ideal one. A fixed mmap threshold (32 MiB) and a 1 GiB trim threshold keep them
     mapped (~450 faults; peak RSS +30 MB). glibc only; elsewhere nothing changes."""
     try:
-        import ctypes
         libc = ctypes.CDLL("libc.so.6")
         M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
         return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
@@ -138,9 +146,7 @@ class BatchRenderer:
             print(f"synth: warning: worker numerics not pinned to {numerics['profile']}: "
                   + "; ".join(numerics["notes"]), file=sys.stderr, flush=True)
         os.environ["LP_NUM_THREADS"] = str(cfg.threads)       # llvmpipe: one thread per worker
-        import cv2
         cv2.setNumThreads(cfg.threads)
-        from collections import OrderedDict
         self.cfg = cfg
         self.parts: OrderedDict[str, _Part] = OrderedDict()   # least recently used first
         self.libraries: dict[str, object] = {}               # asset sources (JSON) -> AssetLibrary
@@ -156,9 +162,6 @@ class BatchRenderer:
         if variant in self.parts:
             self.parts.move_to_end(variant)
             return self.parts[variant]
-        from synth.dataset.layout import DTTDWriter
-        from synth.pipeline import FrameProducer, load_library, renderer_for, renderer_key
-        from synth.spec import parse_spec
         cfg = self.cfg
         if variant not in cfg.parts:
             raise SynthError(f"{cfg.name}: no sweep variant {variant!r} in this job")
@@ -174,7 +177,6 @@ class BatchRenderer:
                 self.renderers[rkey] = renderer_for(spec)
             skey = json.dumps(spec.sensor.model_dump(mode="json"), sort_keys=True)      # name and parameters
             if skey not in self.sensors:
-                from synth.sensors import create_sensor
                 self.sensors[skey] = create_sensor(spec.sensor.name, spec.sensor.params)
             producer = FrameProducer(spec, cfg.name, self.libraries[key], self.renderers[rkey], self.sensors[skey])
         except SynthError:
@@ -193,7 +195,6 @@ class BatchRenderer:
         return p
 
     def run(self, task: TaskSpec) -> TaskResult:
-        from synth.pipeline import scene_name
         t_start = time.perf_counter()
         part = self.part(task.variant)
         name = scene_name(part.spec, task.scene)
@@ -234,8 +235,6 @@ def die_with_parent(parent_pid: int) -> None:
     """End this process when the coordinator ends, even by kill -9: the kernel's parent-death
     signal (Linux), and a watchdog thread for anything that escapes it (re-parenting)."""
     try:
-        import ctypes
-        import signal
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGKILL)                  # PR_SET_PDEATHSIG
     except Exception:       # not Linux: the watchdog alone
@@ -256,7 +255,6 @@ def local_worker_main(conn, cfg: WorkerConfig, parent_pid: int, recycle_frames: 
     """A local pool worker: receive TaskSpecs on ``conn``, answer ("done", TaskResult, retire)
     or ("error", text); first message ("ready", pid, host) or ("start_error", text)."""
     die_with_parent(parent_pid)
-    import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # Ctrl-C is the coordinator's to handle
     try:
         worker = BatchRenderer(cfg)

@@ -31,10 +31,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from synth.pipeline import render_depth_view
 from synth.render import create_renderer  # noqa: E402
 from synth.sensors import create_sensor  # noqa: E402
-from synth.sensors.base import sense  # noqa: E402
-from synth.sensors.report import clean_frame, colour_camera, edge_target  # noqa: E402
+from synth.pipeline import sense  # noqa: E402
+from synth.calibrate.report import clean_frame, colour_camera, edge_target  # noqa: E402
 from synth.sensors.tof import simulate_tof  # noqa: E402
 from synth.sensors.rgb import apply_rgb  # noqa: E402
 
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
     for i in range(a.runs + 2):
         rng = np.random.default_rng(i)
         t0 = time.perf_counter()
-        view = sensor.render_view(scene, renderer)
+        view = render_depth_view(sensor, scene, renderer)
         t1 = time.perf_counter()
         tof = simulate_tof(sensor.geometry, view.Z, view.normals, view.ir, sensor.tof, rng)
         t2 = time.perf_counter()

@@ -17,8 +17,8 @@ from synth.errors import SynthError
 COMMAND_MODULES = (
     "synth.commands",          # validate, schema, generate, status, preview, info
     "synth.meshfix.cli",       # repair, add-object
-    "synth.sensors.cli",       # sensor-report
-    "synth.sensors.fit",       # sensor-fit
+    "synth.calibrate.cli",       # sensor-report
+    "synth.calibrate.fit",       # sensor-fit
     "synth.dataset.cli",       # export bop, export coco
     "synth.service.cli",       # serve, submit, jobs
     "synth.dataset.importers.cli",   # import, compare

@@ -201,7 +201,7 @@ class Client:
 
     def download(self, job: str, path: str, dest: str | Path) -> Path:
         """One file to ``dest``, or a folder of the job (e.g. ``dataset``) into folder ``dest``."""
-        from synth.dataset.io import atomic_write_bytes, ensure_dir
+        from synth.fileio import atomic_write_bytes, ensure_dir
         dest = Path(dest)
         try:
             listed = self.files(job, path)

@@ -18,11 +18,11 @@ def _load(args, **overrides):
 
 
 def cmd_validate(args) -> int:
-    from synth.pipeline import check_spec
+    from render_farm.preflight import check_spec
     spec = _load(args)
     name = Path(args.spec).name
     lib, sampler = check_spec(spec, name)
-    from synth.spec.sweeps import expand
+    from synth.spec.load import expand
     variants = expand(spec, name)
     for _, _, v in variants:
         check_spec(v, name)
@@ -49,7 +49,7 @@ def cmd_schema(args) -> int:
             raise SynthError(f"--out: {out} is a folder; give the path of a file to write")
         if not out.parent.is_dir():
             raise SynthError(f"--out: folder {out.parent} does not exist")
-        from synth.dataset.io import atomic_write_text
+        from synth.fileio import atomic_write_text
         atomic_write_text(out, text + "\n")
     else:
         print(text)
@@ -57,7 +57,7 @@ def cmd_schema(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from synth.sweep import run_spec
+    from render_farm.sweep import run_spec
     spec = _load(args, scenes=args.scenes, seed=args.seed, backend=args.backend, sensor=args.sensor)
     for flag in ("batch", "recycle_frames", "max_attempts"):
         if getattr(args, flag) is not None and getattr(args, flag) < 1:
@@ -113,7 +113,7 @@ def cmd_status(args) -> int:
     from render_farm.status import read_status, format_status
     from synth.dataset.layout import holds_sweep
     if holds_sweep(Path(args.dir)):              # a sweep: one line per variant
-        from synth.sweep import format_sweep_status, sweep_status
+        from render_farm.sweep import format_sweep_status, sweep_status
         st = sweep_status(Path(args.dir))
         print(json.dumps(st, indent=1) if args.json else format_sweep_status(st))
         return 0
@@ -124,7 +124,7 @@ def cmd_status(args) -> int:
 
 def cmd_preview(args) -> int:
     from synth.preview import contact_sheet
-    from synth.pipeline import check_spec
+    from render_farm.preflight import check_spec
     if not 1 <= args.frames <= 100:
         raise SynthError(f"--frames: must lie in 1..100, got {args.frames}")
     out = Path(args.out)

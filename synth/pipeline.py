@@ -1,36 +1,28 @@
-"""The main job: spec -> sampled frames -> render -> distort -> sensor -> DTTD-layout dataset.
+"""The frame producer: spec -> sampled frame -> render -> distort -> sensor -> a frame record.
 
 :class:`FrameProducer` makes one frame's :class:`~synth.dataset.FrameRecord` from
 ``(scene, frame)`` alone, so any frame can be re-rendered by itself, by any process on any
-machine. :func:`generate` runs a job through the render farm (render_farm/: an executor's
-long-lived workers - local processes or Ray actors - write their frames themselves,
-atomically, meta last; a ledger in the folder records every task; the lists and scene metas
-are then assembled from what is on disk). A rerun into the same folder skips complete
-frames; a folder holding other content, or whose inputs changed, is refused.
+machine. Running many of them is the render farm's business (``render_farm/``: its
+``run.generate`` is the entry point of a job).
 """
 
 from __future__ import annotations
 
-import os
-import sys
 import time
-from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
 
 from synth.assets import AssetLibrary
-from synth.dataset import layout
-from synth.dataset.layout import FrameRecord, FrameTruth, Visibility
+from synth.dataset.layout import FrameRecord, FrameTruth, Visibility, scene_name
 from synth.render import create_renderer
 from synth.render.base import render_views
 from synth.sampling.frame import FrameSampler
 from synth.sampling.rng import frame_rng
-from synth.sensors import CleanFrame, create_sensor
-from synth.sensors.camera import Distorter
+from synth.sensors import CleanFrame, SensorOutput, create_sensor
+from synth.camera import Distorter
 from synth.errors import SynthError
-from synth.scene import Pass
+from synth.scene import FrameScene, Pass
 from synth.spec import Spec
 
 STAGES = ("sampling", "render", "distortion", "sensor", "record", "encode", "write")
@@ -49,30 +41,19 @@ def load_library(spec: Spec, name: str) -> AssetLibrary:
     return lib
 
 
-def scene_name(spec: Spec, s: int) -> str:
-    """``<dataset.name>_synthetic_<NNNNN>``: DTTD's loaders route frames whose list line contains
-    "synthetic" to synthetic-only augmentation (real backgrounds pasted behind the label mask), so
-    every generated scene carries the word (once: a dataset name that has it is used as it is)."""
-    name = spec.dataset.name
-    return f"{name}_{s:05d}" if "synthetic" in name.lower() else f"{name}_synthetic_{s:05d}"
+def sense(sensor, scene: FrameScene, clean: CleanFrame, renderer, rng_depth: np.random.Generator,
+          rng_rgb: np.random.Generator) -> SensorOutput:
+    """A sensor's output for one frame, its extra views rendered through ``renderer`` (the backend
+    interface only; the backend's GL context shared where it offers one) - what the pipeline does."""
+    return sensor.simulate(scene, clean, render_views(renderer, scene, sensor.views(scene)), rng_depth, rng_rgb,
+                           gl_context=renderer.gl_context())
 
 
-def scene_index(spec: Spec, folder: str) -> int | None:
-    """The scene number of a scene folder named by :func:`scene_name` (None for any other name)."""
-    prefix = scene_name(spec, 0)[:-5]
-    tail = folder[len(prefix):]
-    # five digits, more from scene 100000 on (``{s:05d}``), never a padded longer number
-    ok = folder.startswith(prefix) and tail.isdigit() and (len(tail) == 5 or (len(tail) > 5 and tail[0] != "0"))
-    return int(tail) if ok else None
-
-
-def is_test_scene(spec: Spec, s: int) -> bool:
-    """Whether scene ``s`` is in the test list (the layout's split rule)."""
-    return layout.is_test_scene(s, spec.dataset.test_fraction)
-
-
-def camera_name(spec: Spec) -> str:
-    return spec.camera.preset if spec.camera.preset != "custom" else "custom"
+def render_depth_view(sensor, scene: FrameScene, renderer):
+    """A depth sensor's clean view of ``scene`` (its :meth:`views` rendered through ``renderer``,
+    then read by its ``depth_view``)."""
+    (out,) = render_views(renderer, scene, sensor.views(scene)).values()
+    return sensor.depth_view(out)
 
 
 class FrameProducer:
@@ -191,169 +172,3 @@ def _visible_fractions(ids: np.ndarray, amodal: dict[int, np.ndarray]) -> dict[i
         full = int(np.count_nonzero(m))
         out[i] = round(min(int(counts[i]) / full, 1.0), 6) if full else 0.0
     return out
-
-
-# --- the job ---------------------------------------------------------------------------------
-# The run layer (executors, ledger, retries, finalising) lives in render_farm/; generate() is
-# its entry point for the CLI and library callers.
-
-def check_spec(spec: Spec, name: str) -> tuple[AssetLibrary, FrameSampler]:
-    """Everything that can be checked without rendering: assets, textures, maps, backend, sensor."""
-    from synth.render.base import BACKENDS
-    from synth.sensors import SENSORS
-    library = load_library(spec, name)
-    if library.missing:                 # one line; the spec may select the rest
-        print(f"synth: note: {library.root}: {len(library.missing)} object(s) of the id table have no mesh file and "
-              f"are left out: {', '.join(sorted(library.missing))}", file=sys.stderr)
-    sampler = FrameSampler(spec, library, name)
-    if spec.backend not in BACKENDS:
-        raise SynthError(f"{name}: backend: unknown renderer {spec.backend!r} (choose from {', '.join(BACKENDS)})")
-    if spec.sensor.name not in SENSORS:
-        raise SynthError(f"{name}: sensor.name: unknown sensor {spec.sensor.name!r} "
-                         f"(choose from {', '.join(SENSORS)})")
-    try:
-        create_sensor(spec.sensor.name, spec.sensor.params)
-    except SynthError as exc:
-        raise SynthError(f"{name}: {exc}") from None
-    from synth.sampling.background import check_background_images
-    check_background_images(spec, sampler, name)
-    check_models(sampler, name)
-    workers_that_fit(spec, name, sampler.camera)
-    return library, sampler
-
-
-def check_models(sampler: FrameSampler, name: str) -> None:
-    """Load every model the spec can place once (textures decoded, geometry checked) - the
-    bundled library is checked by its own tests; models from user folders were checked as
-    they were added."""
-    from synth.assets.checks import check_model
-    from synth.assets.registry import BUNDLED
-    seen = set()
-    for gi, (pool, _) in enumerate(sampler.groups):
-        for a in pool:
-            if a.mesh_path in seen or Path(a.mesh_path).resolve().is_relative_to(BUNDLED.resolve()):
-                continue
-            seen.add(a.mesh_path)
-            try:
-                check_model(a.mesh_path)
-            except SynthError as exc:
-                raise SynthError(f"{name}: objects[{gi}]: asset '{a.name}': {exc}") from None
-
-
-# Peak memory of one worker (measured on the raster backend: ~320 MB at 512x512, ~1060 MB at
-# 2048x2048 with four objects): a fixed part plus ~190 bytes per colour pixel (render buffers,
-# distortion maps, sensor images, encoders), plus the depth camera's fixed-size buffers.
-WORKER_BASE_MB = {"ideal": 350.0}
-WORKER_BASE_MB_SENSOR = 550.0
-WORKER_BYTES_PER_PIXEL = 200.0
-MEMORY_ENV = "SYNTH_MEMORY_MB"       # memory synth may plan with (default: the machine's MemAvailable)
-
-
-def worker_memory_mb(spec: Spec, camera) -> float:
-    base = WORKER_BASE_MB.get(spec.sensor.name, WORKER_BASE_MB_SENSOR)
-    objects = sum(g.count[1] for g in spec.objects)
-    per_px = WORKER_BYTES_PER_PIXEL + (2.0 * objects if (spec.outputs.visibility or spec.outputs.amodal_masks) else 0)
-    return base + per_px * camera.width * camera.height / 1e6
-
-
-def available_memory_mb() -> float | None:
-    import os
-    env = os.environ.get(MEMORY_ENV)
-    if env:
-        try:
-            return float(env)
-        except ValueError:
-            raise SynthError(f"{MEMORY_ENV}: expected a number of MB, got {env!r}") from None
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return None
-
-
-def workers_that_fit(spec: Spec, name: str, camera, wanted: int | None = None) -> int:
-    """How many workers the machine's memory holds at the spec's resolution (at least one, else
-    a one-line refusal naming camera.resolution and what fits)."""
-    import os
-    wanted = wanted or os.cpu_count() or 1
-    avail = available_memory_mb()
-    if avail is None:
-        return wanted
-    need = worker_memory_mb(spec, camera)
-    fit = int(0.9 * avail // need)
-    if fit < 1:
-        mp = max(0.0, (0.9 * avail - (need - WORKER_BYTES_PER_PIXEL * camera.width * camera.height / 1e6))
-                 / WORKER_BYTES_PER_PIXEL)
-        raise SynthError(f"{name}: camera.resolution: {camera.width}x{camera.height} needs about {need / 1024:.1f} GB "
-                         f"per worker, {avail / 1024:.1f} GB is available (about {mp:.1f} megapixels fit)")
-    return min(wanted, fit)
-
-
-def generate(spec: Spec, name: str, out: str | Path, frames: int | None = None, workers: int | None = None,
-             progress: bool | Callable | None = True, executor: str = "local", address: str | None = None,
-             **options) -> "RunSummary":
-    """Render ``spec`` into ``out`` (resuming what is there). ``progress``: True for the CLI's bar
-    on stderr, a callable to receive :class:`render_farm.job.Progress` after each change, or
-    False/None. ``options``: batch, max_attempts, backoff_s, recycle_frames, memory_limit_mb
-    (see :func:`render_farm.job.run_parts`). Quarantined tasks are in the summary (not raised)."""
-    from render_farm.job import Part
-    return generate_parts(name, [Part("", spec, Path(out))], out, frames, workers, progress, executor, address,
-                          **options)[""]
-
-
-def generate_parts(name: str, parts: list, root: str | Path, frames: int | None = None, workers: int | None = None,
-                   progress: bool | Callable | None = True, executor: str = "local", address: str | None = None,
-                   on_part_done: Callable | None = None, **options) -> dict:
-    """:func:`generate` for one job of several datasets (:class:`render_farm.job.Part`, e.g. the
-    variants of a sweep; the ledger in ``root``): label -> RunSummary."""
-    from render_farm.job import run_parts
-    if executor == "local":        # local workers share this machine's memory (the largest variant decides)
-        from synth.sampling.frame import camera_from_spec
-        need = []
-        for p in parts:
-            cam = camera_from_spec(p.spec.camera)
-            need.append((workers_that_fit(p.spec, name, cam, workers), p.spec, cam))
-        fit, spec, cam = min(need, key=lambda x: x[0])
-        if fit < (workers or os.cpu_count() or 1):
-            print(f"synth: note: {cam.width}x{cam.height} needs about {worker_memory_mb(spec, cam) / 1024:.1f} GB per "
-                  f"worker; running {fit} worker(s) ({available_memory_mb() / 1024:.1f} GB available)", file=sys.stderr)
-            workers = fit
-    callback = progress if callable(progress) else (_ProgressBar() if progress else None)
-    try:
-        return run_parts(name, parts, Path(root), frames=frames, workers=workers, executor=executor, address=address,
-                         progress=callback, on_part_done=on_part_done, **options)
-    finally:
-        if isinstance(callback, _ProgressBar):
-            callback.close()
-
-
-class _ProgressBar:
-    """The CLI's consumer of progress: a tqdm bar on stderr."""
-
-    def __init__(self):
-        self.bar = None
-
-    def __call__(self, p) -> None:
-        if self.bar is None:
-            from tqdm import tqdm
-            self.bar = tqdm(total=p.total, initial=p.done, unit="frame", dynamic_ncols=True, file=sys.stderr,
-                            smoothing=0.1, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "
-                                                      "[{elapsed}<{remaining}, {rate_fmt}]{postfix}")
-        if p.done > self.bar.n:
-            self.bar.update(p.done - self.bar.n)
-        post = f"{p.workers} workers" + (f", {p.failed_tasks} retrying" if p.failed_tasks else "") + \
-            (f", {p.quarantined} quarantined" if p.quarantined else "")
-        self.bar.set_postfix_str(post, refresh=False)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
-def __getattr__(name):           # RunSummary and plan_frames moved to render_farm.job
-    if name in ("RunSummary", "plan_frames", "Progress"):
-        import render_farm.job
-        return getattr(render_farm.job, name)
-    raise AttributeError(name)

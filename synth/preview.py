@@ -8,9 +8,11 @@ import cv2
 import numpy as np
 
 from synth.dataset.checks import project_points
-from synth.dataset.io import atomic_write_bytes
-from synth.dataset.layout import FrameMeta
+from synth.fileio import atomic_write_bytes
+from synth.dataset.layout import FrameMeta, META_GLOB, meta_frame
+from synth.pipeline import FrameProducer
 from synth.spec import Spec
+from synth.spec.plan import plan_frames
 
 PALETTE = np.array([[0, 0, 0]] + [[int(c) for c in cv2.cvtColor(np.uint8([[[h, 220, 255]]]), cv2.COLOR_HSV2RGB)[0, 0]]
                                   for h in range(0, 180, 13)], np.uint8)
@@ -67,8 +69,6 @@ def _write_sheet(tiles: list[np.ndarray], out: Path, cols: int) -> None:
 
 
 def contact_sheet(spec: Spec, name: str, out: Path, n: int = 6, cols: int = 3, tile_w: int = 640) -> None:
-    from render_farm.job import plan_frames
-    from synth.pipeline import FrameProducer
     prod = FrameProducer(spec, name)
     tasks = plan_frames(spec, None)
     idx = np.linspace(0, len(tasks) - 1, min(n, len(tasks))).round().astype(int)
@@ -89,7 +89,7 @@ def dataset_contact_sheet(root: Path, out: Path, frames: list[tuple[str, int]] |
     r = DTTDReader(root)
     if frames is None:
         d = Path(root) / "data"
-        frames = sorted((p.parent.parent.name, int(p.name[:5])) for p in d.glob("*/data/[0-9]*_meta.json"))
+        frames = sorted((p.parent.parent.name, meta_frame(p.name)) for p in d.glob(f"*/data/{META_GLOB}"))
     if not frames:
         return
     _write_sheet(dataset_tiles(r, frames, n, tile_w), Path(out), cols)

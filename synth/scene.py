@@ -10,12 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-if TYPE_CHECKING:  # the camera module's package imports this one
-    from synth.sensors.camera import CameraModel
+from synth.camera import CameraModel
 
 
 @dataclass(frozen=True)

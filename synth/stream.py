@@ -32,7 +32,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from synth.dataset.layout import CAM_SCALE, FrameMeta
+from synth.dataset.layout import CAM_SCALE, FrameMeta, META_GLOB, frame_file, frame_stem, meta_frame
 
 try:  # optional: usable as a torch IterableDataset where torch exists
     from torch.utils.data import IterableDataset as _Base
@@ -109,18 +109,17 @@ class FrameStream(_Base):
             yield from self._from_job(k, n)
 
     def _from_folder(self, root: Path, k: int, n: int) -> Iterator[dict]:
-        metas = sorted((root / "data").glob("*/data/[0-9]*_meta.json"))
+        metas = sorted((root / "data").glob(f"*/data/{META_GLOB}"))
         if not metas:
             from synth.errors import SynthError
             raise SynthError(f"{root}: no complete frames (not a dataset in the unified layout?)")
         for i, p in enumerate(metas):      # sorted scene/frame names are the plan order
             if i % n != k:
                 continue
-            stem = p.name[: -len("_meta.json")]
+            f = meta_frame(p.name)
             d = p.parent
-            fr = decode_frame((d / f"{stem}_color.jpg").read_bytes(), (d / f"{stem}_depth.png").read_bytes(),
-                              (d / f"{stem}_label.png").read_bytes(), p.read_bytes())
-            fr["id"] = f"{d.parent.name}/{stem}"
+            fr = decode_frame(*((d / frame_file(k, f)).read_bytes() for k in ("color", "depth", "label")), p.read_bytes())
+            fr["id"] = f"{d.parent.name}/{frame_stem(f)}"
             fr["index"] = i
             yield fr
 

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synth.dataset.io import atomic_write_text, ensure_dir, save_figure
+from synth.fileio import atomic_write_text, ensure_dir, save_figure
 from synth.errors import SynthError
 
 # name -> (how to read the scalar from compare's statistics, floor of the relative difference, unit)

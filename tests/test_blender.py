@@ -21,7 +21,7 @@ from synth.geometry import make_transform  # noqa: E402
 from synth.render.base import create_renderer  # noqa: E402
 from synth.sampling.frame import FrameSampler  # noqa: E402
 from synth.scene import Environment, FrameScene, Light, Pass, Surface  # noqa: E402
-from synth.sensors.camera import CameraModel  # noqa: E402
+from synth.camera import CameraModel  # noqa: E402
 from synth.spec.schema import Spec  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

@@ -16,7 +16,7 @@ import pytest
 from conftest import synth, write_spec
 from synth.dataset import DTTDReader
 from synth.dataset.checks import check_frame
-from synth.sensors.camera import AZURE_KINECT_720P, CameraModel, Distorter
+from synth.camera import AZURE_KINECT_720P, CameraModel, Distorter
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import pytest
 from conftest import synth, write_spec
 from synth.errors import SynthError
 from synth.sensors import create_sensor
-from synth.sensors.report import colour_camera, plane_target
+from synth.calibrate.report import colour_camera, plane_target
 from synth.sensors.rgb import apply_rgb, camera_motion_flow
 
 

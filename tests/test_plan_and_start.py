@@ -15,7 +15,8 @@ from pathlib import Path
 
 from conftest import REPO, synth, write_spec
 
-from render_farm.job import TASK_CHUNK, plan_frames
+from render_farm.job import TASK_CHUNK
+from synth.spec.plan import plan_frames
 from synth.spec.schema import MAX_FRAMES
 
 TINY = {"dataset": {"frames_per_scene": 1}, "camera": {"resolution": [64, 36]}}

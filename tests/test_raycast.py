@@ -12,7 +12,7 @@ from synth.render.base import render_views
 from synth.scene import Pass
 from synth.sensors import create_sensor
 from synth.sensors.azure_kinect import DEPTH_VIEW
-from synth.sensors.report import colour_camera, plane_target
+from synth.calibrate.report import colour_camera, plane_target
 from test_sensor_geometry import renderer  # noqa: F401 (a fixture)
 
 PASSES = frozenset({Pass.NORMALS, Pass.IR})

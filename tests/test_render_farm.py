@@ -279,7 +279,7 @@ def test_concurrent_starts_one_writer(farm_spec, reference, tmp_path):
 
 
 def test_only_temporaries_of_gone_writers_are_removed(farm_spec, reference, tmp_path):
-    from synth.dataset.io import HOST
+    from synth.fileio import HOST
     out = tmp_path / "out"
     shutil.copytree(reference, out)
     d = out / "data" / "t_synthetic_00000" / "data"
@@ -325,7 +325,7 @@ def test_status_while_running_and_memory_recycling(farm_spec, reference, tmp_pat
 
 
 def test_progress_reaches_a_callback(tmp_path):
-    from synth.pipeline import generate
+    from render_farm.run import generate
     from synth.spec import load_spec
     spec = load_spec(write_spec(tmp_path / "p.yaml", FARM))
     seen = []

@@ -15,11 +15,12 @@ import pytest
 import yaml
 
 from conftest import synth, write_spec
+from synth.pipeline import render_depth_view
 from synth.render import create_renderer
 from synth.scene import Material, Surface
 from synth.sensors import create_sensor
-from synth.sensors.fit import IR_COUNTS_PER_UNIT
-from synth.sensors.report import _scene, colour_camera
+from synth.calibrate.fit import IR_COUNTS_PER_UNIT
+from synth.calibrate.report import _scene, colour_camera
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "azure_kinect"
 if not DATA.is_dir():
@@ -95,14 +96,14 @@ def write_capture(folder: Path, frames: int = 8, scene=strips_scene, colour: boo
     colour frames: the raster render in the calibration's colour camera (distorted), through the
     sensor's colour effects (noise; exposure and white balance fixed)."""
     from synth.sensors.calibration import load_calibration
-    from synth.sensors.camera import Distorter
+    from synth.camera import Distorter
     from synth.sensors.rgb import apply_rgb
     folder.mkdir(parents=True)
     s = create_sensor(NAME, **TRUE, **COLOUR_PARAMS)
     sc = scene(s)
     r = create_renderer("raster")
     try:
-        view = s.render_view(sc, r)
+        view = render_depth_view(s, sc, r)
         if colour:
             cam = load_calibration(DATA / "device_a_calibration.json").colour_camera(640, 360)
             rgb = Distorter(cam).colour(r.render(sc, cam.render_camera()).rgb)
@@ -165,7 +166,7 @@ def test_reflectivity_curve_from_colour(fitted):
     registration check finds no better shift), over all eight albedo levels; the fitted curve
     follows the real points, the default one does not. Without the white level the same points
     identify the floor and the exponent, and ir_ceiling is named with the reason."""
-    from synth.sensors import fit_ir
+    from synth.calibrate import fit_ir
     rep = json.loads((fitted / "out" / "report.json").read_text())
     c = rep["reflectivity_curve"]
     assert [s["name"].split(":")[0] for s in c["scenes"]] == ["patches"]
@@ -200,12 +201,12 @@ def test_curve_reaches_the_ir_pass():
             sc = patches_scene(s)
             assert s.views(sc)["depth_camera"].ir_curve == s.params.ir_curve
             want = np.array([s.params.ir_curve(a) for a in ALBEDOS])
-            v = s.render_view(sc, r)
+            v = render_depth_view(s, sc, r)
             got = np.unique(v.ir[v.Z > 0])
             dist = np.abs(got[:, None] - want[None, :])
             assert dist.min(axis=1).max() < 1e-3 and dist.min(axis=0).max() < 1e-3, (params, got, want)
             first = replace(sc.surfaces[0], material=Material(value_scale=0.5, reflectivity_ir=0.42))
-            v2 = s.render_view(replace(sc, surfaces=(first,) + sc.surfaces[1:]), r)
+            v2 = render_depth_view(s, replace(sc, surfaces=(first,) + sc.surfaces[1:]), r)
             got2 = np.unique(v2.ir[v2.Z > 0])
             assert np.abs(got2 - 0.42).min() < 1e-6 and np.abs(got2 - want[0]).min() > 1e-3
     finally:

@@ -17,10 +17,10 @@ from synth.errors import SynthError
 from synth.render import create_renderer
 from synth.scene import COLOUR, Material, Pass, Surface
 from synth.sensors import SENSORS, create_sensor
-from synth.sensors.base import sense
+from synth.pipeline import sense
 from synth.sensors.calibration import (DEVICE_A_DEPTH_PARAMS, DEVICE_A_R_COLOUR_DEPTH, DEVICE_A_T_COLOUR_DEPTH,
                                        load_calibration, rotation_angle_deg)
-from synth.sensors.report import _scene, clean_frame, colour_camera
+from synth.calibrate.report import _scene, clean_frame, colour_camera
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "azure_kinect"
 if not DATA.is_dir():
@@ -279,7 +279,7 @@ def test_registry_and_parameter_errors():
 
 # --- the SDK's 2x2-block rule, on a tiny synthetic depth image -------------------------------
 def tiny_transform(ctx, t=(0.0, 0.0, 0.0)):
-    from synth.sensors.camera import CameraModel
+    from synth.camera import CameraModel
     from synth.sensors.transform import DepthToColour
     h = w = 9                                   # depth pixels at x, y = (i - 4) / 10
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)

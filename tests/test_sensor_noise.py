@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 
 from conftest import synth
+from synth.pipeline import render_depth_view
 from synth.render import create_renderer
 from synth.scene import Light
 from synth.sensors import create_sensor
-from synth.sensors.base import sense
-from synth.sensors.report import clean_frame, colour_camera, edge_target, plane_target, run_report
+from synth.pipeline import sense
+from synth.calibrate.report import clean_frame, colour_camera, edge_target, plane_target, run_report
 
 IN_RANGE = (0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 3.5)
 
@@ -128,7 +129,7 @@ def test_grazing_far_dark_surface_loses_signal(renderer):
     s = create_sensor("azure_kinect_nfov_unbinned")
     cam = colour_camera(640)
     scene, _ = plane_target(cam, s.T_colour_depth, 3.0, 75, 0.15)
-    view = s.render_view(scene, renderer)
+    view = render_depth_view(s, scene, renderer)
     tof = s.noisy_depth(view, np.random.default_rng(0))
     g = s.geometry
     centre = view.Z[g.camera.height // 2 - 20:g.camera.height // 2 + 20, g.camera.width // 2 - 20:g.camera.width // 2 + 20]
@@ -141,7 +142,7 @@ def test_multipath_in_a_concave_corner(renderer):
     """Two walls meeting at 90 deg, corner towards the camera's far side: the corner gets invalid /
     biased pixels, a single flat wall does not."""
     from synth.scene import Material, Surface
-    from synth.sensors.report import _scene
+    from synth.calibrate.report import _scene
     s = create_sensor("azure_kinect_nfov_unbinned")
     cam = colour_camera(640)
     surfaces = []
@@ -157,11 +158,11 @@ def test_multipath_in_a_concave_corner(renderer):
         surfaces.append(Surface(f"w{sign}", s.T_colour_depth @ T, (1.0, 2.0), None,
                                 material=Material(specular=0.0, reflectivity_ir=0.6)))
     scene = _scene(cam, surfaces)
-    view = s.render_view(scene, renderer)
+    view = render_depth_view(s, scene, renderer)
     tof = s.noisy_depth(view, np.random.default_rng(1))
     assert tof.reasons["multipath"] > 100
     flat, _ = plane_target(cam, s.T_colour_depth, 1.5, 0, 0.6)
-    tof2 = s.noisy_depth(s.render_view(flat, renderer), np.random.default_rng(1))
+    tof2 = s.noisy_depth(render_depth_view(s, flat, renderer), np.random.default_rng(1))
     assert tof2.reasons["multipath"] == 0
 
 

@@ -69,8 +69,8 @@ def test_per_object_reflectivity_reaches_the_depth_sensor(tmp_path):
     from synth.render import create_renderer
     from synth.sampling.frame import FrameSampler
     from synth.sensors import create_sensor
-    from synth.sensors.base import sense
-    from synth.sensors.report import clean_frame
+    from synth.pipeline import sense
+    from synth.calibrate.report import clean_frame
     from synth.spec.load import load_spec
     base = {"camera": {"resolution": [640, 360]}, "dataset": {"scenes": 1, "frames_per_scene": 1},
             "placement": {"mode": "tabletop"}, "background": {"walls_probability": 0.0},
@@ -117,7 +117,7 @@ def test_asset_and_background_reflectivity_reach_the_depth_sensor(tmp_path):
     from synth.render.base import render_views
     from synth.sampling.frame import FrameSampler
     from synth.sensors import create_sensor
-    from synth.sensors.report import clean_frame
+    from synth.calibrate.report import clean_frame
     from synth.spec.load import load_spec
     root = tmp_path / "lib"
     (root / "objects").mkdir(parents=True)

@@ -15,7 +15,7 @@ import pytest
 from synth.render import create_renderer
 from synth.scene import DEFAULT_IR_CURVE, Material, Surface
 from synth.sensors import create_sensor
-from synth.sensors.report import _scene, colour_camera, edge_target, plane_target
+from synth.calibrate.report import _scene, colour_camera, edge_target, plane_target
 
 NAME = "azure_kinect_nfov_unbinned"
 # the previous build's defaults, where a behaviour is compared with them

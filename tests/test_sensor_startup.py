@@ -1,4 +1,4 @@
-"""The per-pixel set-up computations run in blocks (``synth.sensors.camera.SETUP_CHUNK``) so that a
+"""The per-pixel set-up computations run in blocks (``synth.camera.SETUP_CHUNK``) so that a
 fresh worker does not pay for full-size float64 temporaries; the claim checked here is that the
 bytes are those of one pass over the whole image, for every set-up array of the Azure Kinect path
 (lens model, depth-camera geometry, depth -> colour transform, ray table), with the hexagon and
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from synth.render.raycast import RayGrid
-from synth.sensors import camera as camera_mod
+from synth import camera as camera_mod
 from synth.sensors import create_sensor, table_cache
 from synth.sensors import transform as transform_mod
-from synth.sensors.camera import AZURE_KINECT_720P, CameraModel
+from synth.camera import AZURE_KINECT_720P, CameraModel
 
 ONE_PASS = 1 << 40
 DEFAULT_CHUNK = camera_mod.SETUP_CHUNK
@@ -42,7 +42,7 @@ def _setup_arrays(name: str) -> dict[str, np.ndarray]:
     grid = RayGrid(s._view_rays())
     out.update({f"grid.{f}": getattr(grid, f) for f in ("x", "y", "ext", "table", "step")})
     colour = CameraModel(**AZURE_KINECT_720P)
-    pin, mx, my = camera_mod._render_setup(colour)
+    pin, mx, my = camera_mod.render_setup(colour)
     out.update(colour_pin=np.array([pin.width, pin.height, pin.cx, pin.cy]), colour_mx=mx, colour_my=my)
     tr = s.transform_for(colour)
     out.update({f"rr{i}": a for i, a in enumerate(tr.rr)}, lut=tr.lut.map)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from synth.pipeline import render_depth_view
 from synth.sensors import _quad_raster as q
 from test_sensor_geometry import renderer, tiny_transform  # noqa: F401 (renderer is a fixture)
 
@@ -31,11 +32,11 @@ def test_compiled_matches_opengl_on_blocks_and_ties(renderer):
 
 def test_compiled_matches_opengl_on_a_rendered_edge(renderer):
     from synth.sensors import create_sensor
-    from synth.sensors.report import colour_camera, edge_target
+    from synth.calibrate.report import colour_camera, edge_target
     sensor = create_sensor("azure_kinect_nfov_unbinned")
     cam = colour_camera(640)
     scene, _, _, _ = edge_target(cam, sensor.T_colour_depth, 1.0, 3.0)
-    view = sensor.render_view(scene, renderer)
+    view = render_depth_view(sensor, scene, renderer)
     depth = sensor.noisy_depth(view, np.random.default_rng(0)).depth_m
     tr = sensor.transform_for(cam, renderer.gl_context())
     gl, nb = both_rasterisers(tr, depth)

@@ -9,11 +9,12 @@ import cv2
 import numpy as np
 import pytest
 
+from synth.pipeline import render_depth_view
 from synth.render.base import render_views
 from synth.sampling.rng import frame_rng
 from synth.scene import Pass
 from synth.sensors import create_sensor
-from synth.sensors.report import clean_frame, colour_camera, edge_target
+from synth.calibrate.report import clean_frame, colour_camera, edge_target
 from test_sensor_geometry import renderer  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,7 +85,7 @@ def test_gather_equals_forward_on_edge_targets(renderer, fg, bg):  # noqa: F811
     cam = colour_camera(1280)
     scene, _, _, _ = edge_target(cam, sensor.T_colour_depth, fg, bg)
     clean = clean_frame(scene, renderer).depth
-    view = sensor.render_view(scene, renderer)
+    view = render_depth_view(sensor, scene, renderer)
     tr = sensor.transform_for(cam, renderer.gl_context())
     for seed in range(2):
         depth = sensor.noisy_depth(view, np.random.default_rng(seed)).depth_m
@@ -100,7 +101,7 @@ def test_pipeline_step_passes_the_clean_depth(renderer):  # noqa: F811
     cam = colour_camera(640)
     scene, _, _, _ = edge_target(cam, sensor.T_colour_depth, 1.0, 3.0)
     clean = clean_frame(scene, renderer)
-    view = sensor.render_view(scene, renderer)
+    view = render_depth_view(sensor, scene, renderer)
     out = sensor.process(scene, clean, view, np.random.default_rng(4), np.random.default_rng(5), rgb=False)
     tr = sensor.transform_for(cam)
     assert tr.last["rasterised_blocks"] > 0                     # the gather path ran

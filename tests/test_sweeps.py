@@ -85,7 +85,7 @@ def _files(root):
 
 def test_random_sweep_same_seed_same_frames(tmp_path):
     from synth.spec import load_spec
-    from synth.spec.sweeps import expand
+    from synth.spec.load import expand
     tiny = {"dataset": {"scenes": 1, "frames_per_scene": 1}, "camera": {"resolution": [96, 54]}, "sweep": RANDOM}
     spec = write_spec(tmp_path / "r.yaml", tiny)
     assert "sweep of 6 variants" in synth("validate", spec).stdout
@@ -138,7 +138,7 @@ def test_bad_random_axes(tmp_path):
 
 def test_zipped_grid(tmp_path):
     from synth.spec import load_spec
-    from synth.spec.sweeps import expand
+    from synth.spec.load import expand
     spec = write_spec(tmp_path / "z.yaml", {"sweep": {
         "mode": "grid", "axes": {"lighting.preset": ["normal", "dim", "dark"], "materials.hue_jitter": [0, 0.02, 0.05],
                                  "materials.roughness": [0.2, 0.8]},

@@ -17,6 +17,8 @@ import numpy as np
 
 from synth.assets.model_info import ModelInfo
 from synth.errors import SynthError
+from synth.fileio import atomic_write_text, cache_dir, ensure_dir
+from synth.library_format import read_classes, read_object_ids
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = REPO_ROOT / "assets"
@@ -61,16 +63,6 @@ class Asset:
         return out
 
 
-def cache_dir() -> Path:
-    """Where computed model data is cached (never inside a user's library): ``$SYNTH_CACHE_DIR``,
-    else ``$XDG_CACHE_HOME/synth``, else ``~/.cache/synth``."""
-    import os
-    if os.environ.get("SYNTH_CACHE_DIR"):
-        return Path(os.environ["SYNTH_CACHE_DIR"])
-    base = Path(os.environ["XDG_CACHE_HOME"]) if os.environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
-    return base / "synth"
-
-
 def cached_model_info(mesh: Path) -> ModelInfo:
     """Model info of a mesh without a ``model_info.json`` (DTTD's objects/ folder): computed once,
     cached under :func:`cache_dir` by the mesh file's content hash (a changed file is recomputed)."""
@@ -87,7 +79,6 @@ def cached_model_info(mesh: Path) -> ModelInfo:
     check_model(mesh)
     info = compute_model_info(load_mesh(mesh))
     try:
-        from synth.dataset.io import atomic_write_text, ensure_dir
         ensure_dir(path.parent)
         atomic_write_text(path, json.dumps(info.to_json()) + "\n")
     except SynthError:
@@ -120,8 +111,6 @@ class AssetLibrary:
         folder as it is (``objectids.csv`` beside the ``NAME/`` folders, no model info: computed once
         and cached outside the folder, see :func:`cached_model_info`). Objects of an id table whose
         mesh file is missing are left out and listed in :attr:`missing`."""
-        from synth.dataset.layout import read_classes
-        from synth.dataset.objects import read_object_ids
         root = Path(root) if root is not None else BUNDLED
         classes = root / "classes.txt"
         missing: dict[str, str] = {}

@@ -39,23 +39,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.dataset.io import atomic_write_bytes, atomic_write_text, ensure_dir
+from synth.fileio import atomic_write_bytes, atomic_write_text, ensure_dir
+from synth.dataset.amodal import AmodalSource
+from synth.dataset.coco import annotation, categories
+from synth.dataset.layout import frame_file, layout_frames
 from synth.errors import SynthError
 
 DEPTH_SCALE = 1.0          # the layout's depth is in millimetres: value x 1.0 = mm
 
 
 # --- numbering ----------------------------------------------------------------------------------
-
-def layout_frames(reader, frames: int | None = None) -> list[tuple[str, int]]:
-    """Complete frames of a layout dataset in export order: scenes sorted, frames ascending."""
-    out = [(sc, f) for sc in reader.scenes() for f in reader.frames(sc)]
-    if not out:                 # frames written, scene metadata not (yet): still exportable
-        d = reader.root / "data"
-        scenes = sorted(p.name for p in d.iterdir() if (p / "data").is_dir()) if d.is_dir() else []
-        out = [(sc, f) for sc in scenes for f in reader.frames(sc)]
-    return out if frames is None else out[:frames]
-
 
 def bop_image_id(index: int, chunk: int = 1000) -> tuple[int, int]:
     """(scene_id, im_id) of the ``index``-th frame in export order."""
@@ -141,69 +134,6 @@ def export_models(src: Path, out_models: Path, table: dict[int, str]) -> dict[st
         infos[str(oid)] = info
     atomic_write_text(out_models / "models_info.json", json.dumps(infos, indent=1) + "\n")
     return infos
-
-
-# --- amodal masks -------------------------------------------------------------------------------
-
-class AmodalSource:
-    """Amodal masks of a layout frame, in the frame's own (possibly distorted) image.
-
-    The dataset's amodal pass (``NNNNN_amodal_<id>.png``) where it has one for every object;
-    otherwise the objects are rendered from ``objects/<name>/`` at the meta poses through the
-    renderer interface (``amodal`` pass), pinhole with margin, then distorted with the pipeline's
-    own :class:`~synth.sensors.camera.Distorter` (nearest) - what the pipeline would have written.
-    """
-
-    def __init__(self, root: Path, table: dict[int, str], backend: str = "raster"):
-        self.root, self.table, self.backend = Path(root), table, backend
-        self._renderer = None
-        self._distorters: dict = {}
-        self.rendered = 0
-
-    def masks(self, scene: str, frame: int, meta: dict, W: int, H: int) -> dict[int, np.ndarray]:
-        d = self.root / "data" / scene / "data"
-        objs = [int(i) for i in meta["objects"]]
-        files = {i: d / f"{frame:05d}_amodal_{i}.png" for i in objs}
-        if all(p.is_file() for p in files.values()):
-            out = {}
-            for i, p in files.items():
-                m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-                if m is None or m.shape != (H, W):
-                    raise SynthError(f"{p}: unreadable amodal mask or wrong size")
-                out[i] = (m > 0).astype(np.uint8)
-            return out
-        return self.render(meta, W, H)
-
-    def render(self, meta: dict, W: int, H: int) -> dict[int, np.ndarray]:
-        from synth.dataset.objects import model_file
-        from synth.render import create_renderer
-        from synth.scene import Environment, FrameScene, ObjectInstance, Pass
-        from synth.sensors.camera import CameraModel, Distorter
-        K = np.asarray(meta["intrinsic"], float)
-        dist = tuple(float(x) for x in meta.get("distortion") or ())
-        cam = CameraModel(int(W), int(H), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), dist)
-        dis = self._distorters.get(cam)
-        if dis is None:
-            dis = self._distorters[cam] = Distorter(cam)
-        objs = []
-        for k, oid in enumerate(sorted(int(i) for i in meta["objects"]), start=1):
-            name = self.table.get(oid)
-            path = model_file(self.root, name) if name else None
-            if path is None:
-                raise SynthError(f"{self.root}: object {oid} ({name}) has no model in objects/ to render "
-                                 "its amodal mask from")
-            objs.append(ObjectInstance(k, oid, name, path, np.asarray(meta["object_poses"][str(oid)], float)))
-        scene = FrameScene(0, 0, 0, cam, np.eye(4), tuple(objs), (), (), Environment(None))
-        if self._renderer is None:
-            self._renderer = create_renderer(self.backend)
-        out = self._renderer.render(scene, dis.source, passes=frozenset({Pass.AMODAL}))   # no colour
-        self.rendered += 1
-        return {o.class_id: dis.nearest(out.amodal[o.instance_id]) for o in objs}
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
 
 # --- undistortion -------------------------------------------------------------------------------
@@ -302,7 +232,6 @@ class _FrameExporter:
 
     def frame(self, scene: str, f: int, sid: int, im: int) -> dict:
         from synth.dataset.checks import project_points
-        from synth.dataset.coco import annotation
         from synth.dataset.layout import encode_png, frame_stem
         from synth.dataset.objects import points
         t0 = time.perf_counter()
@@ -310,8 +239,8 @@ class _FrameExporter:
         d = self.src / "data" / scene / "data"
         stem = frame_stem(f)
         meta = self.reader.meta(scene, f)
-        label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
-        depth = cv2.imread(str(d / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
+        label = cv2.imread(str(d / frame_file("label", f)), cv2.IMREAD_UNCHANGED)
+        depth = cv2.imread(str(d / frame_file("depth", f)), cv2.IMREAD_UNCHANGED)
         if label is None or depth is None:
             raise SynthError(f"{d}/{stem}: missing or unreadable label or depth image")
         H, W = label.shape
@@ -321,12 +250,12 @@ class _FrameExporter:
         objs = sorted(int(i) for i in meta["objects"])
         for oid in objs:
             if oid not in self.table:
-                raise SynthError(f"{d / (stem + '_meta.json')}: objects: id {oid} is not in the object list")
+                raise SynthError(f"{d / frame_file('meta', f)}: objects: id {oid} is not in the object list")
         t1 = time.perf_counter()
         n_rendered = self.amodal.rendered
         amodal = self.amodal.masks(scene, f, meta, W, H)
         t2 = time.perf_counter()
-        color_bytes = (d / f"{stem}_color.jpg").read_bytes()
+        color_bytes = (d / frame_file("color", f)).read_bytes()
         und = None
         if distorted and not self.keep:
             und = self.undistorter(K, dist, W, H)
@@ -338,7 +267,7 @@ class _FrameExporter:
         t3 = time.perf_counter()
         atomic_write_bytes(sdir / "rgb" / f"{im:06d}.jpg", color_bytes)
         if und is None:
-            atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", (d / f"{stem}_depth.png").read_bytes())
+            atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", (d / frame_file("depth", f)).read_bytes())
         else:
             atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", encode_png(depth))
         cam = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": DEPTH_SCALE}
@@ -403,7 +332,6 @@ def export_bop(src: str | Path, out: str | Path, *, split: str = "train_pbr", ch
     error or an interruption leaves no half-written ``out``. ``workers`` > 1 spreads the frames
     over that many processes (each with its own renderer for missing amodal masks).
     """
-    from synth.dataset.coco import categories
     from synth.dataset.layout import DTTDReader
     from synth.dataset.objects import object_table
     src, out = Path(src), Path(out)

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from synth.dataset.layout import DTTDReader
+from synth.dataset.layout import DTTDReader, frame_file
 
 
 def project_points(pts_obj: np.ndarray, T_cam_obj, K, distortion) -> np.ndarray:
@@ -105,7 +105,7 @@ def dataset_info(root: Path) -> dict:
                 present[i] = present.get(i, 0) + 1
             dist = meta.distortion
         if fs and res == (0, 0):
-            img = cv2.imread(str(root / "data" / sc / "data" / f"{fs[0]:05d}_label.png"), cv2.IMREAD_UNCHANGED)
+            img = cv2.imread(str(root / "data" / sc / "data" / frame_file("label", fs[0])), cv2.IMREAD_UNCHANGED)
             res = (int(img.shape[1]), int(img.shape[0]))
     size = sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file())
     return {"scenes": len(scenes), "frames": frames, "train": len(r.list_file("train")),

@@ -15,8 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.dataset.io import atomic_write_text, ensure_dir
+from synth.dataset.amodal import AmodalSource
+from synth.dataset.layout import frame_file, layout_frames
 from synth.errors import SynthError
+from synth.fileio import atomic_write_text, ensure_dir
 
 
 def rle(mask: np.ndarray) -> dict:
@@ -69,7 +71,6 @@ def export_coco(src: str | Path, out: str | Path, *, amodal: bool = False, frame
     amodal mask: the dataset's own amodal pass where it has one, else rendered from the models
     at the poses.
     """
-    from synth.dataset.bop import AmodalSource, layout_frames
     from synth.dataset.layout import DTTDReader, frame_stem
     from synth.dataset.objects import object_table
     src, out = Path(src), Path(out)
@@ -87,19 +88,18 @@ def export_coco(src: str | Path, out: str | Path, *, amodal: bool = False, frame
         it = _bar(todo, progress)
         for image_id, (scene, f) in enumerate(it, start=1):
             d = src / "data" / scene / "data"
-            stem = frame_stem(f)
-            label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
+            label = cv2.imread(str(d / frame_file("label", f)), cv2.IMREAD_UNCHANGED)
             if label is None:
-                raise SynthError(f"{d / (stem + '_label.png')}: missing or unreadable label image")
+                raise SynthError(f"{d / frame_file('label', f)}: missing or unreadable label image")
             meta = reader.meta(scene, f)
             H, W = label.shape
-            images.append({"id": image_id, "file_name": f"data/{scene}/data/{stem}_color.jpg", "width": int(W),
+            images.append({"id": image_id, "file_name": f"data/{scene}/data/{frame_file('color', f)}", "width": int(W),
                            "height": int(H), "scene": scene, "frame": int(f)})
             objs = sorted(int(i) for i in meta["objects"])
             am = amodal_src.masks(scene, f, meta, W, H) if amodal_src is not None else {}
             for oid in objs:
                 if oid not in table:
-                    raise SynthError(f"{d / (stem + '_meta.json')}: objects: id {oid} is not in the object list")
+                    raise SynthError(f"{d / frame_file('meta', f)}: objects: id {oid} is not in the object list")
                 anns.append(annotation(len(anns) + 1, image_id, oid, label == oid, am.get(oid)))
     finally:
         if amodal_src is not None:

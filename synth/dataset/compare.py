@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.dataset.io import atomic_write_text, ensure_dir, save_figure
+from synth.fileio import atomic_write_text, ensure_dir, save_figure
 from synth.dataset.layout import DTTDReader
 from synth.errors import SynthError
 

@@ -32,15 +32,16 @@ import numpy as np
 import yaml
 
 from synth.dataset.encode import encode_jpeg, encode_png  # noqa: F401  (the layout's encoders)
-from synth.dataset.io import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
+from synth.fileio import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
                               temporary_owner_alive)
 from synth.errors import SynthError
+from synth.library_format import object_table, read_classes  # noqa: F401  (the layout's readers of them)
 
 if TYPE_CHECKING:  # the assets package reads classes.txt through this module
     from synth.assets.model_info import ModelInfo
+    from synth.spec import Spec
 
 CAM_SCALE = 0.001
-COLOR_SUFFIX = "_color.jpg"      # a frame's colour image: NNNNN_color.jpg
 DTTD_KEYS = ("objects", "object_poses", "intrinsic", "distortion")
 
 
@@ -189,27 +190,6 @@ def _input_path(key: str) -> str:
     return key
 
 
-def read_classes(root: str | Path, required: bool = True) -> list[str]:
-    """The object names of a library or dataset, in ``classes.txt`` order: id = line number
-    (1-based). The one reader of the class list; a blank line inside the list is an error (it
-    would shift every later id), trailing blank lines are ignored. ``required=False``: a folder
-    without the file has no classes yet."""
-    path = Path(root) / "classes.txt"
-    if not path.is_file():
-        if required:
-            raise SynthError(f"{Path(root)}: not a library or dataset in the unified layout (no classes.txt)")
-        return []
-    lines = path.read_text().splitlines()
-    while lines and not lines[-1].strip():
-        lines.pop()
-    names = []
-    for i, line in enumerate(lines, start=1):
-        if not line.strip():
-            raise SynthError(f"{path}: line {i}: empty object name (ids are line numbers)")
-        names.append(line.strip())
-    return names
-
-
 RUN_FILE = "synth_run.json"
 SWEEP_FILE = "sweep.json"
 
@@ -218,6 +198,29 @@ def is_test_scene(index: int, test_fraction: float) -> bool:
     """The train/test split, by scene (scenes are independent random draws, so every k-th is as
     good as any): exactly ``test_fraction`` of any prefix of scenes, stable when a set is extended."""
     return int(np.floor((index + 1) * test_fraction + 1e-9)) > int(np.floor(index * test_fraction + 1e-9))
+
+
+# --- names of a generated dataset's scenes and camera (from its spec) ---------------------------
+
+def scene_name(spec: "Spec", s: int) -> str:
+    """``<dataset.name>_synthetic_<NNNNN>``: DTTD's loaders route frames whose list line contains
+    "synthetic" to synthetic-only augmentation (real backgrounds pasted behind the label mask), so
+    every generated scene carries the word (once: a dataset name that has it is used as it is)."""
+    name = spec.dataset.name
+    return f"{name}_{s:05d}" if "synthetic" in name.lower() else f"{name}_synthetic_{s:05d}"
+
+
+def scene_index(spec: "Spec", folder: str) -> int | None:
+    """The scene number of a scene folder named by :func:`scene_name` (None for any other name)."""
+    prefix = scene_name(spec, 0)[:-5]
+    tail = folder[len(prefix):]
+    # five digits, more from scene 100000 on (``{s:05d}``), never a padded longer number
+    ok = folder.startswith(prefix) and tail.isdigit() and (len(tail) == 5 or (len(tail) > 5 and tail[0] != "0"))
+    return int(tail) if ok else None
+
+
+def camera_name(spec: "Spec") -> str:
+    return spec.camera.preset if spec.camera.preset != "custom" else "custom"
 
 
 def list_line(scene: str, frame: int) -> str:
@@ -253,8 +256,57 @@ def read_sweep_index(folder: str | Path) -> dict:
     return json.loads((Path(folder) / SWEEP_FILE).read_text())
 
 
+def layout_frames(reader, frames: int | None = None) -> list[tuple[str, int]]:
+    """Complete frames of a layout dataset in export order: scenes sorted, frames ascending."""
+    out = [(sc, f) for sc in reader.scenes() for f in reader.frames(sc)]
+    if not out:                 # frames written, scene metadata not (yet): still exportable
+        d = reader.root / "data"
+        scenes = sorted(p.name for p in d.iterdir() if (p / "data").is_dir()) if d.is_dir() else []
+        out = [(sc, f) for sc in scenes for f in reader.frames(sc)]
+    return out if frames is None else out[:frames]
+
+
 def frame_stem(frame: int) -> str:
     return f"{frame:05d}"
+
+
+# A frame's files, one table (as the BOP toolkit's path templates): kind -> name template.
+FRAME_FILES = {
+    "color": "{stem}_color.jpg",
+    "depth": "{stem}_depth.png",
+    "label": "{stem}_label.png",
+    "amodal": "{stem}_amodal_{obj}.png",       # the full silhouette of object id ``obj``
+    "meta": "{stem}_meta.json",                # written last: its presence marks the frame complete
+}
+META_GLOB = "[0-9][0-9][0-9][0-9][0-9]_meta.json"     # the meta files of a scene's frames folder
+
+
+def meta_frame(name: str) -> int | None:
+    """The frame number of a meta file's name (``NNNNN_meta.json``), None for any other name."""
+    suffix = FRAME_FILES["meta"].format(stem="")
+    head = name[:-len(suffix)] if name.endswith(suffix) else ""
+    return int(head) if head.isdigit() and len(head) >= 5 else None
+
+
+def frame_file(kind: str, frame: int, obj: int | None = None) -> str:
+    """The file name of a frame's ``kind`` (a key of :data:`FRAME_FILES`)."""
+    return FRAME_FILES[kind].format(stem=frame_stem(frame), obj=obj)
+
+
+def complete_frames(frame_dir: str | Path) -> list[int]:
+    """The frames of a scene's frames folder (``data/<scene>/data``) that are complete (have a
+    meta file), ascending."""
+    return sorted(int(p.name[:5]) for p in Path(frame_dir).glob(META_GLOB))
+
+
+def frame_files(frame_dir: str | Path, frame: int) -> list[Path]:
+    """Every file of one frame in its folder, by name."""
+    return sorted(Path(frame_dir).glob(f"{frame_stem(frame)}_*"))
+
+
+def read_frame_objects(frame_dir: str | Path, frame: int) -> list[int]:
+    """The object ids a complete frame's meta lists."""
+    return json.loads((Path(frame_dir) / frame_file("meta", frame)).read_text())["objects"]
 
 
 def _scaled_model(path: Path, scale: float, name: str) -> dict[str, bytes]:
@@ -374,7 +426,7 @@ class DTTDWriter:
 
     def remove_stale_temporaries(self, live: set[tuple[str, int]] = frozenset()) -> int:
         """Delete the hidden temporary files of writes that never finished (a killed run) - only
-        those whose writer is gone; a live worker's in-flight files stay (see dataset/io.py)."""
+        those whose writer is gone; a live worker's in-flight files stay (see synth/fileio.py)."""
         n = 0
         for p in self.root.rglob(".*.tmp*"):
             if p.is_file() and parse_temporary(p.name) is not None and not temporary_owner_alive(p, live):
@@ -459,19 +511,19 @@ class DTTDWriter:
         return self.root / "data" / scene / "data"
 
     def is_complete(self, scene: str, frame: int) -> bool:
-        return (self.frame_dir(scene) / f"{frame_stem(frame)}_meta.json").is_file()
+        return (self.frame_dir(scene) / frame_file("meta", frame)).is_file()
 
     def encode(self, rec: FrameRecord) -> list[tuple[str, bytes]]:
         """The frame's files in write order; meta last (its presence marks the frame complete)."""
-        stem = frame_stem(rec.frame)
+        f = rec.frame
         files = [
-            (f"{stem}{COLOR_SUFFIX}", encode_jpeg(rec.color, rec.jpeg_quality)),
-            (f"{stem}_depth.png", encode_png(rec.depth_mm)),
-            (f"{stem}_label.png", encode_png(rec.label, sparse=True)),
+            (frame_file("color", f), encode_jpeg(rec.color, rec.jpeg_quality)),
+            (frame_file("depth", f), encode_png(rec.depth_mm)),
+            (frame_file("label", f), encode_png(rec.label, sparse=True)),
         ]
         for cid, mask in sorted(rec.amodal.items()):
-            files.append((f"{stem}_amodal_{cid}.png", encode_png((mask > 0).astype(np.uint8) * 255, sparse=True)))
-        files.append((f"{stem}_meta.json", rec.frame_meta().encode()))
+            files.append((frame_file("amodal", f, cid), encode_png((mask > 0).astype(np.uint8) * 255, sparse=True)))
+        files.append((frame_file("meta", f), rec.frame_meta().encode()))
         return files
 
     def write_frame(self, rec: FrameRecord, encoded: list[tuple[str, bytes]] | None = None) -> None:
@@ -495,7 +547,6 @@ class DTTDReader:
         if not (self.root / "classes.txt").is_file():
             raise SynthError(f"{self.root}: not a dataset in the unified layout (no classes.txt)")
         self.classes = read_classes(self.root)
-        from synth.dataset.objects import object_table
         self.object_ids = object_table(self.root)     # objects/objectids.csv, else classes.txt line numbers
 
     def name_of(self, oid: int) -> str:
@@ -509,8 +560,7 @@ class DTTDReader:
         return yaml.safe_load((self.root / "data" / scene / "scene_meta.yaml").read_text())
 
     def frames(self, scene: str) -> list[int]:
-        d = self.root / "data" / scene / "data"
-        return sorted(int(p.name[:5]) for p in d.glob("*_meta.json"))
+        return complete_frames(self.root / "data" / scene / "data")
 
     def list_file(self, split: str) -> list[str]:
         p = self.root / f"{split}_data_list.txt"
@@ -518,18 +568,17 @@ class DTTDReader:
 
     def frame_meta(self, scene: str, frame: int) -> FrameMeta:
         """A frame's ``NNNNN_meta.json``, typed."""
-        return FrameMeta.from_json(self.meta(scene, frame), f"{self.root}/data/{scene}/data/{frame_stem(frame)}_meta.json")
+        return FrameMeta.from_json(self.meta(scene, frame), f"{self.root}/data/{scene}/data/{frame_file('meta', frame)}")
 
     def meta(self, scene: str, frame: int) -> dict:
         """A frame's ``NNNNN_meta.json`` alone (no images), as JSON."""
-        return json.loads((self.root / "data" / scene / "data" / f"{frame_stem(frame)}_meta.json").read_text())
+        return json.loads((self.root / "data" / scene / "data" / frame_file("meta", frame)).read_text())
 
     def read(self, scene: str, frame: int) -> dict:
         d = self.root / "data" / scene / "data"
-        stem = frame_stem(frame)
-        color = cv2.imread(str(d / f"{stem}_color.jpg"), cv2.IMREAD_COLOR)
-        depth = cv2.imread(str(d / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
-        label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
+        color = cv2.imread(str(d / frame_file("color", frame)), cv2.IMREAD_COLOR)
+        depth = cv2.imread(str(d / frame_file("depth", frame)), cv2.IMREAD_UNCHANGED)
+        label = cv2.imread(str(d / frame_file("label", frame)), cv2.IMREAD_UNCHANGED)
         return {"color": color[:, :, ::-1] if color is not None else None, "depth": depth, "label": label,
                 "meta": self.meta(scene, frame), "scene_meta": self.scene_meta(scene)}
 

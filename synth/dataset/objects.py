@@ -3,7 +3,6 @@ evaluation read them: ids and names, points, model info, symmetries."""
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,43 +11,7 @@ import numpy as np
 
 from synth.assets.model_info import diameter  # noqa: F401  (one implementation; re-exported)
 from synth.errors import SynthError
-
-
-def read_object_ids(csv_path: str | Path) -> dict[int, str]:
-    """An ``objectids.csv`` ("id,name" header, then one "ID,NAME" row per object) as {id: name}."""
-    csv_path = Path(csv_path)
-    out: dict[int, str] = {}
-    try:
-        with open(csv_path, newline="") as f:
-            rows = list(csv.reader(f))
-    except OSError as exc:
-        raise SynthError(f"{csv_path}: cannot read ({exc.strerror})") from None
-    for n, row in enumerate(rows, start=1):
-        if not row or (n == 1 and row[0].strip().lower() == "id"):
-            continue
-        try:
-            i = int(row[0])
-        except ValueError:
-            raise SynthError(f"{csv_path}: line {n}: id {row[0]!r} is not an integer") from None
-        if len(row) < 2 or not row[1].strip():
-            raise SynthError(f"{csv_path}: line {n}: id {i} has no name")
-        if i < 1 or i > 65535 or i in out:
-            raise SynthError(f"{csv_path}: line {n}: id {i} is {'repeated' if i in out else 'outside 1..65535'}")
-        out[i] = row[1].strip()
-    return out
-
-
-def object_table(root: str | Path) -> dict[int, str]:
-    """Layout object id -> name: ``objects/objectids.csv`` ("id,name") where the dataset has one
-    (ids need not be consecutive), else ``classes.txt`` (id = line number)."""
-    root = Path(root)
-    csv_path = root / "objects" / "objectids.csv"
-    if csv_path.is_file():
-        return read_object_ids(csv_path)
-    from synth.dataset.layout import read_classes
-    if not (root / "classes.txt").is_file():
-        raise SynthError(f"{root}: not a dataset in the unified layout (no classes.txt or objects/objectids.csv)")
-    return dict(enumerate(read_classes(root), start=1))
+from synth.library_format import object_table, read_object_ids  # noqa: F401  (re-exported)
 
 
 def model_file(root: str | Path, name: str) -> Path | None:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from synth.dataset.layout import COLOR_SUFFIX
+from synth.dataset.layout import FRAME_FILES
 
 
 @dataclass(frozen=True)
@@ -42,9 +42,12 @@ TOLERANT_COLOUR = frozenset({"blender"})
 FINGERPRINT_CELLS = (16, 9)
 
 
+_COLOUR_SUFFIX = FRAME_FILES["color"].format(stem="")
+
+
 def tolerant(file_name: str, backend: str) -> bool:
     """Whether this file of this backend's frames is guaranteed within tolerance (not exact)."""
-    return backend in TOLERANT_COLOUR and file_name.endswith(COLOR_SUFFIX)
+    return backend in TOLERANT_COLOUR and file_name.endswith(_COLOUR_SUFFIX)
 
 
 def colour_difference(a: np.ndarray, b: np.ndarray, tol: ColourTolerance = COLOUR_TOLERANCE) -> str | None:

@@ -10,7 +10,7 @@ from synth.errors import SynthError
 
 
 def cmd_eval(args) -> int:
-    from synth.dataset.io import atomic_write_text, ensure_dir
+    from synth.fileio import atomic_write_text, ensure_dir
     from synth.eval.evaluate import evaluate, load_estimates, load_ground_truth, plot, table
     if args.points < 0:
         raise SynthError("--points: must be >= 0 (0 = every point of points.xyz)")

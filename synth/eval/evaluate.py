@@ -68,7 +68,8 @@ def load_ground_truth(root: str | Path, *, n_points: int = 500, chunk: int = 100
 
 
 def _load_layout(root: Path, n_points: int, chunk: int, frames: str) -> GroundTruth:
-    from synth.dataset.bop import bop_image_id, layout_frames
+    from synth.dataset.bop import bop_image_id
+    from synth.dataset.layout import layout_frames
     from synth.dataset.layout import DTTDReader, list_line
     from synth.dataset.objects import diameter, model_info, object_table, points, symmetries
     reader = DTTDReader(root)
@@ -317,7 +318,7 @@ def plot(rep: Report, path: Path) -> None:
     for ax in axes[:, 0]:
         ax.set_ylabel("accuracy (%)")
     fig.tight_layout()
-    from synth.dataset.io import atomic_write_bytes
+    from synth.fileio import atomic_write_bytes
     import io
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)

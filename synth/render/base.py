@@ -21,7 +21,7 @@ import numpy as np
 
 from synth.errors import SynthError
 from synth.scene import COLOUR, DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass, View
-from synth.sensors.camera import CameraModel
+from synth.camera import CameraModel
 
 __all__ = ["COLOUR", "Pass", "View", "RenderOutput", "Renderer", "BACKENDS", "check_passes", "create_renderer",
            "render_views"]

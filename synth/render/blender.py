@@ -43,7 +43,7 @@ from synth.render.blender_device import choose_device
 from synth.render.blender_readback import BACKGROUND_DEPTH, _channel, _channels, _srgb_encode, render_exr
 from synth.render.blender_scene import BlenderScene, _object_matrix
 from synth.scene import COLOUR, DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass
-from synth.sensors.camera import CameraModel
+from synth.camera import CameraModel
 
 
 class BlenderRenderer(BlenderScene):

@@ -15,7 +15,7 @@ from synth.assets.mesh import MeshData, load_mesh
 from synth.render.base import hue_matrix
 from synth.render.blender_device import _cpu_threads
 from synth.scene import DEFAULT_IR_CURVE, FrameScene, IRCurve, Material
-from synth.sensors.camera import CameraModel
+from synth.camera import CameraModel
 
 # OpenCV camera axes (x right, y down, z forward) -> Blender camera axes (x right, y up, -z forward)
 CV_TO_BLENDER = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -19,7 +19,7 @@ from synth.assets.images import environment_ldr, load_texture
 from synth.assets.mesh import load_mesh
 from synth.render.base import RenderOutput, check_passes, environment_background, hue_matrix
 from synth.scene import COLOUR, DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass
-from synth.sensors.camera import CameraModel
+from synth.camera import CameraModel
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 

@@ -22,7 +22,7 @@ from synth.assets.mesh import MeshData, load_mesh
 from synth.geometry import invert
 from synth.render.base import RenderOutput, check_passes, hue_matrix, object_bbox_pixels, opengl_projection
 from synth.scene import COLOUR, DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass
-from synth.sensors.camera import CameraModel
+from synth.camera import CameraModel
 
 MAX_LIGHTS = 4
 

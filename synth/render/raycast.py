@@ -42,7 +42,7 @@ import numpy as np
 from numba import njit
 
 from synth.render.base import hue_matrix
-from synth.sensors.camera import row_blocks
+from synth.camera import row_blocks
 
 CELL_PX = 2.0          # ray-table cell size, in pixels at the lens centre
 

@@ -22,7 +22,7 @@ from synth.sampling.placement import (Placed, choose_assets, place_free, place_t
 from synth.sampling.rng import frame_rng, scene_rng, uniform
 from synth.sampling.views import orbit_view, random_view
 from synth.scene import Environment, FrameScene, Light, Material, ObjectInstance, Surface
-from synth.sensors.camera import CAMERA_PRESETS, CameraModel
+from synth.camera import CAMERA_PRESETS, CameraModel
 from synth.spec.schema import Camera, Spec
 
 FREE_CAMERA_HEIGHT = 1.2   # the free-mode reference camera stands this high above the floor

@@ -25,7 +25,7 @@ from synth.errors import SynthError
 from synth.scene import DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass, View
 from synth.sensors.base import CleanFrame, SensorOutput, depth_to_mm
 from synth.sensors.calibration import DEPTH_MODE_INFO, default_calibration, load_calibration
-from synth.sensors.camera import CameraModel
+from synth.camera import CameraModel
 from synth.sensors.params import SensorParams, lax, validate_params, with_defaults
 from synth.sensors.rgb import RGBParams, apply_rgb
 try:  # compiled single-pass depth view (synth.sensors._fused)
@@ -208,11 +208,6 @@ class AzureKinect:
             r.flags.writeable = False
             r = g.cache["view_rays"] = r
         return r
-
-    def render_view(self, scene: FrameScene, renderer) -> DepthView:
-        """:meth:`views` rendered through ``renderer`` (the backend interface) and read."""
-        from synth.render.base import render_views
-        return self.depth_view(render_views(renderer, scene, self.views(scene))[DEPTH_VIEW])
 
     def depth_view(self, out) -> DepthView:
         """The depth camera's clean view from the render of :meth:`views` (a ``RenderOutput``)."""
@@ -422,12 +417,6 @@ class IPhoneLiDAR:
             up[cv2.resize((z == 0).astype(np.uint8), (W, H), interpolation=cv2.INTER_LINEAR) > 0] = 0
         rgb, extra = apply_rgb(scene, clean.rgb, self.rgb, rng_rgb, clean.depth)
         return SensorOutput(rgb, depth_to_mm(up), {"model": self.name, "depth_resolution": [w, h], "rgb": extra})
-
-
-def register(registry: dict) -> None:
-    for cls in (AzureKinectNFOVUnbinned, AzureKinectNFOVBinned, AzureKinectWFOVBinned, AzureKinectWFOVUnbinned,
-                IPhoneLiDAR):
-        registry[cls.name] = cls
 
 
 assert set(MODES) == set(DEPTH_MODE_INFO)

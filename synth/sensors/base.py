@@ -54,15 +54,6 @@ class Sensor(Protocol):
         ``gl_context``: the backend's shared moderngl context, or None."""
 
 
-def sense(sensor: Sensor, scene: FrameScene, clean: CleanFrame, renderer, rng_depth: np.random.Generator,
-          rng_rgb: np.random.Generator) -> SensorOutput:
-    """A sensor's output for one frame, its extra views rendered through ``renderer`` (the backend
-    interface only; the backend's GL context shared where it offers one) - what the pipeline does."""
-    from synth.render.base import render_views
-    return sensor.simulate(scene, clean, render_views(renderer, scene, sensor.views(scene)), rng_depth, rng_rgb,
-                           gl_context=renderer.gl_context())
-
-
 def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     """Metres -> uint16 millimetres, rounded; 0 stays 0, beyond 65.535 m becomes 0."""
     if depth_m.ndim == 2 and depth_m.dtype == np.float32:
@@ -95,20 +86,3 @@ class IdealSensor:
 
     def simulate(self, scene, clean, rendered, rng_depth, rng_rgb, *, gl_context=None) -> SensorOutput:
         return SensorOutput(clean.rgb, depth_to_mm(clean.depth))
-
-
-SENSORS: dict[str, type] = {"ideal": IdealSensor}
-
-
-def create_sensor(name: str, params: SensorParams | dict | None = None, **overrides) -> Sensor:
-    """A sensor by registry name, from its parameter model (``spec.sensor.params``), a mapping, or
-    keyword overrides; bad parameters raise one ``sensor.params.<field>: ...`` line."""
-    if name not in SENSORS:
-        raise SynthError(f"sensor: unknown sensor {name!r} (choose from {', '.join(SENSORS)})")
-    return SENSORS[name](params if params is not None else overrides)
-
-
-# The physical sensor models register themselves here (Azure Kinect modes, iPhone LiDAR).
-from synth.sensors import azure_kinect as _models  # noqa: E402
-
-_models.register(SENSORS)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from synth.errors import SynthError
-from synth.sensors.camera import CameraModel
+from synth.camera import CameraModel
 
 # Depth modes: (binned calibration resolution, crop offset, output resolution) - the sensor SDK's
 # mode table (k4a transformation: NFOV is the 640x576 crop at (192, 180) of the 1024x1024 sensor).

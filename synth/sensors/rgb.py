@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import Field
 
 from synth.scene import FrameScene
-from synth.sensors.camera import CameraModel, undistorted_grid
+from synth.camera import CameraModel, undistorted_grid
 from synth.sensors.params import SensorParams
 
 try:  # compiled single-pass colour noise (synth.sensors._fused)

@@ -29,6 +29,8 @@ from typing import Callable
 
 import numpy as np
 
+from synth.fileio import cache_dir, temporary_path
+
 ENABLED = os.environ.get("SYNTH_TABLE_CACHE", "1") != "0"
 FORMAT = 1
 _MAGIC = b"SYNTHTBL"
@@ -44,7 +46,6 @@ def _source_digest(paths: tuple[str, ...]) -> str:
 
 
 def folder() -> Path:
-    from synth.assets.registry import cache_dir
     return cache_dir() / "sensor_tables"
 
 
@@ -104,7 +105,6 @@ def load(path: Path) -> dict[str, np.ndarray] | None:
 
 def store(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write ``arrays`` (each stored C-contiguous) atomically; errors only skip the cache."""
-    from synth.dataset.io import _tmp
     tmp = None
     try:
         layout, off = {}, 0
@@ -125,7 +125,7 @@ def store(path: Path, arrays: dict[str, np.ndarray]) -> None:
         start = -(-(16 + len(header(1 << 40))) // _ALIGN) * _ALIGN   # room for the widest header
         meta = header(start)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = _tmp(path)
+        tmp = temporary_path(path)
         with open(tmp, "wb") as f:
             f.write(_MAGIC + len(meta).to_bytes(8, "little") + meta)
             f.write(bytes(start - 16 - len(meta)))

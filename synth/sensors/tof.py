@@ -23,8 +23,8 @@ import cv2
 import numpy as np
 from pydantic import Field
 
-from synth.sensors import camera as _camera
-from synth.sensors.camera import CameraModel, normalised_rows, row_blocks
+from synth import camera as _camera
+from synth.camera import CameraModel, normalised_rows, row_blocks
 from synth.sensors.params import SensorParams
 
 try:  # compiled single-pass kernels (synth.sensors._fused)

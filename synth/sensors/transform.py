@@ -41,10 +41,10 @@ import os
 import cv2
 import numpy as np
 
-from synth.sensors import camera as _camera
+from synth import camera as _camera
 from synth.sensors import table_cache
 from synth.sensors.base import depth_to_mm
-from synth.sensors.camera import CameraModel, flat_blocks, normalised_rows, row_blocks
+from synth.camera import CameraModel, flat_blocks, normalised_rows, render_setup, row_blocks, undistorted_grid
 
 VERT = """
 #version 330
@@ -292,7 +292,6 @@ class DepthToColour:
         self._g = ((t["q0"], t["q1"], t["q2"], t["j0"], t["j1"]), t["consts"], scratch)
 
     def _gather_tables(self) -> dict[str, np.ndarray]:
-        from synth.sensors.camera import _render_setup, undistorted_grid
         c, dc = self.colour, self.depth_camera
         n = c.width * c.height
         Rt = self.R.T.astype(np.float32)
@@ -306,7 +305,7 @@ class DepthToColour:
         if c.is_pinhole:
             xs, ys = (a.reshape(-1) for a in undistorted_grid(c))
         else:                                    # undistorted_grid(c), a block at a time
-            pin, mx, my = _render_setup(c)
+            pin, mx, my = render_setup(c)
             mx, my = mx.reshape(-1), my.reshape(-1)
         for s in flat_blocks(n):
             if c.is_pinhole:

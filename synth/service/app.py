@@ -185,7 +185,8 @@ def _options(options: dict) -> dict:
 def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
     """The same checks as `synth validate`, after confinement of the spec's paths.
     Returns (spec, total frames)."""
-    from synth.pipeline import check_spec, plan_frames
+    from render_farm.preflight import check_spec
+    from synth.spec.plan import plan_frames
     from synth.service.confine import confine_spec
     from synth.spec import parse_spec, with_overrides
     from synth.spec.load import inline_params_file

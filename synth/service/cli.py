@@ -40,20 +40,9 @@ def ensure_token(root: Path, token_file: str | None) -> tuple[str, Path]:
     return t, p
 
 
-def _generate_options() -> set[str]:
-    """The long options this checkout's `synth generate` accepts (--executor arrives with the farm)."""
-    from synth.cli import build_parser
-    parser = build_parser()
-    for action in parser._subparsers._group_actions:   # argparse keeps sub-parsers only here
-        gen = action.choices.get("generate")
-        if gen is not None:
-            return {s for a in gen._actions for s in a.option_strings}
-    return set()
-
-
 def cmd_serve(args) -> int:
     import uvicorn
-    from synth.dataset.io import ensure_dir
+    from synth.fileio import ensure_dir
     from synth.service.app import Limits, ServiceConfig, create_app
     root = Path(args.root).resolve()
     ensure_dir(root)
@@ -65,10 +54,6 @@ def cmd_serve(args) -> int:
         roots.append(p)
     gen_args = []
     if args.executor or args.address:
-        have = _generate_options()
-        if "--executor" not in have:
-            raise SynthError("--executor: this checkout's `synth generate` has no --executor option yet "
-                             "(the render farm); leave it out to use the local process pool")
         if args.executor:
             gen_args += ["--executor", args.executor]
         if args.address:

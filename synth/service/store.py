@@ -33,7 +33,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from synth.dataset.io import atomic_write_text, ensure_dir
+from synth.fileio import atomic_write_text, ensure_dir
+from synth.dataset.layout import frame_file, meta_frame
 
 STATES = ("queued", "running", "done", "failed", "cancelled")
 TERMINAL = ("done", "failed", "cancelled")
@@ -73,10 +74,9 @@ class FrameEntry:
         return f"{self.scene}/{self.frame:05d}"
 
     def to_json(self) -> dict:
-        stem = f"dataset/data/{self.scene}/data/{self.frame:05d}"
+        d = f"dataset/data/{self.scene}/data/"
         return {"seq": self.seq, "id": self.id, "scene": self.scene, "frame": self.frame, "index": self.index,
-                "files": {"color": stem + "_color.jpg", "depth": stem + "_depth.png",
-                          "label": stem + "_label.png", "meta": stem + "_meta.json"}}
+                "files": {k: d + frame_file(k, self.frame) for k in ("color", "depth", "label", "meta")}}
 
 
 class Job:
@@ -165,11 +165,8 @@ class Job:
                 continue
             have = 0
             for n in names:
-                if n.endswith("_meta.json") and not n.startswith("."):
-                    try:
-                        f = int(n[:-len("_meta.json")])
-                    except ValueError:
-                        continue
+                f = meta_frame(n)
+                if f is not None:
                     have += 1
                     if (sc, f) not in self._known:
                         found.append((self._index(sc, f), sc, f))

@@ -6,6 +6,7 @@ field path, e.g. ``demo.yaml: objects[2].count: must be >= 1``.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 from pathlib import Path
@@ -15,6 +16,7 @@ from pydantic import ValidationError
 
 from synth.errors import SynthError, describe_validation_error, field_path, model_fields_at
 from synth.spec.schema import SENSOR_NAMES, Spec
+from synth.spec.sweeps import combinations, get_path, is_number, set_path, slug
 
 
 def format_validation_error(name: str, exc: ValidationError) -> str:
@@ -199,3 +201,31 @@ def content_fingerprint(spec: Spec) -> str:
     data["dataset"].pop("scenes")
     blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def expand(spec, name: str) -> list[tuple[str, dict, object]]:
+    """(variant name, swept values, spec) for every variant; [] without a sweep. Every variant is
+    parsed and cross-checked here; a bad one raises naming the axis (or axes) and the variant."""
+    if not spec.sweep:
+        return []
+    base = spec.model_dump(mode="json")
+    base["sweep"] = None
+    out = []
+    for k, values in enumerate(combinations(spec.sweep)):
+        data = copy.deepcopy(base)
+        for p, v in values.items():
+            set_path(data, p, v, name)
+            old = get_path(base, p)
+            if isinstance(old, int) and not isinstance(old, bool) and is_number(v) and not isinstance(v, bool):
+                set_path(data, p, int(round(v)), name)
+                values[p] = int(round(v))
+        try:
+            variant = parse_spec(data, name)
+        except SynthError as exc:
+            msg = str(exc)
+            named = [p for p in values if p in msg] or list(values)
+            where = ", ".join(f"{p}={values[p]!r}" for p in named)
+            raise SynthError(f"{msg} (in sweep variant {k}: {where})") from None
+        label = f"{k:03d}_" + ",".join(f"{p.split('.')[-1]}={slug(v)}" for p, v in values.items())
+        out.append((label[:120], values, variant))
+    return out

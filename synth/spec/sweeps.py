@@ -37,7 +37,7 @@ axes are written, so the same sweep gives the same variants on every machine.
 :func:`expand` returns the variants as fully validated specs, each named
 ``<variant index>_<field=value,...>``; a bad axis is refused with one line naming the axis and
 the variant. ``synth generate`` renders each into a sub-folder of ``--out`` and writes
-``sweep.json`` (see :mod:`synth.sweep`). Variants keep the base seed, so they differ only in
+``sweep.json`` (see :mod:`render_farm.sweep`). Variants keep the base seed, so they differ only in
 the swept fields (sweep ``dataset.seed`` to vary the scenes too).
 """
 
@@ -56,7 +56,7 @@ MAX_VARIANTS = 1000
 FORM_KEYS = {"mode", "variants", "seed", "axes", "zip"}
 
 
-def _set(data: dict, path: str, value, name: str) -> None:
+def set_path(data: dict, path: str, value, name: str) -> None:
     keys = path.split(".")
     node = data
     for i, k in enumerate(keys[:-1]):
@@ -68,18 +68,18 @@ def _set(data: dict, path: str, value, name: str) -> None:
     node[keys[-1]] = value
 
 
-def _get(data: dict, path: str):
+def get_path(data: dict, path: str):
     node = data
     for k in path.split("."):
         node = node[k]
     return node
 
 
-def _slug(v) -> str:
+def slug(v) -> str:
     return re.sub(r"[^A-Za-z0-9.-]+", "-", str(v)).strip("-")[:24] or "x"
 
 
-def _num(v) -> bool:
+def is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
@@ -141,7 +141,7 @@ def _axis(path: str, ax) -> tuple[str, list]:
         if not isinstance(p, list) or not p:
             raise ValueError(f"{where}: choices needs at least one value (a list)")
         return kind, p
-    if not (isinstance(p, list) and len(p) == 2 and all(_num(x) for x in p)):
+    if not (isinstance(p, list) and len(p) == 2 and all(is_number(x) for x in p)):
         raise ValueError(f"{where}: a range is two finite numbers [lo, hi], got {p!r}")
     if p[0] > p[1]:
         raise ValueError(f"{where}: range [{p[0]}, {p[1]}] has lo > hi")
@@ -219,32 +219,3 @@ def combinations(sweep: dict) -> list[dict]:
                 vals[p] = _draw(*kinds[p], u)
         rows.append({p: vals[p] for p in axes})
     return rows
-
-
-def expand(spec, name: str) -> list[tuple[str, dict, object]]:
-    """(variant name, swept values, spec) for every variant; [] without a sweep. Every variant is
-    parsed and cross-checked here; a bad one raises naming the axis (or axes) and the variant."""
-    from synth.spec.load import parse_spec
-    if not spec.sweep:
-        return []
-    base = spec.model_dump(mode="json")
-    base["sweep"] = None
-    out = []
-    for k, values in enumerate(combinations(spec.sweep)):
-        data = copy.deepcopy(base)
-        for p, v in values.items():
-            _set(data, p, v, name)
-            old = _get(base, p)
-            if isinstance(old, int) and not isinstance(old, bool) and _num(v) and not isinstance(v, bool):
-                _set(data, p, int(round(v)), name)
-                values[p] = int(round(v))
-        try:
-            variant = parse_spec(data, name)
-        except SynthError as exc:
-            msg = str(exc)
-            named = [p for p in values if p in msg] or list(values)
-            where = ", ".join(f"{p}={values[p]!r}" for p in named)
-            raise SynthError(f"{msg} (in sweep variant {k}: {where})") from None
-        label = f"{k:03d}_" + ",".join(f"{p.split('.')[-1]}={_slug(v)}" for p, v in values.items())
-        out.append((label[:120], values, variant))
-    return out

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord, is_test_scene, list_line
+from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord, frame_file, is_test_scene, list_line
 from synth.errors import SynthError
 
 
@@ -98,7 +98,7 @@ def backproject_pixels(u: np.ndarray, v: np.ndarray, z_m: np.ndarray, K, distort
 
 
 def camera_model(K: np.ndarray, distortion: list[float], width: int, height: int):
-    from synth.sensors.camera import CameraModel
+    from synth.camera import CameraModel
     dist = tuple(float(d) for d in distortion)
     if dist and len(dist) not in (4, 5, 8):
         raise SynthError(f"distortion: needs 0, 4, 5 or 8 OpenCV coefficients, got {len(dist)}")
@@ -127,7 +127,7 @@ class ModelRenderer:
     def render(self, cam, poses: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """(class-id image uint16, model depth in metres float32, 0 = no model) for ``poses``."""
         from synth.scene import Environment, FrameScene, ObjectInstance
-        from synth.sensors.camera import Distorter
+        from synth.camera import Distorter
         if self._renderer is None:
             self._renderer = self._create(self._backend, settings=None, znear=0.02, zfar=20.0)
         d = self._distorters.get(cam)
@@ -308,7 +308,7 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
             first_cam = first_cam or (sf.K, sf.distortion)
             if writer.is_complete(sf.scene, n):         # a rerun resumes: complete frames are kept
                 done = DTTDReader(out).meta(sf.scene, n) if (out / "classes.txt").is_file() else \
-                    json.loads((writer.frame_dir(sf.scene) / f"{n:05d}_meta.json").read_text())
+                    json.loads((writer.frame_dir(sf.scene) / frame_file("meta", n)).read_text())
                 q = FrameQuality(sf.scene, n, {int(k): v for k, v in done.get("quality", {}).items()})
                 scene_objects.setdefault(sf.scene, set()).update(int(i) for i in done["objects"])
                 quality.append(q)
@@ -368,7 +368,7 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
         if mesh is None:              # points only: the layout still gets points.xyz
             d = out / "objects" / m.name
             d.mkdir(parents=True, exist_ok=True)
-            from synth.dataset.io import atomic_write_text
+            from synth.fileio import atomic_write_text
             if not (d / "points.xyz").exists():
                 atomic_write_text(d / "points.xyz", "".join(f"{x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in m.points()))
             continue

@@ -1,4 +1,5 @@
-"""Atomic file writes: a temporary file beside the target, then a rename.
+"""File I/O of the ground floor: atomic writes (a temporary file beside the target, then a rename)
+and where computed data is cached.
 
 A reader never sees half a file; an interrupted write leaves only a hidden temporary
 ``.<name>.tmp.<host>.<pid>.<token>`` beside the target. The name says who wrote it, so a later
@@ -29,7 +30,7 @@ _TMP_RE = re.compile(r"^\.(?P<target>.+)\.tmp(?:\.(?P<host>[A-Za-z0-9_-]+)\.(?P<
 REMOTE_STALE_S = 15 * 60
 
 
-def _tmp(path: Path) -> Path:
+def temporary_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp.{HOST}.{os.getpid()}.{secrets.token_hex(4)}")
 
 
@@ -90,7 +91,7 @@ def _injected_disk_full(path: Path) -> bool:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = _tmp(path)
+    tmp = temporary_path(path)
     try:
         with open(tmp, "wb") as f:
             if _injected_disk_full(path):
@@ -118,7 +119,7 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def atomic_copy(src: Path, dst: Path) -> None:
-    tmp = _tmp(dst)
+    tmp = temporary_path(dst)
     try:
         shutil.copyfile(src, tmp)
         os.replace(tmp, dst)
@@ -142,3 +143,12 @@ def ensure_dir(path: Path) -> None:
         raise SynthError(f"{path}: exists and is not a folder") from None
     except OSError as exc:
         raise _io_error(path, exc) from None
+
+
+def cache_dir() -> Path:
+    """Where computed data is cached (model info, sensor tables; never inside a user's
+    library): ``$SYNTH_CACHE_DIR``, else ``$XDG_CACHE_HOME/synth``, else ``~/.cache/synth``."""
+    if os.environ.get("SYNTH_CACHE_DIR"):
+        return Path(os.environ["SYNTH_CACHE_DIR"])
+    base = Path(os.environ["XDG_CACHE_HOME"]) if os.environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
+    return base / "synth"

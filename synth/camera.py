@@ -159,7 +159,7 @@ class CameraModel:
         """The pinhole camera a renderer must render so that :class:`Distorter` covers every pixel."""
         if self.is_pinhole:
             return self
-        return _render_setup(self)[0]
+        return render_setup(self)[0]
 
     def to_json(self) -> dict:
         return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
@@ -174,7 +174,7 @@ def _source_coords(cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
 _SETUP_CACHE: dict[CameraModel, tuple[CameraModel, np.ndarray, np.ndarray]] = {}
 
 
-def _render_setup(cam: CameraModel, margin: int = 2):
+def render_setup(cam: CameraModel, margin: int = 2):
     hit = _SETUP_CACHE.get(cam)
     if hit is None:
         x, y = _source_coords(cam)
@@ -204,7 +204,7 @@ def undistorted_grid(cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
     if cam.is_pinhole:
         u, v = np.meshgrid(np.arange(cam.width, dtype=np.float32), np.arange(cam.height, dtype=np.float32))
         return (u - np.float32(cam.cx)) / np.float32(cam.fx), (v - np.float32(cam.cy)) / np.float32(cam.fy)
-    pin, mx, my = _render_setup(cam)
+    pin, mx, my = render_setup(cam)
     return (mx - np.float32(pin.cx)) / np.float32(pin.fx), (my - np.float32(pin.cy)) / np.float32(pin.fy)
 
 
@@ -216,7 +216,7 @@ class Distorter:
         if camera.is_pinhole:
             self.source = camera
             return
-        self.source, mx, my = _render_setup(camera)
+        self.source, mx, my = render_setup(camera)
         # Fixed-point maps: bilinear for colour, rounded to the nearest source pixel for the rest.
         self._lin = cv2.convertMaps(mx, my, cv2.CV_16SC2)
         self._near = cv2.convertMaps(mx, my, cv2.CV_16SC2, nninterpolation=True)

@@ -49,11 +49,11 @@ import numpy as np
 import yaml
 
 from synth.errors import SynthError
-from synth.sensors import fit_ir
+from synth.calibrate import fit_ir
 from synth.sensors.azure_kinect import point_normals
-from synth.sensors.base import create_sensor
+from synth.sensors import create_sensor
 from synth.sensors.calibration import load_calibration
-from synth.sensors.fit_edges import causes, edge_profile, geometry_fit, nearest_fill, scene_edges, unshadow
+from synth.calibrate.fit_edges import causes, edge_profile, geometry_fit, nearest_fill, scene_edges, unshadow
 from synth.sensors.tof import simulate_tof
 
 IR_COUNTS_PER_UNIT = 207.0

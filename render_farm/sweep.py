@@ -21,10 +21,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import cv2
+import numpy as np
+
+from render_farm.job import Part, RunSummary
+from render_farm.preflight import check_spec
+from render_farm.run import generate, generate_parts
+from render_farm.status import read_status, read_variants
+from synth.dataset.compare import dataset_stats
+from synth.fileio import atomic_write_bytes, ensure_dir
+from synth.dataset.layout import DTTDReader, holds_run, holds_sweep, read_sweep_index, write_sweep_index
 from synth.errors import SynthError
-from synth.pipeline import RunSummary, check_spec, generate
+from synth.preview import dataset_contact_sheet, dataset_tiles
 from synth.spec import Spec
-from synth.spec.sweeps import expand
+from synth.spec.load import expand
 
 
 @dataclass
@@ -59,7 +69,7 @@ def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
     """Render ``spec`` into ``out``; ``on_variant(label, values)`` is called before each sweep
     variant starts and ``on_run(run)`` after each dataset is written. ``progress``: True for the
     CLI bar or a callable receiving :class:`render_farm.job.Progress`; ``farm``: executor, address,
-    batch, recycle_frames, memory_limit_mb, max_attempts, backoff_s (see :func:`synth.pipeline.generate`).
+    batch, recycle_frames, memory_limit_mb, max_attempts, backoff_s (see :func:`render_farm.run.generate`).
     A sweep's ``sweep.json`` gets each variant's record (:func:`variant_record`) as it finishes;
     ``sheets``: a contact sheet per variant (``sheets/``) and ``overview.png`` (a row per variant)."""
     if frames is not None and frames < 1:
@@ -78,16 +88,11 @@ def run_spec(spec: Spec, name: str, out: str | Path, frames: int | None = None, 
         return result
     for _, _, v in variants:      # every variant is checked before anything is written
         check_spec(v, name)
-    from render_farm.job import Part
-    from synth.dataset.io import ensure_dir
-    from synth.dataset.layout import holds_run, holds_sweep, write_sweep_index
-    from synth.pipeline import generate_parts
     if holds_run(out) or (out.is_dir() and not holds_sweep(out) and any(out.iterdir())):
         raise SynthError(f"{out}: holds other output; a sweep needs an empty folder or its own earlier sweep")
     ensure_dir(out)
     entries = {label: {"variant": label, "values": values, "folder": label} for label, values, _ in variants}
     if holds_sweep(out):                          # a rerun keeps what the last run recorded until redone
-        from synth.dataset.layout import read_sweep_index
         for e in read_sweep_index(out).get("variants", []):
             if e.get("variant") in entries and e.get("values") == entries[e["variant"]]["values"]:
                 entries[e["variant"]] = e
@@ -140,7 +145,6 @@ def variant_record(label: str, values: dict, folder: Path, s: RunSummary, wall_s
     """A variant's entry in ``sweep.json``: values, folder, frame counts, timings (see
     :data:`TIMING_BASIS`), summary statistics (over up to ``stat_frames`` frames spread over the
     set, :func:`synth.dataset.compare.dataset_stats`) and its contact sheet (``sheets/<label>.png``)."""
-    from synth.dataset.layout import DTTDReader
     r = DTTDReader(folder)
     complete = sum(len(r.frames(sc)) for sc in r.scenes())
     rec = {"variant": label, "values": values, "folder": label,
@@ -152,7 +156,6 @@ def variant_record(label: str, values: dict, folder: Path, s: RunSummary, wall_s
                       "executor": s.executor, "workers": s.workers, "job_startup_s": round(s.startup_s, 3)},
            "summary": None, "sheet": None}
     if complete:
-        from synth.dataset.compare import dataset_stats
         st = dataset_stats(folder, stat_frames)
         rec["summary"] = {
             "frames": st["frames"],
@@ -163,7 +166,6 @@ def variant_record(label: str, values: dict, folder: Path, s: RunSummary, wall_s
             "colour": {k: st["colour"][k] for k in ("objects_mean", "objects_std", "background_mean",
                                                     "background_std")}}
         if sheets:
-            from synth.preview import dataset_contact_sheet
             dataset_contact_sheet(folder, folder.parent / SHEETS / f"{label}.png")
             rec["sheet"] = f"{SHEETS}/{label}.png"
     return rec
@@ -172,11 +174,6 @@ def variant_record(label: str, values: dict, folder: Path, s: RunSummary, wall_s
 def overview_sheet(out: Path, entries: list[dict], path: Path, per_row: int = 4, tile_w: int = 240) -> int:
     """One PNG with a row per variant: its values, then ``per_row`` frames (the same scene/frame
     positions in every variant) with labels and pose axes. Returns the number of rows drawn."""
-    import cv2
-    import numpy as np
-    from synth.dataset.io import atomic_write_bytes
-    from synth.dataset.layout import DTTDReader
-    from synth.preview import dataset_tiles
     rows = []
     for e in entries:
         folder = out / e["folder"]
@@ -212,8 +209,6 @@ def sweep_status(out: Path) -> dict:
     """``synth status SWEEP_DIR``: each variant's progress (state, frames done/planned, rate,
     failed tasks) from the sweep's one ledger (read-only); a sweep written before variants
     shared one job falls back to each variant's own ledger."""
-    from render_farm.status import read_status, read_variants
-    from synth.dataset.layout import read_sweep_index
     index = read_sweep_index(out)["variants"]
     job = read_variants(Path(out))
     if job is not None:

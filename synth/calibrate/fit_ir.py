@@ -165,7 +165,7 @@ def curve_points(sensor, calibration: str, depth: np.ndarray, ir: np.ndarray, co
                  counts: float, thr: float, sat: float | None, edge: np.ndarray, colour_gamma: float) -> dict:
     """Per-pixel (linear colour, IR reflectivity) of one scene's usable pixels, with the counts of
     what was dropped and a registration check (the shift that best lines the colour up with the IR)."""
-    from synth.sensors.fit_edges import _median_depth
+    from synth.calibrate.fit_edges import _median_depth
     g = sensor.geometry
     med = _median_depth(depth, every_frame=True)
     Z = np.where(np.isfinite(med), med, 0).astype(np.float32) / 1000.0

@@ -20,8 +20,8 @@ import numpy as np
 
 from synth.errors import SynthError
 from synth.scene import Environment, FrameScene, Light, Material, Surface
-from synth.sensors.base import CleanFrame, create_sensor
-from synth.sensors.camera import AZURE_KINECT_720P, CameraModel, Distorter
+from synth.sensors import CleanFrame, create_sensor
+from synth.camera import AZURE_KINECT_720P, CameraModel, Distorter
 
 DISTANCES = (0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 3.5, 4.5)
 REFLECTIVITIES = (0.15, 0.5, 0.95)

@@ -23,7 +23,7 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    from synth.sensors.report import run_report
+    from synth.calibrate.report import run_report
     try:
         params = json.loads(args.params) if args.params else {}
     except json.JSONDecodeError as exc:
