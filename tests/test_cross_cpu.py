@@ -4,8 +4,8 @@
   for Haswell (AVX2 + FMA; glibc told the CPU has no AVX-512), each with its own empty kernel
   cache, gives the checked-in digest's bytes - the ones this machine's own CPU target gives in
   tests/test_digest.py - for raster and pyrender.
-- Cycles' SSE4.2 kernels (an older CPU's) give the same ids, depth, masks and metadata as its
-  AVX2 kernels and a colour within the stated tolerance.
+- Cycles' SSE4.2 kernels (an older CPU's) give the same ids, masks and metadata as its AVX2
+  kernels, and colour and depth within the stated tolerances.
 - The numeric pins are in force in a synth process; the ledger reports a frame written twice with
   different bytes, naming the file, except where the guarantee allows it.
 """
@@ -60,7 +60,7 @@ def test_kernels_compiled_for_other_cpus_give_the_same_bytes(tmp_path, target):
 
 
 @pytest.mark.blender
-def test_cycles_older_cpu_kernels_keep_truth_exact_and_colour_within_tolerance(tmp_path):
+def test_cycles_older_cpu_kernels_keep_ids_exact_and_images_within_tolerance(tmp_path):
     generate_with("blender", tmp_path / "out", {"SYNTH_CYCLES_CPU_KERNEL": "sse42"})
     check_against_digest("blender", tmp_path / "out")
 
@@ -120,7 +120,7 @@ def test_ledger_reports_a_frame_written_twice_with_other_bytes(tmp_path):
     led.close()
 
 
-def test_ledger_allows_blender_colour_within_tolerance_only(tmp_path):
+def test_ledger_allows_blender_images_within_tolerance_only(tmp_path):
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (90, 160, 3), dtype=np.uint8)
     near = np.clip(img.astype(int) + rng.integers(-1, 2, img.shape), 0, 255).astype(np.uint8)
@@ -135,9 +135,11 @@ def test_ledger_allows_blender_colour_within_tolerance_only(tmp_path):
     assert len(got) == 1 and "00003_color.jpg" in got[0]
     worst = int(re.search(r"differ by up to (\d+) levels", got[0]).group(1))
     assert 11 <= worst <= 13                      # 12 levels brighter, against the near copy's +-1
-    depth = dict(third, **{"00003_depth.png": "0" * 64})                    # Blender depth stays exact
-    got = led.frames_written(1, 4, "w4", "h4", [_frame(depth, fingerprint(far))], backend="blender")
-    assert [g.split(":")[0].split("/")[-1] for g in got] == ["00003_depth.png"]
+    depth = dict(third, **{"00003_depth.png": "0" * 64})     # Blender depth: within tolerance, not exact
+    assert led.frames_written(1, 4, "w4", "h4", [_frame(depth, fingerprint(far))], backend="blender") == []
+    meta = dict(depth, **{"00003_meta.json": "1" * 64})                       # its metadata stays exact
+    got = led.frames_written(1, 5, "w5", "h5", [_frame(meta, fingerprint(far))], backend="blender")
+    assert [g.split(":")[0].split("/")[-1] for g in got] == ["00003_meta.json"]
     assert len(base64.b64decode(fingerprint(img))) == 16 * 9 * 3
     assert COLOUR_TOLERANCE.cell_abs < 12
     led.close()

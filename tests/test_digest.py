@@ -2,9 +2,9 @@
 the per-file sha256 digests checked in beside the spec, file for file.
 
 What is compared is what the dataset guarantees (synth/dataset/reproducible.py): every file to the
-byte, except the colour images of the Blender backend - Cycles picks its CPU kernels by instruction
-set - which are compared with the reference images checked in beside the digest
-(``blender_colour/``) within the colour tolerance; their ids, depth, masks and metadata stay exact.
+byte, except the colour and depth images of the Blender backend - Cycles picks its CPU kernels by
+instruction set - which are compared with the reference images checked in beside the digest
+(``blender_colour/``) within the colour and depth tolerances; its ids, masks and metadata stay exact.
 
 A change that alters output bytes on purpose (a bug fix, a new file) regenerates them in the same
 commit and says why in the commit message:
@@ -79,7 +79,7 @@ def check_against_digest(backend: str, out: Path) -> None:
     """``out`` (a generated digest dataset) holds what the checked-in digest guarantees."""
     import cv2
 
-    from synth.dataset.reproducible import colour_difference, tolerant
+    from synth.dataset.reproducible import colour_difference, depth_difference, is_colour, tolerant
     got, want = digest(out), read_digest(backend)
     missing = sorted(want.keys() - got.keys())
     extra = sorted(got.keys() - want.keys())
@@ -90,9 +90,10 @@ def check_against_digest(backend: str, out: Path) -> None:
         f"regenerate with `python tests/test_digest.py --update {backend}` and say why in the commit")
     colour = sorted(k for k in got if tolerant(k, backend))
     for k in colour:
-        ref = cv2.imread(str(colour_reference(backend) / k))
+        flag = cv2.IMREAD_COLOR if is_colour(k) else cv2.IMREAD_UNCHANGED
+        ref = cv2.imread(str(colour_reference(backend) / k), flag)
         assert ref is not None, f"{backend}: no reference image for {k} (regenerate with --update {backend})"
-        why = colour_difference(cv2.imread(str(out / k)), ref)
+        why = (colour_difference if is_colour(k) else depth_difference)(cv2.imread(str(out / k), flag), ref)
         assert why is None, f"{backend}: {k}: {why}"
     assert len(got) > 30
 

@@ -16,7 +16,7 @@ def _cpu_threads() -> int:
 
 
 # Test hook: ``sse42`` makes Cycles run its SSE4.2 CPU kernels on an AVX2 machine, as an older
-# CPU would (tests/test_cross_cpu.py measures what that changes: colour within tolerance).
+# CPU would (tests/test_cross_cpu.py measures what that changes: colour and depth within tolerance).
 CPU_KERNEL_ENV = "SYNTH_CYCLES_CPU_KERNEL"
 
 
