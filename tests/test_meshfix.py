@@ -454,7 +454,7 @@ def test_weld_closes_uv_seams():
 
 def test_choose_units():
     from synth.errors import SynthError
-    from synth.meshfix.pipeline import choose_units
+    from synth.meshfix.repair import choose_units
 
     assert choose_units(0.3, "obj", "auto", "a.obj")[0] == 1.0
     assert choose_units(8.0, "obj", "auto", "a.obj")[0] == 0.01  # 8 cm in cm (8 mm is not plausible)
@@ -525,7 +525,7 @@ def test_multi_material_obj_rerun_and_refuse_foreign_dir(tmp_path):
 
 
 def test_parent_process_never_imports_pymeshlab():
-    code = ("import sys, synth.meshfix.cli, synth.meshfix.pipeline, synth.meshfix.worker, "
+    code = ("import sys, synth.meshfix.cli, synth.meshfix.repair, synth.meshfix.worker, "
             "synth.meshfix.child; assert 'pymeshlab' not in sys.modules, 'pymeshlab imported'")
     proc = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
@@ -652,7 +652,7 @@ def test_below_acceptance_exit_status_and_one_line(tmp_path):
 
 
 def test_summary_never_claims_watertight_with_self_intersections():
-    from synth.meshfix.pipeline import _acceptance, _Measures
+    from synth.meshfix.repair import _acceptance, _Measures
     from synth.meshfix.report import Deviation, MeshMetrics, TextureError
 
     m = MeshMetrics(faces=1000, vertices=502, components=1, boundary_edges=0, holes=0, non_manifold_edges=0,

@@ -3,7 +3,7 @@
 Nothing here imports PyMeshLab: it only runs in a child process.
 
 Exit status of ``synth repair``: 0 when every acceptance criterion is met; 3
-(:data:`synth.meshfix.pipeline.EXIT_BELOW_ACCEPTANCE`) when the outputs and the report
+(:data:`synth.meshfix.repair.EXIT_BELOW_ACCEPTANCE`) when the outputs and the report
 were written but a criterion failed (one line names them with their figures; 0 with
 ``--allow-below-acceptance``); 2 for a user error (one line, nothing written).
 """
@@ -70,7 +70,7 @@ def _progress_printer():
 
 
 def run_repair(args: argparse.Namespace) -> int:
-    from synth.meshfix.pipeline import EXIT_BELOW_ACCEPTANCE, RepairOptions, repair
+    from synth.meshfix.repair import EXIT_BELOW_ACCEPTANCE, RepairOptions, repair
 
     show = args.progress or sys.stderr.isatty()
     opts = RepairOptions(target_faces=args.target_faces, texture_size=args.texture_size,

@@ -96,6 +96,8 @@ class RepairReport:
     support_cap: dict[str, Any] = field(default_factory=dict)
     #: the open-surface test (vector-area ratio, longest boundary) and its verdict
     open_surface: dict[str, Any] = field(default_factory=dict)
+    #: the reconstruction of a fragmented scan: candidates tried and their measured deviation
+    reconstruction: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return _jsonable(asdict(self))

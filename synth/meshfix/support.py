@@ -114,15 +114,31 @@ def remove_support(mesh: ScanMesh, rng: np.random.Generator) -> tuple[ScanMesh, 
                               float(area[remove].sum()), outside)
 
 
-def remove_fragments(mesh: ScanMesh, min_fraction: float = 0.1) -> tuple[ScanMesh, dict[str, float]]:
-    """Drop components with less than ``min_fraction`` of the largest component's area."""
+def remove_fragments(mesh: ScanMesh, min_fraction: float = 0.1, gap: float = 0.01
+                     ) -> tuple[ScanMesh, dict[str, float]]:
+    """Drop floating fragments: groups of components with less than ``min_fraction``
+    of the largest group's area.  Components closer than ``gap`` x the diagonal to each
+    other form one group: a fragmented scan's charts (small gaps along their seams)
+    stay together, pieces floating away from the object go."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components as graph_components
+    from scipy.spatial import cKDTree
+
     n, labels = connected_components(mesh.faces, mesh.n_vertices)
     if n <= 1:
         return mesh, {"components": n, "removed_components": 0, "faces_removed": 0, "area_removed": 0.0}
+    vert_label = np.full(mesh.n_vertices, -1)
+    vert_label[mesh.faces.reshape(-1)] = np.repeat(labels, 3)
+    used = np.flatnonzero(vert_label >= 0)
+    pairs = cKDTree(mesh.vertices[used]).query_pairs(gap * mesh.diagonal(), output_type="ndarray")
+    a, b = vert_label[used[pairs[:, 0]]], vert_label[used[pairs[:, 1]]]
+    link = a != b
+    graph = coo_matrix((np.ones(int(link.sum())), (a[link], b[link])), shape=(n, n))
+    _, group = graph_components(graph, directed=False)
     area = face_areas(mesh.vertices, mesh.faces)
-    comp_area = np.bincount(labels, weights=area, minlength=n)
-    keep_comp = comp_area >= min_fraction * comp_area.max()
-    keep = keep_comp[labels]
+    group_area = np.bincount(group[labels], weights=area, minlength=int(group.max()) + 1)
+    keep_group = group_area >= min_fraction * group_area.max()
+    keep = keep_group[group[labels]]
     return mesh.subset_faces(keep), {
-        "components": n, "removed_components": int((~keep_comp).sum()),
+        "components": n, "groups": int(len(group_area)), "removed_components": int((~keep_group[group]).sum()),
         "faces_removed": int((~keep).sum()), "area_removed": float(area[~keep].sum())}

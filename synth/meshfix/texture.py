@@ -17,6 +17,12 @@ def parametrize(vertices: np.ndarray, faces: np.ndarray, texture_size: int
     atlas.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
     chart = xatlas.ChartOptions()
     chart.max_iterations = 1
+    # a bound on the chart area: on a smooth closed reconstruction the unbounded charting
+    # and packing took 27 s for 25k faces (400 charts), bounded 2.5 s (117 charts, 70 %
+    # of the atlas used instead of 83 %); measured on 2 loaded cores
+    tri = vertices[faces]
+    total = 0.5 * float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
+    chart.max_chart_area = total / 40
     pack = xatlas.PackOptions()
     pack.resolution = int(texture_size)
     pack.padding = 2
@@ -35,7 +41,7 @@ def texture_error(reference: ScanMesh, result: ScanMesh, points: np.ndarray, fac
     if reference.texture is None and reference.vertex_colors is None:
         return TextureError(None, None, 0, "input has no colour; a constant grey texture was written")
     got = sample_texture(result.texture, np.einsum("ij,ijk->ik", bary, result.wedge_uv[faces_idx]))
-    d, rf, rb = closest_points(points, reference.vertices, reference.faces, oversample=1)
+    d, rf, rb = closest_points(points, reference.vertices, reference.faces, k=12, oversample=1)
     ok = d <= max_dist
     if ok.sum() == 0:
         return TextureError(None, None, 0, "no result point lies on the input surface")

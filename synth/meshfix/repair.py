@@ -33,8 +33,9 @@ from synth.meshfix.cap import footprint_distance, open_surface, planar_caps
 from synth.meshfix.child import ChildError, ChildRunner
 from synth.meshfix.io import DEFAULT_MAX_FACES, load_scan, write_obj
 from synth.meshfix.mesh import ScanMesh, closest_points, sample_surface, signed_volume, vertex_normals, weld
-from synth.meshfix.modelinfo import model_info, suggest_symmetry  # noqa: F401 - re-exported
+from synth.meshfix.repaired_model_info import model_info, suggest_symmetry  # noqa: F401 - re-exported
 from synth.meshfix.normalise import axes_matrix, check_degenerate, choose_units  # noqa: F401 - re-exported
+from synth.meshfix.reconstruct import fragmentation, rebuild
 from synth.meshfix.report import Deviation, MeshMetrics, RepairReport, TextureError
 from synth.meshfix.support import SupportResult, remove_fragments, remove_support
 from synth.meshfix.texture import parametrize, texture_error  # noqa: F401 - re-exported
@@ -49,6 +50,9 @@ NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 EXIT_BELOW_ACCEPTANCE = 3
 #: Acceptance limits (relative to the object's bounding-box diagonal, dB).
 MEAN_DEVIATION_MAX, P95_DEVIATION_MAX, PSNR_MIN = 0.002, 0.01, 28.0
+#: the output never has more than this many times the object's faces (a finer mesh of
+#: the same shape adds no detail); a larger --target-faces is lowered, with a warning
+GROWTH_MAX = 10
 
 
 @dataclass
@@ -155,10 +159,12 @@ def _repair_into(input_path: Path, out: Path, work: Path, name: str, opts: Repai
         obj, support = r.isolate_object(mesh)
         r.check_open_surface(obj, support)
         input_metrics = r.measure_input(mesh)
-        state = r.clean_and_decimate(obj, texture_png)
-        state = r.cap_support_hole(state, support)
-        state = r.close_holes(state)
-        state = r.finish_topology(state)
+        state = r.rebuild(obj, support)
+        if state is None:  # not fragmented: stitch what is there
+            state = r.clean_and_decimate(obj, texture_png)
+            state = r.cap_support_hole(state, support)
+            state = r.close_holes(state)
+            state = r.finish_topology(state)
         verts, faces, uv, uv_faces = r.retexture(state, obj, texture_png)
         t_centre, result = r.recentre(verts, faces, uv, uv_faces)
         output_metrics = r.write(result)
@@ -200,6 +206,8 @@ class _Repair:
         self.open_info: dict[str, Any] = {}
         self.new_area = 0.0
         self.method = "clean + decimate + close holes"
+        self.target = opts.target_faces  # lowered for a much smaller input (see isolate_object)
+        self.rebuild_info: dict[str, Any] = {}
 
     # -- input
     def load(self) -> tuple[ScanMesh, str]:
@@ -254,6 +262,11 @@ class _Repair:
         obj, self.frag_info = self.timer.run("remove_fragments", remove_fragments, obj)
         if obj.n_faces == 0:
             raise SynthError(f"{self.fname}: faces: nothing left after removing the support surface")
+        if self.target > GROWTH_MAX * obj.n_faces:
+            self.target = max(100, GROWTH_MAX // 2 * obj.n_faces)
+            self.warnings.append(
+                f"--target-faces {self.opts.target_faces:,} is more than {GROWTH_MAX}x the object's "
+                f"{obj.n_faces:,} faces; aiming at {self.target:,} instead (more faces would add no detail)")
         return obj, support if support is not None and support.found else None
 
     def check_open_surface(self, obj: ScanMesh, support: SupportResult | None) -> None:
@@ -283,10 +296,31 @@ class _Repair:
         return metrics
 
     # -- topology
+    def rebuild(self, obj: ScanMesh, support: SupportResult | None) -> MeshState | None:
+        """A fragmented scan (hundreds of charts with gaps and overlaps) is rebuilt from its
+        oriented points (:mod:`synth.meshfix.reconstruct`); None: stitch it instead."""
+        fragmented, info = fragmentation(obj)
+        self.timer.add("check_fragmentation", 0.0, {**info, "fragmented": fragmented})
+        if not fragmented or self.shell or self.opts.close_method == "wrap":
+            return None
+        self.timer.stage(f"fragmented scan ({info['components']:,} components): rebuild from oriented points")
+        built = rebuild(self.runner, self.timer, obj, support, self.target, self.rng, MEAN_DEVIATION_MAX)
+        if built is None:
+            self.notes.append("fragmented scan: no reconstruction could be built; stitched instead")
+            return None
+        self.method, self.rebuild_info = built.method, built.info
+        if built.footprint is not None:
+            self.footprints = [built.footprint.as_tuple()]
+            self.cap_info = {"loops_capped": 0, "footprint_area": float(built.footprint.polygon.area),
+                             "cap_points": int(len(built.footprint.points)),
+                             "how": "oriented points on the support plane inside the footprint, "
+                                    "part of the reconstruction"}
+        return built.state
+
     def clean_and_decimate(self, obj: ScanMesh, texture_png: str | None) -> MeshState:
         """Clean, then decimate (keeping UVs where there is a texture) before any hole is
         filled (filled holes have no UVs); UVs are dropped after."""
-        self.timer.stage(f"clean and decimate ({obj.n_faces:,} faces -> {self.opts.target_faces:,})")
+        self.timer.stage(f"clean and decimate ({obj.n_faces:,} faces -> {self.target:,})")
         state = MeshState(obj.vertices, obj.faces, None if obj.wedge_uv is None else obj.wedge_uv.reshape(-1, 2))
         steps: list[tuple[str, dict[str, Any]]] = [
             ("clean_duplicates", {}), ("remove_needles", {}), ("remove_flaps", {}),
@@ -294,7 +328,7 @@ class _Repair:
             ("remove_self_intersections", {}), ("keep_large_components", {"min_fraction": 0.1}),
             ("orient", {}),
         ]
-        target = self.opts.target_faces
+        target = self.target
         fallbacks: dict[str, tuple[str, dict[str, Any]]] = {}
         accept = max(2, target // 1000)  # a few self-intersections are left to the repair loop
         if obj.n_faces > target:
@@ -343,12 +377,9 @@ class _Repair:
 
     def finish_topology(self, state: MeshState) -> MeshState:
         state, self.method, extra = finish_topology(
-            self.runner, self.timer, state, self.opts.target_faces, self.method,
+            self.runner, self.timer, state, self.target, self.method,
             force_wrap=self.opts.close_method == "wrap" or self.shell, shell=self.shell)
         self.new_area += extra
-        m = mesh_metrics(self.runner, state)
-        if not is_clean(m):
-            self.method += f" (not clean: {problems(m)})"
         return state
 
     # -- texture, frame, outputs
@@ -453,11 +484,14 @@ class _Repair:
 
     def report(self, input_metrics: MeshMetrics, output: MeshMetrics, m: _Measures,
                input_to_output: np.ndarray, obj: ScanMesh) -> RepairReport:
-        acceptance, failed = _acceptance(output, m, self.opts.target_faces)
+        acceptance, failed = _acceptance(output, m, self.target)
+        # the method names what was written: its problems are those of the output measured
+        method = self.method if is_clean(output) else f"{self.method} (not clean: {problems(output)})"
         lo, hi = obj.bbox()
         rep = RepairReport(
             input_file=str(self.input_path), output_name=self.name,
-            settings={"target_faces": self.opts.target_faces, "texture_size": self.opts.texture_size,
+            settings={"target_faces": self.opts.target_faces, "target_faces_used": self.target,
+                      "texture_size": self.opts.texture_size,
                       "points": self.opts.points, "keep_support": self.opts.keep_support,
                       "units": self.opts.units, "seed": self.opts.seed, "open_scan": self.opts.open_scan,
                       "require_texture": self.opts.require_texture},
@@ -472,11 +506,11 @@ class _Repair:
                 "relative values divide by the object's bounding-box diagonal"),
             reference_bbox={"min": lo.tolist(), "max": hi.tolist()},
             texture=m.texture, new_surface_area=float(self.new_area), unsupported_surface_area=m.unsupported,
-            support_removed=self.support_info, fragments_removed=self.frag_info, repair_method=self.method,
+            support_removed=self.support_info, fragments_removed=self.frag_info, repair_method=method,
             acceptance=acceptance, steps=self.timer.steps,
             total_seconds=round(time.perf_counter() - self.t_start, 3), notes=self.notes,
             acceptance_failed=failed, warnings=self.warnings, deviation_output_to_object=m.dev_o_obj,
-            support_cap=self.cap_info, open_surface=self.open_info)
+            support_cap=self.cap_info, open_surface=self.open_info, reconstruction=self.rebuild_info)
         (self.out / "report.json").write_text(json.dumps(rep.to_json(), indent=2) + "\n")
         return rep
 
