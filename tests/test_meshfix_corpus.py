@@ -130,7 +130,7 @@ def test_mustard_report_fields_agree_and_faces_do_not_explode(tmp_path):
     self-intersecting faces while the field said 0."""
     src = _mustard(tmp_path)
     out = tmp_path / "out"
-    proc = synth_cli("repair", src, "--out", out, "--units", "m", "--texture-size", "512", "--points", "1000")
+    proc = synth_cli("repair", src, "--out", out, "--units", "m", "--points", "1000")
     rep = json.loads((out / "report.json").read_text())
     method_agrees(rep, proc.returncode)
     assert rep["input"]["faces"] == 768
