@@ -106,7 +106,7 @@ def sample_mesh_cases() -> list[tuple[str, Path, list[str]]]:
     d = Path(out.stdout.strip()) / "tests" / "sample_meshes"
     return [("bunny10k_textured", d / "bunny10k_textured.obj", ["--units", "cm"]),
             ("bunny", d / "bunny.obj", ["--units", "cm"]), ("cow", d / "cow.obj", ["--units", "cm"]),
-            ("airplane", d / "airplane.obj", ["--units", "cm"]), ("bone", d / "bone.ply", ["--units", "mm"]),
+            ("airplane", d / "airplane.obj", ["--units", "cm"]), ("bone", d / "bone.ply", ["--units", "m"]),
             ("face000", d / "rangemaps" / "face000.ply", ["--open-scan", "shell"])]
 
 
@@ -126,11 +126,18 @@ def bench_corpus(tmp_path: Path, args) -> int:
         cases.append((f"{shape} {size * 100:.1f} cm", scan.path, ["--units", "m"] if fmt == "obj" else []))
     if not args.no_samples:
         cases += sample_mesh_cases()
+    if args.only:
+        cases = [c for c in cases if any(c[0].startswith(o) for o in args.only)]
     print(f"\n{machine_line()}\n")
     failed = 0
     for name, src, extra in cases:
-        runs = [run_once(src, tmp_path / f"out-{name.replace(' ', '_')}-{i}", args, [*extra, *args.extra])
-                for i in range(args.runs)]
+        try:
+            runs = [run_once(src, tmp_path / f"out-{name.replace(' ', '_')}-{i}", args, [*extra, *args.extra])
+                    for i in range(args.runs)]
+        except RuntimeError as exc:  # refused (exit 2): one row saying so
+            failed += 1
+            print(f"{name}: refused: {exc}", flush=True)
+            continue
         wall = statistics.median(r[0] for r in runs)
         cpu = statistics.median(r[1] for r in runs)
         _, _, code, report = runs[-1]
@@ -153,6 +160,7 @@ def main() -> int:
                     help="generated scan (without --input); fragmented: the corpus shoe")
     ap.add_argument("--corpus", action="store_true", help="the whole corpus and PyMeshLab's sample meshes")
     ap.add_argument("--no-samples", action="store_true", help="with --corpus: skip PyMeshLab's sample meshes")
+    ap.add_argument("--only", nargs="+", help="with --corpus: only the cases whose names start so")
     ap.add_argument("extra", nargs="*", help="further `synth repair` options (after --)")
     args = ap.parse_args()
 

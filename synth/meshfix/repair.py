@@ -32,13 +32,13 @@ from synth.meshfix import worker
 from synth.meshfix.cap import footprint_distance, open_surface, planar_caps
 from synth.meshfix.child import ChildError, ChildRunner
 from synth.meshfix.io import DEFAULT_MAX_FACES, load_scan, write_obj
-from synth.meshfix.mesh import ScanMesh, closest_points, sample_surface, signed_volume, vertex_normals, weld
+from synth.meshfix.mesh import ScanMesh, sample_surface, signed_volume, weld
 from synth.meshfix.repaired_model_info import model_info, suggest_symmetry  # noqa: F401 - re-exported
 from synth.meshfix.normalise import axes_matrix, check_degenerate, choose_units  # noqa: F401 - re-exported
 from synth.meshfix.reconstruct import fragmentation, rebuild
 from synth.meshfix.report import Deviation, MeshMetrics, RepairReport, TextureError
 from synth.meshfix.support import SupportResult, remove_fragments, remove_support
-from synth.meshfix.texture import parametrize, texture_error  # noqa: F401 - re-exported
+from synth.meshfix.texture import bake_positions, parametrize, texture_error  # noqa: F401 - re-exported
 from synth.meshfix.topology import (
     Timer, add_records, finish_topology, is_clean, mesh_metrics, problems, recentred,
 )
@@ -396,15 +396,7 @@ class _Repair:
         self.timer.add("parametrize_xatlas", time.perf_counter() - t0, {"uv_vertices": int(len(uv))})
         faces = pos_faces
         t0 = time.perf_counter()
-        # Bake from vertices snapped onto the original surface: MeshLab's transfer picks
-        # wrong colours for a target lying just outside the source (an alpha wrap's offset).
-        d_snap, f_snap, b_snap = closest_points(verts, obj.vertices, obj.faces, rng=self.rng, oversample=1)
-        bake_verts = verts.copy()
-        snap = d_snap < 0.01 * obj.diagonal()
-        bake_verts[snap] = np.einsum("ij,ijk->ik", b_snap[snap], obj.vertices[obj.faces[f_snap[snap]]])
-        # ... and on a surface point exactly: a hair inside (measured: on or just outside a
-        # flat source region the transfer returns wrong texels, just inside it is right)
-        bake_verts -= vertex_normals(bake_verts, faces) * (2e-4 * obj.diagonal())
+        bake_verts, snap_info = bake_positions(verts, faces, obj, self.rng)
         uv_vertices = np.zeros((len(uv), 3))
         uv_vertices[uv_faces] = bake_verts[faces]
         self.tex_path = self.out / f"{self.name}.png"
@@ -415,7 +407,7 @@ class _Repair:
                                          str(self.tex_path), str(self.work))
         except ChildError as exc:
             raise SynthError(f"{self.fname}: texture: re-baking failed ({exc})") from None
-        self.timer.add("bake_texture", time.perf_counter() - t0, bake_info)
+        self.timer.add("bake_texture", time.perf_counter() - t0, {**bake_info, **snap_info})
         return verts, faces, uv, uv_faces
 
     def recentre(self, verts: np.ndarray, faces: np.ndarray, uv: np.ndarray, uv_faces: np.ndarray

@@ -17,16 +17,23 @@ Polycam export of a shoe on a table had (issue 30) and the reference notes descr
 * one texture atlas with one tile per chart; the colour is a smooth function of the 3D
   position (so a re-bake can be judged), the table a different pattern.
 
-Calibration (how the defaults were chosen; checked by :func:`scan_statistics` and
-reported in BENCHMARKS.md): the measured export had about 108k faces, 439 connected
-components (the largest 9 % of the faces), 579 boundary loops with 16k boundary edges
-(the largest loops about a thousand and a few hundred edges) and 41 % of its area in
-the table plane.  The defaults below - ``charts`` about 0.9 per hundred faces split
-between object and table by area, ``holes`` about one per 600 faces, radii
-log-uniform between 0.3 % and 4 % of the diagonal - give figures of the same order
-on every shape; none of those figures is used as a target inside the code: the
-generator takes counts and shares as inputs and :func:`scan_statistics` measures what
-came out.
+Calibration (how the defaults were chosen; :func:`scan_statistics` measures a scan,
+``scripts/bench_meshfix.py --corpus`` prints it for the whole corpus and BENCHMARKS.md
+records it).  The measured export had about 108k faces, 439 connected components (the
+largest 9 % of the faces), 579 boundary loops with 16k boundary edges (longest loops
+about 1,100 / 350 / 310 edges) and 41 % of its area in the table plane.  The defaults
+were tuned by generating, measuring and adjusting: ``faces`` 100k before the holes
+(1.35x that is meshed, the holes take the rest), ``charts_per_100_faces`` 0.27 (plus
+the fragments and the pieces holes cut off, that gives the component count),
+``holes_per_1000_faces`` 1.7 with radii log-uniform in 0.2-2.5 % of the diagonal plus
+eight contact holes of 1-3 % and three of 3-5 % (the loop count and the long loops),
+``plane_share`` 0.38 of the meshed area (the holes remove more of the object than of the
+table; measured afterwards 0.36-0.45 depending on the shape).  Measured on the shoe at
+seed 0: 112k faces, 438 components (largest 8.7k faces), 538 loops, 24.7k boundary
+edges (more than the real 16k: Voronoi chart borders on a triangle grid are staircases),
+longest loops 312 / 208 / 171 (shorter than the real export's: its longest loop is the
+table's ragged outer edge), plane share 0.41.  None of the issue's figures is a target
+inside the code: the generator takes counts and shares as inputs.
 
 All randomness goes through the ``numpy.random.Generator`` passed in.
 """
@@ -38,6 +45,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from synth.meshfix.synthetic import Scan, shoe_outline, write_glb_scan, write_obj_scan
 
@@ -186,8 +194,6 @@ def _charts(centroids: np.ndarray, area: np.ndarray, n: int, rng: np.random.Gene
 
 
 def _discs(centroids: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    from scipy.spatial import cKDTree
-
     tree = cKDTree(centroids)
     hit = np.zeros(len(centroids), bool)
     for c, r in zip(centres, radii):
@@ -211,7 +217,8 @@ def _split_charts(v: np.ndarray, f: np.ndarray, labels: np.ndarray, gap: float,
 def _atlas(v: np.ndarray, f: np.ndarray, labels: np.ndarray, size: int, colour: Callable[[np.ndarray], np.ndarray]
            ) -> tuple[np.ndarray, np.ndarray]:
     """One planar-projected tile per chart, shelf-packed; the texture painted from the
-    3D colour function at the tile's plane points.  Returns per-vertex UV and the image."""
+    3D colour function at the chart points under the texels.  Returns per-vertex UV and
+    the image."""
     n = int(labels.max()) + 1
     vert_chart = np.zeros(len(v), np.int64)
     vert_chart[f.reshape(-1)] = np.repeat(labels, 3)
@@ -251,9 +258,15 @@ def _atlas(v: np.ndarray, f: np.ndarray, labels: np.ndarray, size: int, colour: 
         cols = np.arange(int(x0 * size) - 1, int(np.ceil((x0 + w) * size)) + 2).clip(0, size - 1)
         rows = np.arange(int(y0 * size) - 1, int(np.ceil((y0 + h) * size)) + 2).clip(0, size - 1)
         U, V = np.meshgrid((cols + 0.5) / size, (rows + 0.5) / size)
-        plane = np.stack([(U - x0) / scale + lo[0], (V - y0) / scale + lo[1]], -1)
-        pts = centre + plane @ basis
-        img[size - 1 - rows[:, None], cols[None, :]] = colour(pts.reshape(-1, 3)).reshape(len(rows), len(cols), 3)
+        plane = np.stack([(U - x0) / scale + lo[0], (V - y0) / scale + lo[1]], -1).reshape(-1, 2)
+        # lifted onto the chart itself, not its plane (a chart bent over a box edge lies
+        # well off its plane): the nearest chart vertex in the plane plus the in-plane offset
+        if len(q):
+            _, near = cKDTree(q).query(plane)
+            pts = v[idx][near] + (plane - q[near]) @ basis
+        else:
+            pts = centre + plane @ basis
+        img[size - 1 - rows[:, None], cols[None, :]] = colour(pts).reshape(len(rows), len(cols), 3)
     return uv, img
 
 
@@ -289,7 +302,8 @@ def fragment_scan(v: np.ndarray, f: np.ndarray, n_obj: int, p: CorpusParams, rng
     radii = diag * np.exp(rng.uniform(*np.log(p.hole_radius), n_holes))
     foot = np.flatnonzero(np.abs(v[:, 2]) < 1e-9 * diag + 1e-12)
     foot = foot[np.isin(foot, f[:n_obj])]
-    contact = v[rng.choice(foot, p.contact_holes + p.large_contact_holes)] if len(foot) and p.contact_holes else np.zeros((0, 3))
+    n_contact = p.contact_holes + p.large_contact_holes
+    contact = v[rng.choice(foot, n_contact)] if len(foot) and n_contact else np.zeros((0, 3))
     n_large = min(p.large_contact_holes, len(contact))
     c_radii = diag * np.exp(np.concatenate([rng.uniform(np.log(0.03), np.log(0.05), n_large),
                                             rng.uniform(np.log(0.01), np.log(0.03), len(contact) - n_large)]))
@@ -375,7 +389,7 @@ def make_fragmented_scan(folder: Path, rng: np.random.Generator, shape: str = "s
     """A fragmented phone scan of ``shape`` (``size`` m largest extent) on a table;
     GLB (Y-up, metres) or OBJ (metres)."""
     p = params or CorpusParams()
-    v, f, n_obj = solid_on_table(shape, size, int(p.faces * 1.6), p.plane_share)
+    v, f, n_obj = solid_on_table(shape, size, int(p.faces * 1.35), p.plane_share)
     obj = v[f[:n_obj]].reshape(-1, 3)
     lo, hi = obj.min(0), obj.max(0)
     v, f, uv, img = fragment_scan(v, f, n_obj, p, rng)

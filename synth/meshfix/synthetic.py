@@ -11,6 +11,10 @@ vertices split along UV seams, and optionally every defect seen on real exports
 * mm units, absolute texture paths from the scanning machine in the MTL, extra
   texture maps with non-standard keys, or a Y-up GLB.
 
+The realistic corpus - fragmented scans with hundreds of charts, holes and fragments,
+calibrated against a real Polycam export - is :mod:`synth.meshfix.scan_corpus`, which
+builds on the writers here (a module of its own to keep both under 600 lines).
+
 All randomness goes through the ``numpy.random.Generator`` passed in.
 """
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from synth.meshfix.mesh import ScanMesh, closest_points, sample_texture, surface_colors
+from synth.meshfix.mesh import ScanMesh, closest_points, sample_texture, surface_colors, vertex_normals
 from synth.meshfix.report import TextureError
 
 
@@ -50,3 +50,39 @@ def texture_error(reference: ScanMesh, result: ScanMesh, points: np.ndarray, fac
     psnr = 99.0 if mse <= 1e-10 else 10 * np.log10(255.0**2 / mse)
     return TextureError(float(psnr), float(np.sqrt(mse)), int(ok.sum()),
                         "RGB 0..255 at result surface points on the input surface")
+
+
+def bake_positions(verts: np.ndarray, faces: np.ndarray, obj: ScanMesh, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, dict]:
+    """Where the texture transfer looks from: each vertex snapped onto the original
+    surface (MeshLab's transfer picks wrong colours for a target lying just outside the
+    source, e.g. an alpha wrap's offset), then a hair inside it (on or just outside a
+    flat source region it returns wrong texels, just inside it is right).  A vertex whose
+    snap would fold or collapse one of its faces (turned by more than 60 degrees) stays
+    where it is, as the wrap's projection does.  (Tried against the rebuilt 5.5 cm box's
+    22 dB - 4 % of its surface baked as uniform, too dark patches -: no change; the
+    cause there is still open.)"""
+    diag = obj.diagonal()
+    d_snap, f_snap, b_snap = closest_points(verts, obj.vertices, obj.faces, k=12, rng=rng, oversample=1)
+    snapped = np.einsum("ij,ijk->ik", b_snap, obj.vertices[obj.faces[f_snap]])
+    snap = d_snap < 0.01 * diag
+    n0 = _unit_normals(verts, faces)
+    kept_back = 0
+    for _ in range(3):
+        bake = np.where(snap[:, None], snapped, verts)
+        folded = np.einsum("ij,ij->i", n0, _unit_normals(bake, faces)) < 0.5
+        if not folded.any():
+            break
+        back = np.unique(faces[folded])
+        kept_back += int(snap[back].sum())
+        snap[back] = False
+    bake = np.where(snap[:, None], snapped, verts)
+    bake = bake - vertex_normals(bake, faces) * (2e-4 * diag)
+    return bake, {"snapped_vertices": int(snap.sum()), "snap_reverted": kept_back}
+
+
+def _unit_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    t = v[f]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)
