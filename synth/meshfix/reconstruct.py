@@ -28,8 +28,12 @@ from typing import Any
 
 import numpy as np
 
+from synth.meshfix import worker
 from synth.meshfix.child import ChildError
-from synth.meshfix.mesh import ScanMesh, connected_components, edge_stats, face_normals, sample_surface
+from synth.meshfix.mesh import (
+    ScanMesh, connected_components, edge_stats, face_areas, face_normals, sample_surface,
+)
+from synth.meshfix.topology import fix_loop, is_clean
 from synth.meshfix.worker import MeshState
 
 #: a scan with at least this many components after fragment removal is rebuilt from
@@ -64,7 +68,7 @@ def support_footprint(obj: ScanMesh, point: np.ndarray, normal: np.ndarray, spac
                       band: float = 0.015) -> Footprint | None:
     """The concave hull of the object's lowest band (``band`` of the diagonal above the
     plane) projected onto the plane, filled with cap points ``spacing`` apart."""
-    import shapely  # noqa: PLC0415 - optional geometry dependency, only on this path
+    import shapely  # noqa: PLC0415 - GEOS loads only on this path (as in cap.py)
 
     normal = np.asarray(normal, float) / np.linalg.norm(normal)
     basis = np.linalg.svd(np.eye(3) - np.outer(normal, normal))[0][:, :2]
@@ -97,8 +101,6 @@ def poisson_surface(points: np.ndarray, normals: np.ndarray, depth: int, target:
     largest component, duplicate/non-manifold clean-up and quadric decimation to
     ``target`` (the variant with the fewest self-intersections, PyMeshLab)."""
     import open3d as o3d  # noqa: PLC0415 - heavy optional dependency, child process only
-
-    from synth.meshfix import worker  # noqa: PLC0415 - the child's PyMeshLab helpers
 
     t0 = time.perf_counter()
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
@@ -135,8 +137,6 @@ class Rebuilt:
 
 def _candidate(runner, points: np.ndarray, normals: np.ndarray, depth: int, target: int,
                probe: np.ndarray, diag: float) -> tuple[MeshState, dict[str, Any]]:
-    from synth.meshfix import worker  # noqa: PLC0415 - avoid a cycle at import time
-
     out = runner.call(poisson_surface, points, normals, depth, target)
     state = out.pop("state")
     d = runner.call(worker.point_distances, probe, state)
@@ -151,9 +151,6 @@ def rebuild(runner, timer, obj: ScanMesh, support, target: int, rng: np.random.G
     the first whose measured mean deviation (input samples to the candidate) is within
     half of ``mean_limit`` of the diagonal, else the lowest of all; then the repair loop.
     None when no candidate could be built (the caller stitches instead)."""
-    from synth.meshfix.mesh import face_areas  # noqa: PLC0415
-    from synth.meshfix.topology import fix_loop, is_clean  # noqa: PLC0415 - topology imports this layer's peers
-
     t0 = time.perf_counter()
     diag = obj.diagonal()
     pts, nrm = oriented_points(obj, points, rng)
