@@ -26,7 +26,7 @@ from synth.dataset.coco import export_coco
 from synth.dataset.compare import compare
 from synth.dataset.importers import run_import
 from synth.eval.evaluate import evaluate, load_estimates, load_ground_truth
-from synth.meshfix.pipeline import repair
+from synth.meshfix.repair import repair
 from synth.preview import contact_sheet
 from synth.spec import load_spec, parse_spec
 
