@@ -8,11 +8,14 @@ would write outside the output folder is refused with one line naming the file.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
 import numpy as np
 
+from synth.assets.images import MAX_IMAGE_BYTES, check_image_header
+from synth.confinement import check_confined, inside, read_bytes
 from synth.errors import SynthError
 
 MAX_COORDINATE = 1e5          # model units (a millimetre model of a 100 m object still fits)
@@ -29,21 +32,48 @@ def check_name(name: str, where: str) -> str:
     return name
 
 
-def obj_textures(path: Path) -> list[tuple[Path, str, Path]]:
-    """(material file, map keyword, texture path) for every texture an OBJ's materials name."""
+def _reference(model: Path, declared_in: Path, ref: str, what: str) -> Path:
+    """The file a model's ``ref`` names (relative to the declaring file's folder), refused unless
+    it resolves - after symlinks - inside the model's folder (where the loader looks) and, when reads
+    are confined, inside the read roots; nothing outside is opened or described."""
+    where = f"{model}: {what}"
+    if "\x00" in ref or Path(ref).is_absolute() or ".." in Path(ref).parts:
+        raise SynthError(f"{where}: {ref!r} is not a path inside the model's folder (absolute paths and '..' "
+                         f"are refused; put the file beside the model)")
+    target = declared_in.parent / ref
+    if not inside(target, [Path(os.path.realpath(model.parent))]):
+        raise SynthError(f"{where}: {ref!r} resolves (through a symlink) outside the model's folder")
+    check_confined(target, where)
+    return target
+
+
+def model_references(path: Path) -> list[tuple[str, Path, str, Path]]:
+    """Every file an OBJ pulls in: (keyword, declaring file, name as written, path) for each
+    ``mtllib`` and each texture map of its materials; each one confined (see :func:`_reference`).
+    A missing material file is an error; a missing texture is listed (check_textures names it)."""
+    path = Path(path)
+    if path.suffix.lower() != ".obj":
+        return []
     out = []
-    text = path.read_text(errors="replace")
+    text = read_bytes(path, str(path)).decode("latin-1")       # a binary OBJ is the loader's to refuse
     mtls = [line.split(None, 1)[1].strip() for line in text.splitlines()
             if line.startswith("mtllib") and len(line.split(None, 1)) == 2]
     for m in mtls:
-        mtl = path.parent / m
+        mtl = _reference(path, path, m, f"material file {m} (mtllib)")
         if not mtl.is_file():
             raise SynthError(f"{path}: material file {m} (mtllib) is missing")
-        for line in mtl.read_text(errors="replace").splitlines():
+        out.append(("mtllib", path, m, mtl))
+        for line in read_bytes(mtl, f"{path}: material file {m}").decode("latin-1").splitlines():
             parts = line.split()
             if parts and parts[0].lower().startswith("map_") and len(parts) > 1:
-                out.append((mtl, parts[0], path.parent / parts[-1]))
+                out.append((parts[0], mtl, parts[-1],
+                            _reference(path, mtl, parts[-1], f"texture {parts[-1]} ({parts[0]} in {mtl.name})")))
     return out
+
+
+def obj_textures(path: Path) -> list[tuple[Path, str, Path]]:
+    """(material file, map keyword, texture path) for every texture an OBJ's materials name."""
+    return [(decl, key, p) for key, decl, _, p in model_references(path) if key != "mtllib"]
 
 
 def check_textures(path: Path) -> None:
@@ -53,11 +83,13 @@ def check_textures(path: Path) -> None:
         return
     import cv2
     for mtl, key, tex in obj_textures(path):
-        if not tex.is_file():
-            raise SynthError(f"{path}: texture {tex.name} ({key} in {mtl.name}) is missing")
-        if cv2.imread(str(tex), cv2.IMREAD_UNCHANGED) is None:
-            raise SynthError(f"{path}: texture {tex.name} ({key} in {mtl.name}) cannot be read (corrupt or not an "
-                             f"image)")
+        what = f"{path}: texture {tex.name} ({key} in {mtl.name})"
+        if not tex.exists():
+            raise SynthError(f"{what} is missing")
+        data = np.frombuffer(read_bytes(tex, what, MAX_IMAGE_BYTES), np.uint8)
+        check_image_header(data, tex)
+        if not len(data) or cv2.imdecode(data, cv2.IMREAD_UNCHANGED) is None:
+            raise SynthError(f"{what} cannot be read (corrupt or not an image)")
 
 
 def check_geometry(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -98,6 +130,7 @@ def check_model(path: Path) -> None:
     textures and geometry."""
     from synth.assets.mesh import read_model
     path = Path(path)
+    check_confined(path, str(path))
     if not path.is_file():
         raise SynthError(f"{path}: model file not found")
     check_textures(path)

@@ -7,14 +7,42 @@ from pathlib import Path
 
 import numpy as np
 
+from synth.confinement import check_file, read_bytes
 from synth.errors import SynthError
+
+MAX_IMAGE_BYTES = 512 << 20          # one texture or environment file
+MAX_IMAGE_PIXELS = 1 << 28           # 16k x 16k: what a declared size may be before anything is decoded
+
+
+def check_image_header(data: np.ndarray, path: Path) -> None:
+    """Refuse a PNG whose header declares more than MAX_IMAGE_PIXELS pixels, or a chunk that runs
+    past the end of the file, before the decoder allocates what it declares."""
+    b = memoryview(data).cast("B")
+    if bytes(b[:8]) != b"\x89PNG\r\n\x1a\n":
+        return
+    if len(b) < 33:
+        raise SynthError(f"{path}: truncated PNG (no complete header)")
+    w, h = int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
+    if w * h > MAX_IMAGE_PIXELS:
+        raise SynthError(f"{path}: PNG declares {w} x {h} pixels (at most {MAX_IMAGE_PIXELS})")
+    pos = 8
+    while pos + 8 <= len(b):
+        n = int.from_bytes(b[pos:pos + 4], "big")
+        if pos + 12 + n > len(b) + 4096:        # far past the end: what a decoder would allocate for
+            raise SynthError(f"{path}: PNG chunk {bytes(b[pos + 4:pos + 8])!r} at byte {pos} declares {n} bytes; "
+                             f"the file holds {len(b) - pos - 12} after it (truncated or corrupt)")
+        if bytes(b[pos + 4:pos + 8]) == b"IEND" or pos + 12 + n > len(b):
+            break                               # a short truncation is the decoder's to report
+        pos += 12 + n
 
 
 @lru_cache(maxsize=64)
 def load_texture(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB, row 0 = top."""
     import cv2
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    data = np.frombuffer(read_bytes(path, str(path), MAX_IMAGE_BYTES), np.uint8)
+    check_image_header(data, path)
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if len(data) else None
     if img is None:
         raise SynthError(f"{path}: cannot read texture image")
     return np.ascontiguousarray(img[:, :, ::-1])
@@ -24,6 +52,7 @@ def load_texture(path: Path) -> np.ndarray:
 def load_hdr(path: Path) -> np.ndarray:
     """(H, W, 3) float32 linear radiance of an equirectangular EXR."""
     import OpenEXR
+    check_file(path, str(path), MAX_IMAGE_BYTES)
     try:
         with OpenEXR.File(str(path)) as f:
             ch = f.channels()

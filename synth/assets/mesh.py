@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from synth.confinement import check_confined, check_file, read_bytes
 from synth.errors import SynthError
 
 
@@ -27,15 +29,38 @@ def read_model(path: str | Path):
     unreadable or faceless file is one SynthError naming it."""
     import trimesh
     path = Path(path)
+    check_confined(path, str(path))
     if not path.is_file():
         raise SynthError(f"{path}: model file not found")
+    check_file(path, str(path))
     try:
-        mesh = trimesh.load(path, force="mesh", process=False)
+        mesh = trimesh.load(path, force="mesh", process=False, resolver=_confined_resolver(path))
+    except SynthError:
+        raise
     except Exception as exc:  # trimesh raises many types for broken files
         raise SynthError(f"{path}: cannot read model ({type(exc).__name__}: {exc})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise SynthError(f"{path}: model has no faces")
     return mesh
+
+
+def _confined_resolver(path: Path):
+    """trimesh's resolver for the files a model pulls in (MTL, textures, glTF buffers), reading each
+    through :func:`synth.confinement.read_bytes`: confined, regular files only, bounded."""
+    from trimesh.resolvers import FilePathResolver
+
+    class Confined(FilePathResolver):
+        def get(self, name: str):
+            for candidate in (name.strip(), name.strip().lstrip("/"), os.path.split(name)[-1]):
+                try:
+                    p = self.absolute(candidate)
+                except ValueError:
+                    continue
+                if p.exists():
+                    return read_bytes(p, f"{path}: {name}")
+            raise FileNotFoundError(name)
+
+    return Confined(str(path))
 
 
 def load_mesh(path: str | Path, scale: float = 1.0) -> MeshData:

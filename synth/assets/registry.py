@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from synth.assets.model_info import ModelInfo
+from synth.confinement import MAX_TEXT_BYTES, check_confined, check_file, read_bytes, read_text
 from synth.errors import SynthError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -76,7 +77,7 @@ def cached_model_info(mesh: Path) -> ModelInfo:
     cached under :func:`cache_dir` by the mesh file's content hash (a changed file is recomputed)."""
     import hashlib
     from synth.assets.mesh import compute_model_info, load_mesh
-    h = hashlib.sha256(Path(mesh).read_bytes()).hexdigest()[:32]
+    h = hashlib.sha256(read_bytes(mesh, str(mesh))).hexdigest()[:32]
     path = cache_dir() / "model_info" / f"{h}.json"
     if path.is_file():
         try:
@@ -92,6 +93,35 @@ def cached_model_info(mesh: Path) -> ModelInfo:
         atomic_write_text(path, json.dumps(info.to_json()) + "\n")
     except SynthError:
         pass                                    # an unwritable cache only costs the recomputation
+    return info
+
+
+def read_model_info(path: Path) -> ModelInfo:
+    """A library's ``model_info.json``; corrupt or mistyped is one SynthError naming the file and field."""
+    try:
+        d = json.loads(read_text(path, str(path), MAX_TEXT_BYTES))
+    except ValueError as exc:
+        raise SynthError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(d, dict):
+        raise SynthError(f"{path}: must hold a JSON object, not {type(d).__name__}")
+    for key, n in (("diameter", 0), ("extents", 3), ("min", 3), ("max", 3)):
+        v = d.get(key)
+        vals = [v] if n == 0 else v
+        if v is None and key != "diameter":
+            continue
+        if not isinstance(vals, list) or (n and len(vals) != n) or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in vals):
+            raise SynthError(f"{path}: {key}: expected {'a finite number' if n == 0 else f'{n} finite numbers'}, "
+                             f"got {str(v)[:80]!r}")
+    if not d["diameter"] > 0:
+        raise SynthError(f"{path}: diameter: must be > 0, got {d['diameter']}")
+    try:
+        info = ModelInfo.from_json(d)
+        for p in info.stable_poses:
+            if p.T.shape != (4, 4) or not np.isfinite(p.T).all() or not 0 <= float(p.probability) <= 1:
+                raise ValueError("a pose is a finite 4x4 T with a probability in [0, 1]")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SynthError(f"{path}: stable_poses: {type(exc).__name__}: {exc}") from None
     return info
 
 
@@ -123,6 +153,10 @@ class AssetLibrary:
         from synth.dataset.layout import read_classes
         from synth.dataset.objects import read_object_ids
         root = Path(root) if root is not None else BUNDLED
+        check_confined(root, "asset_library")
+        for table in (root / "classes.txt", root / "objects" / "objectids.csv", root / "objectids.csv"):
+            if table.exists() or table.is_symlink():
+                check_file(table, str(table), MAX_TEXT_BYTES)
         classes = root / "classes.txt"
         missing: dict[str, str] = {}
         if (root / "objects" / "objectids.csv").is_file() or (root / "objectids.csv").is_file():
@@ -149,10 +183,12 @@ class AssetLibrary:
                 raise SynthError(f"{classes}: line {i}: object '{name}' has no folder {folder}")
             if mesh is None:
                 raise SynthError(f"{folder}: no model file ({', '.join(MODEL_SUFFIXES)})")
+            check_confined(mesh, str(mesh))
             info_path = folder / "model_info.json"
-            info = ModelInfo.from_json(json.loads(info_path.read_text())) if info_path.is_file() \
-                else cached_model_info(mesh)
+            info = read_model_info(info_path) if info_path.is_file() else cached_model_info(mesh)
             pts = folder / "points.xyz"
+            if pts.is_file():
+                check_file(pts, str(pts))
             assets.append(Asset(i, name, mesh, pts if pts.is_file() else None, info))
         if not assets:
             raise SynthError(f"{table_file or classes}: no object of the library has a mesh file")
@@ -164,6 +200,7 @@ class AssetLibrary:
         """A new library with every model under ``folder`` appended (ids continue)."""
         from synth.assets.mesh import compute_model_info, load_mesh
         folder = Path(folder)
+        check_confined(folder, "asset_folders")
         if not folder.is_dir():
             raise SynthError(f"{folder}: asset folder not found")
         files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in MODEL_SUFFIXES)

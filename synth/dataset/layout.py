@@ -31,6 +31,8 @@ import cv2
 import numpy as np
 import yaml
 
+from synth.assets.checks import model_references
+from synth.confinement import read_text
 from synth.dataset.encode import encode_jpeg, encode_png  # noqa: F401  (the layout's encoders)
 from synth.dataset.io import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
                               temporary_owner_alive)
@@ -199,7 +201,7 @@ def read_classes(root: str | Path, required: bool = True) -> list[str]:
         if required:
             raise SynthError(f"{Path(root)}: not a library or dataset in the unified layout (no classes.txt)")
         return []
-    lines = path.read_text().splitlines()
+    lines = read_text(path, str(path)).splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     names = []
@@ -412,16 +414,14 @@ class DTTDWriter:
                     atomic_write_bytes(d / fname, model[fname])   # the model last: it marks the object complete
             files = []
         elif src.suffix.lower() == ".obj":
-            mtl = src.with_suffix(".mtl")
-            if mtl.is_file():
-                files.append(mtl)
-                for line in mtl.read_text(errors="replace").splitlines():
-                    parts = line.split()
-                    if parts and parts[0].lower().startswith("map_") and (src.parent / parts[-1]).is_file():
-                        files.append(src.parent / parts[-1])
+            # every file the OBJ pulls in (confined to its folder), at the relative path its
+            # declaring file names, so the copy's mtllib and maps resolve as the original's do
+            files += [(p, ref) for key, decl, ref, p in model_references(src) if p.is_file()]
         for f in files:
-            dst = d / (f"{name}{f.suffix}" if f == src else f.name)   # the .obj names its .mtl
+            f, rel = f if isinstance(f, tuple) else (f, f"{name}{f.suffix}")
+            dst = d / rel
             if not dst.exists():
+                ensure_dir(dst.parent)
                 atomic_copy(f, dst)
         if not (d / "points.xyz").exists():
             if points_path is not None and scale == 1.0:

@@ -4,6 +4,7 @@ evaluation read them: ids and names, points, model info, symmetries."""
 from __future__ import annotations
 
 import csv
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from synth.assets.model_info import diameter  # noqa: F401  (one implementation; re-exported)
+from synth.confinement import read_text
 from synth.errors import SynthError
 
 
@@ -19,10 +21,9 @@ def read_object_ids(csv_path: str | Path) -> dict[int, str]:
     csv_path = Path(csv_path)
     out: dict[int, str] = {}
     try:
-        with open(csv_path, newline="") as f:
-            rows = list(csv.reader(f))
-    except OSError as exc:
-        raise SynthError(f"{csv_path}: cannot read ({exc.strerror})") from None
+        rows = list(csv.reader(io.StringIO(read_text(csv_path, str(csv_path)), newline="")))
+    except csv.Error as exc:
+        raise SynthError(f"{csv_path}: not a CSV table ({exc})") from None
     for n, row in enumerate(rows, start=1):
         if not row or (n == 1 and row[0].strip().lower() == "id"):
             continue

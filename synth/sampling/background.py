@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from synth.assets.registry import BUNDLED
+from synth.confinement import check_confined
 from synth.errors import SynthError
 from synth.geometry import axis_angle, make_transform
 from synth.sampling.rng import uniform
@@ -23,6 +24,7 @@ def texture_pools(bg: Background, name: str) -> dict[str, list[Path]]:
         files: list[Path] = []
         for i, folder in enumerate(bg.textures):
             f = Path(folder)
+            check_confined(f, f"{name}: background.textures[{i}]")
             if not f.is_dir():
                 raise SynthError(f"{name}: background.textures[{i}]: folder not found: {folder}")
             files += sorted(p for p in f.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -54,7 +56,9 @@ def environment_maps(bg: Background, name: str) -> list[Path]:
         p = Path(n)
         if n in found:
             out.append(found[n])
-        elif p.is_file() and p.suffix.lower() in HDR_SUFFIXES + IMAGE_SUFFIXES:
+            continue
+        check_confined(p, f"{name}: background.environment[{i}]")
+        if p.is_file() and p.suffix.lower() in HDR_SUFFIXES + IMAGE_SUFFIXES:
             out.append(p)
         elif p.is_dir():
             imgs = sorted(x for x in p.rglob("*") if x.suffix.lower() in HDR_SUFFIXES + IMAGE_SUFFIXES)

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from pydantic import Field, field_validator
 
+from synth.confinement import SpecPath
 from synth.errors import SynthError
 from synth.scene import DEFAULT_IR_CURVE, FrameScene, IRCurve, Pass, View
 from synth.sensors.base import CleanFrame, SensorOutput, depth_to_mm
@@ -70,7 +71,7 @@ class DepthCameraOverride(SensorParams):
 class AzureKinectParams(ToFParams, RGBParams):
     """Azure Kinect DK: the ToF depth camera (calibration, illumination, noise) plus colour effects."""
 
-    calibration_file: Optional[str] = Field(None, min_length=1)
+    calibration_file: Optional[Annotated[str, SpecPath()]] = Field(None, min_length=1)
     """factory calibration JSON (Azure Kinect SDK / pyk4a export; null: the bundled device_a)"""
     depth_camera: Optional[DepthCameraOverride] = None
     """override of the depth camera's intrinsics (fx, fy, cx, cy px; distortion)"""

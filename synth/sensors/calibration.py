@@ -20,11 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
+from synth.confinement import read_text
 from synth.errors import SynthError
 from synth.sensors.camera import CameraModel
 
 # Depth modes: (binned calibration resolution, crop offset, output resolution) - the sensor SDK's
 # mode table (k4a transformation: NFOV is the 640x576 crop at (192, 180) of the 1024x1024 sensor).
+MAX_CALIBRATION_BYTES = 1 << 20    # an SDK calibration JSON is a few KB
+
 DEPTH_MODE_INFO = {
     "nfov_unbinned": ((1024, 1024), (192, 180), (640, 576)),
     "nfov_binned": ((512, 512), (96, 90), (320, 288)),
@@ -104,8 +107,9 @@ def depth_camera_for_mode(params, mode: str) -> CameraModel:
 
 def load_calibration(path: str | Path) -> KinectCalibration:
     """Parse an SDK calibration JSON (``CalibrationInformation``; a UTF-8 BOM is accepted)."""
+    text = read_text(path, "sensor.params.calibration_file", MAX_CALIBRATION_BYTES)
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8-sig"))
+        data = json.loads(text)
         cams = {c["Location"]: c for c in data["CalibrationInformation"]["Cameras"]}
         d, c = cams["CALIBRATION_CameraLocationD0"], cams["CALIBRATION_CameraLocationPV0"]
         dp = tuple(float(v) for v in d["Intrinsics"]["ModelParameters"][:14])
@@ -115,8 +119,11 @@ def load_calibration(path: str | Path) -> KinectCalibration:
         Rd = np.array(d["Rt"]["Rotation"], float).reshape(3, 3)
         td = np.array(d["Rt"]["Translation"], float)
         radius = float(d.get("MetricRadius") or 0.0) or DEVICE_A_METRIC_RADIUS
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise SynthError(f"sensor.params.calibration_file: cannot read {path}: {exc}") from None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        why = f"missing key {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {exc}"
+        raise SynthError(f"sensor.params.calibration_file: {path}: not an Azure Kinect calibration ({why})") from None
+    if not all(np.isfinite(np.asarray(v, float)).all() for v in (dp, cp, R, t, Rd, td, radius)):
+        raise SynthError(f"sensor.params.calibration_file: {path}: non-finite numbers (NaN or infinity)")
     # Rt of each camera maps the depth camera (reference) into it; with a non-identity depth Rt,
     # compose: colour <- reference <- depth.
     T_ref_d = np.eye(4)

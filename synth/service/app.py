@@ -20,7 +20,9 @@ import yaml
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, StreamingResponse
 
+from synth.confinement import confined
 from synth.errors import SynthError
+from synth.service.confine import confine_params_file, confine_spec, read_roots
 from synth.service.store import JobStore
 
 
@@ -186,7 +188,6 @@ def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
     """The same checks as `synth validate`, after confinement of the spec's paths.
     Returns (spec, total frames)."""
     from synth.pipeline import check_spec, plan_frames
-    from synth.service.confine import confine_spec
     from synth.spec import parse_spec, with_overrides
     from synth.spec.load import inline_params_file
     if data is None:
@@ -195,18 +196,19 @@ def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
         raise ApiError(422, f"{name}: <root>: a spec must be a mapping of fields, not {type(data).__name__}", "<root>")
     opts = _options(options)
     try:
-        data = confine_spec(data, cfg.assets_roots, name)
-        # sensor.params_file (already confined and absolute) is inlined as `synth validate` does
-        data = inline_params_file(data, Path(cfg.assets_roots[0] if cfg.assets_roots else cfg.root) / name)
-        spec = parse_spec(data, name)
-        spec = with_overrides(spec, name, scenes=opts.get("scenes"), seed=opts.get("seed"),
-                              backend=opts.get("backend"), sensor=opts.get("sensor"))
-        # overrides cannot introduce paths, but re-check the final spec to be sure
-        confine_spec(spec.model_dump(mode="json"), cfg.assets_roots, name)
-        if spec.sweep:
-            raise ApiError(422, f"{name}: sweep: the service runs one dataset per job; submit each "
-                                "variant as its own job", "sweep")
-        check_spec(spec, name)
+        with confined(read_roots(cfg.assets_roots)):
+            data = confine_params_file(data, cfg.assets_roots, name)
+            # sensor.params_file (already confined and absolute) is inlined as `synth validate` does
+            data = inline_params_file(data, Path(cfg.assets_roots[0] if cfg.assets_roots else cfg.root) / name)
+            spec = parse_spec(data, name)
+            spec = with_overrides(spec, name, scenes=opts.get("scenes"), seed=opts.get("seed"),
+                                  backend=opts.get("backend"), sensor=opts.get("sensor"))
+            # every path field of the final spec (the sensor's parameters included) confined and absolute
+            spec = parse_spec(confine_spec(spec, cfg.assets_roots, name), name)
+            if spec.sweep:
+                raise ApiError(422, f"{name}: sweep: the service runs one dataset per job; submit each "
+                                    "variant as its own job", "sweep")
+            check_spec(spec, name)
     except SynthError as exc:
         raise _spec_error(exc) from None
     total = len(plan_frames(spec, opts.get("frames")))
@@ -218,6 +220,7 @@ def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
 
 def create_app(cfg: ServiceConfig, store: JobStore | None = None) -> FastAPI:
     store = store or JobStore(cfg.root, max_running=cfg.max_running, workers=cfg.workers,
+                              read_roots=read_roots(cfg.assets_roots),
                               generate_args=cfg.generate_args)
 
     from contextlib import asynccontextmanager

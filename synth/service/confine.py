@@ -1,20 +1,29 @@
 """Confinement of the paths a spec submitted over HTTP may name.
 
-A spec names folders and files in ``asset_library``, ``asset_folders``, ``background.textures``,
-``background.environment`` (where an entry is not one of the bundled map names) and
+A spec names folders and files in every field the schema marks as a path (``SpecPath``:
+``asset_library``, ``asset_folders``, ``background.textures``, ``background.environment`` where an
+entry is not one of the bundled map names, ``sensor.params.calibration_file``, ...) and in
 ``sensor.params_file``. Over HTTP
 each must lie inside one of the server's ``--assets-root`` folders: a relative path is taken
 relative to the first root; ``..`` is refused outright; an absolute path must be inside a root;
 and the path is resolved through symlinks before the check, so a link pointing out of a root is
 refused too. Accepted paths are rewritten to their resolved absolute form in the job's spec, so
 the child process reads exactly what was checked.
+
+That checks the paths the spec names. The files they lead to - models, the MTL files and textures
+a model pulls in, library tables, images - are confined where they are opened
+(:mod:`synth.confinement`): the server validates a submission with reads confined to
+:func:`read_roots`, and its ``synth generate`` children run with ``$SYNTH_READ_ROOTS`` set to them.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 
+from synth.assets.registry import BUNDLED
+from synth.confinement import dotted, spec_paths
 from synth.errors import SynthError
 
 
@@ -25,7 +34,6 @@ class PathRefused(SynthError):
 
 
 def _bundled_env_names() -> set[str]:
-    from synth.sampling.background import BUNDLED
     return {p.stem for p in (BUNDLED / "environments").glob("*.exr")}
 
 
@@ -51,27 +59,33 @@ def confine_path(value: str, roots: list[Path], name: str, field: str) -> str:
     raise PathRefused(name, field, f"{value!r} {why} ({', '.join(map(str, roots))})")
 
 
-def confine_spec(data: dict, roots: list[Path], name: str) -> dict:
-    """A copy of the spec mapping with every path checked and made absolute; PathRefused otherwise."""
-    import copy
-    data = copy.deepcopy(data)
-    if data.get("asset_library") is not None:
-        data["asset_library"] = confine_path(data["asset_library"], roots, name, "asset_library")
-    folders = data.get("asset_folders")
-    if isinstance(folders, list):
-        data["asset_folders"] = [confine_path(v, roots, name, f"asset_folders[{i}]") for i, v in enumerate(folders)]
+def read_roots(roots: list[Path]) -> list[Path]:
+    """What the server and its jobs may read on a spec's behalf: the asset roots and the bundled assets."""
+    return [*roots, BUNDLED]
+
+
+def confine_params_file(data: dict, roots: list[Path], name: str) -> dict:
+    """``sensor.params_file`` is read before the spec is parsed: confined and made absolute first."""
     sensor = data.get("sensor")
     if isinstance(sensor, dict) and "params_file" in sensor:
+        data = copy.deepcopy(data)
         data["sensor"]["params_file"] = confine_path(sensor["params_file"], roots, name, "sensor.params_file")
-    bg = data.get("background")
-    if isinstance(bg, dict):
-        if isinstance(bg.get("textures"), list):
-            bg["textures"] = [confine_path(v, roots, name, f"background.textures[{i}]")
-                              for i, v in enumerate(bg["textures"])]
-        env = bg.get("environment")
-        if isinstance(env, list):
-            known = _bundled_env_names()
-            bg["environment"] = [v if isinstance(v, str) and v in known else
-                                 confine_path(v, roots, name, f"background.environment[{i}]")
-                                 for i, v in enumerate(env)]
+    return data
+
+
+def confine_spec(spec, roots: list[Path], name: str) -> dict:
+    """The spec's mapping with every path field (every :class:`SpecPath` of the schema, wherever it
+    is: the spec, the sensor's parameters, anything added later) checked and made absolute;
+    PathRefused naming the field otherwise. Nothing is opened."""
+    data = spec.model_dump(mode="json")
+    known = None
+    for keys, value, marker in spec_paths(spec):
+        if marker.names:
+            known = _bundled_env_names() if known is None else known
+            if value in known:
+                continue
+        target = data
+        for k in keys[:-1]:
+            target = target[k]
+        target[keys[-1]] = confine_path(value, roots, name, dotted(keys))
     return data

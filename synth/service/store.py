@@ -33,6 +33,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from synth.confinement import ENV as CONFINE_ENV, child_env
 from synth.dataset.io import atomic_write_text, ensure_dir
 
 STATES = ("queued", "running", "done", "failed", "cancelled")
@@ -263,8 +264,9 @@ class JobStore:
     """Jobs under ``root/jobs``; one scheduler thread starts queued jobs and watches running ones."""
 
     def __init__(self, root: Path, max_running: int = 1, workers: int | None = None,
-                 generate_args: list[str] | None = None):
+                 generate_args: list[str] | None = None, read_roots: list[Path] | None = None):
         self.root = Path(root)
+        self.read_roots = read_roots        # None: the children's reads are not confined
         self.jobs_dir = self.root / "jobs"
         ensure_dir(self.jobs_dir)
         self.max_running = max_running
@@ -479,6 +481,9 @@ class JobStore:
         env = dict(os.environ)
         pkg_root = str(Path(synth.__file__).resolve().parents[1])
         env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        env.pop(CONFINE_ENV, None)
+        if self.read_roots is not None:     # the job reads only what its spec was allowed to name
+            env.update(child_env([*self.read_roots, job.folder]))
         job._log_fh = open(job.folder / "generate.log", "ab")
         job.exited.clear()
         job.proc = subprocess.Popen(self._command(job), cwd=job.folder, env=env, stdin=subprocess.DEVNULL,

@@ -13,6 +13,7 @@ from pathlib import Path
 import yaml
 from pydantic import ValidationError
 
+from synth.confinement import check_confined, read_text
 from synth.errors import SynthError, describe_validation_error, field_path, model_fields_at
 from synth.spec.schema import SENSOR_NAMES, Spec
 
@@ -139,9 +140,7 @@ def load_spec(path: str | Path) -> Spec:
         size = path.stat().st_size
         if size > MAX_SPEC_BYTES:
             raise SynthError(f"{name}: {size} bytes; a spec is at most {MAX_SPEC_BYTES} bytes")
-        text = path.read_text()
-    except UnicodeDecodeError:
-        raise SynthError(f"{name}: not a text file") from None
+        text = read_text(path, name, MAX_SPEC_BYTES, encoding="utf-8", confine=False)
     except OSError as exc:
         raise SynthError(f"{name}: cannot read ({exc.strerror or exc})") from None
     return parse_spec(inline_params_file(read_yaml(text, name), path), name)
@@ -159,12 +158,13 @@ def inline_params_file(data, spec_path: Path):
     if not isinstance(ref, str) or not ref:
         raise SynthError(f"{name}: sensor.params_file: expected a file path, got {ref!r}")
     f = Path(ref) if Path(ref).is_absolute() else spec_path.parent / ref
-    if not f.is_file():
+    if "\x00" in ref:
+        raise SynthError(f"{name}: sensor.params_file: the path holds a NUL byte")
+    check_confined(f, f"{name}: sensor.params_file")
+    if not f.exists():
         raise SynthError(f"{name}: sensor.params_file: {f} not found")
-    try:
-        loaded = read_yaml(f.read_text(), f"{name}: sensor.params_file {f.name}")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SynthError(f"{name}: sensor.params_file: cannot read {f} ({exc})") from None
+    loaded = read_yaml(read_text(f, f"{name}: sensor.params_file", MAX_SPEC_BYTES),
+                       f"{name}: sensor.params_file {f.name}")
     if isinstance(loaded, dict) and "params" in loaded:
         if loaded.get("name") not in (None, sensor.get("name")):
             raise SynthError(f"{name}: sensor.params_file: {f.name} holds parameters of {loaded.get('name')!r}, "

@@ -10,6 +10,10 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from synth.confinement import SpecPath
+
+PathStr = Annotated[str, SpecPath()]            # a file or folder the spec names (confined by the service)
+
 
 class Strict(BaseModel):
     # Every number is finite (NaN / inf are refused where they are read, naming the field).
@@ -243,9 +247,9 @@ class Background(Strict):
     walls_probability: float = Field(0.85, ge=0, le=1)
     room: Room = Room()
     floor: bool = True
-    textures: list[str] = Field(default_factory=list,
+    textures: list[PathStr] = Field(default_factory=list,
                                 description="user image folders for table/wall/floor textures")
-    environment: Union[Literal["all", "none"], list[str]] = Field(
+    environment: Union[Literal["all", "none"], list[Annotated[str, SpecPath(names=True)]]] = Field(
         "all", description="CC0 environment maps by name (city, courtyard, forest, interior, night, studio, "
                            "sunrise, sunset), or paths to equirect EXR/PNG/JPEG files or folders")
 
@@ -348,8 +352,8 @@ class Spec(Strict):
                                description="sensor model: a name, or {name, params}")
     backend: str = "raster"
     render: RenderSettings = RenderSettings()
-    asset_library: str | None = Field(None, description="folder with classes.txt + objects/ (default: bundled)")
-    asset_folders: list[str] = Field(default_factory=list, description="extra folders of OBJ/GLB/PLY models")
+    asset_library: PathStr | None = Field(None, description="folder with classes.txt + objects/ (default: bundled)")
+    asset_folders: list[PathStr] = Field(default_factory=list, description="extra folders of OBJ/GLB/PLY models")
     objects: list[ObjectGroup] = Field(default_factory=lambda: [ObjectGroup(assets="all", count=(3, 5))],
                                        min_length=1)
     placement: Placement = Placement()
