@@ -22,12 +22,12 @@ MAX_COORDINATE = 1e5          # model units (a millimetre model of a 100 m objec
 _NAME = re.compile(r"^[^\x00-\x1f\x7f/\\]+$")
 
 
-def check_name(name: str, where: str) -> str:
-    """An object or class name is one safe path component: no separators, no ``.``/``..``,
-    no control characters, not hidden, at most 128 characters."""
+def check_name(name: str, where: str, what: str = "object name") -> str:
+    """An object, class, scene or camera name is one safe path component: no separators, no
+    ``.``/``..``, no control characters, not hidden, at most 128 characters."""
     if not isinstance(name, str) or not name or not _NAME.match(name) or name in (".", "..") \
             or name.startswith(".") or name != name.strip() or len(name) > 128:
-        raise SynthError(f"{where}: invalid object name {name!r} (one folder name: no '/', '\\', '..', control "
+        raise SynthError(f"{where}: invalid {what} {str(name)[:200]!r} (one folder name: no '/', '\\', '..', control "
                          f"characters, leading dot or surrounding spaces; at most 128 characters)")
     return name
 

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 import yaml
 
-from synth.assets.checks import model_references
+from synth.assets.checks import check_name, model_references
 from synth.confinement import read_text
 from synth.dataset.encode import encode_jpeg, encode_png  # noqa: F401  (the layout's encoders)
 from synth.dataset.io import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
@@ -438,13 +438,19 @@ class DTTDWriter:
             atomic_write_text(d / "model_info.json", json.dumps(info.scaled(scale).to_json(), indent=1, allow_nan=False) + "\n")
 
     def write_camera(self, name: str, K: np.ndarray, distortion: list[float]) -> None:
-        d = self.root / "cameras" / name
+        d = self.root / "cameras" / check_name(name, f"{self.root}: camera", "camera name")
         ensure_dir(d)
         atomic_write_text(d / "intrinsic.txt", "\n".join(" ".join(f"{v:.8f}" for v in row) for row in K) + "\n")
         atomic_write_text(d / "distortion.txt", " ".join(f"{v:.8f}" for v in distortion) + "\n")
 
+    def scene_dir(self, scene: str) -> Path:
+        """``data/<scene>``: every writer goes through here, so a scene name taken from an input
+        file (a capture's manifest, a BOP folder) can never write outside the output."""
+        return self.root / "data" / check_name(scene, f"{self.root}: scene", "scene name")
+
     def write_scene_meta(self, scene: str, camera: str, num_frames: int, objects: list[int]) -> None:
-        d = self.root / "data" / scene
+        check_name(camera, f"{self.root}: scene {scene}: camera", "camera name")
+        d = self.scene_dir(scene)
         ensure_dir(d)
         meta = {"cam_scale": CAM_SCALE, "camera": camera, "num_frames": int(num_frames),
                 "objects": sorted(int(i) for i in objects)}
@@ -456,7 +462,7 @@ class DTTDWriter:
 
     # --- frame level ------------------------------------------------------------------------
     def frame_dir(self, scene: str) -> Path:
-        return self.root / "data" / scene / "data"
+        return self.scene_dir(scene) / "data"
 
     def is_complete(self, scene: str, frame: int) -> bool:
         return (self.frame_dir(scene) / f"{frame_stem(frame)}_meta.json").is_file()

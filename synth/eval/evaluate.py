@@ -6,11 +6,18 @@ BOP dataset (``scene_gt.json`` of each scene folder of a split). Estimates are B
 (``scene_id,im_id,obj_id,score,R,t,time``; R row-major, t in mm) or a JSON list of the same
 fields. Each ground-truth instance takes the best-scoring estimate of its (scene, image, object);
 instances without one are failures.
+
+An estimate whose R is not a rotation is refused, naming its row: a mirror (det < 0), a zero or
+scaled matrix would otherwise score as a pose (a mirrored R can reach ADD-S AUC 96 on a
+symmetric object). R must satisfy max |R^T R - I| <= ROTATION_TOLERANCE and det R > 0 (six
+printed decimals, as BOP's CSV writes them, are well inside); NaN or infinity anywhere in a row
+(R, t, score, time) is refused the same way.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -18,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from synth.confinement import read_text
 from synth.errors import SynthError
 from synth.eval import metrics
 
@@ -136,6 +144,20 @@ def _load_bop(root: Path, n_points: int, split: str | None) -> GroundTruth:
                        str(root))
 
 
+ROTATION_TOLERANCE = 1e-3
+
+
+def check_rotation(R: np.ndarray, where: str) -> np.ndarray:
+    """R when it is a proper rotation (see the module's rule); else one SynthError naming ``where``."""
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if not (err <= ROTATION_TOLERANCE and det > 0):
+        kind = "a mirror (det < 0)" if det < 0 and err <= ROTATION_TOLERANCE else "not orthonormal"
+        raise SynthError(f"{where}: R is not a rotation: {kind}, det {det:.4g}, max |R^T R - I| {err:.3g} "
+                         f"(at most {ROTATION_TOLERANCE:g})")
+    return R
+
+
 def _floats(text, n: int, where: str) -> list[float]:
     vals = text if isinstance(text, (list, tuple)) else str(text).replace(",", " ").split()
     try:
@@ -149,12 +171,13 @@ def _floats(text, n: int, where: str) -> list[float]:
 
 def load_estimates(path: str | Path) -> Estimates:
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise SynthError(f"{path}: predictions file not found")
+    text = read_text(path, str(path), confine=False)
     rows: list[tuple[str, dict]] = []
     if path.suffix.lower() == ".json":
         try:
-            data = json.loads(path.read_text())
+            data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise SynthError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
         if isinstance(data, dict) and "predictions" in data:
@@ -163,13 +186,15 @@ def load_estimates(path: str | Path) -> Estimates:
             raise SynthError(f"{path}: expected a list of predictions")
         rows = [(f"{path}: prediction {i}", r) for i, r in enumerate(data)]
     else:
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            need = {"scene_id", "im_id", "obj_id", "score", "R", "t"}
+        reader = csv.DictReader(io.StringIO(text, newline=""))
+        need = {"scene_id", "im_id", "obj_id", "score", "R", "t"}
+        try:
             if reader.fieldnames is None or not need <= {h.strip() for h in reader.fieldnames}:
                 raise SynthError(f"{path}: line 1: expected the BOP header scene_id,im_id,obj_id,score,R,t,time")
-            rows = [(f"{path}: line {i}", {k.strip(): v for k, v in r.items() if k}) for i, r in
-                    enumerate(reader, start=2)]
+            rows = [(f"{path}: line {i}", {k.strip(): v for k, v in r.items() if isinstance(k, str)})
+                    for i, r in enumerate(reader, start=2)]
+        except csv.Error as exc:
+            raise SynthError(f"{path}: line {reader.line_num}: not a CSV row ({exc})") from None
     M = len(rows)
     keys = np.zeros((M, 3), np.int64)
     scores, times = np.zeros(M), np.full(M, -1.0)
@@ -183,9 +208,11 @@ def load_estimates(path: str | Path) -> Estimates:
             times[i] = float(r.get("time", -1) if r.get("time", "") not in ("", None) else -1)
         except KeyError as exc:
             raise SynthError(f"{where}: missing field {exc.args[0]}") from None
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise SynthError(f"{where}: scene_id, im_id, obj_id must be integers and score, time numbers") from None
-        R[i] = np.asarray(_floats(r.get("R"), 9, f"{where}: R"), float).reshape(3, 3)
+        if not (np.isfinite(scores[i]) and np.isfinite(times[i])):
+            raise SynthError(f"{where}: score and time must be finite numbers")
+        R[i] = check_rotation(np.asarray(_floats(r.get("R"), 9, f"{where}: R"), float).reshape(3, 3), where)
         t[i] = np.asarray(_floats(r.get("t"), 3, f"{where}: t"), float) / 1000.0     # mm -> m
     return Estimates(keys, scores, R, t, times)
 

@@ -33,6 +33,8 @@ import yaml
 
 from synth.dataset.importers.bop import depth_to_mm, read_color, read_depth
 from synth.dataset.importers.common import SourceFrame, SourceModel
+from synth.assets.checks import check_name
+from synth.confinement import read_text
 from synth.errors import SynthError
 from synth.geometry import invert
 
@@ -43,10 +45,12 @@ LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "cm": 1e-2}
 def _matrix(v, where: str, shape=(4, 4)) -> np.ndarray:
     try:
         a = np.asarray(v, float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         a = None
     if a is None or a.shape != shape:
         raise SynthError(f"{where}: must be a {shape[0]}x{shape[1]} matrix")
+    if not np.isfinite(a).all():
+        raise SynthError(f"{where}: holds non-finite numbers (NaN or infinity)")
     if shape == (4, 4):
         R = a[:3, :3]
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0 or not np.allclose(a[3], [0, 0, 0, 1]):
@@ -55,13 +59,29 @@ def _matrix(v, where: str, shape=(4, 4)) -> np.ndarray:
 
 
 def _csv(path: Path, where: str) -> list[list[str]]:
+    if not path.exists():
+        raise SynthError(f"{path}: file not found ({where})")
     try:
-        rows = [r for r in csv.reader(path.read_text().splitlines()) if r and not r[0].startswith("#")]
-    except FileNotFoundError:
-        raise SynthError(f"{path}: file not found ({where})") from None
+        text = read_text(path, f"{where} {path.name}", confine=False)
+        rows = [r for r in csv.reader(text.splitlines()) if r and not r[0].startswith("#")]
+    except csv.Error as exc:
+        raise SynthError(f"{path}: {where}: not a CSV table ({exc})") from None
     if rows and not _is_number(rows[0][0]):
         rows = rows[1:]                 # header
     return rows
+
+
+def _number(v, where: str, positive: bool = False) -> float:
+    """A finite number (> 0 when ``positive``) from a manifest field; else one line naming it."""
+    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+        raise SynthError(f"{where}: must be a number, got {str(v)[:80]!r}")
+    try:
+        x = float(v)
+    except (ValueError, OverflowError):
+        raise SynthError(f"{where}: must be a number, got {str(v)[:80]!r}") from None
+    if not np.isfinite(x) or (positive and not x > 0):
+        raise SynthError(f"{where}: must be a finite number{' > 0' if positive else ''}, got {x}")
+    return x
 
 
 def _is_number(s: str) -> bool:
@@ -81,10 +101,10 @@ class Manifest:
         if self.folder.is_file():
             self.folder = path.parent
         self.path = path
+        if not path.exists():
+            raise SynthError(f"{path}: capture manifest not found")
         try:
-            m = yaml.safe_load(path.read_text())
-        except FileNotFoundError:
-            raise SynthError(f"{path}: capture manifest not found") from None
+            m = yaml.safe_load(read_text(path, str(path), confine=False))
         except yaml.YAMLError as exc:
             raise SynthError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
         if not isinstance(m, dict):
@@ -92,16 +112,19 @@ class Manifest:
         self.raw = m
         p = str(path)
         cam = self._get(m, "camera", dict)
-        self.camera_name = str(cam.get("name", "capture"))
+        self.camera_name = check_name(cam.get("name", "capture"), f"{p}: camera.name", "camera name")
         self.K = _matrix(cam.get("intrinsic"), f"{p}: camera.intrinsic", (3, 3))
-        self.distortion = [float(x) for x in cam.get("distortion", [])]
+        if not (np.isfinite(self.K).all() and self.K[0, 0] > 0 and self.K[1, 1] > 0):
+            raise SynthError(f"{p}: camera.intrinsic: fx and fy must be finite and > 0")
+        dist = cam.get("distortion", [])
+        self.distortion = [_number(x, f"{p}: camera.distortion") for x in (dist if isinstance(dist, list) else [dist])]
         if len(self.distortion) not in (0, 4, 5, 8):
             raise SynthError(f"{p}: camera.distortion: needs 0, 4, 5 or 8 OpenCV coefficients")
         fr = self._get(m, "frames", dict)
         self.frame_list = self.folder / str(fr.get("list", "frames.csv"))
         self.color_pattern = str(fr.get("color", "color/{frame:05d}.jpg"))
         self.depth_pattern = str(fr.get("depth", "depth/{frame:05d}.png"))
-        self.depth_unit_mm = float(fr.get("depth_unit_mm", 1.0))
+        self.depth_unit_mm = _number(fr.get("depth_unit_mm", 1.0), f"{p}: frames.depth_unit_mm", positive=True)
         self.frame_time_unit = self._unit(fr.get("time_unit", "s"), TIME_UNITS, "frames.time_unit")
         mc = self._get(m, "mocap", dict)
         self.mocap_file = self.folder / str(mc.get("file", "mocap.csv"))
@@ -111,14 +134,16 @@ class Manifest:
         if self.quat_order not in ("xyzw", "wxyz"):
             raise SynthError(f"{p}: mocap.quaternion_order: must be xyzw or wxyz")
         self.T_rig_cam = _matrix(m.get("rig_to_camera", np.eye(4).tolist()), f"{p}: rig_to_camera")
-        self.time_offset = float(m.get("time_offset", 0.0))
+        self.time_offset = _number(m.get("time_offset", 0.0), f"{p}: time_offset")
         est = m.get("estimate_time_offset")
         self.estimate = None
         if est is not None:
             if not isinstance(est, dict) or len(est.get("range", [])) != 2:
                 raise SynthError(f"{p}: estimate_time_offset: needs range: [min, max] (seconds)")
-            lo, hi = map(float, est["range"])
-            step = float(est.get("step", 0.002))
+            lo, hi = (_number(x, f"{p}: estimate_time_offset.range") for x in est["range"])
+            step = _number(est.get("step", 0.002), f"{p}: estimate_time_offset.step", positive=True)
+            if (hi - lo) / step > 100000:
+                raise SynthError(f"{p}: estimate_time_offset: {(hi - lo) / step:.3g} steps; at most 100000")
             if not lo < hi or step <= 0:
                 raise SynthError(f"{p}: estimate_time_offset: range must be increasing and step > 0")
             self.estimate = (lo, hi, step)
@@ -128,9 +153,12 @@ class Manifest:
             w = f"{p}: objects[{k}]"
             if not isinstance(o, dict) or "id" not in o or "name" not in o:
                 raise SynthError(f"{w}: needs id, name and T_world_obj")
-            self.objects[int(o["id"])] = (str(o["name"]), _matrix(o.get("T_world_obj"), f"{w}.T_world_obj"))
+            oid = o["id"]
+            if not isinstance(oid, int) or isinstance(oid, bool) or not 1 <= oid <= 65535:
+                raise SynthError(f"{w}.id: must be an integer in 1..65535, got {oid!r}")
+            self.objects[oid] = (check_name(o["name"], f"{w}.name"), _matrix(o.get("T_world_obj"), f"{w}.T_world_obj"))
         self.models = self.folder / str(m.get("models", "models"))
-        self.scene = str(m.get("scene", self.folder.resolve().name))
+        self.scene = check_name(m.get("scene", self.folder.resolve().name), f"{p}: scene", "scene name")
 
     def _get(self, m, key, kind):
         v = m.get(key)
