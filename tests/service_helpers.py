@@ -95,8 +95,12 @@ class Server:
 def job_pgids(root: Path) -> list[int]:
     out = []
     for p in (Path(root) / "jobs").glob("*/job.json"):
-        pg = json.loads(p.read_text()).get("pgid")
-        if pg:
+        try:
+            rec = json.loads(p.read_text())
+        except ValueError:                       # a damaged record (the broken-job tests write them)
+            continue
+        pg = rec.get("pgid") if isinstance(rec, dict) else None
+        if isinstance(pg, int) and pg > 0:
             out.append(pg)
     return out
 

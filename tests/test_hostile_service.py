@@ -278,3 +278,85 @@ def test_a_model_inside_the_root_with_its_texture_is_accepted(server, world):
                               "objects": [{"assets": ["good"], "count": 1}]}))
     assert c.wait(jid, timeout=300)["state"] == "done"
     assert c.file(jid, "dataset/objects/good/good.png") == (folder / "good.png").read_bytes()
+
+
+# --- the job store: damaged records, concurrent submissions --------------------------------------
+def _clone_job(jobs: Path, src: str, new: str) -> Path:
+    import json
+    shutil.copytree(jobs / src, jobs / new)
+    rec = json.loads((jobs / new / "job.json").read_text())
+    (jobs / new / "job.json").write_text(json.dumps(rec | {"id": new}))
+    return jobs / new
+
+
+DAMAGE = {   # job folder name -> (damage, text the job's error holds)
+    "20000101-000000-aaaaaa": (lambda d: (d / "frames.log").write_text((d / "frames.log").read_text() + "garbage\n"),
+                               "frames.log: line 2: not a frame record"),
+    "20000101-000000-bbbbbb": (lambda d: (d / "frames.log").write_bytes(b"1 s/x 1.0\n\xff\xfe\n"), "frames.log"),
+    "20000101-000000-cccccc": (lambda d: (d / "job.json").write_text('{"id": "20000101-000000-cccccc", "sta'),
+                               "job.json: not valid JSON"),
+    "20000101-000000-dddddd": (lambda d: (d / "job.json").write_text("[1, 2]"), "job.json: not a job record"),
+    "20000101-000000-eeeeee": (lambda d: (d / "job.json").write_text(
+        (d / "job.json").read_text().replace('"state": "done"', '"state": "exploded"')), "job.json: state:"),
+    "20000101-000000-ffffff": (lambda d: (d / "job.json").write_text(
+        (d / "job.json").read_text().replace('"total": 1', '"total": "many"')), "job.json: total: wrong type"),
+    "20000101-000000-gggggg": (lambda d: (d / "job.json").write_bytes(bytes(range(256))), "job.json"),
+}
+
+
+def test_a_damaged_job_is_listed_broken_and_the_store_starts(tmp_path):
+    srv = Server(tmp_path / "root").start()
+    try:
+        c = srv.client()
+        good = c.submit(spec_yaml({"dataset": {"scenes": 1, "frames_per_scene": 1}}))
+        assert c.wait(good, timeout=300)["state"] == "done"
+    finally:
+        srv.stop()
+    jobs = srv.root / "jobs"
+    kept = {}
+    for name, (damage, _) in DAMAGE.items():
+        damage(_clone_job(jobs, good, name))
+        kept[name] = (jobs / name / "job.json").read_bytes()
+    srv.start()                                      # a traceback here was the bug
+    try:
+        c = srv.client()
+        listed = {j["id"]: j for j in c.jobs()}
+        assert set(listed) == {good, *DAMAGE}, sorted(listed)
+        assert listed[good]["state"] == "done" and listed[good]["frames_done"] == 1
+        log = srv.read_log()
+        for name, (_, text) in DAMAGE.items():
+            j = listed[name]
+            assert j["state"] == "broken" and text in j["error"] and "\n" not in j["error"], j
+            assert f"synth: warning: job {name} is broken: " in log
+            assert (jobs / name / "job.json").read_bytes() == kept[name]       # evidence kept as found
+            assert c.files(name)                                              # and still readable
+        assert "Traceback" not in log
+        again = c.submit(spec_yaml({"dataset": {"scenes": 1, "frames_per_scene": 1}}))
+        assert c.wait(again, timeout=300)["state"] == "done"                 # the store works on
+    finally:
+        srv.stop()
+
+
+def test_max_queued_holds_under_concurrent_submissions(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+    import httpx
+    srv = Server(tmp_path / "root", "--max-queued", "3", "--max-running", "1").start()
+    try:
+        c = srv.client()
+        body = spec_yaml({"dataset": {"scenes": 30}}).encode()
+
+        def post(_):
+            return httpx.post(srv.url + "/v1/jobs", content=body, timeout=120,
+                              headers={"Authorization": f"Bearer {srv.token}", "content-type": "application/yaml"})
+        with ThreadPoolExecutor(24) as pool:
+            codes = [r.status_code for r in pool.map(post, range(24))]
+        accepted = codes.count(201)
+        assert set(codes) <= {201, 429}, codes
+        # at most 3 waiting at any moment, plus the one the scheduler may have started meanwhile
+        assert 3 <= accepted <= 4, codes
+        states = [j["state"] for j in c.jobs()]
+        assert states.count("queued") <= 3 and len(states) == accepted, states
+        for j in c.jobs():
+            c.cancel(j["id"])
+    finally:
+        srv.stop()

@@ -23,7 +23,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Streamin
 from synth.confinement import confined
 from synth.errors import SynthError
 from synth.service.confine import confine_params_file, confine_spec, read_roots
-from synth.service.store import JobStore
+from synth.service.store import JobStore, QueueFull
 
 
 @dataclass
@@ -272,11 +272,12 @@ def create_app(cfg: ServiceConfig, store: JobStore | None = None) -> FastAPI:
         data, options, name = _parse_body(body, request.headers.get("content-type", ""),
                                           dict(request.query_params))
         spec, opts, total = await asyncio.to_thread(validate_submission, data, options, name, cfg)
-        if store.count("queued") >= cfg.limits.max_queued:
-            raise ApiError(429, f"queue full: {cfg.limits.max_queued} jobs already queued; retry later")
         spec_yaml = yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False)
-        job = await asyncio.to_thread(store.create, name, spec_yaml, total, spec.dataset.frames_per_scene,
-                                      spec.dataset.name, opts)
+        try:
+            job = await asyncio.to_thread(store.create, name, spec_yaml, total, spec.dataset.frames_per_scene,
+                                          spec.dataset.name, opts, cfg.limits.max_queued)
+        except QueueFull as exc:
+            raise ApiError(429, str(exc)) from None
         return JSONResponse(job.to_json(), status_code=201, headers={"Location": f"/v1/jobs/{job.rec.id}"})
 
     @app.get("/v1/jobs")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import math
 import os
 import secrets
 import signal
@@ -30,54 +31,15 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
-from synth.confinement import ENV as CONFINE_ENV, child_env
+from synth.confinement import ENV as CONFINE_ENV, child_env, read_text
 from synth.dataset.io import atomic_write_text, ensure_dir
+from synth.errors import SynthError
+from synth.service.records import MAX_FRAMES_LOG_BYTES, TERMINAL, FrameEntry, JobRecord, QueueFull, read_record
 
-STATES = ("queued", "running", "done", "failed", "cancelled")
-TERMINAL = ("done", "failed", "cancelled")
 POLL_S = 0.05
-
-
-@dataclass
-class JobRecord:
-    """What ``job.json`` holds."""
-
-    id: str
-    spec_name: str
-    state: str = "queued"
-    created: float = 0.0
-    started: float | None = None
-    finished: float | None = None
-    total: int = 0                         # frames planned
-    frames_per_scene: int = 1
-    dataset_name: str = "synth"
-    options: dict = field(default_factory=dict)
-    error: str | None = None
-    exit_code: int | None = None
-    pgid: int | None = None
-    launches: int = 0                      # 2+ means the job was resumed after a restart
-
-
-@dataclass
-class FrameEntry:
-    seq: int
-    scene: str
-    frame: int
-    index: int                             # position in the job's plan: scene * frames_per_scene + frame
-    seen: float                            # server time the frame was first seen complete
-
-    @property
-    def id(self) -> str:
-        return f"{self.scene}/{self.frame:05d}"
-
-    def to_json(self) -> dict:
-        stem = f"dataset/data/{self.scene}/data/{self.frame:05d}"
-        return {"seq": self.seq, "id": self.id, "scene": self.scene, "frame": self.frame, "index": self.index,
-                "files": {"color": stem + "_color.jpg", "depth": stem + "_depth.png",
-                          "label": stem + "_label.png", "meta": stem + "_meta.json"}}
 
 
 class Job:
@@ -95,6 +57,7 @@ class Job:
         self.exited = threading.Event()
         self.cancel_requested = False
         self._log_fh = None
+        self.broken = False
         self.ledger: dict | None = None        # render_farm's view of the job (synth status), when present
         self._ledger_read = 0.0
 
@@ -108,6 +71,8 @@ class Job:
         return self.folder / "dataset"
 
     def save(self) -> None:
+        if self.broken:
+            return                              # a broken record is kept as found, for its owner to look at
         atomic_write_text(self.folder / "job.json", json.dumps(asdict(self.rec), indent=1) + "\n")
 
     # --- frames ---------------------------------------------------------------------------
@@ -115,15 +80,19 @@ class Job:
         p = self.folder / "frames.log"
         if not p.is_file():
             return
-        text = p.read_text()
-        for line in text.splitlines(keepends=True):
+        text = read_text(p, str(p), MAX_FRAMES_LOG_BYTES, confine=False)
+        for n, line in enumerate(text.splitlines(keepends=True), start=1):
             if not line.endswith("\n"):          # a line torn by a kill: the rescan adds it again
                 break
             parts = line.split()
-            if len(parts) != 3:
-                continue
-            sc, fr = parts[1].rsplit("/", 1)
-            self._add(sc, int(fr), float(parts[2]), log=False)
+            try:
+                seq, (sc, fr), seen = int(parts[0]), parts[1].rsplit("/", 1), float(parts[2])
+                if len(parts) != 3 or seq != len(self.frames) + 1 or not fr.isdigit() or not math.isfinite(seen):
+                    raise ValueError
+            except (ValueError, IndexError):
+                raise SynthError(f"{p}: line {n}: not a frame record 'SEQ SCENE/FRAME TIME' in sequence "
+                                 f"({line.strip()[:80]!r})") from None
+            self._add(sc, int(fr), seen, log=False)
         if not text.endswith("\n") and text:
             # rewrite without the torn tail so later appends start on a fresh line
             atomic_write_text(p, "".join(f"{e.seq} {e.id} {e.seen:.3f}\n" for e in self.frames))
@@ -274,6 +243,7 @@ class JobStore:
         self.generate_args = list(generate_args or [])
         self.lock = threading.RLock()
         self.jobs: dict[str, Job] = {}
+        self._creating = 0                      # submissions past the queue check, not yet in jobs
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._sheets: dict[str, tuple] = {}     # job id -> (time, frames, thread) of its last contact sheet
@@ -291,11 +261,15 @@ class JobStore:
             if not p.is_file():
                 continue                      # a submission that never finished writing
             try:
-                rec = JobRecord(**json.loads(p.read_text()))
-            except (json.JSONDecodeError, TypeError):
+                rec = read_record(p, d.name)
+                job = Job(d, rec)
+                job.load_frames_log()
+            except SynthError as exc:         # kept as it is, listed as broken, never resumed or rewritten
+                job = Job(d, JobRecord(id=d.name, spec_name="?", state="broken", error=str(exc)))
+                job.broken = True
+                print(f"synth: warning: job {d.name} is broken: {exc}", file=sys.stderr, flush=True)
+                self.jobs[d.name] = job
                 continue
-            job = Job(d, rec)
-            job.load_frames_log()
             job.scan()
             job.read_ledger(every_s=0)
             if rec.state == "running":
@@ -328,7 +302,22 @@ class JobStore:
 
     # --- submission -------------------------------------------------------------------------
     def create(self, spec_name: str, spec_yaml: str, total: int, frames_per_scene: int, dataset_name: str,
-               options: dict) -> Job:
+               options: dict, max_queued: int | None = None) -> Job:
+        """A new queued job; QueueFull when ``max_queued`` jobs are queued or being created (the
+        check and the reservation are one step under the lock, so concurrent submissions cannot
+        all pass the check before any of them is counted)."""
+        with self.lock:
+            if max_queued is not None and self.count("queued") + self._creating >= max_queued:
+                raise QueueFull(f"queue full: {max_queued} jobs already queued; retry later")
+            self._creating += 1
+        try:
+            return self._create(spec_name, spec_yaml, total, frames_per_scene, dataset_name, options)
+        finally:
+            with self.lock:
+                self._creating -= 1
+
+    def _create(self, spec_name: str, spec_yaml: str, total: int, frames_per_scene: int, dataset_name: str,
+                options: dict) -> Job:
         jid = _new_id()
         folder = self.jobs_dir / jid
         tmp = self.jobs_dir / f".{jid}.tmp"
