@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
+import re
+import socket
 import time
 from dataclasses import dataclass
 from multiprocessing.connection import wait as mp_wait
@@ -222,6 +224,24 @@ def _ray_actor_class():
     return RenderActor
 
 
+def _probe_address(address: str, timeout_s: float = 10.0) -> None:
+    """A HOST:PORT (or ray://HOST:PORT) address where nothing answers is one SynthError at once;
+    ray.init would retry it for minutes. Other forms ('auto') are left to Ray."""
+    m = re.fullmatch(r"(?:ray://)?\[?([^\]/]+?)\]?:(\d+)", address.strip())
+    if not m:
+        return
+    host, port = m.group(1), int(m.group(2))
+    if not 0 < port < 65536:
+        raise SynthError(f"--address {address}: port {port} is not in 1..65535")
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise SynthError(f"--address {address}: no Ray cluster answers there "
+                         f"({exc.strerror or type(exc).__name__}; start one with 'ray start --head' or "
+                         f"leave --address out for a local Ray)") from None
+
+
 class RayExecutor(Executor):
     name = "ray"
 
@@ -240,6 +260,7 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
             if self.address:
+                _probe_address(self.address)
                 ray.init(address=self.address, **kw)
             else:
                 # a Ray of our own, as big as the job asks (a cluster is joined with --address)

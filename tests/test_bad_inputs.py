@@ -364,6 +364,21 @@ CASES += [
          "background.textures[0]: ", setup=_fifo("tex/wall.png")),
 ]
 
+# --- work that follows from a small input: bounded before it starts -------------------------------
+CASES += [
+    Case("grid_sweep_a_million_variants", {"sweep": {
+        "lighting.intensity": [0.5 + i / 100 for i in range(100)],
+        "materials.hue_jitter": [i / 1000 for i in range(100)],
+        "camera_motion.look_jitter": [i / 1000 for i in range(100)]}},
+         "a grid of 100 x 100 x 100 = 1000000 variants; at most 1000"),
+    Case("grid_sweep_mode_grid_too_big", {"sweep": {"mode": "grid", "axes": {
+        "lighting.intensity": [0.5 + i / 100 for i in range(50)], "materials.hue_jitter": [i / 1000 for i in range(50)]}}},
+         "a grid of 50 x 50 = 2500 variants"),
+    Case("crowded_placement", {"objects": [{"assets": "all", "count": 10}],
+                               "placement": {"mode": "tabletop", "spread": 0.01, "max_tries": 100000}},
+         "placement.spread: 10 objects need at least"),
+]
+
 def _asset_id(name: str) -> int:
     from synth.assets import AssetLibrary
     return next(a.id for a in AssetLibrary.load(None) if a.name == name)
@@ -438,6 +453,9 @@ CLI_CASES = [
      "--frames: must lie in 1..100, got 0"),
     ("preview_out_in_a_missing_folder", None, ["preview", "{spec}", "--out", "{d}/nope/p.png"],
      "--out: folder {d}/nope does not exist"),
+    ("ray_address_where_nothing_listens", None, ["generate", "{spec}", "--out", "{d}/out", "--executor", "ray",
+                                                 "--address", "127.0.0.1:1"],
+     "--address 127.0.0.1:1: no Ray cluster answers there"),
     ("repair_a_single_triangle", lambda d: _obj(d, "tri", [[0, 0, 0], [.1, 0, 0], [0, .1, 0]], [[0, 1, 2]]),
      ["repair", "{d}/models/tri/tri.obj", "--out", "{d}/repaired"], "tri.obj: faces: only 1 face"),
 ]

@@ -17,7 +17,7 @@ from synth.errors import SynthError
 from synth.geometry import invert, look_at, transform_points
 from synth.sampling.background import environment_maps, sample_background, texture_pools
 from synth.sampling.lights import sample_lights
-from synth.sampling.placement import (Placed, choose_assets, place_free, place_tabletop, reflectivity_overrides,
+from synth.sampling.placement import (Placed, check_room, choose_assets, place_free, place_tabletop, reflectivity_overrides,
                                       resolve_groups)
 from synth.sampling.rng import frame_rng, scene_rng, uniform
 from synth.sampling.views import orbit_view, random_view
@@ -75,6 +75,7 @@ class FrameSampler:
         self.library = library
         self.camera = camera_from_spec(spec.camera)
         self.groups = resolve_groups(spec, library, name)
+        check_room(spec, self.groups, name)
         self.reflectivity = reflectivity_overrides(spec, self.groups, name)
         for a in library:
             if a.info.extra.get("reflectivity_ir") is not None:

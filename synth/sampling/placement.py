@@ -98,6 +98,32 @@ def choose_assets(groups, rng: np.random.Generator, total: int | None = None) ->
     return chosen
 
 
+def check_room(spec: Spec, groups: list[tuple[list[Asset], tuple[int, int]]], name: str) -> None:
+    """Refuse a tabletop assortment that cannot fit, before any scene spends ``max_tries`` per object
+    on it. Each object's footprint holds a disc of half its smallest extent around its box centre;
+    the centres lie within ``spread`` of the table centre (plus the largest offset of a box centre
+    from its model origin), so the discs of the fewest objects a scene places must fit, area for
+    area, in the disc of radius spread + largest disc radius + offset - and on the largest table."""
+    p = spec.placement
+    if p.mode != "tabletop":
+        return
+    discs, reach = [], 0.0
+    for pool, (lo, _hi) in groups:
+        r = sorted(0.5 * float(np.min(a.extents)) for a in pool)
+        discs += r[:lo]
+        reach = max([reach] + [0.5 * float(np.min(a.extents)) + float(np.linalg.norm(
+            (a.bounds[0] + a.bounds[1])[:2] / 2)) for a in pool])
+    need = float(np.pi * np.sum(np.square(discs)))
+    room = np.pi * (p.spread + reach) ** 2
+    table = spec.background.table
+    if table is not None:
+        room = min(room, max(table.size_x[1] - 0.04, 0.0) * max(table.size_y[1] - 0.04, 0.0))
+    if len(discs) > 1 and need > room:
+        raise SynthError(f"{name}: placement.spread: {len(discs)} objects need at least {need:.3g} m^2 of table; "
+                         f"a spread of {p.spread:g} m holds {room:.3g} m^2 (widen placement.spread or the table, "
+                         f"or place fewer objects)")
+
+
 def _rotation(p: Placement, rng) -> np.ndarray:
     return random_rotation(rng) if p.rotation == "uniform" else rotation_about_axes(rng, p.rotation.axes)
 

@@ -93,6 +93,7 @@ def check_form(sweep: dict) -> None:
             if not isinstance(values, list) or not values:
                 raise ValueError(f"{path}: needs at least one value (a list)")
             _check_path(path)
+        _check_grid_size([len(v) for v in sweep.values()])
         return
     unknown = set(sweep) - FORM_KEYS
     if unknown:
@@ -119,7 +120,17 @@ def check_form(sweep: dict) -> None:
             raise ValueError(f"seed: must be an integer >= 0, got {s!r}")
     elif "variants" in sweep or "seed" in sweep:
         raise ValueError("variants/seed: only for mode: random (a grid's variants are its combinations)")
-    _groups(sweep)
+    groups = _groups(sweep)
+    if mode == "grid":
+        _check_grid_size([len(axes[g[0]]) for g in groups])
+
+
+def _check_grid_size(lengths: list[int]) -> None:
+    """A grid's variants are the product of its axes' lengths: bounded before any is made."""
+    n = math.prod(lengths)
+    if n > MAX_VARIANTS:
+        raise ValueError(f"a grid of {' x '.join(map(str, lengths))} = {n} variants; at most {MAX_VARIANTS} "
+                         f"(sweep fewer values, zip axes, or use mode: random with variants: N)")
 
 
 def _check_path(path: str) -> None:
