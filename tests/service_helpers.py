@@ -23,8 +23,9 @@ def spec_yaml(over: dict | None = None) -> str:
 
 
 class Server:
-    def __init__(self, root: Path, *extra: str, env: dict | None = None):
+    def __init__(self, root: Path, *extra: str, env: dict | None = None, prefix: list[str] | None = None):
         self.root = Path(root)
+        self.prefix = list(prefix or [])      # e.g. setpriv ... to run the server as another user
         self.env = env
         self.extra = [str(e) for e in extra]
         self.port = 0
@@ -39,7 +40,7 @@ class Server:
         self.log_path = self.root.parent / f"serve-{self.root.name}-{self.starts}.log"
         self.log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "synth.cli", "serve", "--root", str(self.root), "--port", "0",
+            [*self.prefix, sys.executable, "-m", "synth.cli", "serve", "--root", str(self.root), "--port", "0",
              "--workers", "1", *self.extra], cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
             start_new_session=True, env={**os.environ, **(self.env or {})})
         deadline = time.monotonic() + timeout

@@ -360,3 +360,64 @@ def test_max_queued_holds_under_concurrent_submissions(tmp_path):
             c.cancel(j["id"])
     finally:
         srv.stop()
+
+
+# --- an unprivileged server (the README's recommendation) ------------------------------------------
+NOBODY = 65534
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv to drop to nobody")
+def test_the_server_runs_as_an_unprivileged_user():
+    """`synth serve` as nobody (setpriv, no supplementary groups): it starts, renders a job into
+    its root, owns what it writes, and refuses with 422 - no 500 - an asset it may not read."""
+    import subprocess
+    import sys
+    import tempfile
+    drop = ["setpriv", f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups"]
+    if subprocess.run([*drop, "env", sys.executable, "-c", "import synth"], cwd=REPO,
+                      capture_output=True).returncode != 0:
+        pytest.skip(f"{sys.executable} or the tree is not readable by nobody on this machine")
+    base = Path(tempfile.mkdtemp(prefix="synth-nobody-", dir="/tmp"))
+    try:
+        os.chmod(base, 0o755)
+        root, assets, home = base / "root", base / "assets", base / "home"
+        for d in (root, assets, home):
+            d.mkdir()
+            os.chown(d, NOBODY, NOBODY)
+        (assets / "private.json").write_text("{}")
+        os.chmod(assets / "private.json", 0o600)                 # root's, unreadable to nobody
+        env = {"HOME": str(home), "NUMBA_CACHE_DIR": str(home / "numba"), "SYNTH_CACHE_DIR": str(home / "cache"),
+               "XDG_CACHE_HOME": str(home / ".cache")}
+        srv = Server(root, "--assets-root", assets, env=env,
+                     prefix=drop).start(120)
+        try:
+            assert Path(f"/proc/{srv.proc.pid}/status").read_text().count(f"\t{NOBODY}\t") >= 2   # Uid and Gid
+            st = (root / "token").stat()
+            assert (st.st_uid, st.st_mode & 0o777) == (NOBODY, 0o600)
+            c = srv.client()
+            with pytest.raises(ServiceError) as e:
+                c.submit(spec_yaml(_override("sensor.params.calibration_file", "private.json")))
+            assert e.value.status == 422 and "Permission denied" in e.value.message, e.value
+            jid = c.submit(spec_yaml({"dataset": {"scenes": 1, "frames_per_scene": 1}}))
+            assert c.wait(jid, timeout=600)["state"] == "done"
+            owners = {p.stat().st_uid for p in (root / "jobs" / jid).rglob("*")}
+            assert owners == {NOBODY}, owners
+        finally:
+            srv.stop()
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def test_a_token_file_readable_by_others_is_warned_about(tmp_path):
+    tok = tmp_path / "token.txt"
+    tok.write_text("t" * 40 + "\n")
+    os.chmod(tok, 0o644)
+    srv = Server(tmp_path / "root", "--token-file", tok).start()
+    try:
+        assert f"synth: warning: {tok}: --token-file is readable by others (mode 0644)" in srv.read_log()
+    finally:
+        srv.stop()
+    os.mkfifo(tmp_path / "fifo")
+    from conftest import synth
+    p = synth("serve", "--root", tmp_path / "r2", "--token-file", tmp_path / "fifo", check=False, timeout=120)
+    assert p.returncode == 2 and "is not a regular file" in p.stderr and "Traceback" not in p.stderr, p.stderr

@@ -6,8 +6,10 @@ import argparse
 import json
 import os
 import secrets
+import sys
 from pathlib import Path
 
+from synth.confinement import read_text
 from synth.errors import SynthError
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
@@ -18,10 +20,13 @@ def ensure_token(root: Path, token_file: str | None) -> tuple[str, Path]:
     with mode 0600 (never rewritten, never readable by others)."""
     if token_file:
         p = Path(token_file)
-        try:
-            t = p.read_text().strip()
-        except OSError as exc:
-            raise SynthError(f"{p}: --token-file: cannot read ({exc.strerror})") from None
+        if not p.exists():
+            raise SynthError(f"{p}: --token-file: cannot read (No such file or directory)")
+        t = read_text(p, f"{p}: --token-file", 4096, confine=False).strip()
+        mode = p.stat().st_mode & 0o777
+        if mode & 0o077:
+            print(f"synth: warning: {p}: --token-file is readable by others (mode {mode:04o}): whoever can read "
+                  f"it can submit and cancel jobs; chmod 600 it", file=sys.stderr, flush=True)
         if len(t) < 16:
             raise SynthError(f"{p}: --token-file: the token must be at least 16 characters")
         return t, p

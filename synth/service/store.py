@@ -475,9 +475,18 @@ class JobStore:
             env.update(child_env([*self.read_roots, job.folder]))
         job._log_fh = open(job.folder / "generate.log", "ab")
         job.exited.clear()
-        job.proc = subprocess.Popen(self._command(job), cwd=job.folder, env=env, stdin=subprocess.DEVNULL,
-                                    stdout=job._log_fh, stderr=subprocess.STDOUT, start_new_session=True,
-                                    preexec_fn=_set_pdeathsig)
+        try:
+            job.proc = subprocess.Popen(self._command(job), cwd=job.folder, env=env, stdin=subprocess.DEVNULL,
+                                        stdout=job._log_fh, stderr=subprocess.STDOUT, start_new_session=True,
+                                        preexec_fn=_set_pdeathsig)
+        except OSError as exc:              # the job fails, saying why; the scheduler carries on
+            job._log_fh.close()
+            job._log_fh = None
+            job.rec.state, job.rec.finished = "failed", time.time()
+            job.rec.error = f"cannot start synth generate ({self._command(job)[0]}): {exc.strerror or exc}"
+            job.save()
+            job.exited.set()
+            return
         job.launch_time = time.time()
         job.frames_at_launch = len(job.frames)
         r = job.rec
