@@ -107,6 +107,9 @@ def _check_nodes(root, name: str) -> None:
 
 
 def _yaml_error(exc, name: str) -> SynthError:
+    if isinstance(exc, yaml.reader.ReaderError):
+        return SynthError(f"{name}: character {chr(exc.character) if isinstance(exc.character, int) else exc.character!r}"
+                          f" at position {exc.position}: control characters are not allowed in YAML")
     mark = getattr(exc, "problem_mark", None)
     where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
     return SynthError(f"{name}: {where}{getattr(exc, 'problem', None) or 'invalid YAML'}")
@@ -116,7 +119,10 @@ def read_yaml(text: str, name: str):
     """YAML text -> Python data: safe types only, no duplicate keys, bounded alias expansion."""
     if len(text) > MAX_SPEC_BYTES:
         raise SynthError(f"{name}: {len(text)} bytes; a spec is at most {MAX_SPEC_BYTES} bytes")
-    loader = yaml.SafeLoader(text)
+    try:
+        loader = yaml.SafeLoader(text)        # the reader refuses control characters here already
+    except yaml.YAMLError as exc:
+        raise _yaml_error(exc, name) from None
     try:
         node = loader.get_single_node()
         if node is None:
