@@ -68,6 +68,9 @@ def _children(node) -> list:
     return []
 
 
+UNORDERED_TAGS = ("tag:yaml.org,2002:set",)
+
+
 def _check_nodes(root, name: str) -> None:
     """Refuse duplicate keys (at any depth, naming the line), aliases that refer to themselves,
     and documents whose aliases expand to more than MAX_NODES values (an alias bomb)."""
@@ -89,6 +92,9 @@ def _check_nodes(root, name: str) -> None:
         if key in active:
             raise SynthError(f"{name}: line {node.start_mark.line + 1}: an alias refers to the node that holds it")
         active.add(key)
+        if node.tag in UNORDERED_TAGS:
+            raise SynthError(f"{name}: line {node.start_mark.line + 1}: a YAML {node.tag.rsplit(':', 1)[-1]} has no "
+                             f"order (its iteration depends on PYTHONHASHSEED): write a list [a, b]")
         if isinstance(node, yaml.MappingNode):
             seen: dict = {}
             for k, _ in node.value:

@@ -15,9 +15,37 @@ from synth.confinement import SpecPath
 PathStr = Annotated[str, SpecPath()]            # a file or folder the spec names (confined by the service)
 
 
+def _accepts_bool(tp) -> bool:
+    import typing
+    if tp is bool or tp is Any:
+        return True
+    if typing.get_origin(tp) is Literal:
+        return any(isinstance(a, bool) for a in typing.get_args(tp))
+    return any(_accepts_bool(a) for a in typing.get_args(tp))
+
+
 class Strict(BaseModel):
     # Every number is finite (NaN / inf are refused where they are read, naming the field).
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_yaml_booleans_as_numbers(cls, data):
+        """``scenes: yes`` is YAML's True: refused where a number is meant, not counted as 1."""
+        if not isinstance(data, dict):
+            return data
+        out = dict(data)
+        for k, v in data.items():
+            f = cls.model_fields.get(k) if isinstance(k, str) else None
+            if f is None or _accepts_bool(f.annotation):
+                continue
+            # the boolean becomes text the number parser refuses, so the error names the field itself
+            shown = lambda x: f"YAML boolean {x}" if isinstance(x, bool) else x  # noqa: E731
+            if isinstance(v, bool):
+                out[k] = shown(v)
+            elif isinstance(v, (list, tuple)) and any(isinstance(x, bool) for x in v):
+                out[k] = [shown(x) for x in v]
+        return out
 
 
 def _as_range(v):
