@@ -260,6 +260,8 @@ CASES += [
          setup=lambda d: _library(d, "mustard\n../../evil\n", {"mustard": _copy_mustard})),
     Case("class_name_with_control_character", _uses("mustard", lib=True), "invalid object name 'bad\\x07name'",
          setup=lambda d: _library(d, "mustard\nbad\x07name\n", {"mustard": _copy_mustard})),
+    Case("class_name_with_a_comma", _uses("mustard", lib=True), "line 2: invalid object name 'mus,tard'",
+         setup=lambda d: _library(d, "mustard\nmus,tard\n", {"mustard": _copy_mustard})),
     Case("model_file_name_hidden", _uses("x"), "invalid object name '.hidden'",
          setup=lambda d: (_obj(d, "x", V_CUBE, F_CUBE), _obj(d, ".hidden", V_CUBE, F_CUBE))),
 ]

@@ -19,7 +19,7 @@ from synth.confinement import check_confined, inside, read_bytes
 from synth.errors import SynthError
 
 MAX_COORDINATE = 1e5          # model units (a millimetre model of a 100 m object still fits)
-_NAME = re.compile(r"^[^\x00-\x1f\x7f/\\]+$")
+_NAME = re.compile(r"^[^\x00-\x1f\x7f/\\,\"]+$")    # ',' and '"' would break objectids.csv's "id,name" rows
 
 
 def check_name(name: str, where: str, what: str = "object name") -> str:
@@ -27,7 +27,7 @@ def check_name(name: str, where: str, what: str = "object name") -> str:
     ``.``/``..``, no control characters, not hidden, at most 128 characters."""
     if not isinstance(name, str) or not name or not _NAME.match(name) or name in (".", "..") \
             or name.startswith(".") or name != name.strip() or len(name) > 128:
-        raise SynthError(f"{where}: invalid {what} {str(name)[:200]!r} (one folder name: no '/', '\\', '..', control "
+        raise SynthError(f"{where}: invalid {what} {str(name)[:200]!r} (one folder name: no '/', '\\', ',', '\"', '..', control "
                          f"characters, leading dot or surrounding spaces; at most 128 characters)")
     return name
 
