@@ -210,3 +210,61 @@ def test_eval_malformed_prediction_files_are_one_line(tmp_path):
     cmds.append(["eval", str(tmp_path / "fifo.csv"), "--gt", str(gt)])
     for name, r in zip([*files, "fifo.csv"], drive(cmds, tmp_path)):
         one_line_refusal(r, name)
+
+
+# --- import bop: numbers that would destroy the data, malformed tables -----------------------------
+def _bop(root: Path, cam: dict | None = None, gt: list | None = None, gt_file=None, cam_file=None) -> Path:
+    import cv2
+    import trimesh
+    sc = root / "train" / "000001"
+    (sc / "rgb").mkdir(parents=True)
+    (sc / "depth").mkdir()
+    cv2.imwrite(str(sc / "rgb" / "000000.png"), np.full((48, 64, 3), 90, np.uint8))
+    cv2.imwrite(str(sc / "depth" / "000000.png"), np.full((48, 64), 800, np.uint16))
+    camera = {"cam_K": [60.0, 0, 32, 0, 60.0, 24, 0, 0, 1], "depth_scale": 1.0} | (cam or {})
+    R = Rotation.from_rotvec([0.2, 0.1, 0.3]).as_matrix().ravel().tolist()
+    ann = gt if gt is not None else [{"obj_id": 1, "cam_R_m2c": R, "cam_t_m2c": [0.0, 0.0, 800.0]}]
+    (sc / "scene_camera.json").write_bytes(cam_file if cam_file is not None else json.dumps({"0": camera}).encode())
+    (sc / "scene_gt.json").write_bytes(gt_file if gt_file is not None else json.dumps({"0": ann}).encode())
+    models = root / "models"
+    models.mkdir()
+    trimesh.creation.box((60.0, 60.0, 60.0)).export(models / "obj_000001.ply")
+    (models / "models_info.json").write_text(json.dumps({"1": {"diameter": 103.9}}))
+    return root / "train"
+
+
+def _gt(**over):
+    R = Rotation.from_rotvec([0.2, 0.1, 0.3]).as_matrix().ravel().tolist()
+    return [{"obj_id": 1, "cam_R_m2c": R, "cam_t_m2c": [0.0, 0.0, 800.0]} | over]
+
+
+BOP_CASES = {
+    "depth_scale_zero": ({"cam": {"depth_scale": 0}}, "depth_scale: must be a finite number > 0"),
+    "depth_scale_negative": ({"cam": {"depth_scale": -0.1}}, "depth_scale: must be a finite number > 0"),
+    "depth_scale_text": ({"cam": {"depth_scale": "x"}}, "depth_scale a number"),
+    "cam_K_zeros": ({"cam": {"cam_K": [0] * 9}}, "cam_K: fx and fy must be finite and > 0"),
+    "cam_K_nan": ({"cam": {"cam_K": [float("nan")] * 9}}, "cam_K: fx and fy must be finite"),
+    "cam_K_short": ({"cam": {"cam_K": [1, 2, 3]}}, "cam_K must be 9 numbers"),
+    "cam_R_nan": ({"gt": _gt(cam_R_m2c=[float("nan")] * 9)}, "non-finite numbers"),
+    "cam_R_mirror": ({"gt": _gt(cam_R_m2c=[1, 0, 0, 0, 1, 0, 0, 0, -1])}, "cam_R_m2c is not a rotation"),
+    "cam_R_zero": ({"gt": _gt(cam_R_m2c=[0] * 9)}, "cam_R_m2c is not a rotation"),
+    "cam_t_text": ({"gt": _gt(cam_t_m2c="far")}, "needs cam_R_m2c (9 numbers) and cam_t_m2c"),
+    "obj_id_text": ({"gt": _gt(obj_id="one")}, "obj_id: must be an integer"),
+    "obj_id_zero": ({"gt": _gt(obj_id=0)}, "obj_id: must be an integer"),
+    "gt_not_dicts": ({"gt": [1, 2]}, "obj_id: must be an integer"),
+    "gt_file_a_list": ({"gt_file": b"[1, 2]"}, "scene_gt.json: expected a JSON object"),
+    "gt_key_not_digits": ({"gt_file": b'{"a": []}'}, "image ids are the keys"),
+    "gt_entry_not_list": ({"gt_file": b'{"0": 5}'}, "each image's entry is a list"),
+    "camera_file_binary": ({"cam_file": bytes(range(256))}, "scene_camera.json"),
+    "camera_file_truncated": ({"cam_file": b'{"0": {"cam_K": [1'}, "scene_camera.json: not valid JSON"),
+}
+
+
+def test_import_bop_refuses_what_would_destroy_the_data(tmp_path):
+    cmds = []
+    for k, (over, _) in enumerate(BOP_CASES.values()):
+        src = _bop(tmp_path / f"c{k:02d}", **over)
+        cmds.append(["import", "bop", str(src), "--out", str(tmp_path / f"c{k:02d}" / "out"), "--quiet"])
+    for (cid, (_, text)), r in zip(BOP_CASES.items(), drive(cmds, tmp_path)):
+        line = one_line_refusal(r, text)
+        assert "c" in line, cid

@@ -20,17 +20,24 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from synth.confinement import read_text
 from synth.dataset.importers.common import SourceFrame, SourceModel
 from synth.errors import SynthError
 
 
 def _json(path: Path) -> dict:
+    """A BOP JSON file, which is always an object (keyed by image or object id)."""
+    if not path.exists():
+        raise SynthError(f"{path}: file not found")
     try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise SynthError(f"{path}: file not found") from None
+        data = json.loads(read_text(path, str(path), confine=False))
     except json.JSONDecodeError as exc:
         raise SynthError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    except RecursionError:
+        raise SynthError(f"{path}: nested too deeply") from None
+    if not isinstance(data, dict):
+        raise SynthError(f"{path}: expected a JSON object keyed by id, got {type(data).__name__}")
+    return data
 
 
 def scene_folders(source: Path) -> list[Path]:
@@ -93,11 +100,40 @@ def pose_from_bop(gt: dict, where: str) -> np.ndarray:
     try:
         R = np.asarray(gt["cam_R_m2c"], float).reshape(3, 3)     # row-major
         t = np.asarray(gt["cam_t_m2c"], float).reshape(3) / 1000.0   # mm -> m
-    except (KeyError, ValueError):
+    except (KeyError, ValueError, TypeError, OverflowError):
         raise SynthError(f"{where}: needs cam_R_m2c (9 numbers) and cam_t_m2c (3 numbers)") from None
+    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+        raise SynthError(f"{where}: cam_R_m2c / cam_t_m2c hold non-finite numbers (NaN or infinity)")
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > 1e-3 or np.linalg.det(R) <= 0:
+        raise SynthError(f"{where}: cam_R_m2c is not a rotation (det {np.linalg.det(R):.4g}, max |R^T R - I| "
+                         f"{err:.3g})")
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     return T
+
+
+def _camera(cam: dict, where: str) -> tuple[np.ndarray, float]:
+    """(K, depth_scale) of one image; a K without a positive finite focal length, or a depth
+    scale that is not a finite number > 0 (0 would make every depth pixel 0), is refused."""
+    try:
+        K = np.asarray(cam["cam_K"], float).reshape(3, 3)           # row-major
+        depth_scale = float(cam.get("depth_scale", 1.0))
+    except (ValueError, TypeError, OverflowError):
+        raise SynthError(f"{where}: cam_K must be 9 numbers and depth_scale a number") from None
+    if not np.isfinite(K).all() or not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise SynthError(f"{where}: cam_K: fx and fy must be finite and > 0, got {K[0, 0]:g}, {K[1, 1]:g}")
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise SynthError(f"{where}: depth_scale: must be a finite number > 0 (raw depth x depth_scale = mm), "
+                         f"got {depth_scale:g}")
+    return K, depth_scale
+
+
+def _obj_id(gt, where: str) -> int:
+    oid = gt.get("obj_id") if isinstance(gt, dict) else None
+    if not isinstance(oid, int) or isinstance(oid, bool) or not 1 <= oid <= 65535:
+        raise SynthError(f"{where}: obj_id: must be an integer in 1..65535, got {str(oid)[:40]!r}")
+    return oid
 
 
 def plan(source: Path) -> list[tuple[Path, int]]:
@@ -105,6 +141,11 @@ def plan(source: Path) -> list[tuple[Path, int]]:
     out = []
     for sc in scene_folders(source):
         gt = _json(sc / "scene_gt.json")
+        bad = [k for k in gt if not k.isdigit()]
+        if bad:
+            raise SynthError(f"{sc / 'scene_gt.json'}: image ids are the keys, digits only; got {str(bad[:1] or gt)[:40]}")
+        if not all(isinstance(v, list) for v in gt.values()):
+            raise SynthError(f"{sc / 'scene_gt.json'}: each image's entry is a list of object annotations")
         out.extend((sc, int(k)) for k in sorted(gt, key=int))
     return out
 
@@ -132,15 +173,14 @@ def frames(items: list[tuple[Path, int]], prefix: str):
         cam = cams.get(str(im))
         if cam is None or "cam_K" not in cam:
             raise SynthError(f"{where}: no cam_K")
-        K = np.asarray(cam["cam_K"], float).reshape(3, 3)           # row-major
-        depth_scale = float(cam.get("depth_scale", 1.0))
+        K, depth_scale = _camera(cam, where)
         rgb_path = _image(sc, im)
         depth_path = sc / "depth" / f"{im:06d}.png"
         color = read_color(rgb_path)
         depth = depth_to_mm(read_depth(depth_path), depth_scale)
         poses, masks, gt_ids, dropped = {}, {}, {}, []
         for g, gt in enumerate(gts[str(im)]):
-            oid = int(gt["obj_id"])
+            oid = _obj_id(gt, f"{sc / 'scene_gt.json'}: image {im}, gt {g}")
             if oid in poses:
                 dropped.append({"gt_id": g, "obj_id": oid})
                 continue
@@ -164,8 +204,12 @@ def open_source(source: Path, models: Path | None, select):
     source = Path(source)
     items = select(plan(source))
     ids = set()
+    gts: dict[Path, dict] = {}
     for sc, im in items:
-        ids.update(int(g["obj_id"]) for g in _json(sc / "scene_gt.json")[str(im)])
+        if sc not in gts:
+            gts[sc] = _json(sc / "scene_gt.json")
+        gt = gts[sc]
+        ids.update(_obj_id(g, f"{sc / 'scene_gt.json'}: image {im}, gt {k}") for k, g in enumerate(gt[str(im)]))
     mdir = find_models(source, models)
     split = (source if not (source / "scene_gt.json").is_file() else source.parent).name.lower()
     prefix = "bop_synthetic" if ("pbr" in split or "synt" in split) else "bop"   # DTTD routes by the word
