@@ -4,11 +4,14 @@ Each may only accept or raise SynthError (one line for the user): any other exce
 
 A fixed budget (EXAMPLES per reader, no deadline: a loaded machine must not fail it) and a stored
 example database (tests/data/hypothesis: failing examples found once are replayed first, always).
+The suite reads it only, so runs do not churn it; ``SYNTH_FUZZ_SAVE=1`` lets a run record the
+failures it finds there (commit them with the fix).
 """
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -18,13 +21,14 @@ import yaml
 hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
-from hypothesis.database import DirectoryBasedExampleDatabase  # noqa: E402
+from hypothesis.database import DirectoryBasedExampleDatabase, ReadOnlyDatabase  # noqa: E402
 
 from conftest import SMALL  # noqa: E402
 from synth.errors import SynthError  # noqa: E402
 
 EXAMPLES = 60
 DB = DirectoryBasedExampleDatabase(str(Path(__file__).parent / "data" / "hypothesis"))
+DB = DB if os.environ.get("SYNTH_FUZZ_SAVE") == "1" else ReadOnlyDatabase(DB)
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=DB, derandomize=False,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 

@@ -268,3 +268,27 @@ def test_import_bop_refuses_what_would_destroy_the_data(tmp_path):
     for (cid, (_, text)), r in zip(BOP_CASES.items(), drive(cmds, tmp_path)):
         line = one_line_refusal(r, text)
         assert "c" in line, cid
+
+
+# --- --out on a read-only filesystem --------------------------------------------------------------
+def test_out_on_a_read_only_filesystem_is_one_line(tmp_path):
+    """generate into an existing folder of a filesystem mounted read-only (a private mount
+    namespace: unshare -m, as root): one line, exit 2 - the failed write's clean-up raised EROFS
+    itself and printed a traceback."""
+    import shutil
+    if os.geteuid() != 0 or not shutil.which("unshare"):
+        pytest.skip("needs root and unshare for a private read-only mount")
+    from conftest import SMALL, merge
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump(merge(SMALL, {"dataset": {"scenes": 1, "frames_per_scene": 1}})))
+    mnt = tmp_path / "ro"
+    mnt.mkdir()
+    script = (f"mount -t tmpfs none {mnt} && mkdir {mnt}/out && mount -o remount,ro {mnt} && "
+              f"{sys.executable} -m synth.cli generate {spec} --out {mnt}/out --quiet --workers 1")
+    p = subprocess.run(["unshare", "-m", "sh", "-c", script], cwd=REPO, capture_output=True, text=True,
+                       timeout=HANG_GUARD_S, env={**os.environ, "PYTHONPATH": str(REPO)})
+    if "mount:" in p.stderr and "synth" not in p.stderr:
+        pytest.skip(f"no private mounts here: {p.stderr.strip()[:200]}")
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    assert len(lines) == 1 and "cannot write (Read-only file system)" in lines[0], lines

@@ -98,7 +98,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.write(data)
         os.replace(tmp, path)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
+        _discard(tmp)
         raise _io_error(path, exc) from None
 
 
@@ -123,8 +123,17 @@ def atomic_copy(src: Path, dst: Path) -> None:
         shutil.copyfile(src, tmp)
         os.replace(tmp, dst)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
+        _discard(tmp)
         raise _io_error(dst, exc) from None
+
+
+def _discard(tmp: Path) -> None:
+    """Remove a temporary after a failed write; on a read-only filesystem (where the write failed
+    in the first place) or a vanished folder there is nothing to remove, and that is no new error."""
+    try:
+        tmp.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def _io_error(path: Path, exc: OSError) -> SynthError:
