@@ -292,3 +292,58 @@ def test_out_on_a_read_only_filesystem_is_one_line(tmp_path):
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
     assert len(lines) == 1 and "cannot write (Read-only file system)" in lines[0], lines
+
+
+# --- commands on damaged datasets -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def small_set(tmp_path_factory) -> Path:
+    from conftest import SMALL, merge, synth
+    d = tmp_path_factory.mktemp("set")
+    spec = d / "s.yaml"
+    spec.write_text(yaml.safe_dump(merge(SMALL, {"dataset": {"scenes": 1, "frames_per_scene": 2}})))
+    synth("generate", spec, "--out", d / "out", "--quiet", "--workers", "1")
+    return d / "out"
+
+
+def _meta(out: Path) -> Path:
+    return sorted(out.glob("data/*/data/00001_meta.json"))[0]
+
+
+DAMAGED = {
+    "color_deleted": (lambda o: _meta(o).with_name("00001_color.jpg").unlink(), "00001_color.jpg"),
+    "depth_truncated": (lambda o: _meta(o).with_name("00001_depth.png").write_bytes(
+        _meta(o).with_name("00001_depth.png").read_bytes()[:60]), "00001: missing or unreadable label or depth"),
+    "meta_not_json": (lambda o: _meta(o).write_text('{"objects": [1'), "00001_meta.json"),
+    "meta_a_list": (lambda o: _meta(o).write_text("[1, 2]"), "00001_meta.json"),
+    "meta_binary": (lambda o: _meta(o).write_bytes(bytes(range(256))), "00001_meta.json"),
+    "meta_objects_text": (lambda o: _meta(o).write_text(json.dumps(
+        json.loads(_meta(o).read_text()) | {"objects": ["x"]})), "00001_meta.json"),
+    "scene_meta_corrupt": (lambda o: next(o.glob("data/*/scene_meta.yaml")).write_text("a: [\n"), "scene_meta.yaml"),
+    "scene_meta_a_list": (lambda o: next(o.glob("data/*/scene_meta.yaml")).write_text("- 1\n"), "scene_meta.yaml"),
+}
+
+
+UNREAD = {("info", "color_deleted"), ("info", "depth_truncated"),      # info summarises the metadata
+          ("export", "scene_meta_corrupt"), ("export", "scene_meta_a_list")}   # BOP has no scene meta
+
+
+@pytest.mark.parametrize("command", ["info", "export"])
+def test_commands_on_damaged_datasets_say_which_file(tmp_path, small_set, command):
+    import shutil
+    cmds, outs = [], []
+    for k, (damage, _) in enumerate(DAMAGED.values()):
+        out = tmp_path / f"d{k}"
+        shutil.copytree(small_set, out)
+        damage(out)
+        argv = {"info": ["info", str(out)],
+                "export": ["export", "bop", str(out), "--out", str(tmp_path / f"bop{k}"), "--quiet"]}[command]
+        cmds.append(argv)
+        outs.append(out)
+    for (cid, (_, name)), r in zip(DAMAGED.items(), drive(cmds, tmp_path)):
+        if (command, cid) in UNREAD:                    # a file the command does not read
+            assert r["rc"] == 0 and "Traceback" not in r["stderr"], (cid, r["stderr"][-1500:])
+            continue
+        assert "Traceback" not in r["stderr"] and r["rc"] in (1, 2), (cid, r["rc"], r["stderr"][-1500:])
+        assert name in r["stderr"] + r["stdout"], (cid, r["stderr"][-500:], r["stdout"][-500:])
+        if command == "export":
+            assert r["rc"] == 2 and not (tmp_path / f"bop{list(DAMAGED).index(cid)}").exists(), cid

@@ -39,6 +39,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from synth.confinement import read_bytes
 from synth.dataset.io import atomic_write_bytes, atomic_write_text, ensure_dir
 from synth.errors import SynthError
 
@@ -310,6 +311,7 @@ class _FrameExporter:
         d = self.src / "data" / scene / "data"
         stem = frame_stem(f)
         meta = self.reader.meta(scene, f)
+        self.reader.frame_meta(scene, f)        # typed once: a malformed meta is one line naming it
         label = cv2.imread(str(d / f"{stem}_label.png"), cv2.IMREAD_UNCHANGED)
         depth = cv2.imread(str(d / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
         if label is None or depth is None:
@@ -326,7 +328,7 @@ class _FrameExporter:
         n_rendered = self.amodal.rendered
         amodal = self.amodal.masks(scene, f, meta, W, H)
         t2 = time.perf_counter()
-        color_bytes = (d / f"{stem}_color.jpg").read_bytes()
+        color_bytes = read_bytes(d / f"{stem}_color.jpg", f"{d}/{stem}: colour image", confine=False)
         und = None
         if distorted and not self.keep:
             und = self.undistorter(K, dist, W, H)
@@ -338,7 +340,8 @@ class _FrameExporter:
         t3 = time.perf_counter()
         atomic_write_bytes(sdir / "rgb" / f"{im:06d}.jpg", color_bytes)
         if und is None:
-            atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", (d / f"{stem}_depth.png").read_bytes())
+            atomic_write_bytes(sdir / "depth" / f"{im:06d}.png",
+                               read_bytes(d / f"{stem}_depth.png", f"{d}/{stem}: depth image", confine=False))
         else:
             atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", encode_png(depth))
         cam = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": DEPTH_SCALE}

@@ -134,9 +134,15 @@ class FrameMeta:
         missing = [k for k in DTTD_KEYS if k not in d]
         if missing:
             raise SynthError(f"{where}: missing {', '.join(missing)}")
-        return cls([int(i) for i in d["objects"]], {int(k): np.asarray(v, float) for k, v in d["object_poses"].items()},
-                   np.asarray(d["intrinsic"], float), [float(x) for x in d["distortion"]], FrameTruth.from_json(d),
-                   {k: v for k, v in d.items() if k not in DTTD_KEYS and k not in FrameTruth.KEYS})
+        try:
+            meta = cls([int(i) for i in d["objects"]],
+                       {int(k): np.asarray(v, float) for k, v in d["object_poses"].items()},
+                       np.asarray(d["intrinsic"], float), [float(x) for x in d["distortion"]],
+                       FrameTruth.from_json(d), {k: v for k, v in d.items() if k not in DTTD_KEYS and k not in FrameTruth.KEYS})
+        except (TypeError, ValueError, AttributeError, KeyError, OverflowError) as exc:
+            raise SynthError(f"{where}: malformed objects / object_poses / intrinsic / distortion "
+                             f"({type(exc).__name__}: {str(exc)[:120]})") from None
+        return meta
 
     def name(self, oid: int) -> str:
         """The object's name where the frame records it, else its id as text."""
@@ -487,6 +493,19 @@ class DTTDWriter:
             atomic_write_bytes(d / name, data)
 
 
+def _json_object(p: Path) -> dict:
+    """A JSON object file of a dataset; missing, corrupt or another type is one SynthError."""
+    if not p.exists():
+        raise SynthError(f"{p}: missing (the dataset is damaged: a frame's file was deleted)")
+    try:
+        d = json.loads(read_text(p, str(p), confine=False))
+    except ValueError as exc:
+        raise SynthError(f"{p}: not valid JSON ({exc}); the dataset is damaged") from None
+    if not isinstance(d, dict):
+        raise SynthError(f"{p}: expected a JSON object, got {type(d).__name__}")
+    return d
+
+
 def write_object_table(writer: DTTDWriter, ids: dict[int, str]) -> None:
     """``classes.txt`` (names in id order) and ``objects/objectids.csv`` (the ids themselves)."""
     writer.write_classes([ids[i] for i in sorted(ids)])
@@ -512,7 +531,16 @@ class DTTDReader:
         return sorted(p.name for p in d.iterdir() if (p / "scene_meta.yaml").is_file()) if d.is_dir() else []
 
     def scene_meta(self, scene: str) -> dict:
-        return yaml.safe_load((self.root / "data" / scene / "scene_meta.yaml").read_text())
+        p = self.root / "data" / scene / "scene_meta.yaml"
+        if not p.exists():
+            raise SynthError(f"{p}: missing (the scene's meta; the dataset is damaged)")
+        try:
+            d = yaml.safe_load(read_text(p, str(p), confine=False))
+        except yaml.YAMLError as exc:
+            raise SynthError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if not isinstance(d, dict):
+            raise SynthError(f"{p}: expected a mapping (cam_scale, camera, num_frames, objects)")
+        return d
 
     def frames(self, scene: str) -> list[int]:
         d = self.root / "data" / scene / "data"
@@ -527,8 +555,10 @@ class DTTDReader:
         return FrameMeta.from_json(self.meta(scene, frame), f"{self.root}/data/{scene}/data/{frame_stem(frame)}_meta.json")
 
     def meta(self, scene: str, frame: int) -> dict:
-        """A frame's ``NNNNN_meta.json`` alone (no images), as JSON."""
-        return json.loads((self.root / "data" / scene / "data" / f"{frame_stem(frame)}_meta.json").read_text())
+        """A frame's ``NNNNN_meta.json`` alone (no images), as JSON; a missing, corrupt or
+        non-object file is one SynthError naming it."""
+        p = self.root / "data" / scene / "data" / f"{frame_stem(frame)}_meta.json"
+        return _json_object(p)
 
     def read(self, scene: str, frame: int) -> dict:
         d = self.root / "data" / scene / "data"
