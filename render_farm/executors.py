@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait as mp_wait
 
 from render_farm.worker import TaskResult, TaskSpec, WorkerConfig, _retire_reason, local_worker_main
+from synth.confinement import ENV as CONFINE_ENV
 from synth.determinism import pinned_env
 from synth.errors import SynthError
 
@@ -306,6 +307,8 @@ class RayExecutor(Executor):
         # the numeric pins (synth/determinism.py) reach workers on other nodes, whose environment is
         # their own `ray start`'s, before the actor's process loads numpy
         pins = pinned_env()
+        if os.environ.get(CONFINE_ENV) is not None:     # the service's read confinement goes along too
+            pins[CONFINE_ENV] = os.environ[CONFINE_ENV]
         if pins:
             opts = dict(opts, runtime_env={"env_vars": pins})
         actor = self.Actor.options(**opts).remote(self.cfg)
