@@ -152,7 +152,7 @@ def _not_rotations(R: np.ndarray) -> dict[str, tuple[np.ndarray, str]]:
             "sheared": (R + np.array([[0, 0.1, 0], [0, 0, 0], [0, 0, 0]]), "not orthonormal"),
             "rank_1": (np.outer([1, 0, 0], [1, 0, 0]), "not orthonormal"),
             "nan": (np.full((3, 3), np.nan), "expected 9 finite numbers"),
-            "inf": (np.eye(3) * np.inf, "expected 9 finite numbers")}
+            "inf": (np.where(np.eye(3) > 0, np.inf, 0.0), "expected 9 finite numbers")}
 
 
 @pytest.mark.parametrize("fmt", ["csv", "json"])
