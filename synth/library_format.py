@@ -5,8 +5,10 @@ them. The writers are the dataset layer's (:mod:`synth.dataset.layout`)."""
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 
+from synth.confinement import read_text
 from synth.errors import SynthError
 
 
@@ -20,7 +22,7 @@ def read_classes(root: str | Path, required: bool = True) -> list[str]:
         if required:
             raise SynthError(f"{Path(root)}: not a library or dataset in the unified layout (no classes.txt)")
         return []
-    lines = path.read_text().splitlines()
+    lines = read_text(path, str(path)).splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     names = []
@@ -36,10 +38,9 @@ def read_object_ids(csv_path: str | Path) -> dict[int, str]:
     csv_path = Path(csv_path)
     out: dict[int, str] = {}
     try:
-        with open(csv_path, newline="") as f:
-            rows = list(csv.reader(f))
-    except OSError as exc:
-        raise SynthError(f"{csv_path}: cannot read ({exc.strerror})") from None
+        rows = list(csv.reader(io.StringIO(read_text(csv_path, str(csv_path)), newline="")))
+    except csv.Error as exc:
+        raise SynthError(f"{csv_path}: not a CSV table ({exc})") from None
     for n, row in enumerate(rows, start=1):
         if not row or (n == 1 and row[0].strip().lower() == "id"):
             continue

@@ -39,10 +39,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.fileio import atomic_write_bytes, atomic_write_text, ensure_dir
+from synth.confinement import read_bytes
 from synth.dataset.amodal import AmodalSource
 from synth.dataset.coco import annotation, categories
 from synth.dataset.layout import frame_file, layout_frames
+from synth.fileio import atomic_write_bytes, atomic_write_text, ensure_dir
 from synth.errors import SynthError
 
 DEPTH_SCALE = 1.0          # the layout's depth is in millimetres: value x 1.0 = mm
@@ -239,6 +240,7 @@ class _FrameExporter:
         d = self.src / "data" / scene / "data"
         stem = frame_stem(f)
         meta = self.reader.meta(scene, f)
+        self.reader.frame_meta(scene, f)        # typed once: a malformed meta is one line naming it
         label = cv2.imread(str(d / frame_file("label", f)), cv2.IMREAD_UNCHANGED)
         depth = cv2.imread(str(d / frame_file("depth", f)), cv2.IMREAD_UNCHANGED)
         if label is None or depth is None:
@@ -255,7 +257,7 @@ class _FrameExporter:
         n_rendered = self.amodal.rendered
         amodal = self.amodal.masks(scene, f, meta, W, H)
         t2 = time.perf_counter()
-        color_bytes = (d / frame_file("color", f)).read_bytes()
+        color_bytes = read_bytes(d / frame_file("color", f), f"{d}/{stem}: colour image", confine=False)
         und = None
         if distorted and not self.keep:
             und = self.undistorter(K, dist, W, H)
@@ -267,7 +269,8 @@ class _FrameExporter:
         t3 = time.perf_counter()
         atomic_write_bytes(sdir / "rgb" / f"{im:06d}.jpg", color_bytes)
         if und is None:
-            atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", (d / frame_file("depth", f)).read_bytes())
+            atomic_write_bytes(sdir / "depth" / f"{im:06d}.png",
+                               read_bytes(d / frame_file("depth", f), f"{d}/{stem}: depth image", confine=False))
         else:
             atomic_write_bytes(sdir / "depth" / f"{im:06d}.png", encode_png(depth))
         cam = {"cam_K": [float(x) for x in K.ravel()], "depth_scale": DEPTH_SCALE}

@@ -31,6 +31,8 @@ import cv2
 import numpy as np
 import yaml
 
+from synth.assets.checks import check_name, model_references
+from synth.confinement import read_text
 from synth.dataset.encode import encode_jpeg, encode_png  # noqa: F401  (the layout's encoders)
 from synth.fileio import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
                               temporary_owner_alive)
@@ -133,9 +135,15 @@ class FrameMeta:
         missing = [k for k in DTTD_KEYS if k not in d]
         if missing:
             raise SynthError(f"{where}: missing {', '.join(missing)}")
-        return cls([int(i) for i in d["objects"]], {int(k): np.asarray(v, float) for k, v in d["object_poses"].items()},
-                   np.asarray(d["intrinsic"], float), [float(x) for x in d["distortion"]], FrameTruth.from_json(d),
-                   {k: v for k, v in d.items() if k not in DTTD_KEYS and k not in FrameTruth.KEYS})
+        try:
+            meta = cls([int(i) for i in d["objects"]],
+                       {int(k): np.asarray(v, float) for k, v in d["object_poses"].items()},
+                       np.asarray(d["intrinsic"], float), [float(x) for x in d["distortion"]],
+                       FrameTruth.from_json(d), {k: v for k, v in d.items() if k not in DTTD_KEYS and k not in FrameTruth.KEYS})
+        except (TypeError, ValueError, AttributeError, KeyError, OverflowError) as exc:
+            raise SynthError(f"{where}: malformed objects / object_poses / intrinsic / distortion "
+                             f"({type(exc).__name__}: {str(exc)[:120]})") from None
+        return meta
 
     def name(self, oid: int) -> str:
         """The object's name where the frame records it, else its id as text."""
@@ -464,16 +472,14 @@ class DTTDWriter:
                     atomic_write_bytes(d / fname, model[fname])   # the model last: it marks the object complete
             files = []
         elif src.suffix.lower() == ".obj":
-            mtl = src.with_suffix(".mtl")
-            if mtl.is_file():
-                files.append(mtl)
-                for line in mtl.read_text(errors="replace").splitlines():
-                    parts = line.split()
-                    if parts and parts[0].lower().startswith("map_") and (src.parent / parts[-1]).is_file():
-                        files.append(src.parent / parts[-1])
+            # every file the OBJ pulls in (confined to its folder), at the relative path its
+            # declaring file names, so the copy's mtllib and maps resolve as the original's do
+            files += [(p, ref) for key, decl, ref, p in model_references(src) if p.is_file()]
         for f in files:
-            dst = d / (f"{name}{f.suffix}" if f == src else f.name)   # the .obj names its .mtl
+            f, rel = f if isinstance(f, tuple) else (f, f"{name}{f.suffix}")
+            dst = d / rel
             if not dst.exists():
+                ensure_dir(dst.parent)
                 atomic_copy(f, dst)
         if not (d / "points.xyz").exists():
             if points_path is not None and scale == 1.0:
@@ -490,13 +496,19 @@ class DTTDWriter:
             atomic_write_text(d / "model_info.json", json.dumps(info.scaled(scale).to_json(), indent=1, allow_nan=False) + "\n")
 
     def write_camera(self, name: str, K: np.ndarray, distortion: list[float]) -> None:
-        d = self.root / "cameras" / name
+        d = self.root / "cameras" / check_name(name, f"{self.root}: camera", "camera name")
         ensure_dir(d)
         atomic_write_text(d / "intrinsic.txt", "\n".join(" ".join(f"{v:.8f}" for v in row) for row in K) + "\n")
         atomic_write_text(d / "distortion.txt", " ".join(f"{v:.8f}" for v in distortion) + "\n")
 
+    def scene_dir(self, scene: str) -> Path:
+        """``data/<scene>``: every writer goes through here, so a scene name taken from an input
+        file (a capture's manifest, a BOP folder) can never write outside the output."""
+        return self.root / "data" / check_name(scene, f"{self.root}: scene", "scene name")
+
     def write_scene_meta(self, scene: str, camera: str, num_frames: int, objects: list[int]) -> None:
-        d = self.root / "data" / scene
+        check_name(camera, f"{self.root}: scene {scene}: camera", "camera name")
+        d = self.scene_dir(scene)
         ensure_dir(d)
         meta = {"cam_scale": CAM_SCALE, "camera": camera, "num_frames": int(num_frames),
                 "objects": sorted(int(i) for i in objects)}
@@ -508,7 +520,7 @@ class DTTDWriter:
 
     # --- frame level ------------------------------------------------------------------------
     def frame_dir(self, scene: str) -> Path:
-        return self.root / "data" / scene / "data"
+        return self.scene_dir(scene) / "data"
 
     def is_complete(self, scene: str, frame: int) -> bool:
         return (self.frame_dir(scene) / frame_file("meta", frame)).is_file()
@@ -531,6 +543,19 @@ class DTTDWriter:
         ensure_dir(d)
         for name, data in encoded if encoded is not None else self.encode(rec):
             atomic_write_bytes(d / name, data)
+
+
+def _json_object(p: Path) -> dict:
+    """A JSON object file of a dataset; missing, corrupt or another type is one SynthError."""
+    if not p.exists():
+        raise SynthError(f"{p}: missing (the dataset is damaged: a frame's file was deleted)")
+    try:
+        d = json.loads(read_text(p, str(p), confine=False))
+    except ValueError as exc:
+        raise SynthError(f"{p}: not valid JSON ({exc}); the dataset is damaged") from None
+    if not isinstance(d, dict):
+        raise SynthError(f"{p}: expected a JSON object, got {type(d).__name__}")
+    return d
 
 
 def write_object_table(writer: DTTDWriter, ids: dict[int, str]) -> None:
@@ -557,7 +582,16 @@ class DTTDReader:
         return sorted(p.name for p in d.iterdir() if (p / "scene_meta.yaml").is_file()) if d.is_dir() else []
 
     def scene_meta(self, scene: str) -> dict:
-        return yaml.safe_load((self.root / "data" / scene / "scene_meta.yaml").read_text())
+        p = self.root / "data" / scene / "scene_meta.yaml"
+        if not p.exists():
+            raise SynthError(f"{p}: missing (the scene's meta; the dataset is damaged)")
+        try:
+            d = yaml.safe_load(read_text(p, str(p), confine=False))
+        except yaml.YAMLError as exc:
+            raise SynthError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if not isinstance(d, dict):
+            raise SynthError(f"{p}: expected a mapping (cam_scale, camera, num_frames, objects)")
+        return d
 
     def frames(self, scene: str) -> list[int]:
         return complete_frames(self.root / "data" / scene / "data")
@@ -571,8 +605,9 @@ class DTTDReader:
         return FrameMeta.from_json(self.meta(scene, frame), f"{self.root}/data/{scene}/data/{frame_file('meta', frame)}")
 
     def meta(self, scene: str, frame: int) -> dict:
-        """A frame's ``NNNNN_meta.json`` alone (no images), as JSON."""
-        return json.loads((self.root / "data" / scene / "data" / frame_file("meta", frame)).read_text())
+        """A frame's ``NNNNN_meta.json`` alone (no images), as JSON; a missing, corrupt or
+        non-object file is one SynthError naming it."""
+        return _json_object(self.root / "data" / scene / "data" / frame_file("meta", frame))
 
     def read(self, scene: str, frame: int) -> dict:
         d = self.root / "data" / scene / "data"

@@ -20,8 +20,10 @@ import yaml
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, StreamingResponse
 
+from synth.confinement import confined
 from synth.errors import SynthError
-from synth.service.store import JobStore
+from synth.service.confine import confine_params_file, confine_spec, read_roots
+from synth.service.store import JobStore, QueueFull
 
 
 @dataclass
@@ -187,7 +189,6 @@ def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
     Returns (spec, total frames)."""
     from render_farm.preflight import check_spec
     from synth.spec.plan import plan_frames
-    from synth.service.confine import confine_spec
     from synth.spec import parse_spec, with_overrides
     from synth.spec.load import inline_params_file
     if data is None:
@@ -196,18 +197,19 @@ def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
         raise ApiError(422, f"{name}: <root>: a spec must be a mapping of fields, not {type(data).__name__}", "<root>")
     opts = _options(options)
     try:
-        data = confine_spec(data, cfg.assets_roots, name)
-        # sensor.params_file (already confined and absolute) is inlined as `synth validate` does
-        data = inline_params_file(data, Path(cfg.assets_roots[0] if cfg.assets_roots else cfg.root) / name)
-        spec = parse_spec(data, name)
-        spec = with_overrides(spec, name, scenes=opts.get("scenes"), seed=opts.get("seed"),
-                              backend=opts.get("backend"), sensor=opts.get("sensor"))
-        # overrides cannot introduce paths, but re-check the final spec to be sure
-        confine_spec(spec.model_dump(mode="json"), cfg.assets_roots, name)
-        if spec.sweep:
-            raise ApiError(422, f"{name}: sweep: the service runs one dataset per job; submit each "
-                                "variant as its own job", "sweep")
-        check_spec(spec, name)
+        with confined(read_roots(cfg.assets_roots)):
+            data = confine_params_file(data, cfg.assets_roots, name)
+            # sensor.params_file (already confined and absolute) is inlined as `synth validate` does
+            data = inline_params_file(data, Path(cfg.assets_roots[0] if cfg.assets_roots else cfg.root) / name)
+            spec = parse_spec(data, name)
+            spec = with_overrides(spec, name, scenes=opts.get("scenes"), seed=opts.get("seed"),
+                                  backend=opts.get("backend"), sensor=opts.get("sensor"))
+            # every path field of the final spec (the sensor's parameters included) confined and absolute
+            spec = parse_spec(confine_spec(spec, cfg.assets_roots, name), name)
+            if spec.sweep:
+                raise ApiError(422, f"{name}: sweep: the service runs one dataset per job; submit each "
+                                    "variant as its own job", "sweep")
+            check_spec(spec, name)
     except SynthError as exc:
         raise _spec_error(exc) from None
     total = len(plan_frames(spec, opts.get("frames")))
@@ -219,6 +221,7 @@ def validate_submission(data, options: dict, name: str, cfg: ServiceConfig):
 
 def create_app(cfg: ServiceConfig, store: JobStore | None = None) -> FastAPI:
     store = store or JobStore(cfg.root, max_running=cfg.max_running, workers=cfg.workers,
+                              read_roots=read_roots(cfg.assets_roots),
                               generate_args=cfg.generate_args)
 
     from contextlib import asynccontextmanager
@@ -270,11 +273,12 @@ def create_app(cfg: ServiceConfig, store: JobStore | None = None) -> FastAPI:
         data, options, name = _parse_body(body, request.headers.get("content-type", ""),
                                           dict(request.query_params))
         spec, opts, total = await asyncio.to_thread(validate_submission, data, options, name, cfg)
-        if store.count("queued") >= cfg.limits.max_queued:
-            raise ApiError(429, f"queue full: {cfg.limits.max_queued} jobs already queued; retry later")
         spec_yaml = yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False)
-        job = await asyncio.to_thread(store.create, name, spec_yaml, total, spec.dataset.frames_per_scene,
-                                      spec.dataset.name, opts)
+        try:
+            job = await asyncio.to_thread(store.create, name, spec_yaml, total, spec.dataset.frames_per_scene,
+                                          spec.dataset.name, opts, cfg.limits.max_queued)
+        except QueueFull as exc:
+            raise ApiError(429, str(exc)) from None
         return JSONResponse(job.to_json(), status_code=201, headers={"Location": f"/v1/jobs/{job.rec.id}"})
 
     @app.get("/v1/jobs")

@@ -14,6 +14,7 @@ from pathlib import Path
 import yaml
 from pydantic import ValidationError
 
+from synth.confinement import check_confined, read_text
 from synth.errors import SynthError, describe_validation_error, field_path, model_fields_at
 from synth.spec.schema import SENSOR_NAMES, Spec
 from synth.spec.sweeps import combinations, get_path, is_number, set_path, slug
@@ -69,6 +70,9 @@ def _children(node) -> list:
     return []
 
 
+UNORDERED_TAGS = ("tag:yaml.org,2002:set",)
+
+
 def _check_nodes(root, name: str) -> None:
     """Refuse duplicate keys (at any depth, naming the line), aliases that refer to themselves,
     and documents whose aliases expand to more than MAX_NODES values (an alias bomb)."""
@@ -90,6 +94,9 @@ def _check_nodes(root, name: str) -> None:
         if key in active:
             raise SynthError(f"{name}: line {node.start_mark.line + 1}: an alias refers to the node that holds it")
         active.add(key)
+        if node.tag in UNORDERED_TAGS:
+            raise SynthError(f"{name}: line {node.start_mark.line + 1}: a YAML {node.tag.rsplit(':', 1)[-1]} has no "
+                             f"order (its iteration depends on PYTHONHASHSEED): write a list [a, b]")
         if isinstance(node, yaml.MappingNode):
             seen: dict = {}
             for k, _ in node.value:
@@ -108,6 +115,9 @@ def _check_nodes(root, name: str) -> None:
 
 
 def _yaml_error(exc, name: str) -> SynthError:
+    if isinstance(exc, yaml.reader.ReaderError):
+        return SynthError(f"{name}: character {chr(exc.character) if isinstance(exc.character, int) else exc.character!r}"
+                          f" at position {exc.position}: control characters are not allowed in YAML")
     mark = getattr(exc, "problem_mark", None)
     where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
     return SynthError(f"{name}: {where}{getattr(exc, 'problem', None) or 'invalid YAML'}")
@@ -117,7 +127,10 @@ def read_yaml(text: str, name: str):
     """YAML text -> Python data: safe types only, no duplicate keys, bounded alias expansion."""
     if len(text) > MAX_SPEC_BYTES:
         raise SynthError(f"{name}: {len(text)} bytes; a spec is at most {MAX_SPEC_BYTES} bytes")
-    loader = yaml.SafeLoader(text)
+    try:
+        loader = yaml.SafeLoader(text)        # the reader refuses control characters here already
+    except yaml.YAMLError as exc:
+        raise _yaml_error(exc, name) from None
     try:
         node = loader.get_single_node()
         if node is None:
@@ -141,9 +154,7 @@ def load_spec(path: str | Path) -> Spec:
         size = path.stat().st_size
         if size > MAX_SPEC_BYTES:
             raise SynthError(f"{name}: {size} bytes; a spec is at most {MAX_SPEC_BYTES} bytes")
-        text = path.read_text()
-    except UnicodeDecodeError:
-        raise SynthError(f"{name}: not a text file") from None
+        text = read_text(path, name, MAX_SPEC_BYTES, encoding="utf-8", confine=False)
     except OSError as exc:
         raise SynthError(f"{name}: cannot read ({exc.strerror or exc})") from None
     return parse_spec(inline_params_file(read_yaml(text, name), path), name)
@@ -161,12 +172,13 @@ def inline_params_file(data, spec_path: Path):
     if not isinstance(ref, str) or not ref:
         raise SynthError(f"{name}: sensor.params_file: expected a file path, got {ref!r}")
     f = Path(ref) if Path(ref).is_absolute() else spec_path.parent / ref
-    if not f.is_file():
+    if "\x00" in ref:
+        raise SynthError(f"{name}: sensor.params_file: the path holds a NUL byte")
+    check_confined(f, f"{name}: sensor.params_file")
+    if not f.exists():
         raise SynthError(f"{name}: sensor.params_file: {f} not found")
-    try:
-        loaded = read_yaml(f.read_text(), f"{name}: sensor.params_file {f.name}")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SynthError(f"{name}: sensor.params_file: cannot read {f} ({exc})") from None
+    loaded = read_yaml(read_text(f, f"{name}: sensor.params_file", MAX_SPEC_BYTES),
+                       f"{name}: sensor.params_file {f.name}")
     if isinstance(loaded, dict) and "params" in loaded:
         if loaded.get("name") not in (None, sensor.get("name")):
             raise SynthError(f"{name}: sensor.params_file: {f.name} holds parameters of {loaded.get('name')!r}, "

@@ -10,10 +10,42 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from synth.confinement import SpecPath
+
+PathStr = Annotated[str, SpecPath()]            # a file or folder the spec names (confined by the service)
+
+
+def _accepts_bool(tp) -> bool:
+    import typing
+    if tp is bool or tp is Any:
+        return True
+    if typing.get_origin(tp) is Literal:
+        return any(isinstance(a, bool) for a in typing.get_args(tp))
+    return any(_accepts_bool(a) for a in typing.get_args(tp))
+
 
 class Strict(BaseModel):
     # Every number is finite (NaN / inf are refused where they are read, naming the field).
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_yaml_booleans_as_numbers(cls, data):
+        """``scenes: yes`` is YAML's True: refused where a number is meant, not counted as 1."""
+        if not isinstance(data, dict):
+            return data
+        out = dict(data)
+        for k, v in data.items():
+            f = cls.model_fields.get(k) if isinstance(k, str) else None
+            if f is None or _accepts_bool(f.annotation):
+                continue
+            # the boolean becomes text the number parser refuses, so the error names the field itself
+            shown = lambda x: f"YAML boolean {x}" if isinstance(x, bool) else x  # noqa: E731
+            if isinstance(v, bool):
+                out[k] = shown(v)
+            elif isinstance(v, (list, tuple)) and any(isinstance(x, bool) for x in v):
+                out[k] = [shown(x) for x in v]
+        return out
 
 
 def _as_range(v):
@@ -243,9 +275,9 @@ class Background(Strict):
     walls_probability: float = Field(0.85, ge=0, le=1)
     room: Room = Room()
     floor: bool = True
-    textures: list[str] = Field(default_factory=list,
+    textures: list[PathStr] = Field(default_factory=list,
                                 description="user image folders for table/wall/floor textures")
-    environment: Union[Literal["all", "none"], list[str]] = Field(
+    environment: Union[Literal["all", "none"], list[Annotated[str, SpecPath(names=True)]]] = Field(
         "all", description="CC0 environment maps by name (city, courtyard, forest, interior, night, studio, "
                            "sunrise, sunset), or paths to equirect EXR/PNG/JPEG files or folders")
 
@@ -348,8 +380,8 @@ class Spec(Strict):
                                description="sensor model: a name, or {name, params}")
     backend: str = "raster"
     render: RenderSettings = RenderSettings()
-    asset_library: str | None = Field(None, description="folder with classes.txt + objects/ (default: bundled)")
-    asset_folders: list[str] = Field(default_factory=list, description="extra folders of OBJ/GLB/PLY models")
+    asset_library: PathStr | None = Field(None, description="folder with classes.txt + objects/ (default: bundled)")
+    asset_folders: list[PathStr] = Field(default_factory=list, description="extra folders of OBJ/GLB/PLY models")
     objects: list[ObjectGroup] = Field(default_factory=lambda: [ObjectGroup(assets="all", count=(3, 5))],
                                        min_length=1)
     placement: Placement = Placement()
