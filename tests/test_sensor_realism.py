@@ -1,7 +1,7 @@
 """Azure Kinect NFOV unbinned: the behaviours a real device shows, each on a rendered scene.
 
 Scenes are plain planes / plates / corners rendered with the raster backend through the
-sensor's own depth-camera view (``render_view``), then the time-of-flight model
+sensor's own depth-camera view (``synth.pipeline.render_depth_view``), then the time-of-flight model
 (``noisy_depth``) in the depth camera's image: near range and saturation, the illuminator
 shadow, correlated noise, the soft validity threshold, edge invalidation against distance,
 850 nm reflectivity of dark prints, the illumination mask, wiggling and multipath.
@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from synth.pipeline import render_depth_view
 from synth.render import create_renderer
 from synth.scene import DEFAULT_IR_CURVE, Material, Surface
 from synth.sensors import create_sensor
@@ -35,7 +36,7 @@ CAM = colour_camera(320)
 
 
 def tof(sensor, scene, renderer, seed=0, view=None):
-    view = view or sensor.render_view(scene, renderer)
+    view = view or render_depth_view(sensor, scene, renderer)
     return view, sensor.noisy_depth(view, np.random.default_rng(seed))
 
 
@@ -82,7 +83,7 @@ def test_saturation_to_dropout_ratio_is_in_the_hundreds():
 def _bands(s, renderer, fg, bg, rows=60):
     """Invalid-pixel run widths just outside the plate's left and right edges (depth image, px)."""
     scene, _, _, _ = edge_target(CAM, s.T_colour_depth, fg, bg, reflectivity=0.5, width=0.2)
-    view = s.render_view(scene, renderer)
+    view = render_depth_view(s, scene, renderer)
     cy = int(s.depth_camera.cy)
     widths = {"left": [], "right": [], "px_per_tan": []}
     for seed in range(3):
@@ -149,7 +150,7 @@ def _noise_stats(s, view, reps=16, half=60):
 
 def test_noise_is_spatially_correlated_and_lower_per_pixel(renderer):
     s = create_sensor(NAME)
-    view = s.render_view(plane(s, 1.0, 0.5), renderer)
+    view = render_depth_view(s, plane(s, 1.0, 0.5), renderer)
     std, r1, r3 = _noise_stats(s, view)
     # 1.0 mm at 1 m (50 %): the previous model's 1.5 mm was 1.3-2.5x noisier than the real device;
     # quantisation to mm adds ~0.08 mm^2
@@ -165,7 +166,7 @@ def test_noise_is_spatially_correlated_and_lower_per_pixel(renderer):
     old_std = _noise_stats(create_sensor(NAME, **OLD), view)[0]
     assert old_std > 1.4 * std
     # farther: grows more slowly than the shot-noise model (1.3x lower at 0.8 m, 2.5x at 2.5 m)
-    far = s.render_view(plane(s, 2.5, 0.5), renderer)
+    far = render_depth_view(s, plane(s, 2.5, 0.5), renderer)
     std_far = _noise_stats(s, far)[0]
     old_far = _noise_stats(create_sensor(NAME, **OLD), far)[0]
     assert 1.3 < std_far < 2.0 and old_far / std_far > 2.0, (std_far, old_far)
@@ -198,7 +199,7 @@ def test_validity_rises_smoothly_over_a_3x_signal_range(renderer):
 def _edge_drop(s, renderer, fg, gap, reps=3):
     """Mean count of mixed edge pixels the depth engine's filter drops (plate before a wall)."""
     scene, _, _, _ = edge_target(CAM, s.T_colour_depth, fg, fg + gap)
-    view = s.render_view(scene, renderer)
+    view = render_depth_view(s, scene, renderer)
     return float(np.mean([s.noisy_depth(view, np.random.default_rng(i)).reasons["mixed_pixel"] for i in range(reps)]))
 
 

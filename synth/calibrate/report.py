@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from synth.pipeline import render_depth_view
 from synth.errors import SynthError
 from synth.scene import Environment, FrameScene, Light, Material, Surface
 from synth.sensors import CleanFrame, create_sensor
@@ -177,7 +178,7 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
                distances=DISTANCES, reflectivities=REFLECTIVITIES, incidences=INCIDENCES, edges=EDGES) -> dict:
     from synth.render import create_renderer
     sensor = create_sensor(sensor_name, **(params or {}))
-    if not hasattr(sensor, "render_view"):
+    if not hasattr(sensor, "depth_view"):
         raise SynthError(f"sensor-report: {sensor_name!r} has no depth camera of its own to characterise")
     if reps < 2:
         raise SynthError("sensor-report: --reps must be at least 2")
@@ -192,7 +193,7 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
     targets = [(d, r, 0) for d in distances for r in reflectivities] + [(1.0, 0.5, a) for a in incidences]
     for k, (d, r, a) in enumerate(targets):
         scene, plane = plane_target(cam, T_cd, d, a, r)
-        view = sensor.render_view(scene, renderer)
+        view = render_depth_view(sensor, scene, renderer)
         centre = cam.project((T_cd @ np.array([0.0, 0.0, d, 1.0]))[None, :3])[0]
         box = _box(cam, centre, half)
         rep = _Repeater(sensor, view, cam, renderer, box)
@@ -208,8 +209,8 @@ def run_report(sensor_name: str, out_dir: str | Path | None = None, *, width: in
                                                                  gl_context=renderer.gl_context()).depth_mm
     for k, (fg, bg) in enumerate(edges):
         scene, scene_bg, p_fg, p_bg = edge_target(cam, T_cd, fg, bg)
-        view = sensor.render_view(scene, renderer)
-        view_bg = sensor.render_view(scene_bg, renderer)
+        view = render_depth_view(sensor, scene, renderer)
+        view_bg = render_depth_view(sensor, scene_bg, renderer)
         clean = clean_frame(scene, renderer)
         clean_bg = clean_frame(scene_bg, renderer)
         centre = cam.project((T_cd @ np.array([0.0, 0.0, fg, 1.0]))[None, :3])[0]
