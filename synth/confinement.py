@@ -21,6 +21,8 @@ import stat
 from contextlib import contextmanager
 from pathlib import Path
 
+import yaml
+
 from synth.errors import SynthError
 
 ENV = "SYNTH_READ_ROOTS"
@@ -149,6 +151,22 @@ class SpecPath:
 
     def __repr__(self):
         return f"SpecPath(names={self.names})"
+
+
+def read_yaml_mapping(path: str | os.PathLike, missing: str, not_mapping: str) -> dict:
+    """A YAML file that must hold a mapping (read unconfined: a folder the command was pointed at),
+    each failure one line naming the file: ``missing`` when it does not exist, ``not_mapping``
+    when it holds something else."""
+    p = Path(path)
+    if not p.exists():
+        raise SynthError(f"{p}: {missing}")
+    try:
+        data = yaml.safe_load(read_text(p, str(p), confine=False))
+    except yaml.YAMLError as exc:
+        raise SynthError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise SynthError(f"{p}: {not_mapping}")
+    return data
 
 
 def _marker(tp) -> SpecPath | None:

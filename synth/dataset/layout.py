@@ -32,7 +32,7 @@ import numpy as np
 import yaml
 
 from synth.assets.checks import check_name, model_references
-from synth.confinement import read_text
+from synth.confinement import read_text, read_yaml_mapping
 from synth.dataset.encode import encode_jpeg, encode_png  # noqa: F401  (the layout's encoders)
 from synth.fileio import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
                               temporary_owner_alive)
@@ -582,16 +582,9 @@ class DTTDReader:
         return sorted(p.name for p in d.iterdir() if (p / "scene_meta.yaml").is_file()) if d.is_dir() else []
 
     def scene_meta(self, scene: str) -> dict:
-        p = self.root / "data" / scene / "scene_meta.yaml"
-        if not p.exists():
-            raise SynthError(f"{p}: missing (the scene's meta; the dataset is damaged)")
-        try:
-            d = yaml.safe_load(read_text(p, str(p), confine=False))
-        except yaml.YAMLError as exc:
-            raise SynthError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
-        if not isinstance(d, dict):
-            raise SynthError(f"{p}: expected a mapping (cam_scale, camera, num_frames, objects)")
-        return d
+        return read_yaml_mapping(self.root / "data" / scene / "scene_meta.yaml",
+                                 "missing (the scene's meta; the dataset is damaged)",
+                                 "expected a mapping (cam_scale, camera, num_frames, objects)")
 
     def frames(self, scene: str) -> list[int]:
         return complete_frames(self.root / "data" / scene / "data")

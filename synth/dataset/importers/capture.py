@@ -29,12 +29,11 @@ import csv
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from synth.dataset.importers.bop import depth_to_mm, read_color, read_depth
 from synth.dataset.importers.common import SourceFrame, SourceModel
 from synth.assets.checks import check_name
-from synth.confinement import read_text
+from synth.confinement import read_text, read_yaml_mapping
 from synth.errors import SynthError
 from synth.geometry import invert
 
@@ -101,14 +100,7 @@ class Manifest:
         if self.folder.is_file():
             self.folder = path.parent
         self.path = path
-        if not path.exists():
-            raise SynthError(f"{path}: capture manifest not found")
-        try:
-            m = yaml.safe_load(read_text(path, str(path), confine=False))
-        except yaml.YAMLError as exc:
-            raise SynthError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-        if not isinstance(m, dict):
-            raise SynthError(f"{path}: must be a mapping")
+        m = read_yaml_mapping(path, "capture manifest not found", "must be a mapping")
         self.raw = m
         p = str(path)
         cam = self._get(m, "camera", dict)
