@@ -24,3 +24,27 @@ def test_no_sensor_module_imports_a_backend_or_touches_its_private_state():
             if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and "render" in node.value.id:
                 assert node.attr in ("render", "gl_context", "passes", "close", "name"), \
                     f"{path.name}:{node.lineno}: {node.value.id}.{node.attr} is not the backend interface"
+
+
+def test_the_cli_command_table_is_what_each_module_registers():
+    """`synth CMD` imports only CMD's module (start-up of a CLI call, a service job, a test subprocess):
+    the table in synth/cli.py must name exactly the commands each module registers."""
+    import argparse
+    import importlib
+    import subprocess
+    import sys
+
+    from synth.cli import COMMAND_MODULES, COMMANDS
+    registered = {}
+    for name in COMMAND_MODULES:
+        parser = argparse.ArgumentParser()
+        sub = parser.add_subparsers()
+        importlib.import_module(name).register(sub)
+        registered.update({command: name for command in sub.choices})
+    assert registered == COMMANDS
+    # the light commands do not pay for the heavy ones: `synth status --help` loads no numba
+    probe = ("import sys, runpy; sys.argv = ['synth', 'status', '--help']\n"
+             "try:\n    runpy.run_module('synth.cli', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+             "print(sorted(m for m in ('numba', 'scipy', 'synth.sensors') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout + out.stderr
