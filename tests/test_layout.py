@@ -145,3 +145,21 @@ def test_scaled_model_keeps_vertex_colours_and_texture(tmp_path):
     info = json.loads((d / "model_info.json").read_text())
     assert info["scale_applied"] == 1.1 and info["extents"] == pytest.approx([e * 1.1 for e in tin.info.extents])
     assert info["stable_poses"][0]["T"][2][3] == pytest.approx(tin.info.stable_poses[0].T[2, 3] * 1.1)
+
+
+def test_a_model_without_points_gets_the_same_samples_everywhere(tmp_path):
+    """An importer's model given as a mesh only (no points.xyz) used to crash (the surface sampler was
+    called with the mesh as its vertices); the registry, the importers and the layout now all take
+    the same samples, on the model's surface, in metres."""
+    from pathlib import Path
+
+    from synth.assets.mesh import MODEL_POINTS, load_mesh, model_points
+    from synth.dataset.importers.common import SourceModel
+    obj = Path(__file__).resolve().parents[1] / "assets/objects/mac_cheese/mac_cheese.obj"
+    pts = SourceModel(id=1, name="mac_cheese", mesh_path=obj, scale=0.5).points()
+    assert pts.shape == (MODEL_POINTS, 3)
+    np.testing.assert_array_equal(pts, model_points(obj, 0.5))
+    mesh = load_mesh(obj, 0.5)
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    assert np.all(pts >= lo - 1e-6) and np.all(pts <= hi + 1e-6)
+    assert np.allclose(pts.min(0), lo, atol=2e-3) and np.allclose(pts.max(0), hi, atol=2e-3)

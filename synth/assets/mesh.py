@@ -113,9 +113,15 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
     return np.einsum("ij,ijk->ik", bary, tri[face_idx]), face_idx, bary
 
 
-def surface_points(mesh: MeshData, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``n`` area-uniform samples (n, 3) of a loaded model's surface."""
-    return sample_surface(mesh.vertices, mesh.faces, n, rng)[0]
+MODEL_POINTS = 50_000   # samples in a points.xyz made for a model that came without one
+
+
+def model_points(path: str | Path, scale: float = 1.0) -> np.ndarray:
+    """The surface samples (n, 3, metres) standing in for a model's missing ``points.xyz``: the
+    same :data:`MODEL_POINTS` area-uniform samples (seed 0) wherever they are made - the asset
+    registry, the layout's ``models/``, the importers."""
+    mesh = load_mesh(path, scale)
+    return sample_surface(mesh.vertices, mesh.faces, MODEL_POINTS, np.random.default_rng(0))[0]
 
 
 def compute_model_info(mesh: MeshData) -> "ModelInfo":

@@ -51,8 +51,8 @@ class Asset:
     def points(self) -> np.ndarray:
         if self.points_path is not None and self.points_path.is_file():
             return np.loadtxt(self.points_path, dtype=np.float64).reshape(-1, 3) * self.scale
-        from synth.assets.mesh import load_mesh, surface_points
-        return surface_points(load_mesh(self.mesh_path, self.scale), 50000, np.random.default_rng(0))
+        from synth.assets.mesh import model_points
+        return model_points(self.mesh_path, self.scale)
 
     def stable_poses(self) -> list[tuple[np.ndarray, float]]:
         """Resting poses (T_support_obj with the support plane at z=0) and their probabilities."""

@@ -485,9 +485,9 @@ class DTTDWriter:
             if points_path is not None and scale == 1.0:
                 atomic_copy(Path(points_path), d / "points.xyz")
             else:
-                from synth.assets.mesh import load_mesh, surface_points
+                from synth.assets.mesh import model_points
                 pts = (np.loadtxt(points_path).reshape(-1, 3) * scale if points_path is not None else
-                       surface_points(load_mesh(src, scale), 50000, np.random.default_rng(0)))
+                       model_points(src, scale))
                 atomic_write_text(d / "points.xyz", "\n".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in pts) + "\n")
         if info is not None and not (d / "model_info.json").exists():
             if isinstance(info, dict):

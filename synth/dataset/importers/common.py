@@ -43,8 +43,8 @@ class SourceModel:
                 except (OSError, ValueError) as exc:
                     raise SynthError(f"{self.points_path}: cannot read points ({exc})") from None
             else:
-                from synth.assets.mesh import load_mesh, sample_surface
-                self._points = sample_surface(load_mesh(self.mesh_path, self.scale), 50000, np.random.default_rng(0))
+                from synth.assets.mesh import model_points
+                self._points = model_points(self.mesh_path, self.scale)
         return self._points
 
 
