@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from render_farm.preflight import check_spec
 from render_farm.run import generate
-from render_farm.sweep import run_spec, sweep_status
+from render_farm.run_spec import run_spec, sweep_status
 from synth.calibrate.fit import fit as fit_sensor
 from synth.calibrate.report import run_report as sensor_report
 from synth.dataset.bop import export_bop

@@ -57,7 +57,7 @@ def cmd_schema(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from render_farm.sweep import run_spec
+    from render_farm.run_spec import run_spec
     spec = _load(args, scenes=args.scenes, seed=args.seed, backend=args.backend, sensor=args.sensor)
     for flag in ("batch", "recycle_frames", "max_attempts"):
         if getattr(args, flag) is not None and getattr(args, flag) < 1:
@@ -113,7 +113,7 @@ def cmd_status(args) -> int:
     from render_farm.status import read_status, format_status
     from synth.dataset.layout import holds_sweep
     if holds_sweep(Path(args.dir)):              # a sweep: one line per variant
-        from render_farm.sweep import format_sweep_status, sweep_status
+        from render_farm.run_spec import format_sweep_status, sweep_status
         st = sweep_status(Path(args.dir))
         print(json.dumps(st, indent=1) if args.json else format_sweep_status(st))
         return 0

@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from synth.confinement import check_confined, read_text
 from synth.errors import SynthError, describe_validation_error, field_path, model_fields_at
 from synth.spec.schema import SENSOR_NAMES, Spec
-from synth.spec.sweeps import combinations, get_path, is_number, set_path, slug
+from synth.spec.variants import combinations, get_path, is_number, set_path, slug
 
 
 def format_validation_error(name: str, exc: ValidationError) -> str:

@@ -30,7 +30,7 @@ that share objects must leave each group its count.
 
 Sweeps: `sweep: {dotted.field: [values, ...], ...}` renders the Cartesian product of the values,
 each variant a dataset in its own sub-folder of `--out`, indexed in `sweep.json`
-(`synth/spec/sweeps.py`). `sweep: {mode: random, variants: N, seed: S, axes: {field: [lo, hi] |
+(`synth/spec/variants.py`). `sweep: {mode: random, variants: N, seed: S, axes: {field: [lo, hi] |
 {log_uniform: [lo, hi]} | {choices: [...]}}, zip: [[field, field]]}` draws N variants instead
 (zipped axes share one draw); `mode: grid` with `axes` and `zip` walks zipped lists in step.
 Every variant is validated before anything renders; a bad one is refused naming the axis and the

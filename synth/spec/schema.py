@@ -392,13 +392,13 @@ class Spec(Strict):
     outputs: Outputs = Outputs()
     sweep: dict[str, Any] | None = Field(
         None, description="domain-randomisation sweep: dotted field path -> values (Cartesian product), or "
-                          "{mode: grid|random, variants, seed, axes, zip} (see synth/spec/sweeps.py)")
+                          "{mode: grid|random, variants, seed, axes, zip} (see synth/spec/variants.py)")
 
     @field_validator("sweep")
     @classmethod
     def _sweep(cls, v):
         if v is not None:
-            from synth.spec.sweeps import check_form
+            from synth.spec.variants import check_form
             check_form(v)
         return v
 

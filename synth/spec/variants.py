@@ -37,7 +37,7 @@ axes are written, so the same sweep gives the same variants on every machine.
 :func:`expand` returns the variants as fully validated specs, each named
 ``<variant index>_<field=value,...>``; a bad axis is refused with one line naming the axis and
 the variant. ``synth generate`` renders each into a sub-folder of ``--out`` and writes
-``sweep.json`` (see :mod:`render_farm.sweep`). Variants keep the base seed, so they differ only in
+``sweep.json`` (see :mod:`render_farm.run_spec`). Variants keep the base seed, so they differ only in
 the swept fields (sweep ``dataset.seed`` to vary the scenes too).
 """
 
