@@ -184,7 +184,7 @@ class BatchRenderer:
         except Exception as exc:
             raise SynthError(f"{cfg.name}: backend {spec.backend if spec is not None else '?'!r} failed "
                              f"to start in a worker: {type(exc).__name__}: {exc}") from None
-        self.parts[variant] = p = _Part(spec, producer, DTTDWriter(out), rkey, skey)
+        self.parts[variant] = p = _Part(spec, producer, DTTDWriter(out, spec.outputs.jpeg_quality), rkey, skey)
         while len(self.parts) > PRODUCERS_KEPT:
             _, old = self.parts.popitem(last=False)
             old.producer.close()

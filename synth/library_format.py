@@ -11,6 +11,10 @@ from pathlib import Path
 from synth.confinement import read_text
 from synth.errors import SynthError
 
+JPEG_QUALITY = 90
+"""Quality of the layout's ``NNNNN_color.jpg`` unless a spec (``outputs.jpeg_quality``) or an import
+says otherwise: DTTD's. One default, here on the ground floor so the spec and the writer share it."""
+
 
 def read_classes(root: str | Path, required: bool = True) -> list[str]:
     """The object names of a library or dataset, in ``classes.txt`` order: id = line number

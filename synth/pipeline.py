@@ -136,8 +136,7 @@ class FrameProducer:
         amodal_cls = {lut[i]: m for i, m in amodal.items()} if spec.outputs.amodal_masks else {}
         cam = self.sampler.camera
         return FrameRecord(scene_name(spec, scene.scene_index), scene.frame_index, rgb, depth_mm, label, poses,
-                           cam.K, list(cam.distortion), {}, amodal_cls, spec.outputs.jpeg_quality,
-                           present=sorted(present), truth=truth)
+                           cam.K, list(cam.distortion), {}, amodal_cls, present=sorted(present), truth=truth)
 
     def close(self):
         if self.owns_renderer:

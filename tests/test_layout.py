@@ -79,7 +79,7 @@ def test_scene_and_frame_files(demo):
 
 def test_writer_takes_a_real_capture_record(tmp_path):
     """A real annotated capture (any source) goes through the same writer unchanged."""
-    w = DTTDWriter(tmp_path / "real")
+    w = DTTDWriter(tmp_path / "real", jpeg_quality=95)
     w.claim({"content": "real-capture-import"})
     w.write_classes(["mustard"])
     rng = np.random.default_rng(0)
@@ -92,7 +92,7 @@ def test_writer_takes_a_real_capture_record(tmp_path):
     T[:3, 3] = [0.01, -0.02, 0.9]
     K = np.array([[100.0, 0, 64], [0, 100.0, 36], [0, 0, 1]])
     rec = FrameRecord("az_capture_0001", 0, color, depth, label, {1: T}, K, [0.1, -0.2, 0.0, 0.0, 0.05, 0, 0, 0],
-                      extra={"source": "mocap"}, jpeg_quality=95)
+                      extra={"source": "mocap"})
     w.write_frame(rec)
     w.write_scene_meta("az_capture_0001", "az_camera1", 1, [1])
     r = DTTDReader(tmp_path / "real")

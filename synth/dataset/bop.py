@@ -46,6 +46,7 @@ from synth.dataset.layout import frame_file, layout_frames
 from synth.fileio import atomic_write_bytes, atomic_write_text, ensure_dir
 from synth.errors import SynthError
 
+BOP_JPEG_QUALITY = 95      # re-encoded (undistorted) colour: one more generation of loss, kept small
 DEPTH_SCALE = 1.0          # the layout's depth is in millimetres: value x 1.0 = mm
 
 
@@ -328,7 +329,7 @@ def _work(task: tuple) -> dict:
 
 def export_bop(src: str | Path, out: str | Path, *, split: str = "train_pbr", chunk: int = 1000,
                keep_distortion: bool = False, frames: int | None = None, backend: str = "raster",
-               jpeg_quality: int = 95, workers: int = 1, progress: bool = False) -> ExportSummary:
+               jpeg_quality: int = BOP_JPEG_QUALITY, workers: int = 1, progress: bool = False) -> ExportSummary:
     """Export the layout dataset ``src`` to a BOP dataset at ``out`` (a new folder).
 
     The export is built in a hidden sibling folder and renamed into place when complete, so an

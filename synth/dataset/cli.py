@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from synth.dataset.bop import BOP_JPEG_QUALITY
+
 
 def cmd_export_bop(args) -> int:
     from synth.dataset.bop import export_bop
@@ -40,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="copy distorted images as they are and write the coefficients (cam_dist_coeffs)")
     b.add_argument("--frames", type=int, help="export only the first N frames (layout order)")
     b.add_argument("--backend", default="raster", help="renderer for amodal masks the dataset lacks")
-    b.add_argument("--jpeg-quality", type=int, default=95, help="quality of re-encoded (undistorted) colour")
+    b.add_argument("--jpeg-quality", type=int, default=BOP_JPEG_QUALITY,
+                   help=f"quality of re-encoded (undistorted) colour (default {BOP_JPEG_QUALITY})")
     b.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_export_bop)

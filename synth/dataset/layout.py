@@ -37,7 +37,7 @@ from synth.dataset.encode import encode_jpeg, encode_png  # noqa: F401  (the lay
 from synth.fileio import (atomic_copy, atomic_write_bytes, atomic_write_text, ensure_dir, parse_temporary,
                               temporary_owner_alive)
 from synth.errors import SynthError
-from synth.library_format import object_table, read_classes  # noqa: F401  (the layout's readers of them)
+from synth.library_format import JPEG_QUALITY, object_table, read_classes  # noqa: F401  (the layout's readers of them)
 
 if TYPE_CHECKING:  # the assets package reads classes.txt through this module
     from synth.assets.model_info import ModelInfo
@@ -169,7 +169,6 @@ class FrameRecord:
     distortion: list[float]           # OpenCV order, [] = pinhole
     extra: dict[str, Any] = field(default_factory=dict)   # meta keys beyond DTTD's and the truth's
     amodal: dict[int, np.ndarray] = field(default_factory=dict)   # class id -> uint8 0/1 mask
-    jpeg_quality: int = 90
     present: list[int] | None = None    # ids in the label image, when the producer already knows them
     truth: FrameTruth | None = None     # synthetic ground truth beyond DTTD's keys
 
@@ -339,8 +338,9 @@ class DTTDWriter:
 
     RUN_FILE = RUN_FILE
 
-    def __init__(self, root: str | Path):
+    def __init__(self, root: str | Path, jpeg_quality: int = JPEG_QUALITY):
         self.root = Path(root)
+        self.jpeg_quality = int(jpeg_quality)      # the writer's option, not a per-frame field
 
     # --- dataset level ----------------------------------------------------------------------
     @contextmanager
@@ -529,7 +529,7 @@ class DTTDWriter:
         """The frame's files in write order; meta last (its presence marks the frame complete)."""
         f = rec.frame
         files = [
-            (frame_file("color", f), encode_jpeg(rec.color, rec.jpeg_quality)),
+            (frame_file("color", f), encode_jpeg(rec.color, self.jpeg_quality)),
             (frame_file("depth", f), encode_png(rec.depth_mm)),
             (frame_file("label", f), encode_png(rec.label, sparse=True)),
         ]

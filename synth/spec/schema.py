@@ -11,6 +11,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from synth.confinement import SpecPath
+from synth.library_format import JPEG_QUALITY
 
 PathStr = Annotated[str, SpecPath()]            # a file or folder the spec names (confined by the service)
 
@@ -310,7 +311,7 @@ class Materials(Strict):
 
 
 class Outputs(Strict):
-    jpeg_quality: int = Field(90, ge=1, le=100)
+    jpeg_quality: int = Field(JPEG_QUALITY, ge=1, le=100)
     visibility: bool = Field(True, description="per-object visible fraction (needs amodal passes)")
     amodal_masks: bool = Field(False, description="write NNNNN_amodal_<id>.png per object")
     extra_meta: bool = Field(True, description="camera pose, boxes, seed and lights in meta.json")

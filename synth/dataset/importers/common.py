@@ -20,6 +20,7 @@ import numpy as np
 
 from synth.dataset.layout import DTTDReader, DTTDWriter, FrameRecord, frame_file, is_test_scene, list_line
 from synth.errors import SynthError
+from synth.library_format import JPEG_QUALITY
 
 
 @dataclass
@@ -73,7 +74,7 @@ class ImportOptions:
     backend: str = "raster"
     test_fraction: float = 0.0
     camera_name: str = "imported"
-    jpeg_quality: int = 95
+    jpeg_quality: int = JPEG_QUALITY    # the layout's own (synth.library_format)
 
 
 # --- geometry --------------------------------------------------------------------------------
@@ -287,7 +288,7 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
                   progress=None) -> list[FrameQuality]:
     """Write every frame of ``frames`` (an iterable of :class:`SourceFrame`) into ``out``."""
     out = Path(out)
-    writer = DTTDWriter(out)
+    writer = DTTDWriter(out, opts.jpeg_quality)
     content = hashlib.sha256(json.dumps(fingerprint, sort_keys=True, default=str).encode()).hexdigest()[:16]
     if writer.claim({"content": content, "import": fingerprint}):
         writer.remove_stale_temporaries()
@@ -350,8 +351,7 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
             extra = {"object_names": {str(i): models[i].name for i in sorted(poses)}, "source": sf.source,
                      "quality": {str(k): v for k, v in q.objects.items()}}
             extra.update(sf.extra)
-            rec = FrameRecord(sf.scene, n, sf.color, sf.depth_mm, label, poses, sf.K, list(sf.distortion), extra,
-                              jpeg_quality=opts.jpeg_quality)
+            rec = FrameRecord(sf.scene, n, sf.color, sf.depth_mm, label, poses, sf.K, list(sf.distortion), extra)
             writer.write_frame(rec)
             scene_objects.setdefault(sf.scene, set()).update(rec.objects())
             quality.append(q)
