@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import re
 import struct
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -199,60 +200,89 @@ def load_obj(path: Path, require_texture: bool = True) -> ScanMesh:
         text = path.read_text(errors="strict")
     except UnicodeDecodeError:
         raise SynthError(f"{path.name}: not a text OBJ file (binary content)") from None
-    v_rows: list[str] = []
-    vt_rows: list[str] = []
-    face_tokens: list[list[str]] = []
-    face_mat: list[int] = []
-    mat_names: list[str] = []
-    mat_index: dict[str, int] = {}
-    mtllibs: list[str] = []
-    current = -1
-    for line in text.splitlines():
-        if line.startswith("v "):
-            v_rows.append(line[2:])
-        elif line.startswith("vt "):
-            vt_rows.append(line[3:])
-        elif line.startswith("f "):
-            face_tokens.append(line[2:].split())
-            face_mat.append(current)
-        elif line.startswith("usemtl"):
-            name = line[6:].strip()
-            if name not in mat_index:
-                mat_index[name] = len(mat_names)
-                mat_names.append(name)
-            current = mat_index[name]
-        elif line.startswith("mtllib"):
-            mtllibs.append(line[6:].strip())
-    if not v_rows:
+    rows = _ObjRows.scan(text)
+    if not rows.v:
         raise SynthError(f"{path.name}: vertices: no 'v' lines, not an OBJ mesh")
-    if not face_tokens:
+    if not rows.faces:
         raise SynthError(f"{path.name}: faces: the file contains no faces")
+    vertices, colors, uvs = _vertex_tables(rows, path.name)
+    faces, tri_t, mat_of_face = _triangulate(rows, len(vertices), len(uvs), path.name)
+    mesh = ScanMesh(vertices=vertices, faces=faces, vertex_colors=colors)
+    materials: dict[str, dict] = {}
+    problems: list[str] | None = None if require_texture else []
+    for lib in rows.mtllibs:
+        materials.update(_parse_mtl(_resolve_mtl(lib, path), path.name, problems))
+    for mat in materials.values():
+        if mat["ignored"]:
+            mesh.notes.append(f"ignored extra texture maps: {', '.join(sorted(set(mat['ignored'])))}")
+    _colour_from_materials(mesh, path.name, rows.mat_names, materials, uvs, tri_t, mat_of_face, problems)
+    return mesh
+
+
+@dataclass
+class _ObjRows:
+    """The lines of an OBJ file that matter, by kind (numbers still text)."""
+
+    v: list[str] = field(default_factory=list)
+    vt: list[str] = field(default_factory=list)
+    faces: list[list[str]] = field(default_factory=list)     # index tokens of each polygon
+    face_mat: list[int] = field(default_factory=list)        # material index of each polygon (-1: none)
+    mat_names: list[str] = field(default_factory=list)       # in order of first use
+    mtllibs: list[str] = field(default_factory=list)
+
+    @classmethod
+    def scan(cls, text: str) -> "_ObjRows":
+        rows, mat_index, current = cls(), {}, -1
+        for line in text.splitlines():
+            if line.startswith("v "):
+                rows.v.append(line[2:])
+            elif line.startswith("vt "):
+                rows.vt.append(line[3:])
+            elif line.startswith("f "):
+                rows.faces.append(line[2:].split())
+                rows.face_mat.append(current)
+            elif line.startswith("usemtl"):
+                name = line[6:].strip()
+                if name not in mat_index:
+                    mat_index[name] = len(rows.mat_names)
+                    rows.mat_names.append(name)
+                current = mat_index[name]
+            elif line.startswith("mtllib"):
+                rows.mtllibs.append(line[6:].strip())
+        return rows
+
+
+def _vertex_tables(rows: _ObjRows, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """(vertices (n, 3), vertex colours (n, 3) uint8 or None, uvs (m, 2)) from the v / vt lines; a
+    ``v x y z r g b`` colour in 0-1 or 0-255."""
     try:
-        first = v_rows[0].split()
-        ncol = len(first)
-        flat = np.array(" ".join(v_rows).split(), dtype=np.float64)
-        if ncol in (3, 4, 6, 7) and flat.size == ncol * len(v_rows):
-            table = flat.reshape(len(v_rows), ncol)
+        ncol = len(rows.v[0].split())
+        flat = np.array(" ".join(rows.v).split(), dtype=np.float64)
+        if ncol in (3, 4, 6, 7) and flat.size == ncol * len(rows.v):
+            table = flat.reshape(len(rows.v), ncol)
         else:
-            table = np.array([[float(x) for x in r.split()[:3]] for r in v_rows])
+            table = np.array([[float(x) for x in r.split()[:3]] for r in rows.v])
             ncol = 3
-        vertices = table[:, :3].copy()
         colors = None
         if ncol >= 6:
             c = table[:, 3:6] if ncol == 6 else table[:, 4:7]
             colors = np.clip(np.round(c * (255.0 if c.max() <= 1.0 else 1.0)), 0, 255).astype(np.uint8)
-        uvs = (np.array([[float(x) for x in r.split()[:2]] for r in vt_rows]).reshape(-1, 2)
-               if vt_rows else np.zeros((0, 2)))
+        uvs = (np.array([[float(x) for x in r.split()[:2]] for r in rows.vt]).reshape(-1, 2)
+               if rows.vt else np.zeros((0, 2)))
     except ValueError as exc:
-        raise SynthError(f"{path.name}: v/vt: unreadable number ({exc})") from None
+        raise SynthError(f"{name}: v/vt: unreadable number ({exc})") from None
+    return table[:, :3].copy(), colors, uvs
 
+
+def _triangulate(rows: _ObjRows, nv: int, nt: int, name: str) -> tuple[np.ndarray, list, np.ndarray]:
+    """Fan-triangulated faces (k, 3), their uv indices (-1: none given; empty without uvs) and
+    material index per triangle; negative (relative) indices resolved."""
     tri_v: list[tuple[int, int, int]] = []
     tri_t: list[tuple[int, int, int]] = []
     tri_m: list[int] = []
-    nv, nt = len(vertices), len(uvs)
     has_uv = nt > 0
     try:
-        for toks, mat in zip(face_tokens, face_mat):
+        for toks, mat in zip(rows.faces, rows.face_mat):
             if len(toks) < 3:
                 continue
             vi = []
@@ -273,20 +303,21 @@ def load_obj(path: Path, require_texture: bool = True) -> ScanMesh:
                     tri_t.append((ti[0], ti[k], ti[k + 1]))
                 tri_m.append(mat)
     except ValueError as exc:
-        raise SynthError(f"{path.name}: f: unreadable face index ({exc})") from None
+        raise SynthError(f"{name}: f: unreadable face index ({exc})") from None
     faces = np.array(tri_v, dtype=np.int64).reshape(-1, 3)
     if faces.size and (faces.min() < 0 or faces.max() >= nv):
-        raise SynthError(f"{path.name}: f: face index out of range (file has {nv} vertices)")
-    mesh = ScanMesh(vertices=vertices, faces=faces, vertex_colors=colors)
+        raise SynthError(f"{name}: f: face index out of range (file has {nv} vertices)")
+    return faces, tri_t, np.array(tri_m, dtype=np.int64)
 
-    materials: dict[str, dict] = {}
-    problems: list[str] | None = None if require_texture else []
-    for lib in mtllibs:
-        materials.update(_parse_mtl(_resolve_mtl(lib, path), path.name, problems))
-    for mat in materials.values():
-        if mat["ignored"]:
-            mesh.notes.append(f"ignored extra texture maps: {', '.join(sorted(set(mat['ignored'])))}")
-    mat_of_face = np.array(tri_m, dtype=np.int64)
+
+def _colour_from_materials(mesh: ScanMesh, name: str, mat_names: list[str], materials: dict[str, dict],
+                           uvs: np.ndarray, tri_t: list, mat_of_face: np.ndarray,
+                           problems: list[str] | None) -> None:
+    """The mesh's colour from its materials: the textures tiled into one (with each triangle's
+    wedge uvs), or the materials' Kd baked into vertex colours; one unusable texture leaves the
+    mesh untextured with ``texture_problem`` set (``problems`` given) or raises."""
+    nt = len(uvs)
+    has_uv = nt > 0
     textured = [n for n in mat_names if materials.get(n, {}).get("map_Kd")]
     if has_uv and textured and not problems:
         ti_arr = np.array(tri_t, dtype=np.int64).reshape(-1, 3)
@@ -294,11 +325,11 @@ def load_obj(path: Path, require_texture: bool = True) -> ScanMesh:
         wedge = uvs[np.clip(ti_arr, 0, max(nt - 1, 0))]
         wedge[missing] = 0.0
         images = []
-        for name in mat_names:
-            m = materials.get(name, {})
+        for mat_name in mat_names:
+            m = materials.get(mat_name, {})
             if m.get("map_Kd"):
                 try:
-                    images.append(_read_image(m["map_Kd"], f"{path.name}: map_Kd"))
+                    images.append(_read_image(m["map_Kd"], f"{name}: map_Kd"))
                 except SynthError as exc:
                     if problems is None:
                         raise
@@ -315,14 +346,13 @@ def load_obj(path: Path, require_texture: bool = True) -> ScanMesh:
         # one unusable texture makes the colour inconsistent: the model goes untextured
         mesh.texture_problem = problems[0]
         mesh.notes.append("texture unusable, repaired untextured: " + "; ".join(problems))
-    elif mat_names and materials and colors is None and not (has_uv and textured):
+    elif mat_names and materials and mesh.vertex_colors is None and not (has_uv and textured):
         # colour-only materials: bake Kd into vertex colours
         kd = np.array([materials.get(n, {}).get("Kd") or (0.5, 0.5, 0.5) for n in mat_names])
         fc = np.round(kd[np.maximum(mat_of_face, 0)] * 255).astype(np.uint8)
-        vc = np.full((nv, 3), 128, dtype=np.uint8)
-        vc[faces.reshape(-1)] = fc.repeat(3, axis=0)
+        vc = np.full((len(mesh.vertices), 3), 128, dtype=np.uint8)
+        vc[mesh.faces.reshape(-1)] = fc.repeat(3, axis=0)
         mesh.vertex_colors = vc
-    return mesh
 
 
 def _resolve_mtl(ref: str, obj_path: Path) -> Path:
