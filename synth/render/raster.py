@@ -7,6 +7,17 @@ from a threshold. An environment pass then fills only the empty pixels with the 
 Amodal masks, when asked for, are one coverage-only draw per object, scissored to the object's
 projected box. On a machine without a GPU this runs on Mesa's llvmpipe; with an NVIDIA GPU
 and its EGL driver the same code runs on the GPU.
+
+Light that the objects block (``render.shadows``, on by default): before the colour pass, one
+orthographic depth map per light (up to MAX_LIGHTS) of the objects, looked up with
+percentage-closer soft shadows whose penumbra grows with the light's angular size (Cycles' sun
+angle, ``render.blender.sun_angle_deg``) and the blocker's distance; the table, floor and walls
+receive shadows but cast none. Contact darkening (``render.ambient_occlusion``, on by default):
+screen-space ambient occlusion from the Z target after the colour pass, applied to each pixel's
+ambient share only (the colour pass writes that share into the colour target's alpha). Both are
+colour-only: depth, ids, normals, IR and every depth-camera view are the same bytes with them on
+or off. Against Cycles on the plain-table scene of scripts/bench_photoreal.py: BENCHMARKS.md
+"Photorealism".
 """
 
 from __future__ import annotations
@@ -85,6 +96,47 @@ uniform float spec_strength;
 uniform float shininess;
 uniform float exposure;
 uniform bool want_aux;
+// shadow maps (synth.render.raster: _shadow_maps): one orthographic depth map per light over the
+// objects' bounding sphere; n_shadow = 0: none
+uniform int n_shadow;
+uniform mat4 shadow_mat[%d];     // camera frame -> map coordinates [0, 1]^3 (depth linear)
+uniform sampler2DShadow shadow_cmp[%d];   // the map, compared and bilinear (2x2 PCF per tap)
+uniform sampler2D shadow_raw[%d];         // the same map, raw depths (blocker search)
+uniform float shadow_uv_m;       // metres per unit of map x/y (the sphere's diameter)
+uniform float shadow_z_m;        // metres per unit of map depth
+uniform float shadow_texel;      // one texel, in map units
+uniform float light_tan;         // tan of the light's angular radius (penumbra growth)
+const vec2 DISK[16] = vec2[](
+    vec2(-0.9465, -0.1484), vec2(-0.7431, 0.5353), vec2(-0.5879, -0.7625), vec2(-0.4013, 0.1327),
+    vec2(-0.2553, 0.8951), vec2(-0.1655, -0.3826), vec2(0.0379, 0.4708), vec2(0.0821, -0.9164),
+    vec2(0.1796, -0.0455), vec2(0.2940, 0.8428), vec2(0.3880, -0.5164), vec2(0.5037, 0.3114),
+    vec2(0.6468, -0.1212), vec2(0.6953, 0.6854), vec2(0.8529, -0.4887), vec2(0.9712, 0.1575));
+// Fraction of light i reaching camera-frame point p (normal n, n.l = ndl): percentage-closer
+// soft shadows - the mean depth of the blockers found in a disk whose radius is what the light's
+// size spans over the depth to the map's front, then 16 bilinear compare taps in a disk of the
+// penumbra that blocker distance gives (at least 1.5 texels: anti-aliased hard edges). Bias: a
+// normal offset of one texel plus a slope-scaled depth bias (the filter's radius times tan of the
+// incidence angle): no acne on curved scans, no visible gap at contacts (~1 mm at 1 m).
+float shadow_vis(int i, vec3 p, vec3 n, float ndl) {
+    float texel_m = shadow_texel * shadow_uv_m;
+    vec4 s = shadow_mat[i] * vec4(p + n * texel_m, 1.0);
+    if (s.x <= 0.0 || s.y <= 0.0 || s.x >= 1.0 || s.y >= 1.0 || s.z <= 0.0) return 1.0;
+    float tan_i = min(sqrt(max(1.0 - ndl * ndl, 0.0)) / max(ndl, 0.05), 8.0);
+    float search = max(light_tan * s.z * shadow_z_m / shadow_uv_m, 2.0 * shadow_texel);
+    float zb = 0.0; float nb = 0.0;
+    float zsearch = s.z - (search + shadow_texel) * tan_i * shadow_uv_m / shadow_z_m;
+    for (int k = 0; k < 16; k += 2) {
+        float d = texture(shadow_raw[i], s.xy + DISK[k] * search).r;
+        if (d < zsearch) { zb += d; nb += 1.0; }
+    }
+    if (nb == 0.0) return 1.0;
+    zb /= nb;
+    float r = max(light_tan * (s.z - zb) * shadow_z_m / shadow_uv_m, 1.5 * shadow_texel);
+    float zr = s.z - (shadow_texel + (r + shadow_texel) * tan_i) * shadow_uv_m / shadow_z_m;
+    float lit = 0.0;
+    for (int k = 0; k < 16; ++k) lit += texture(shadow_cmp[i], vec3(s.xy + DISK[k] * r, zr));
+    return lit / 16.0;
+}
 layout(location = 0) out vec4 f_col;
 layout(location = 1) out float f_depth;
 layout(location = 2) out uint f_id;
@@ -95,22 +147,28 @@ void main() {
     albedo = albedo * albedo;                      // sRGB -> linear (gamma 2)
     vec3 n = facing_normal();
     vec3 v = normalize(-v_pos);
-    vec3 c = ambient * albedo;
+    vec3 amb = ambient * albedo;
+    vec3 c = amb;
     for (int i = 0; i < n_lights; ++i) {
         vec3 l = -light_dir[i];
         float ndl = max(dot(n, l), 0.0);
+        if (ndl <= 0.0) continue;
         vec3 h = normalize(l + v);
         // energy-normalised Blinn-Phong; F0 = 0.08 x specular (Blender's convention: 0.5 -> 0.04)
         float spec = 0.08 * spec_strength * (shininess + 8.0) / 8.0 * pow(max(dot(n, h), 0.0), shininess);
-        c += light_col[i] * ndl * (albedo + spec);
+        float vis = i < n_shadow ? shadow_vis(i, v_pos, n, ndl) : 1.0;
+        c += light_col[i] * (ndl * vis) * (albedo + spec);
     }
-    f_col = vec4(sqrt(clamp(c * exposure, 0.0, 1.0)), 1.0);   // linear -> sRGB (gamma 2)
+    // alpha: the ambient share of the pixel's light, for the ambient-occlusion pass
+    float lum = dot(c, vec3(0.2126, 0.7152, 0.0722));
+    float share = lum > 0.0 ? clamp(dot(amb, vec3(0.2126, 0.7152, 0.0722)) / lum, 0.0, 1.0) : 0.0;
+    f_col = vec4(sqrt(clamp(c * exposure, 0.0, 1.0)), share);   // linear -> sRGB (gamma 2)
     f_depth = v_pos.z;
     f_id = obj_id;
     // the reflectivity is skipped when no normal/IR target is bound (want_aux false)
     f_aux = vec4(n, want_aux ? reflectivity_850(tex_rgb) : ir_reflectivity);
 }
-""" % (SURFACE, MAX_LIGHTS, MAX_LIGHTS)
+""" % (SURFACE, MAX_LIGHTS, MAX_LIGHTS, MAX_LIGHTS, MAX_LIGHTS, MAX_LIGHTS)
 
 DEPTH_FRAG = """
 #version 400
@@ -155,6 +213,91 @@ void main() {
 }
 """
 
+# Ambient occlusion, screen space, in two full-screen passes after the colour pass. AO_FRAG: per
+# pixel, the camera-frame point and normal from the Z target (the normal from the neighbours of
+# nearer depth: no smearing across silhouettes), then 16 samples on a spiral of AO_RADIUS_M
+# metres, each the sine of its elevation above the tangent plane with a smooth fall-off - the
+# cosine-weighted share of the sky hidden by nearby geometry (McGuire et al. 2011, "The Alchemy
+# screen-space ambient obscurance algorithm", in its normalised form). The spiral's rotation
+# follows a 4x4 pixel pattern that AO_COMPOSITE's 4x4 depth-aware box filter averages out.
+# AO_COMPOSITE darkens the ambient share of each pixel (the colour pass's alpha) only: direct
+# light is the shadow maps' business.
+AO_FRAG = """
+#version 400
+uniform sampler2D depth;
+uniform vec4 intr;            // fx, fy, cx, cy
+uniform float radius_m;
+uniform float strength;
+out float f_ao;
+const float BAYER[16] = float[](0., 8., 2., 10., 12., 4., 14., 6., 3., 11., 1., 9., 15., 7., 13., 5.);
+vec3 at(ivec2 q) {
+    float z = texelFetch(depth, q, 0).r;
+    return vec3((float(q.x) - intr.z) / intr.x * z, (float(q.y) - intr.w) / intr.y * z, z);
+}
+void main() {
+    ivec2 q = ivec2(gl_FragCoord.xy);
+    ivec2 hi = textureSize(depth, 0) - 1;
+    vec3 P = at(q);
+    if (P.z <= 0.0) { f_ao = 1.0; return; }
+    vec3 a = at(min(q + ivec2(1, 0), hi)) - P, b = P - at(max(q - ivec2(1, 0), ivec2(0)));
+    vec3 c = at(min(q + ivec2(0, 1), hi)) - P, d = P - at(max(q - ivec2(0, 1), ivec2(0)));
+    vec3 dx = abs(a.z) < abs(b.z) ? a : b;
+    vec3 dy = abs(c.z) < abs(d.z) ? c : d;
+    vec3 N = normalize(cross(dx, dy));
+    if (dot(N, P) > 0.0) N = -N;
+    float r_px = radius_m * intr.x / P.z;
+    float phi = 6.28318530718 * (BAYER[(q.y & 3) * 4 + (q.x & 3)] + 0.5) / 16.0;
+    float r2 = radius_m * radius_m;
+    float occ = 0.0;
+    for (int k = 0; k < 16; ++k) {
+        float t = (float(k) + 0.5) / 16.0;
+        float ang = phi + t * 43.9822971503;          // seven turns
+        ivec2 qs = clamp(q + ivec2(round(vec2(cos(ang), sin(ang)) * (t * r_px + 1.0))), ivec2(0), hi);
+        vec3 S = at(qs);
+        if (S.z <= 0.0) continue;
+        vec3 v = S - P;
+        float vv = dot(v, v);
+        float f = max(1.0 - vv / r2, 0.0);
+        occ += f * f * max(dot(v, N) * inversesqrt(vv + 1e-8) - 0.05, 0.0);
+    }
+    f_ao = clamp(1.0 - strength * occ / 16.0, 0.0, 1.0);
+}
+"""
+
+AO_COMPOSITE = """
+#version 400
+uniform sampler2D col;        // the colour pass: sRGB (gamma 2) rgb, ambient share in alpha
+uniform sampler2D ao;
+uniform sampler2D depth;
+out vec4 f_out;
+void main() {
+    ivec2 q = ivec2(gl_FragCoord.xy);
+    ivec2 hi = textureSize(depth, 0) - 1;
+    vec4 c = texelFetch(col, q, 0);
+    float z = texelFetch(depth, q, 0).r;
+    if (z <= 0.0) { f_out = vec4(c.rgb, 1.0); return; }
+    float s = 0.0, w = 0.0;
+    for (int j = -2; j < 2; ++j)
+        for (int i = -2; i < 2; ++i) {
+            ivec2 qs = clamp(q + ivec2(i, j), ivec2(0), hi);
+            float zs = texelFetch(depth, qs, 0).r;
+            float k = abs(zs - z) < 0.02 * z ? 1.0 : 0.0;
+            s += k * texelFetch(ao, qs, 0).r;
+            w += k;
+        }
+    float occ = w > 0.0 ? s / w : 1.0;
+    f_out = vec4(sqrt(c.rgb * c.rgb * (1.0 - c.a * (1.0 - occ))), 1.0);
+}
+"""
+
+# ambient-occlusion parameters: the radius of the neighbourhood that hides the sky (metres), and
+# the strength of the estimate (set once against Cycles' contact darkening on the plain-table
+# scene of scripts/bench_photoreal.py; BENCHMARKS.md "Photorealism")
+AO_RADIUS_M = 0.1
+AO_STRENGTH = 3.0
+SHADOW_SIZE = 1024      # texels per side of a light's shadow map
+AO_UNIT = 2 + 2 * MAX_LIGHTS    # the ambient-occlusion passes' first texture unit (after the shadow maps)
+
 MASK_FRAG = """
 #version 330
 uniform int slot;          // 0..7: which channel of the two targets this object owns
@@ -197,8 +340,18 @@ class RasterRenderer:
         self.env_prog = ctx.program(vertex_shader=ENV_VERT, fragment_shader=ENV_FRAG)
         self.mask_prog = ctx.program(vertex_shader=VERT, fragment_shader=MASK_FRAG)
         self.depth_prog = ctx.program(vertex_shader=VERT, fragment_shader=DEPTH_FRAG)
+        self.ao_prog = ctx.program(vertex_shader=ENV_VERT, fragment_shader=AO_FRAG)
+        self.ao_comp_prog = ctx.program(vertex_shader=ENV_VERT, fragment_shader=AO_COMPOSITE)
+        self.settings = settings
+        self._shadow = None      # the lights' shadow maps, made on the first frame with shadows
+        # texture units: 0 surface, 1 environment, 2.. shadow maps (compared), then raw; AO 12..14
+        self.prog["shadow_cmp"].value = tuple(range(2, 2 + MAX_LIGHTS))
+        self.prog["shadow_raw"].value = tuple(range(2 + MAX_LIGHTS, 2 + 2 * MAX_LIGHTS))
         tri = np.array([-1, -1, 3, -1, -1, 3], np.float32)
-        self.env_vao = ctx.vertex_array(self.env_prog, [(ctx.buffer(tri.tobytes()), "2f", "in_xy")])
+        tri_buf = ctx.buffer(tri.tobytes())
+        self.env_vao = ctx.vertex_array(self.env_prog, [(tri_buf, "2f", "in_xy")])
+        self.ao_vao = ctx.vertex_array(self.ao_prog, [(tri_buf, "2f", "in_xy")])
+        self.ao_comp_vao = ctx.vertex_array(self.ao_comp_prog, [(tri_buf, "2f", "in_xy")])
         quad = MeshData(
             vertices=np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0]], np.float32),
             normals=np.tile(np.array([0, 0, 1], np.float32), (4, 1)),
@@ -270,7 +423,7 @@ class RasterRenderer:
             sets = self.__dict__.setdefault("_fb_sets", {})
             if key not in sets:
                 ctx = self.ctx
-                fb = {"col": ctx.renderbuffer((w, h), 4), "dep": ctx.texture((w, h), 1, dtype="f4"),
+                fb = {"col": ctx.texture((w, h), 4), "dep": ctx.texture((w, h), 1, dtype="f4"),
                       "ids": ctx.texture((w, h), 1, dtype="u2"), "zbuf": ctx.depth_renderbuffer((w, h))}
                 targets = [fb["col"], fb["dep"], fb["ids"]]
                 if aux:
@@ -280,6 +433,10 @@ class RasterRenderer:
                 fb["env_fbo"] = ctx.framebuffer(color_attachments=[fb["col"]], depth_attachment=fb["zbuf"])
                 fb["masks"] = [ctx.renderbuffer((w, h), 4) for _ in range(2)]
                 fb["mask_fbo"] = ctx.framebuffer(color_attachments=fb["masks"])
+                fb["ao"] = ctx.texture((w, h), 1)
+                fb["ao_fbo"] = ctx.framebuffer(color_attachments=[fb["ao"]])
+                fb["out"] = ctx.renderbuffer((w, h), 4)
+                fb["out_fbo"] = ctx.framebuffer(color_attachments=[fb["out"]])
                 if len(sets) >= 4:                       # release the oldest other size
                     old = sets.pop(next(k for k in sets if k != self._fb_size))
                     for o in old.values():
@@ -309,8 +466,12 @@ class RasterRenderer:
         self._framebuffers(W, H, aux)
         T_wc = scene.T_world_cam if T_world_cam is None else T_world_cam
         T_cw = invert(T_wc)
-        P = opengl_projection(camera, self.znear, self.zfar)
+        shade = Pass.RGB in passes              # a depth-camera view needs no lighting
         prog = self.prog
+        opts = self.settings
+        n_shadow = self._shadow_maps(scene, T_wc) if shade and (opts is None or opts.shadows) else 0
+        prog["n_shadow"].value = n_shadow
+        P = opengl_projection(camera, self.znear, self.zfar)
         prog["P"].write(P.T.astype("f4").tobytes())
         self.mask_prog["P"].write(P.T.astype("f4").tobytes())
         env_tex, env_mean = self._env(scene.environment.image) if scene.environment.image else (None, np.ones(3))
@@ -321,7 +482,6 @@ class RasterRenderer:
         for i, L in enumerate(scene.lights[:n]):
             dirs[i] = T_cw[:3, :3] @ np.asarray(L.direction)
             cols[i] = np.asarray(L.colour) * L.intensity
-        shade = Pass.RGB in passes              # a depth-camera view needs no lighting
         prog["n_lights"].value = n if shade else 0
         prog["light_dir"].write(dirs.tobytes())
         prog["light_col"].write(cols.tobytes())
@@ -332,11 +492,17 @@ class RasterRenderer:
         self._draw_scene(self.fbo, W, H, scene, T_cw)
 
         # environment behind everything: only where the depth buffer is still empty
+        occlusion = shade and (opts is None or opts.ambient_occlusion)
         if shade:
             self._environment(camera, T_wc, scene, env_tex)
+            if occlusion:
+                self._ambient_occlusion(camera)
         t1 = time.perf_counter()
 
-        rgb = np.frombuffer(self.env_fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3) if shade else None
+        rgb = None
+        if shade:
+            fbo = self.out_fbo if occlusion else self.env_fbo
+            rgb = np.frombuffer(fbo.read(components=3, attachment=0), np.uint8).reshape(H, W, 3)
         depth = np.frombuffer(self.dep.read(), np.float32).reshape(H, W).copy()
         ids = np.frombuffer(self.ids.read(), np.uint16).reshape(H, W)
         out = RenderOutput(rgb, depth, ids)
@@ -438,6 +604,98 @@ class RasterRenderer:
         ctx.depth_mask = False
         self.env_vao.render(moderngl.TRIANGLES)
         ctx.depth_mask = True
+
+    def _shadow_maps(self, scene: FrameScene, T_wc: np.ndarray) -> int:
+        """Render one depth map per light (up to MAX_LIGHTS) and set the colour program's shadow
+        uniforms; returns how many maps were made. Casters are the objects (the table, floor and
+        walls receive shadows but cast none): each map is an orthographic view along the light's
+        direction of the objects' bounding sphere, depth linear across the sphere's diameter, so a
+        texel is the same size everywhere (~0.5 mm for DTTD's clusters at SHADOW_SIZE 1024)."""
+        import moderngl
+        n = min(len(scene.lights), MAX_LIGHTS)
+        if n == 0 or not scene.objects:
+            return 0
+        ctx = self.ctx
+        if self._shadow is None:
+            maps, cmps = [], []
+            for _ in range(MAX_LIGHTS):
+                t = ctx.depth_texture((SHADOW_SIZE, SHADOW_SIZE))
+                t.compare_func = ""
+                t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+                t.repeat_x = t.repeat_y = False
+                maps.append(t)
+                cmps.append(ctx.sampler(repeat_x=False, repeat_y=False, filter=(moderngl.LINEAR, moderngl.LINEAR),
+                                        compare_func="<=", texture=t))
+            fbos = [ctx.framebuffer(depth_attachment=t) for t in maps]
+            self._shadow = (maps, cmps, fbos)
+        maps, cmps, fbos = self._shadow
+        items, pts = [], []
+        for o in scene.objects:
+            _, mvao, _, _, corners, _ = self._mesh(o.mesh_path)
+            M = o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
+            items.append((mvao, M))
+            pts.append(corners @ M[:3, :3].T + M[:3, 3])
+        pts = np.vstack(pts)
+        centre = (pts.min(0) + pts.max(0)) / 2
+        R = float(np.linalg.norm(pts - centre, axis=1).max()) * 1.02 + 1e-3
+        G = np.array([[2, 0, 0, -1], [0, 2, 0, -1], [0, 0, 2, -1], [0, 0, 0, 1]], float)   # [0,1]^3 -> NDC
+        mats = np.zeros((MAX_LIGHTS, 4, 4), np.float32)
+        mp = self.mask_prog
+        mp["P"].write(G.T.astype("f4").tobytes())
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.depth_func = "<"
+        ctx.viewport = (0, 0, SHADOW_SIZE, SHADOW_SIZE)
+        for i, L in enumerate(scene.lights[:n]):
+            d = np.asarray(L.direction, float)
+            d /= max(np.linalg.norm(d), 1e-12)
+            a = np.array([1.0, 0, 0]) if abs(d[0]) < 0.9 else np.array([0, 1.0, 0])
+            x = np.cross(a, d)
+            x /= np.linalg.norm(x)
+            y = np.cross(d, x)
+            Mm = np.eye(4)                     # world -> map coordinates in [0, 1]^3
+            Mm[:3, :3] = np.stack([x, y, d]) / (2 * R)
+            Mm[:3, 3] = 0.5 - Mm[:3, :3] @ centre
+            fbos[i].use()
+            fbos[i].clear(depth=1.0)
+            for mvao, M in items:
+                mp["M"].write((Mm @ M).T.astype("f4").tobytes())
+                mvao.render()
+            mats[i] = Mm @ T_wc
+        for i in range(MAX_LIGHTS):
+            cmps[i].use(2 + i)
+            maps[i].use(2 + MAX_LIGHTS + i)
+        p = self.prog
+        p["shadow_mat"].write(np.ascontiguousarray(mats.transpose(0, 2, 1)).tobytes())
+        p["shadow_uv_m"].value = 2 * R
+        p["shadow_z_m"].value = 2 * R
+        p["shadow_texel"].value = 1.0 / SHADOW_SIZE
+        angle = self.settings.blender.sun_angle_deg if self.settings is not None else 1.0
+        p["light_tan"].value = float(np.tan(np.radians(angle) / 2))
+        return n
+
+    def _ambient_occlusion(self, camera) -> None:
+        """The two ambient-occlusion passes (AO_FRAG, AO_COMPOSITE) into ``out``."""
+        import moderngl
+        ctx = self.ctx
+        ctx.disable(moderngl.DEPTH_TEST)
+        try:
+            self.ao_fbo.use()
+            self.dep.use(AO_UNIT)
+            ap = self.ao_prog
+            ap["depth"].value = AO_UNIT
+            ap["intr"].value = (camera.fx, camera.fy, camera.cx, camera.cy)
+            ap["radius_m"].value = AO_RADIUS_M
+            ap["strength"].value = AO_STRENGTH
+            self.ao_vao.render(moderngl.TRIANGLES)
+            self.out_fbo.use()
+            self.col.use(AO_UNIT + 1)
+            self.ao.use(AO_UNIT + 2)
+            cp = self.ao_comp_prog
+            cp["depth"].value, cp["col"].value, cp["ao"].value = AO_UNIT, AO_UNIT + 1, AO_UNIT + 2
+            self.ao_comp_vao.render(moderngl.TRIANGLES)
+        finally:
+            ctx.enable(moderngl.DEPTH_TEST)
 
     def _draw_scene(self, fbo, W: int, H: int, scene: FrameScene, T_cw: np.ndarray, prog=None) -> None:
         """Clear ``fbo`` and draw the objects, then the table, floor and walls, depth test on: objects

@@ -340,6 +340,10 @@ class BlenderOptions(Strict):
 
 class RenderSettings(Strict):
     device: Literal["auto", "cpu", "gpu"] = Field("auto", description="auto: a GPU when one is present")
+    shadows: bool = Field(True, description="raster: shadow maps of the lights (PCF, penumbra from "
+                          "render.blender.sun_angle_deg); Cycles always traces them")
+    ambient_occlusion: bool = Field(True, description="raster: screen-space ambient occlusion of the "
+                                    "ambient light (contact darkening); Cycles always traces it")
     blender: BlenderOptions = BlenderOptions()
 
 
