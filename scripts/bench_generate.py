@@ -47,14 +47,18 @@ def cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def run_once(spec: str, frames: int, workers: int, backend: str | None, extra: list[str]) -> dict:
+def run_once(spec: str, frames: int, workers: int, backend: str | None, extra: list[str],
+             tree: str | None = None) -> dict:
+    """One CLI run; ``tree``: the source tree to run (another checkout's root, first on PYTHONPATH)."""
+    import os
+    env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()) if tree else str(ROOT))
     out = Path(tempfile.mkdtemp(prefix="synth-bench-"))
     cmd = [sys.executable, "-m", "synth.cli", "generate", spec, "--out", str(out / "ds"), "--frames", str(frames),
            "--workers", str(workers), "--quiet", *extra]
     if backend:
         cmd += ["--backend", backend]
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     size = sum(f.stat().st_size for f in (out / "ds" / "data").rglob("*") if f.is_file()) if p.returncode == 0 else 0
     shutil.rmtree(out, ignore_errors=True)
@@ -80,9 +84,14 @@ def main() -> None:
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"), help="sensor B's throughput relative to A's")
     ap.add_argument("--pairs", type=int, default=4)
     ap.add_argument("--target", type=float, default=0.70, help="--compare: the median loop ratio to meet")
+    ap.add_argument("--baseline", metavar="TREE", help="another checkout (e.g. `git archive OLD | tar -x -C DIR`): "
+                    "pairs of runs, baseline and this tree, alternating, per --sensor given by --sensors")
+    ap.add_argument("--sensors", nargs="+", default=["ideal"], help="--baseline: the sensors to compare under")
     args = ap.parse_args()
     if args.compare:
         raise SystemExit(compare(args))
+    if args.baseline:
+        raise SystemExit(against_baseline(args))
     extra = ["--sensor", args.sensor] if args.sensor else []
     print(f"# {args.spec}, first {args.frames} frames, {args.runs} runs each; {cpu_name()}, "
           f"{__import__('os').cpu_count()} cores; {time.strftime('%Y-%m-%d')}")
@@ -95,6 +104,34 @@ def main() -> None:
               f"{', '.join('%.2f' % r['loop_fps'] for r in runs)}), {med('wall_fps'):.2f} frames/s whole command; "
               f"20,000 frames ~ {per20k:.1f} min; {med('bytes_per_frame') / 1e6:.2f} MB/frame")
         print("  per-frame ms in a worker (median): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
+
+
+def against_baseline(args) -> int:
+    """This tree's frames/s relative to the baseline tree's, per sensor: a warm-up run of each, then
+    --pairs pairs (baseline first, then this tree first, alternating), the median loop ratio."""
+    w = args.workers[-1]
+    print(f"# {args.spec}, first {args.frames} frames, {w} workers, {args.pairs} pairs baseline {args.baseline} / "
+          f"this tree; {cpu_name()}, {__import__('os').cpu_count()} cores; {time.strftime('%Y-%m-%d %H:%M')}")
+    worst = None
+    for sensor in args.sensors:
+        extra = ["--sensor", sensor]
+        for t in (args.baseline, None):
+            run_once(args.spec, 8, w, args.backend, extra, t)
+        ratios, fps = [], {"base": [], "new": []}
+        for i in range(args.pairs):
+            order = (args.baseline, None) if i % 2 == 0 else (None, args.baseline)
+            runs = {t: run_once(args.spec, args.frames, w, args.backend, extra, t) for t in order}
+            b, n = runs[args.baseline]["loop_fps"], runs[None]["loop_fps"]
+            fps["base"].append(b)
+            fps["new"].append(n)
+            ratios.append(n / b)
+            print(f"{sensor} pair {i + 1}: baseline {b:.2f}, this tree {n:.2f} frames/s rendering loop = {n / b:.3f}")
+        m = statistics.median(ratios)
+        worst = m if worst is None else min(worst, m)
+        print(f"{sensor}: median baseline {statistics.median(fps['base']):.2f}, this tree "
+              f"{statistics.median(fps['new']):.2f} frames/s; median ratio {m:.3f} "
+              f"(pairs {min(ratios):.3f}-{max(ratios):.3f})")
+    return 0 if worst >= args.target else 1
 
 
 def compare(args) -> int:

@@ -20,6 +20,12 @@ Prints the per-scene medians over the frames (the contact-darkening difference a
 the absolute per-frame differences). ``--set KEY=VALUE`` overrides spec fields (dotted), e.g.
 ``render.shadows=false`` for the raster image without shadows; ``--save DIR`` writes each frame's
 raster | Cycles | difference strip.
+
+``--speed N``: instead, the raster backend's own cost of the effects on the DTTD-style spec at its
+full resolution: N frames rendered in one process with every effect off, shadows only, and
+shadows + AO, the three alternating frame by frame (a loaded machine's drift hits all three
+alike); the median milliseconds of each and their ratios. The whole job's frames/s (encoding,
+writing, sensor) is ``bench_generate.py --baseline``'s business.
 """
 
 from __future__ import annotations
@@ -133,7 +139,10 @@ def main():
     ap.add_argument("--set", action="append", default=[], help="KEY=VALUE spec override (dotted key)")
     ap.add_argument("--save", default=None, help="folder for raster | Cycles | difference strips")
     ap.add_argument("--cycles-cache", default=None, help="folder caching the Cycles images (.npz) between runs")
+    ap.add_argument("--speed", type=int, default=0, help="raster cost of the effects over N DTTD frames instead")
     args = ap.parse_args()
+    if args.speed:
+        return speed(args.speed)
     W, H = args.resolution
     ring = max(2, round(RING_AT_1280 * W / 1280))
     tmp = Path(tempfile.mkdtemp(prefix="synth-photoreal-"))
@@ -186,6 +195,34 @@ def main():
               f"{med[6]:7.3f}")
     if blender is not None:
         blender.close()
+
+
+def speed(frames: int) -> None:
+    import time
+    data = load_spec(ROOT / "scene_specs" / "dttd_synthetic.yaml").model_dump(mode="json")
+    variants = {"off": dict(shadows=False, ambient_occlusion=False), "shadows": dict(shadows=True, ambient_occlusion=False),
+                "shadows+ao": dict(shadows=True, ambient_occlusion=True)}
+    lib = AssetLibrary.load()
+    rs, times = {}, {k: [] for k in variants}
+    for k, v in variants.items():
+        d = yaml.safe_load(yaml.safe_dump(data))
+        d["render"].update(v)
+        spec = parse_spec(d, "dttd.yaml")
+        rs[k] = create_renderer("raster", settings=spec.render, znear=spec.camera.znear, zfar=spec.camera.zfar)
+    sampler = FrameSampler(spec, lib, "dttd")
+    cam = sampler.camera.render_camera()
+    for i in range(frames + 2):
+        scene = sampler.frame(i // 20, i % 20)
+        for k, r in rs.items():
+            t = time.perf_counter()
+            r.render(scene, cam)
+            if i >= 2:                                    # the first frames load meshes and textures
+                times[k].append(time.perf_counter() - t)
+    base = statistics.median(times["off"])
+    print(f"DTTD spec, {cam.width}x{cam.height}, {frames} frames each, alternating; median ms per colour render:")
+    for k, ts in times.items():
+        m = statistics.median(ts)
+        print(f"  {k:<11} {m * 1e3:7.1f} ms  ({m / base:.3f} x off)")
 
 
 if __name__ == "__main__":

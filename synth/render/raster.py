@@ -111,9 +111,11 @@ const vec2 DISK[16] = vec2[](
     vec2(-0.2553, 0.8951), vec2(-0.1655, -0.3826), vec2(0.0379, 0.4708), vec2(0.0821, -0.9164),
     vec2(0.1796, -0.0455), vec2(0.2940, 0.8428), vec2(0.3880, -0.5164), vec2(0.5037, 0.3114),
     vec2(0.6468, -0.1212), vec2(0.6953, 0.6854), vec2(0.8529, -0.4887), vec2(0.9712, 0.1575));
+const vec2 SEARCH[5] = vec2[](vec2(0.0), vec2(-0.7, -0.7), vec2(0.7, -0.7), vec2(-0.7, 0.7), vec2(0.7, 0.7));
 // Fraction of light i reaching camera-frame point p (normal n, n.l = ndl): percentage-closer
-// soft shadows - the mean depth of the blockers found in a disk whose radius is what the light's
-// size spans over the depth to the map's front, then 16 bilinear compare taps in a disk of the
+// soft shadows - the mean depth of the blockers found next to the point or (lights whose size spans
+// more than 2 texels over the depth to the map's front) at 4 points of a disk of that radius, then
+// 8 bilinear compare taps in a disk of the
 // penumbra that blocker distance gives (at least 1.5 texels: anti-aliased hard edges). Bias: a
 // normal offset of one texel plus a slope-scaled depth bias (the filter's radius times tan of the
 // incidence angle): no acne on curved scans, no visible gap at contacts (~1 mm at 1 m).
@@ -123,19 +125,26 @@ float shadow_vis(int i, vec3 p, vec3 n, float ndl) {
     if (s.x <= 0.0 || s.y <= 0.0 || s.x >= 1.0 || s.y >= 1.0 || s.z <= 0.0) return 1.0;
     float tan_i = min(sqrt(max(1.0 - ndl * ndl, 0.0)) / max(ndl, 0.05), 8.0);
     float search = max(light_tan * s.z * shadow_z_m / shadow_uv_m, 2.0 * shadow_texel);
-    float zb = 0.0; float nb = 0.0;
     float zsearch = s.z - (search + shadow_texel) * tan_i * shadow_uv_m / shadow_z_m;
-    for (int k = 0; k < 16; k += 2) {
-        float d = texture(shadow_raw[i], s.xy + DISK[k] * search).r;
-        if (d < zsearch) { zb += d; nb += 1.0; }
+    // blockers: the 2x2 texels around the point (one gather; most points find none and stop here),
+    // and where those hold none but the point lies within the light's reach of a blocker, 4 more
+    vec4 g = textureGather(shadow_raw[i], s.xy);
+    vec4 hit = vec4(lessThan(g, vec4(zsearch)));
+    float nb = dot(hit, vec4(1.0));
+    float zb = dot(hit, g);
+    if (nb == 0.0 && search > 2.0 * shadow_texel) {
+        for (int k = 1; k < 5; ++k) {
+            float d = texture(shadow_raw[i], s.xy + SEARCH[k] * search).r;
+            if (d < zsearch) { zb += d; nb += 1.0; }
+        }
     }
     if (nb == 0.0) return 1.0;
     zb /= nb;
     float r = max(light_tan * (s.z - zb) * shadow_z_m / shadow_uv_m, 1.5 * shadow_texel);
     float zr = s.z - (shadow_texel + (r + shadow_texel) * tan_i) * shadow_uv_m / shadow_z_m;
     float lit = 0.0;
-    for (int k = 0; k < 16; ++k) lit += texture(shadow_cmp[i], vec3(s.xy + DISK[k] * r, zr));
-    return lit / 16.0;
+    for (int k = 0; k < 16; k += 2) lit += texture(shadow_cmp[i], vec3(s.xy + DISK[k] * r, zr));
+    return lit / 8.0;
 }
 layout(location = 0) out vec4 f_col;
 layout(location = 1) out float f_depth;
@@ -202,40 +211,43 @@ uniform float rot;
 uniform float strength;
 out vec4 f_col;
 void main() {
-    if (!use_env) { f_col = vec4(flat_colour, 1.0); return; }
+    // alpha 0: no ambient share for the ambient-occlusion pass to darken
+    if (!use_env) { f_col = vec4(flat_colour, 0.0); return; }
     vec2 uv = gl_FragCoord.xy - 0.5;
     vec3 d = R_wc * vec3((uv.x - intr.z) / intr.x, (uv.y - intr.w) / intr.y, 1.0);
     d = normalize(d);
     float lon = atan(d.y, d.x) - rot;
     float lat = asin(clamp(d.z, -1.0, 1.0));
     vec2 t = vec2(fract(0.5 - lon / 6.28318530718), 0.5 - lat / 3.14159265359);
-    f_col = vec4(clamp(texture(env, t).rgb * strength, 0.0, 1.0), 1.0);
+    f_col = vec4(clamp(texture(env, t).rgb * strength, 0.0, 1.0), 0.0);
 }
 """
 
-# Ambient occlusion, screen space, in two full-screen passes after the colour pass. AO_FRAG: per
-# pixel, the camera-frame point and normal from the Z target (the normal from the neighbours of
-# nearer depth: no smearing across silhouettes), then 16 samples on a spiral of AO_RADIUS_M
-# metres, each the sine of its elevation above the tangent plane with a smooth fall-off - the
-# cosine-weighted share of the sky hidden by nearby geometry (McGuire et al. 2011, "The Alchemy
-# screen-space ambient obscurance algorithm", in its normalised form). The spiral's rotation
-# follows a 4x4 pixel pattern that AO_COMPOSITE's 4x4 depth-aware box filter averages out.
-# AO_COMPOSITE darkens the ambient share of each pixel (the colour pass's alpha) only: direct
-# light is the shadow maps' business.
+# Ambient occlusion, screen space, in two full-screen passes after the colour pass. AO_FRAG, at half
+# resolution (each texel at the even full-resolution pixel): the camera-frame point and normal from
+# the Z target (the normal from the neighbours of nearer depth: no smearing across silhouettes), then
+# 8 samples on a spiral of AO_RADIUS_M metres, each the sine of its elevation above the tangent
+# plane with a smooth fall-off - the cosine-weighted share of the sky hidden by nearby geometry
+# (McGuire et al. 2011, "The Alchemy screen-space ambient obscurance algorithm", in its normalised
+# form). The spiral's rotation follows a 2x2 texel pattern that AO_COMPOSITE's bilinear tap, placed
+# between four texels, averages out. AO_COMPOSITE darkens the ambient share of each pixel (the
+# colour pass's alpha) only: direct light is the shadow maps' business. Both run only in the image
+# rectangle of the objects' boxes grown by the AO radius (the rest is copied): the contact
+# darkening of the objects is what is asked for; the corners of the room stay without.
 AO_FRAG = """
 #version 400
-uniform sampler2D depth;
+uniform sampler2D depth;      // full resolution
 uniform vec4 intr;            // fx, fy, cx, cy
 uniform float radius_m;
 uniform float strength;
 out float f_ao;
-const float BAYER[16] = float[](0., 8., 2., 10., 12., 4., 14., 6., 3., 11., 1., 9., 15., 7., 13., 5.);
 vec3 at(ivec2 q) {
     float z = texelFetch(depth, q, 0).r;
     return vec3((float(q.x) - intr.z) / intr.x * z, (float(q.y) - intr.w) / intr.y * z, z);
 }
 void main() {
-    ivec2 q = ivec2(gl_FragCoord.xy);
+    ivec2 h = ivec2(gl_FragCoord.xy);
+    ivec2 q = 2 * h;
     ivec2 hi = textureSize(depth, 0) - 1;
     vec3 P = at(q);
     if (P.z <= 0.0) { f_ao = 1.0; return; }
@@ -246,12 +258,12 @@ void main() {
     vec3 N = normalize(cross(dx, dy));
     if (dot(N, P) > 0.0) N = -N;
     float r_px = radius_m * intr.x / P.z;
-    float phi = 6.28318530718 * (BAYER[(q.y & 3) * 4 + (q.x & 3)] + 0.5) / 16.0;
+    float phi = 1.57079632679 * (float((h.y & 1) * 2 + ((h.x ^ h.y) & 1)) + 0.5);
     float r2 = radius_m * radius_m;
     float occ = 0.0;
-    for (int k = 0; k < 16; ++k) {
-        float t = (float(k) + 0.5) / 16.0;
-        float ang = phi + t * 43.9822971503;          // seven turns
+    for (int k = 0; k < 8; ++k) {
+        float t = (float(k) + 0.5) / 8.0;
+        float ang = phi + t * 21.9911485751;          // three and a half turns
         ivec2 qs = clamp(q + ivec2(round(vec2(cos(ang), sin(ang)) * (t * r_px + 1.0))), ivec2(0), hi);
         vec3 S = at(qs);
         if (S.z <= 0.0) continue;
@@ -260,32 +272,22 @@ void main() {
         float f = max(1.0 - vv / r2, 0.0);
         occ += f * f * max(dot(v, N) * inversesqrt(vv + 1e-8) - 0.05, 0.0);
     }
-    f_ao = clamp(1.0 - strength * occ / 16.0, 0.0, 1.0);
+    f_ao = clamp(1.0 - strength * occ / 8.0, 0.0, 1.0);
 }
 """
 
 AO_COMPOSITE = """
 #version 400
 uniform sampler2D col;        // the colour pass: sRGB (gamma 2) rgb, ambient share in alpha
-uniform sampler2D ao;
-uniform sampler2D depth;
+uniform sampler2D ao;         // half resolution, bilinear
 out vec4 f_out;
 void main() {
     ivec2 q = ivec2(gl_FragCoord.xy);
-    ivec2 hi = textureSize(depth, 0) - 1;
     vec4 c = texelFetch(col, q, 0);
-    float z = texelFetch(depth, q, 0).r;
-    if (z <= 0.0) { f_out = vec4(c.rgb, 1.0); return; }
-    float s = 0.0, w = 0.0;
-    for (int j = -2; j < 2; ++j)
-        for (int i = -2; i < 2; ++i) {
-            ivec2 qs = clamp(q + ivec2(i, j), ivec2(0), hi);
-            float zs = texelFetch(depth, qs, 0).r;
-            float k = abs(zs - z) < 0.02 * z ? 1.0 : 0.0;
-            s += k * texelFetch(ao, qs, 0).r;
-            w += k;
-        }
-    float occ = w > 0.0 ? s / w : 1.0;
+    if (c.a <= 0.0) { f_out = vec4(c.rgb, 1.0); return; }     // no ambient share (the background)
+    // texel k sits at pixel 2k; a quarter texel off the pixel's own position, so that every pixel's
+    // bilinear tap mixes the four rotations of a 2x2 block
+    float occ = texture(ao, (vec2(q) * 0.5 + 0.75) / vec2(textureSize(ao, 0))).r;
     f_out = vec4(sqrt(c.rgb * c.rgb * (1.0 - c.a * (1.0 - occ))), 1.0);
 }
 """
@@ -433,7 +435,8 @@ class RasterRenderer:
                 fb["env_fbo"] = ctx.framebuffer(color_attachments=[fb["col"]], depth_attachment=fb["zbuf"])
                 fb["masks"] = [ctx.renderbuffer((w, h), 4) for _ in range(2)]
                 fb["mask_fbo"] = ctx.framebuffer(color_attachments=fb["masks"])
-                fb["ao"] = ctx.texture((w, h), 1)
+                fb["ao"] = ctx.texture(((w + 1) // 2, (h + 1) // 2), 1)
+                fb["ao"].repeat_x = fb["ao"].repeat_y = False
                 fb["ao_fbo"] = ctx.framebuffer(color_attachments=[fb["ao"]])
                 fb["out"] = ctx.renderbuffer((w, h), 4)
                 fb["out_fbo"] = ctx.framebuffer(color_attachments=[fb["out"]])
@@ -496,7 +499,7 @@ class RasterRenderer:
         if shade:
             self._environment(camera, T_wc, scene, env_tex)
             if occlusion:
-                self._ambient_occlusion(camera)
+                occlusion = self._ambient_occlusion(camera, scene, T_cw)
         t1 = time.perf_counter()
 
         rgb = None
@@ -674,13 +677,32 @@ class RasterRenderer:
         p["light_tan"].value = float(np.tan(np.radians(angle) / 2))
         return n
 
-    def _ambient_occlusion(self, camera) -> None:
-        """The two ambient-occlusion passes (AO_FRAG, AO_COMPOSITE) into ``out``."""
+    def _ambient_occlusion(self, camera, scene: FrameScene, T_cw: np.ndarray) -> bool:
+        """The two ambient-occlusion passes (AO_FRAG, AO_COMPOSITE) into ``out``, in the rectangle
+        of the objects' projected boxes grown by the AO radius (the rest of ``out`` a copy of the
+        colour target); False (nothing done, ``col`` is the image) when no object is in view."""
         import moderngl
         ctx = self.ctx
+        W, H = camera.width, camera.height
+        boxes = []
+        for o in scene.objects:
+            corners = self._mesh(o.mesh_path)[4]
+            M = T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
+            pc = corners @ M[:3, :3].T + M[:3, 3]
+            box = object_bbox_pixels(pc, camera)
+            if box is not None:
+                grow = int(np.ceil(AO_RADIUS_M * camera.fx / max(pc[:, 2].min(), self.znear))) + 2
+                boxes.append((box[0] - grow, box[1] - grow, box[0] + box[2] + grow, box[1] + box[3] + grow))
+        if not boxes:
+            return False
+        x0, y0 = max(min(b[0] for b in boxes), 0) & ~1, max(min(b[1] for b in boxes), 0) & ~1
+        x1, y1 = min(max(b[2] for b in boxes), W), min(max(b[3] for b in boxes), H)
+        ctx.copy_framebuffer(self.out_fbo, self.env_fbo)
         ctx.disable(moderngl.DEPTH_TEST)
         try:
             self.ao_fbo.use()
+            ctx.viewport = (0, 0, *self.ao.size)
+            ctx.scissor = (x0 // 2, y0 // 2, (x1 - x0 + 3) // 2, (y1 - y0 + 3) // 2)
             self.dep.use(AO_UNIT)
             ap = self.ao_prog
             ap["depth"].value = AO_UNIT
@@ -689,13 +711,17 @@ class RasterRenderer:
             ap["strength"].value = AO_STRENGTH
             self.ao_vao.render(moderngl.TRIANGLES)
             self.out_fbo.use()
+            ctx.viewport = (0, 0, *self.out.size)
+            ctx.scissor = (x0, y0, x1 - x0, y1 - y0)
             self.col.use(AO_UNIT + 1)
             self.ao.use(AO_UNIT + 2)
             cp = self.ao_comp_prog
-            cp["depth"].value, cp["col"].value, cp["ao"].value = AO_UNIT, AO_UNIT + 1, AO_UNIT + 2
+            cp["col"].value, cp["ao"].value = AO_UNIT + 1, AO_UNIT + 2
             self.ao_comp_vao.render(moderngl.TRIANGLES)
         finally:
+            ctx.scissor = None
             ctx.enable(moderngl.DEPTH_TEST)
+        return True
 
     def _draw_scene(self, fbo, W: int, H: int, scene: FrameScene, T_cw: np.ndarray, prog=None) -> None:
         """Clear ``fbo`` and draw the objects, then the table, floor and walls, depth test on: objects
