@@ -123,3 +123,22 @@ def test_ambient_occlusion_darkens_contacts_only(tmp_path):
 def test_switches_default_on(flag):
     spec = parse_spec(PLAIN, "p.yaml")
     assert getattr(spec.render, flag) is True
+
+
+def test_effects_leave_no_state_behind():
+    """A frame rendered again after others, with shadows and AO on, is the same bytes - colour and
+    amodal masks (a viewport set while the wrong framebuffer was bound once emptied the masks of
+    every frame after the first)."""
+    from conftest import SMALL
+    from synth.scene import Pass
+    spec = parse_spec(merge(SMALL, {"camera": {"distortion": []}}), "t.yaml")
+    sampler = FrameSampler(spec, AssetLibrary.load(), "t.yaml")
+    r = create_renderer("raster", settings=spec.render)
+    passes = frozenset({Pass.RGB, Pass.AMODAL})
+    first = r.render(sampler.frame(1, 2), sampler.camera, passes=passes)
+    r.render(sampler.frame(0, 0), sampler.camera, passes=passes)
+    again = r.render(sampler.frame(1, 2), sampler.camera, passes=passes)
+    r.close()
+    assert np.array_equal(first.rgb, again.rgb)
+    assert first.amodal.keys() == again.amodal.keys()
+    assert all(np.array_equal(first.amodal[k], again.amodal[k]) and first.amodal[k].any() for k in first.amodal)

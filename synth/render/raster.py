@@ -648,7 +648,8 @@ class RasterRenderer:
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
         ctx.depth_func = "<"
-        ctx.viewport = (0, 0, SHADOW_SIZE, SHADOW_SIZE)
+        # (no ctx.viewport here: moderngl keeps a viewport per framebuffer and would change the one
+        # bound last, a colour or mask target; each map's framebuffer.use() sets its own, full size)
         for i, L in enumerate(scene.lights[:n]):
             d = np.asarray(L.direction, float)
             d /= max(np.linalg.norm(d), 1e-12)
@@ -710,6 +711,7 @@ class RasterRenderer:
             ap["radius_m"].value = AO_RADIUS_M
             ap["strength"].value = AO_STRENGTH
             self.ao_vao.render(moderngl.TRIANGLES)
+            ctx.scissor = None
             self.out_fbo.use()
             ctx.viewport = (0, 0, *self.out.size)
             ctx.scissor = (x0, y0, x1 - x0, y1 - y0)
