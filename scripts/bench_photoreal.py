@@ -22,8 +22,8 @@ the absolute per-frame differences). ``--set KEY=VALUE`` overrides spec fields (
 raster | Cycles | difference strip.
 
 ``--speed N``: instead, the raster backend's own cost of the effects on the DTTD-style spec at its
-full resolution: N frames rendered in one process with every effect off, shadows only, and
-shadows + AO, the three alternating frame by frame (a loaded machine's drift hits all three
+full resolution: N frames rendered in one process with every effect off, shadows only,
+shadows + AO, and all three (+ IBL), alternating frame by frame (a loaded machine's drift hits all three
 alike); the median milliseconds of each and their ratios. The whole job's frames/s (encoding,
 writing, sensor) is ``bench_generate.py --baseline``'s business.
 """
@@ -200,8 +200,10 @@ def main():
 def speed(frames: int) -> None:
     import time
     data = load_spec(ROOT / "scene_specs" / "dttd_synthetic.yaml").model_dump(mode="json")
-    variants = {"off": dict(shadows=False, ambient_occlusion=False), "shadows": dict(shadows=True, ambient_occlusion=False),
-                "shadows+ao": dict(shadows=True, ambient_occlusion=True)}
+    variants = {"off": dict(shadows=False, ambient_occlusion=False, ibl=False),
+                "shadows": dict(shadows=True, ambient_occlusion=False, ibl=False),
+                "shadows+ao": dict(shadows=True, ambient_occlusion=True, ibl=False),
+                "all (+ibl)": dict(shadows=True, ambient_occlusion=True, ibl=True)}
     lib = AssetLibrary.load()
     rs, times = {}, {k: [] for k in variants}
     for k, v in variants.items():

@@ -119,7 +119,7 @@ def test_ambient_occlusion_darkens_contacts_only(tmp_path):
     assert ((la[near] / lb[near]) ** 2).mean() < 0.975
 
 
-@pytest.mark.parametrize("flag", ["shadows", "ambient_occlusion"])
+@pytest.mark.parametrize("flag", ["shadows", "ambient_occlusion", "ibl"])
 def test_switches_default_on(flag):
     spec = parse_spec(PLAIN, "p.yaml")
     assert getattr(spec.render, flag) is True
@@ -142,3 +142,33 @@ def test_effects_leave_no_state_behind():
     assert np.array_equal(first.rgb, again.rgb)
     assert first.amodal.keys() == again.amodal.keys()
     assert all(np.array_equal(first.amodal[k], again.amodal[k]) and first.amodal[k].any() for k in first.amodal)
+
+
+def env_spec(tmp_path, image: np.ndarray, ibl: bool):
+    cv2.imwrite(str(tmp_path / "env.png"), image[:, :, ::-1])
+    return plain_spec(tmp_path, {"render": {"ibl": ibl, "shadows": False, "ambient_occlusion": False},
+                                 "background": {"environment": [str(tmp_path / "env.png")]},
+                                 "lighting": {"intensity": 0.0, "ambient": 1.0}})
+
+
+def test_ibl_of_a_uniform_map_is_the_flat_ambient(tmp_path):
+    """render.ibl: a uniform environment map gives every normal the same irradiance, the flat
+    ambient of the map's mean colour that render.ibl=false uses (within one level of rounding)."""
+    img = np.full((64, 128, 3), (120, 140, 160), np.uint8)
+    _, _, a = renders(env_spec(tmp_path, img, True), 0)
+    _, _, b = renders(env_spec(tmp_path, img, False), 0)
+    assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max() <= 1
+
+
+def test_ibl_takes_the_colour_of_the_sky_above(tmp_path):
+    """A map blue above the horizon and orange below: with IBL the table top (normal up) is lit
+    blue - its blue/red ratio far above the flat ambient's, which mixes both halves."""
+    img = np.zeros((64, 128, 3), np.uint8)
+    img[:32] = (60, 90, 230)
+    img[32:] = (230, 120, 40)
+    fr, cam, a = renders(env_spec(tmp_path, img, True), 0)
+    _, _, b = renders(env_spec(tmp_path, img, False), 0)
+    top = (a.ids == 0) & table_top(fr, cam, a.depth)
+    ratio = lambda im: im[top][:, 2].astype(float).mean() / max(im[top][:, 0].astype(float).mean(), 1)  # noqa: E731
+    assert ratio(a.rgb) > 1.5 * ratio(b.rgb)
+    assert ratio(a.rgb) > 1.5

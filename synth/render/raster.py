@@ -16,8 +16,11 @@ receive shadows but cast none. Contact darkening (``render.ambient_occlusion``, 
 screen-space ambient occlusion from the Z target after the colour pass, applied to each pixel's
 ambient share only (the colour pass writes that share into the colour target's alpha). Both are
 colour-only: depth, ids, normals, IR and every depth-camera view are the same bytes with them on
-or off. Against Cycles on the plain-table scene of scripts/bench_photoreal.py: BENCHMARKS.md
-"Photorealism".
+or off. Image-based light (``render.ibl``, on by default): the ambient term of every surface is
+the environment map's irradiance in the direction of its world normal, from 9 spherical-harmonic
+terms of the map (:func:`environment_sh`, once per map; rotated per scene), normalised as Cycles
+lights with the same map (a uniform map gives the old flat ambient). Against Cycles:
+scripts/bench_photoreal.py, BENCHMARKS.md "Photorealism".
 """
 
 from __future__ import annotations
@@ -92,6 +95,9 @@ uniform int n_lights;
 uniform vec3 light_dir[%d];     // camera frame, from light towards the scene
 uniform vec3 light_col[%d];     // colour x intensity
 uniform vec3 ambient;
+uniform bool use_sh;             // image-based diffuse light (render.ibl): irradiance from 9 SH terms
+uniform vec3 sh[9];              // world-frame SH coefficients, pre-multiplied by the cosine lobe's A_l / pi
+uniform mat3 R_wc;               // camera -> world rotation (the SH lookup's normal)
 uniform float spec_strength;
 uniform float shininess;
 uniform float exposure;
@@ -157,6 +163,12 @@ void main() {
     vec3 n = facing_normal();
     vec3 v = normalize(-v_pos);
     vec3 amb = ambient * albedo;
+    if (use_sh) {
+        vec3 w = R_wc * n;
+        vec3 e = sh[0] + sh[1] * w.y + sh[2] * w.z + sh[3] * w.x + sh[4] * (w.x * w.y) + sh[5] * (w.y * w.z)
+               + sh[6] * (3.0 * w.z * w.z - 1.0) + sh[7] * (w.x * w.z) + sh[8] * (w.x * w.x - w.y * w.y);
+        amb = max(e, vec3(0.0)) * albedo;
+    }
     vec3 c = amb;
     for (int i = 0; i < n_lights; ++i) {
         vec3 l = -light_dir[i];
@@ -311,6 +323,45 @@ void main() {
     f_b = slot < 4 ? vec4(0.0) : one;
 }
 """
+
+
+def environment_sh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the SH irradiance of an environment map needs, computed once per map: its linear
+    radiance (the EXR's, or a PNG/JPEG's sRGB as gamma 2.2 - the map Cycles lights with) on a
+    64x32 grid, each cell's longitude and latitude (rotation 0, the environment pass's mapping)
+    and solid angle, and the map's peak mean channel (Cycles' normalisation, blender_scene)."""
+    import cv2
+    from synth.assets.images import load_hdr
+    if path.suffix.lower() == ".exr":
+        lin = load_hdr(path)
+    else:
+        lin = (load_texture(path).astype(np.float32) / 255.0) ** 2.2
+    peak = float(max(lin.reshape(-1, 3).mean(0).max(), 1e-6))
+    small = cv2.resize(lin, (64, 32), interpolation=cv2.INTER_AREA).astype(np.float64)
+    ty = (np.arange(32) + 0.5) / 32
+    tx = (np.arange(64) + 0.5) / 64
+    lat = np.pi * (0.5 - ty)[:, None] * np.ones((1, 64))
+    lon = (np.pi * (1.0 - 2.0 * tx))[None, :] * np.ones((32, 1))
+    dA = (2 * np.pi / 64) * (np.pi / 32) * np.cos(lat)
+    return small, np.stack([lon, lat], -1), dA * (1.0 / peak)
+
+
+def sh_irradiance(env_sh, rotation: float, level: float) -> np.ndarray:
+    """(9, 3) coefficients whose polynomial in the world normal (FRAG's ``sh``) is ``level`` x the
+    map's irradiance / pi, normalised as Cycles lights with it (uniform map: ``level``)."""
+    L, lonlat, dA = env_sh
+    lon = lonlat[..., 0] + rotation
+    lat = lonlat[..., 1]
+    x, y, z = np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)
+    Y = [np.full_like(x, 0.282095), 0.488603 * y, 0.488603 * z, 0.488603 * x, 1.092548 * x * y,
+         1.092548 * y * z, 0.315392 * (3 * z * z - 1), 1.092548 * x * z, 0.546274 * (x * x - y * y)]
+    A = [np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5
+    # the basis constants of the polynomials FRAG evaluates (its terms carry none)
+    c = np.array([0.282095, 0.488603, 0.488603, 0.488603, 1.092548, 1.092548, 0.315392, 1.092548, 0.546274])
+    out = np.zeros((9, 3))
+    for k in range(9):
+        out[k] = A[k] / np.pi * c[k] * (Y[k][..., None] * L * dA[..., None]).sum((0, 1))
+    return out * level
 
 
 def _egl_context(device: str):
@@ -489,6 +540,13 @@ class RasterRenderer:
         prog["light_dir"].write(dirs.tobytes())
         prog["light_col"].write(cols.tobytes())
         prog["ambient"].value = tuple((env_mean * scene.environment.ambient).tolist())
+        ibl = shade and scene.environment.image is not None and (opts is None or opts.ibl)
+        prog["use_sh"].value = ibl
+        if ibl:
+            env_sh = _cached(self.__dict__.setdefault("_env_sh", {}), scene.environment.image, environment_sh)
+            prog["sh"].write(sh_irradiance(env_sh, scene.environment.rotation, scene.environment.ambient)
+                             .astype("f4").tobytes())
+            prog["R_wc"].write(T_wc[:3, :3].T.astype("f4").tobytes())
         prog["exposure"].value = scene.exposure
         prog["want_aux"].value = aux
 

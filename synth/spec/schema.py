@@ -344,6 +344,8 @@ class RenderSettings(Strict):
                           "render.blender.sun_angle_deg); Cycles always traces them")
     ambient_occlusion: bool = Field(True, description="raster: screen-space ambient occlusion of the "
                                     "ambient light (contact darkening); Cycles always traces it")
+    ibl: bool = Field(True, description="raster: diffuse ambient light from the environment map's "
+                      "irradiance (9 spherical-harmonic terms) instead of its mean colour")
     blender: BlenderOptions = BlenderOptions()
 
 
