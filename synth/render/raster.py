@@ -551,6 +551,10 @@ class RasterRenderer:
         prog["want_aux"].value = aux
 
         self._draw_scene(self.fbo, W, H, scene, T_cw)
+        if n_shadow:
+            # the compare samplers off their units again: a consumer drawing in this context after
+            # the render (the sensor's depth -> colour transform) must find its textures' own state
+            ctx.clear_samplers(2, 2 + MAX_LIGHTS)
 
         # environment behind everything: only where the depth buffer is still empty
         occlusion = shade and (opts is None or opts.ambient_occlusion)
