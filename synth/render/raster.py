@@ -309,7 +309,7 @@ void main() {
 # scene of scripts/bench_photoreal.py; BENCHMARKS.md "Photorealism")
 AO_RADIUS_M = 0.1
 AO_STRENGTH = 3.0
-SHADOW_SIZE = 1024      # texels per side of a light's shadow map
+SHADOW_SIZE = 512      # texels per side of a light's shadow map
 AO_UNIT = 2 + 2 * MAX_LIGHTS    # the ambient-occlusion passes' first texture unit (after the shadow maps)
 
 MASK_FRAG = """
@@ -675,7 +675,7 @@ class RasterRenderer:
         uniforms; returns how many maps were made. Casters are the objects (the table, floor and
         walls receive shadows but cast none): each map is an orthographic view along the light's
         direction of the objects' bounding sphere, depth linear across the sphere's diameter, so a
-        texel is the same size everywhere (~0.5 mm for DTTD's clusters at SHADOW_SIZE 1024)."""
+        texel is the same size everywhere (~1 mm for DTTD's clusters at SHADOW_SIZE 512)."""
         import moderngl
         n = min(len(scene.lights), MAX_LIGHTS)
         if n == 0 or not scene.objects:
