@@ -135,8 +135,11 @@ class FrameProducer:
                 sensor=sensor_extra or None)
         amodal_cls = {lut[i]: m for i, m in amodal.items()} if spec.outputs.amodal_masks else {}
         cam = self.sampler.camera
+        extra = {}
+        if spec.placement.mode == "physics":      # what the scene's drop did (the same in all its frames)
+            extra["placement"] = self.sampler.scene(scene.scene_index).simulation.to_json()
         return FrameRecord(scene_name(spec, scene.scene_index), scene.frame_index, rgb, depth_mm, label, poses,
-                           cam.K, list(cam.distortion), {}, amodal_cls, spec.outputs.jpeg_quality,
+                           cam.K, list(cam.distortion), extra, amodal_cls, spec.outputs.jpeg_quality,
                            present=sorted(present), truth=truth)
 
     def close(self):

@@ -19,6 +19,7 @@ from synth.sampling.background import environment_maps, sample_background, textu
 from synth.sampling.lights import sample_lights
 from synth.sampling.placement import (Placed, check_room, choose_assets, place_free, place_tabletop, reflectivity_overrides,
                                       resolve_groups)
+from synth.sampling.physics import SimulationReport, check_physics, container_surfaces, physics_support, simulate
 from synth.sampling.rng import frame_rng, scene_rng, uniform
 from synth.sampling.views import orbit_view, random_view
 from synth.scene import Environment, FrameScene, Light, Material, ObjectInstance, Surface
@@ -55,6 +56,7 @@ class SceneSetup:
     placed: tuple[Placed, ...]          # tabletop: the static assortment; free: empty
     target: np.ndarray                  # what the cameras look at (world)
     T_world_ref: np.ndarray             # free mode's reference (fixed) camera
+    simulation: SimulationReport | None = None      # physics: what the drop did
 
 
 def asset_reflectivity(asset) -> float:
@@ -76,6 +78,7 @@ class FrameSampler:
         self.camera = camera_from_spec(spec.camera)
         self.groups = resolve_groups(spec, library, name)
         check_room(spec, self.groups, name)
+        check_physics(spec, name)
         self.reflectivity = reflectivity_overrides(spec, self.groups, name)
         for a in library:
             if a.info.extra.get("reflectivity_ir") is not None:
@@ -94,12 +97,18 @@ class FrameSampler:
         spec = self.spec
         r_look = scene_rng(self.seed, s, "appearance")
         preset, lights, ambient = sample_lights(spec.lighting, r_look)
-        tabletop = spec.placement.mode == "tabletop"
+        mode = spec.placement.mode
+        tabletop = mode == "tabletop"
+        on_floor = mode == "physics" and spec.placement.support == "floor"
         floor_z = -(spec.background.table.height if spec.background.table else 0.75) if tabletop \
             else -FREE_CAMERA_HEIGHT
+        if mode == "physics":
+            floor_z = 0.0 if on_floor or spec.background.table is None else -spec.background.table.height
         T_ref = look_at(np.zeros(3), np.array([0.0, 1.0, 0.0]))
-        centre = np.zeros(3) if tabletop else transform_points(T_ref, np.asarray(spec.placement.volume.center)[None])[0]
-        surfaces, env, table_xy = sample_background(spec.background, self.pools, self.envs, tabletop, floor_z,
+        centre = np.zeros(3) if mode != "free" else \
+            transform_points(T_ref, np.asarray(spec.placement.volume.center)[None])[0]
+        surfaces, env, table_xy = sample_background(spec.background, self.pools, self.envs,
+                                                    tabletop or (mode == "physics" and not on_floor), floor_z,
                                                     centre[:2], r_look)
         env = Environment(env.image, env.rotation, env.strength, ambient)
         m = spec.materials
@@ -131,7 +140,17 @@ class FrameSampler:
             placed = tuple(place_tabletop(assets, spec.placement, table_xy, r_place))
             if placed:
                 target = np.mean([p.T_world_obj[:3, 3] for p in placed], axis=0)
-        setup = SceneSetup(surfaces, env, lights, preset, materials, placed, target, T_ref)
+        report = None
+        if mode == "physics":
+            r_place = scene_rng(self.seed, s, "placement")
+            assets = choose_assets(self.groups, r_place)
+            support = physics_support(spec, table_xy)
+            if support.container is not None:
+                surfaces = surfaces + container_surfaces(support, spec.placement.container.texture)
+            placed_list, report = simulate(assets, spec.placement, support, r_place, f"{self.name}: scene {s}")
+            placed = tuple(placed_list)
+            target = np.mean([p.T_world_obj[:3, 3] for p in placed], axis=0)
+        setup = SceneSetup(surfaces, env, lights, preset, materials, placed, target, T_ref, report)
         self._cache = (s, setup)
         return setup
 

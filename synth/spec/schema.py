@@ -207,8 +207,37 @@ class AxesRotation(Strict):
     axes: list[Literal["x", "y", "z"]] = Field(min_length=1)
 
 
+class Container(Strict):
+    """An open box standing on the table (or the floor without one), centred under the camera target."""
+
+    size: tuple[float, float, float] = Field((0.5, 0.4, 0.2), description="outer [x, y, z] size (m)")
+    wall_thickness: float = Field(0.01, gt=0, le=1, description="walls and bottom (m)")
+    texture: PathStr | None = Field(None, description="image for its faces (default: plain grey)")
+    locals().update(within("size", gt=0, le=100))
+
+    @model_validator(mode="after")
+    def _walls(self):
+        if 2 * self.wall_thickness >= min(self.size[:2]) or self.wall_thickness >= self.size[2]:
+            raise ValueError(f"wall_thickness {self.wall_thickness:g} leaves no room inside a box of size "
+                             f"{list(self.size)}")
+        return self
+
+
+class Physics(Strict):
+    """Engine settings of ``mode: physics`` (PyBullet, fixed step and solver iterations)."""
+
+    time_step: float = Field(1 / 240, gt=0, le=0.05, description="fixed simulation step (s)")
+    solver_iterations: int = Field(50, ge=1, le=1000)
+    max_time: float = Field(6.0, gt=0, le=120, description="simulated seconds per drop before giving up")
+    rest_speed: float = Field(0.01, gt=0, le=10, description="every point slower than this (m/s): at rest")
+    redrops: int = Field(2, ge=0, le=20, description="drops again of an object that fell off or kept moving, "
+                                                     "before it is removed")
+    friction: float = Field(0.6, ge=0, le=10, description="default; model_info.json 'friction' overrides")
+    restitution: float = Field(0.1, ge=0, le=1, description="default; model_info.json 'restitution' overrides")
+
+
 class Placement(Strict):
-    mode: Literal["free", "tabletop"] = "tabletop"
+    mode: Literal["free", "tabletop", "physics"] = "tabletop"
     # free: DTTD's synthesizer behaviour, collision-free
     volume: FreeVolume = FreeVolume()
     rotation: Union[Literal["uniform"], AxesRotation] = "uniform"
@@ -218,6 +247,14 @@ class Placement(Strict):
     spread: float = Field(0.3, gt=0, le=100, description="radius of the assortment on the table (m)")
     min_gap: float = Field(0.005, ge=0, le=10, description="min gap between objects (m)")
     max_tries: int = Field(200, ge=1, le=100000)
+    # physics: dropped under gravity onto a support and simulated until at rest (spread: drop radius)
+    support: Literal["table", "floor", "container"] = Field("table", description="what the objects fall onto")
+    container: Container = Container()
+    pile: bool = Field(False, description="drop every object onto one spot, so that they stack")
+    drop_height: FloatRange = Field((0.02, 0.15), description="gap between consecutive spawned objects (m)")
+    physics: Physics = Physics()
+    locals().update(ranges("drop_height"))
+    locals().update(within("drop_height", ge=0, le=100))
 
 
 class CameraMotion(Strict):
