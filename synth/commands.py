@@ -161,10 +161,13 @@ def cmd_check(args) -> int:
     import numpy as np
     from synth.dataset.checks import check_dataset
     res = check_dataset(Path(args.dir), frames=args.frames, min_coverage=args.coverage, max_mm=args.max_mm,
-                        min_pixels=args.min_pixels)
+                        min_pixels=args.min_pixels, max_penetration_mm=args.max_penetration_mm)
     print(f"{args.dir}: {len(res.coverage)} objects in {res.frames_checked} frames: label coverage by projected "
           f"points.xyz min {min(res.coverage):.4f}, median {np.median(res.coverage):.4f}; back-projected depth "
           f"to model surface median {np.median(res.median_mm):.2f} mm, worst object {max(res.median_mm):.2f} mm")
+    if res.interpenetration_mm:
+        print(f"  physics: {len(res.interpenetration_mm)} scenes: models interpenetrate by at most "
+              f"{max(res.interpenetration_mm):.2f} mm, sink into the support by at most {max(res.sinking_mm):.2f} mm")
     for line in res.failures[:20]:
         print("  FAIL " + line)
     return 0 if res.passed else 1
@@ -221,6 +224,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--coverage", type=float, default=0.99, help="min share of label pixels covered by points.xyz")
     p.add_argument("--max-mm", type=float, default=3.0, help="max median back-projection error per object (mm)")
     p.add_argument("--min-pixels", type=int, default=50, help="skip objects with fewer labelled pixels")
+    p.add_argument("--max-penetration-mm", type=float, default=2.0,
+                   help="physically placed scenes: max interpenetration of two models, and of a model into its "
+                        "support (mm)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("info", help="counts, objects and sizes of a dataset folder")

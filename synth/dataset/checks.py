@@ -5,7 +5,7 @@ sees it: project each object's ``points.xyz`` with the written pose, intrinsic a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -124,14 +124,66 @@ class DatasetCheck:
     coverage: list[float]          # per checked object
     median_mm: list[float]         # per checked object
     failures: list[str]            # "<scene>/<frame> object <id>: coverage ..., median ... mm"
+    # physically placed scenes (placement mode physics): per checked scene, the deepest
+    # interpenetration of two models and the deepest sinking of a model into its support (mm)
+    interpenetration_mm: list[float] = field(default_factory=list)
+    sinking_mm: list[float] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
         return not self.failures
 
 
+def _solid(root: Path, name: str):
+    m = load_model_mesh(root, name)
+    if m is None:
+        return None
+    import trimesh
+    m = trimesh.Trimesh(m.vertices, m.faces, process=True)
+    return m if m.is_watertight and m.volume > 0 else m.convex_hull
+
+
+def check_contacts(reader: DTTDReader, scene: str, models: dict | None = None, points_step: int = 5) -> dict | None:
+    """Interpenetration of the models at the written poses in a physically placed scene: the
+    deepest pair (mm) and the deepest sinking into the support (mm), over every object some frame
+    of the scene writes a pose for (its frames share the resting poses). None for scenes placed
+    otherwise (no ``placement`` meta of mode physics, or no camera pose to put them in the world)."""
+    from synth.assets.collision import penetration_depth
+    from synth.sampling.physics import sinking, support_from_json
+    models = {} if models is None else models
+    poses: dict[int, np.ndarray] = {}
+    placement = None
+    for f in reader.frames(scene):
+        m = reader.frame_meta(scene, f)
+        pl = m.extra.get("placement")
+        if not isinstance(pl, dict) or pl.get("mode") != "physics" or m.truth is None or m.truth.camera_pose is None:
+            return None
+        placement = pl
+        for oid, T in m.object_poses.items():
+            poses.setdefault(int(oid), np.asarray(m.truth.camera_pose, float) @ np.asarray(T, float))
+    if placement is None:
+        return None
+    support = support_from_json(placement)
+    names = {oid: reader.name_of(oid) for oid in poses}
+    for n in names.values():
+        if n not in models:
+            models[n] = (_solid(reader.root, n), reader.points(n)[::points_step])
+    worst, pair, sink = 0.0, None, 0.0
+    ids = sorted(poses)
+    for i, a in enumerate(ids):
+        ma, pa = models[names[a]]
+        pw = pa @ poses[a][:3, :3].T + poses[a][:3, 3]
+        sink = max(sink, sinking(pw, support))
+        for b in ids[i + 1:]:
+            mb, pb = models[names[b]]
+            d = penetration_depth(ma, poses[a], pa, mb, poses[b], pb)
+            if d > worst:
+                worst, pair = d, (a, b)
+    return {"interpenetration_mm": worst * 1000, "pair": pair, "sinking_mm": sink * 1000, "objects": len(ids)}
+
+
 def check_dataset(root: Path, frames: int = 20, min_coverage: float = 0.99, max_mm: float = 3.0,
-                  min_pixels: int = 50) -> DatasetCheck:
+                  min_pixels: int = 50, max_penetration_mm: float = 2.0) -> DatasetCheck:
     """Check up to ``frames`` complete frames spread over the set; objects with fewer than
     ``min_pixels`` labelled pixels are skipped. Raises SynthError when there is nothing to check."""
     from synth.errors import SynthError
@@ -153,4 +205,18 @@ def check_dataset(root: Path, frames: int = 20, min_coverage: float = 0.99, max_
                            f"median back-projection error {res['median_mm']:.2f} mm")
     if not cov:
         raise SynthError(f"{root}: no object with >= {min_pixels} labelled pixels in the checked frames")
-    return DatasetCheck(Path(root), len(pick), cov, err, bad)
+    pen, sink, models = [], [], {}
+    for sc in sorted({all_frames[i][0] for i in pick}):
+        res = check_contacts(r, sc, models)
+        if res is None:
+            continue
+        pen.append(res["interpenetration_mm"])
+        sink.append(res["sinking_mm"])
+        if res["interpenetration_mm"] > max_penetration_mm:
+            a, b = res["pair"]
+            bad.append(f"{sc}: objects {a} and {b} interpenetrate by {res['interpenetration_mm']:.2f} mm "
+                       f"(at most {max_penetration_mm:g})")
+        if res["sinking_mm"] > max_penetration_mm:
+            bad.append(f"{sc}: an object sinks {res['sinking_mm']:.2f} mm into its support "
+                       f"(at most {max_penetration_mm:g})")
+    return DatasetCheck(Path(root), len(pick), cov, err, bad, pen, sink)

@@ -58,7 +58,8 @@ class Support:
         return np.array([sx / 2 - t, sy / 2 - t]), t, sz
 
     def to_json(self) -> dict:
-        d: dict = {"support": self.kind, "support_z": 0.0 if self.kind != "container" else self.inner()[1]}
+        d: dict = {"support": self.kind, "support_z": 0.0 if self.kind != "container" else self.inner()[1],
+                   "floor_z": self.floor_z}
         if self.table_xy is not None:
             d["table_size"] = [float(v) for v in self.table_xy]
         if self.container is not None:
@@ -270,16 +271,39 @@ def _static_box(pb, cid, centre, half, friction, restitution):
     return body
 
 
-def _static(pb, cid, support: Support, ph) -> None:
-    """Floor, table top and container as static boxes (their tops where the renderer draws them)."""
-    f, r = ph.friction, ph.restitution
-    _static_box(pb, cid, [0, 0, support.floor_z - 0.05], [FLOOR_HALF, FLOOR_HALF, 0.05], f, r)
+def static_boxes(support: Support) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Floor, table top and container as (centre, half sizes) boxes, world frame (their tops where
+    the renderer draws the surfaces)."""
+    boxes = [(np.array([0.0, 0.0, support.floor_z - 0.05]), np.array([FLOOR_HALF, FLOOR_HALF, 0.05]))]
     if support.table_xy is not None:
         tx, ty = support.table_xy
-        _static_box(pb, cid, [0, 0, -0.025], [tx / 2, ty / 2, 0.025], f, r)
+        boxes.append((np.array([0.0, 0.0, -0.025]), np.array([tx / 2, ty / 2, 0.025])))
     if support.kind == "container":
-        for c, h in container_boxes(support):
-            _static_box(pb, cid, c, h, f, r)
+        boxes += container_boxes(support)
+    return boxes
+
+
+def _static(pb, cid, support: Support, ph) -> None:
+    for c, h in static_boxes(support):
+        _static_box(pb, cid, c, h, ph.friction, ph.restitution)
+
+
+def support_from_json(d: dict) -> Support:
+    """The support a frame's ``placement`` meta describes (:meth:`SimulationReport.to_json`)."""
+    c = d.get("container")
+    return Support(str(d["support"]), tuple(d["table_size"]) if d.get("table_size") else None, float(d["floor_z"]),
+                   (tuple(c["size"]), float(c["wall_thickness"])) if c else None)
+
+
+def sinking(points_world: np.ndarray, support: Support) -> float:
+    """How deep points lie inside the support's boxes (m; 0 when none does)."""
+    worst = 0.0
+    for c, h in static_boxes(support):
+        d = h - np.abs(points_world - c)            # > 0 on every axis: inside
+        inside = np.all(d > 0, axis=1)
+        if inside.any():
+            worst = max(worst, float(np.max(np.min(d[inside], axis=1))))
+    return worst
 
 
 def _spawn_xy(support: Support, p: Placement, radius: float, rng) -> np.ndarray:
