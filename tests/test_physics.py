@@ -156,7 +156,7 @@ def test_one_vs_two_workers_check_and_bop_export_exact(tmp_path):
     bop = tmp_path / "bop"
     synth("export", "bop", tmp_path / "a", "--out", bop, "--keep-distortion", "--chunk", "100", "--quiet")
     bb = read_bop(bop, "train_pbr")
-    images = [im for sc in bb["scenes"].values() for im in sc["images"]]
+    images = [im for _, sc in sorted(bb["scenes"].items()) for _, im in sorted(sc["images"].items())]
     assert len(images) == 4
     import cv2
     for g_index, im in enumerate(images):

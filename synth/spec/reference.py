@@ -56,7 +56,16 @@ NOTES = {
     "render.blender.denoise": "OpenImageDenoise on the beauty render",
     "render.blender.denoiser_quality": "OIDN quality", "render.blender.max_bounces": "total light bounces",
     "objects": "object groups; each frame holds count distinct assets drawn from each group",
-    "placement.mode": "free: DTTD's synthesizer (random movement and rotation); tabletop: stable resting poses",
+    "placement.mode": "free: DTTD's synthesizer (random movement and rotation); tabletop: stable resting poses; "
+                      "physics: dropped with PyBullet onto the support and simulated until at rest (piles, leaning, "
+                      "stacked; see synth/sampling/README.md)",
+    "placement.spread": "tabletop: radius of the assortment on the table; physics: radius of the drop area on a "
+                        "table or floor (m)",
+    "placement.support": "physics: what the objects fall onto: the table (background.table), the floor, or the "
+                         "container (an open box on the table, or on the floor without one)",
+    "placement.container.size": "physics, support container: outer [x, y, z] size (m)",
+    "placement.physics.redrops": "physics: drops again of an object that fell off the support or kept moving, "
+                                 "before it is removed (the frames' `placement` meta lists both)",
     "placement.volume.center": "free: centre of the volume, camera frame (m)",
     "placement.rotation": "free: 'uniform' on SO(3), or {axes: [x, y, z]} uniform angles about those axes",
     "placement.mix.single": "free: weight of single-object frames",

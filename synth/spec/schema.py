@@ -227,7 +227,7 @@ class Physics(Strict):
     """Engine settings of ``mode: physics`` (PyBullet, fixed step and solver iterations)."""
 
     time_step: float = Field(1 / 240, gt=0, le=0.05, description="fixed simulation step (s)")
-    solver_iterations: int = Field(50, ge=1, le=1000)
+    solver_iterations: int = Field(50, ge=1, le=1000, description="constraint solver iterations per step (fixed)")
     max_time: float = Field(6.0, gt=0, le=120, description="simulated seconds per drop before giving up")
     rest_speed: float = Field(0.01, gt=0, le=10, description="every point slower than this (m/s): at rest")
     redrops: int = Field(2, ge=0, le=20, description="drops again of an object that fell off or kept moving, "
