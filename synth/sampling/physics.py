@@ -10,9 +10,10 @@ stepped and read in a fixed order. So a scene rendered by two workers is simulat
 the same bits, and a rerun repeats it exactly (on one machine: Bullet's float arithmetic is not
 promised equal across CPUs).
 
-Objects are released one after the other, each spawned a ``drop_height`` gap above the highest
-point of what is already there, at a random position (``pile: true``: all over one spot) and a
-uniform random rotation, in a random order. An object that leaves the support (falls off the
+Objects are spawned in a random order, at a random position (``pile: true``: all over one
+spot), a uniform random rotation and a ``drop_height`` gap above what is there: into a box or
+onto a pile one after the other, each above everything; spread on a table or floor all at once,
+each above what lies under it. An object that leaves the support (falls off the
 table, out of the box) or is still moving after ``physics.max_time`` simulated seconds is
 dropped again, at most ``physics.redrops`` times, then removed; :class:`SimulationReport` (the
 frames' ``placement`` meta) records both. A scene left without any object raises one
@@ -38,6 +39,7 @@ GRAVITY = 9.81
 CHECK_EVERY = 12                 # steps between rest checks
 RELEASE_EVERY = 0.25             # simulated seconds between two releases
 FLOOR_HALF = 50.0                # half size of the floor slab (m)
+ROLLING = 0.002                  # rolling and spinning friction (m): cans on their side come to rest
 
 
 @dataclass(frozen=True)
@@ -153,11 +155,14 @@ def simulate(assets: list[Asset], p: Placement, support: Support, rng: np.random
             steps += n
             t_sim += n * ph.time_step
 
-        def top() -> float:
+        def top(xy=None, r=0.0) -> float:
+            """The highest point of the bodies there (over the disc ``xy``, ``r``; None: anywhere)."""
             z = support.inner()[2] if support.kind == "container" else 0.0
             for b in bodies:
                 if b.id is not None:
-                    z = max(z, pb.getAABB(b.id, physicsClientId=cid)[1][2])
+                    lo, hi = pb.getAABB(b.id, physicsClientId=cid)
+                    if xy is None or (lo[0] - r <= xy[0] <= hi[0] + r and lo[1] - r <= xy[1] <= hi[1] + r):
+                        z = max(z, hi[2])
             return z
 
         def spawn(b: _Body):
@@ -166,7 +171,7 @@ def simulate(assets: list[Asset], p: Placement, support: Support, rng: np.random
                 xy = pile_xy + rng.uniform(-0.25, 0.25, 2) * b.radius
             else:
                 xy = _spawn_xy(support, p, b.radius, rng)
-            z = top() + uniform(rng, p.drop_height) + b.radius
+            z = (top() if in_turn else top(xy, b.radius)) + uniform(rng, p.drop_height) + b.radius
             R = random_rotation(rng)
             key = id(b)
             if key not in shapes:
@@ -175,7 +180,7 @@ def simulate(assets: list[Asset], p: Placement, support: Support, rng: np.random
                                       basePosition=[float(xy[0]), float(xy[1]), float(z)],
                                       baseOrientation=_quat(R), physicsClientId=cid)
             pb.changeDynamics(b.id, -1, lateralFriction=b.props.friction, restitution=b.props.restitution,
-                              rollingFriction=0.0005, spinningFriction=0.0005, physicsClientId=cid)
+                              rollingFriction=ROLLING, spinningFriction=ROLLING, physicsClientId=cid)
 
         def resting(b: _Body) -> bool:
             v, w = pb.getBaseVelocity(b.id, physicsClientId=cid)
@@ -191,7 +196,10 @@ def simulate(assets: list[Asset], p: Placement, support: Support, rng: np.random
                     return True
             return False
 
-        release = max(1, int(round(RELEASE_EVERY / ph.time_step)))
+        # piles and boxes: released in turn, each above everything (low impact speeds, no tunnelling
+        # through walls); spread on a table or floor: all at once, each above what lies under it
+        in_turn = p.pile or support.kind == "container"
+        release = max(1, int(round(RELEASE_EVERY / ph.time_step))) if in_turn else 0
         for b in order:
             spawn(b)
             step(release)
