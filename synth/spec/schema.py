@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer, model_validator
 
 from synth.confinement import SpecPath
 
@@ -255,6 +255,19 @@ class Placement(Strict):
     physics: Physics = Physics()
     locals().update(ranges("drop_height"))
     locals().update(within("drop_height", ge=0, le=100))
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        """The physics fields only in physics specs: a free or tabletop spec dumps (and so
+        fingerprints its run folder) exactly as before they existed."""
+        d = handler(self)
+        if self.mode != "physics" and isinstance(d, dict):
+            for k in PHYSICS_ONLY:
+                d.pop(k, None)
+        return d
+
+
+PHYSICS_ONLY = ("support", "container", "pile", "drop_height", "physics")
 
 
 class CameraMotion(Strict):
