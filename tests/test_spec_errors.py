@@ -17,7 +17,7 @@ BAD = [
     ({"camera": {"distortion": [0.1, 0.2, 0.3]}}, "camera.distortion: needs 0, 4, 5 or 8 coefficients"),
     ({"camera": {"preset": "custom"}}, "camera: preset 'custom' needs fx, fy, cx, cy"),
     ({"lighting": {"preset": "bright"}}, "lighting.preset: input should be 'normal', 'dim' or 'dark'"),
-    ({"placement": {"mode": "floating"}}, "placement.mode: input should be 'free' or 'tabletop'"),
+    ({"placement": {"mode": "floating"}}, "placement.mode: input should be 'free', 'tabletop' or 'physics'"),
     ({"objects": [{"assets": ["cheez-it_box", "no_such_thing"]}]}, "objects[0].assets[1]: unknown asset 'no_such_thing'"),
     ({"objects": [{"assets": ["mustard"], "count": 2}]}, "objects[0].count: at most 1 distinct assets"),
     ({"background": {"environment": ["mars"]}}, "background.environment[0]: unknown map 'mars'"),
