@@ -110,6 +110,19 @@ def test_a_support_too_small_is_one_line_naming_the_scene_and_does_not_hang():
     assert "fell off the table" in msg and "after 2 drops" in msg
 
 
+def test_objects_that_fall_off_are_dropped_again_then_removed_and_recorded():
+    s = sampler({"support": "table", "physics": {"redrops": 1}}, objects=[{"assets": "all", "count": 6}],
+                background={"table": {"size_x": 0.2, "size_y": 0.2}})
+    setup = s.scene(0)
+    rep = setup.simulation.to_json()
+    kept = {p.asset.name for p in setup.placed}
+    assert len(kept) + len(rep["removed"]) == 6 and kept and rep["removed"]
+    assert set(rep["removed"].values()) == {"fell off the table"} and not kept & set(rep["removed"])
+    assert all(rep["redropped"][n] == 1 for n in rep["removed"])       # each dropped twice before removal
+    for p in setup.placed:                                             # what is kept lies on the 20 cm top
+        assert np.all(np.abs(p.T_world_obj[:2, 3]) < 0.1) and world_points(p)[:, 2].min() > -0.002
+
+
 def test_spec_errors_name_the_field(tmp_path):
     with pytest.raises(SynthError, match=r"t.yaml: placement.support: 'table' needs a table"):
         sampler({"support": "table"}, background={"table": None})
