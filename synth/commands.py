@@ -159,14 +159,21 @@ def cmd_info(args) -> int:
 def cmd_check(args) -> int:
     """Geometry check of a dataset the way a DTTD loader reads it (synthetic or real)."""
     import numpy as np
-    from synth.dataset.checks import check_dataset
+    from synth.dataset.checks import SPACING_NEIGHBOUR, check_dataset
     res = check_dataset(Path(args.dir), frames=args.frames, min_coverage=args.coverage, max_mm=args.max_mm,
-                        min_pixels=args.min_pixels)
+                        min_pixels=args.min_pixels, sensor=args.sensor)
     print(f"{args.dir}: {len(res.coverage)} objects in {res.frames_checked} frames: label coverage by projected "
           f"points.xyz min {min(res.coverage):.4f}, median {np.median(res.coverage):.4f}; back-projected depth "
           f"to model surface median {np.median(res.median_mm):.2f} mm, worst object {max(res.median_mm):.2f} mm")
+    sp = [v[0] for v in res.splat.values()]
+    print(f"  coverage: points splatted by their spacing ({SPACING_NEIGHBOUR}th-neighbour distance "
+          f"{min(sp):.1f}-{max(sp):.1f} mm over {len(sp)} models -> radius "
+          f"{min(v[1] for v in res.splat.values())}-{max(v[2] for v in res.splat.values())} px at their depth)")
+    print(f"  tolerance: {res.tolerance.describe()}: {min(res.tolerance_mm):.2f}-{max(res.tolerance_mm):.2f} mm "
+          f"over the checked objects")
     for line in res.failures[:20]:
         print("  FAIL " + line)
+    print(f"{args.dir}: {'PASS' if res.passed else f'FAIL ({len(res.failures)} of {len(res.coverage)} objects)'}")
     return 0 if res.passed else 1
 
 
@@ -219,8 +226,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("dir")
     p.add_argument("--frames", type=int, default=20, help="frames to check, spread over the set")
     p.add_argument("--coverage", type=float, default=0.99, help="min share of label pixels covered by points.xyz")
-    p.add_argument("--max-mm", type=float, default=3.0, help="max median back-projection error per object (mm)")
+    p.add_argument("--max-mm", type=float, default=3.0,
+                   help="max median back-projection error per object (mm), before the sensor's noise at the "
+                        "object's depth is added (see synth/dataset/tolerance.py)")
     p.add_argument("--min-pixels", type=int, default=50, help="skip objects with fewer labelled pixels")
+    p.add_argument("--sensor", help="hold depth to this sensor's noise instead of the one the dataset records "
+                                    "(kinect_v1, asus_xtion, primesense_carmine, kinect_v2, azure_kinect, ideal)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("info", help="counts, objects and sizes of a dataset folder")

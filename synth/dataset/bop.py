@@ -5,7 +5,8 @@ The format is BOP's (see ``shared/reference/bop-format.md``)::
     OUT/camera.json, models/obj_NNNNNN.ply (mm) + models_info.json
     OUT/SPLIT/SCENE/scene_camera.json, scene_gt.json, scene_gt_info.json, scene_gt_coco.json,
                     rgb/IMID.jpg, depth/IMID.png, mask/IMID_GTID.png, mask_visib/IMID_GTID.png
-    OUT/README.md (how it was made), OUT/synth_export.json (BOP image -> layout frame)
+    OUT/README.md (how it was made), OUT/synth_export.json (BOP image -> layout frame, object names:
+    ``synth import bop OUT`` reads it back into the same scenes and names)
 
 Frames are taken in layout order (scenes sorted, frames ascending) and packed into BOP scene
 folders of ``chunk`` images (BOP's ``train_pbr`` convention): global frame index ``g`` becomes
@@ -43,6 +44,7 @@ from synth.confinement import read_bytes
 from synth.dataset.amodal import AmodalSource
 from synth.dataset.coco import annotation, categories
 from synth.dataset.layout import frame_file, layout_frames
+from synth.dataset.tolerance import dataset_sensor
 from synth.fileio import atomic_write_bytes, atomic_write_text, ensure_dir
 from synth.errors import SynthError
 
@@ -426,7 +428,9 @@ def export_bop(src: str | Path, out: str | Path, *, split: str = "train_pbr", ch
         atomic_write_text(tmp / "camera.json", _dump(camera_json))
         atomic_write_text(tmp / "synth_export.json", _dump({
             "source": str(src.resolve()), "split": split, "chunk": chunk, "undistorted": bool(not keep_distortion),
-            "images": summary.images, "frames": source_map}))
+            "images": summary.images, "objects": {str(i): n for i, n in sorted(table.items())},
+            "sensor": dataset_sensor(src)[0],
+            "frames": source_map}))
         atomic_write_text(tmp / "README.md", _readme(src, split, chunk, keep_distortion, summary,
                                                      summary.rendered_amodal))
         if out.exists():

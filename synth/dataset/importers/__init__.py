@@ -30,14 +30,28 @@ def frame_selector(text: str | None):
 
 
 def run_import(fmt: str, source: Path, out: Path, models: Path | None = None, frames: str | None = None,
-               opts: ImportOptions | None = None, progress=None) -> dict:
-    """Import ``source`` into ``out``; returns the per-object rows, flagged frames and extras."""
+               opts: ImportOptions | None = None, progress=None, split: str | None = None,
+               sensor: str | None = None) -> dict:
+    """Import ``source`` into ``out``; returns the per-object rows, flagged frames, warnings and
+    extras. ``sensor`` names the capture's depth sensor (else the source's known one; ``synth
+    check`` takes its tolerance from it); ``split`` picks a BOP dataset root's split."""
+    from synth.dataset.tolerance import import_sensor
     opts = opts or ImportOptions()
     select = frame_selector(frames)
     extras: dict = {}
+    warnings: list[str] = []
+    user_warn = opts.warn
+
+    def warn(line: str) -> None:
+        warnings.append(line)
+        if callable(user_warn):
+            user_warn(line)
+    opts.warn = warn
+    if split is not None and fmt != "bop":
+        raise SynthError(f"--split: only for bop (a BOP dataset root's split), not {fmt}")
     if fmt == "bop":
         from synth.dataset.importers import bop
-        it, mods, fp = bop.open_source(Path(source), models, select)
+        it, mods, fp = bop.open_source(Path(source), models, select, split)
         opts.camera_name = opts.camera_name if opts.camera_name != "imported" else "bop"
     elif fmt == "ycbv":
         from synth.dataset.importers import ycbv
@@ -50,11 +64,14 @@ def run_import(fmt: str, source: Path, out: Path, models: Path | None = None, fr
     else:
         raise SynthError(f"import: unknown format {fmt!r} (choose from {', '.join(FORMATS)})")
     fp = dict(fp, visib_delta_mm=opts.visib_delta_mm, refine=opts.refine)
+    fp["sensor"], fp["sensor_from"] = import_sensor(fmt, sensor, fp)
     if callable(progress) and hasattr(progress, "start"):
         progress.start(fp["frames"])
     quality = import_frames(it, mods, Path(out), opts, fp, progress)
     rows, flagged = summarise(quality, {m.id: m.name for m in mods.values()})
-    return {"frames": len(quality), "objects": rows, "flagged": flagged, **extras}
+    opts.warn = user_warn
+    return {"frames": len(quality), "objects": rows, "flagged": flagged, "warnings": warnings,
+            "sensor": fp["sensor"], "sensor_from": fp["sensor_from"], **extras}
 
 
 __all__ = ["FORMATS", "ImportOptions", "run_import", "format_table", "frame_selector"]

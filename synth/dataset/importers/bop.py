@@ -7,7 +7,13 @@ Conventions followed (BOP format documentation, ``shared/reference/bop-format.md
   the GT id is the index in that list. Poses become T_cam_obj in metres.
 - ``rgb/IMID.png|jpg`` (or ``gray/``), ``depth/IMID.png`` (uint16), optional ``mask_visib/IMID_GTID.png``.
 - ``models/obj_OBJID.ply`` in millimetres, ``models/models_info.json``.
-- Object ids are BOP's (1-based) and stay the layout's ids; images are pinhole (distortion ``[]``).
+- SOURCE is a scene folder, a split folder, or a dataset root (``--split``, default the only one).
+- Object ids are BOP's (1-based) and stay the layout's ids; images are pinhole (distortion ``[]``)
+  unless an entry carries ``cam_dist_coeffs`` (``synth export bop --keep-distortion`` writes it).
+- ``cam_R_m2c`` is projected onto SO(3) (public annotations are rounded: det(R) off 1 by a few
+  1e-3); the deviation goes into the frame's ``quality``, and above 1e-2 into a warning.
+- A dataset written by ``synth export bop`` (``synth_export.json`` beside the split) comes back
+  with its object names and the layout scenes and frames it was exported from.
 The layout keeps one pose per object id per frame: a second instance of the same object in one
 image is not imported and is listed in the frame's ``source.dropped_instances``.
 """
@@ -40,16 +46,65 @@ def _json(path: Path) -> dict:
     return data
 
 
+def _scenes_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_dir() and (p / "scene_gt.json").is_file())
+
+
+def resolve_source(source: Path, split: str | None = None) -> Path:
+    """The scene folder or split folder to read: ``source`` itself when it is one, else (a BOP
+    dataset root) its split ``split``, by default the only split present."""
+    source = Path(source)
+    if not source.is_dir():
+        raise SynthError(f"{source}: BOP source folder not found")
+    if split is not None:
+        if (source / "scene_gt.json").is_file() or (_scenes_in(source) and source.name == split):
+            return source
+        cand = source / split
+        if not (cand.is_dir() and _scenes_in(cand)):
+            have = [p.name for p in sorted(source.iterdir()) if p.is_dir() and _scenes_in(p)]
+            raise SynthError(f"{cand}: --split: no BOP scene folders there"
+                             + (f" (splits present: {', '.join(have)})" if have else ""))
+        return cand
+    if (source / "scene_gt.json").is_file() or _scenes_in(source):
+        return source
+    splits = [p for p in sorted(source.iterdir()) if p.is_dir() and _scenes_in(p)]
+    if len(splits) == 1:
+        return splits[0]
+    if len(splits) > 1:
+        raise SynthError(f"{source}: a BOP dataset with splits {', '.join(p.name for p in splits)}; "
+                         f"choose one with --split")
+    raise SynthError(f"{source}: no BOP scene folders (NNNNNN/scene_gt.json), here or in a split folder "
+                     f"(train_pbr/, test/, ...)")
+
+
 def scene_folders(source: Path) -> list[Path]:
     source = Path(source)
     if (source / "scene_gt.json").is_file():
         return [source]
     if not source.is_dir():
         raise SynthError(f"{source}: BOP source folder not found")
-    scenes = sorted(p for p in source.iterdir() if p.is_dir() and (p / "scene_gt.json").is_file())
+    scenes = _scenes_in(source)
     if not scenes:
         raise SynthError(f"{source}: no BOP scene folders (NNNNNN/scene_gt.json)")
     return scenes
+
+
+EXPORT_FILE = "synth_export.json"
+
+
+def export_record(split_dir: Path) -> dict | None:
+    """What ``synth export bop`` recorded beside the split (``synth_export.json``): the layout
+    frame of each BOP image and the object names; None for a BOP dataset from elsewhere."""
+    for c in (split_dir.parent / EXPORT_FILE, split_dir.parent.parent / EXPORT_FILE):
+        if c.is_file():
+            rec = _json(c)
+            frames = rec.get("frames")
+            if not isinstance(frames, dict) or not all(isinstance(v, dict) for v in frames.values()):
+                raise SynthError(f"{c}: frames: expected a mapping of BOP scene -> image id -> layout frame")
+            if rec.get("split") not in (None, split_dir.name):
+                return None                 # the record of another split
+            return rec
+    return None
 
 
 def find_models(source: Path, models: Path | None) -> Path:
@@ -96,7 +151,22 @@ def depth_to_mm(raw: np.ndarray, scale_to_mm: float) -> np.ndarray:
     return np.clip(mm, 0, 65535).astype(np.uint16)
 
 
-def pose_from_bop(gt: dict, where: str) -> np.ndarray:
+#: a cam_R_m2c further than this from orthonormal (max |R^T R - I|) is not a rotation: refused
+ROTATION_REFUSE = 0.1
+
+
+def project_rotation(R: np.ndarray) -> np.ndarray:
+    """The nearest rotation to ``R`` in the Frobenius norm (SVD: U V^T, det +1)."""
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def pose_from_bop(gt: dict, where: str, notes: dict | None = None) -> np.ndarray:
+    """T_cam_obj (metres) of one ``scene_gt`` entry. Public annotations are not exactly
+    orthonormal (rounded, fitted): R is projected onto SO(3); the original deviation
+    (``det``, ``max |R^T R - I|``) goes into ``notes`` when given. A mirror, or a matrix further than
+    :data:`ROTATION_REFUSE` from orthonormal, is refused."""
     try:
         R = np.asarray(gt["cam_R_m2c"], float).reshape(3, 3)     # row-major
         t = np.asarray(gt["cam_t_m2c"], float).reshape(3) / 1000.0   # mm -> m
@@ -105,11 +175,15 @@ def pose_from_bop(gt: dict, where: str) -> np.ndarray:
     if not (np.isfinite(R).all() and np.isfinite(t).all()):
         raise SynthError(f"{where}: cam_R_m2c / cam_t_m2c hold non-finite numbers (NaN or infinity)")
     err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > 1e-3 or np.linalg.det(R) <= 0:
-        raise SynthError(f"{where}: cam_R_m2c is not a rotation (det {np.linalg.det(R):.4g}, max |R^T R - I| "
+    det = float(np.linalg.det(R))
+    if err > ROTATION_REFUSE or det <= 0:
+        raise SynthError(f"{where}: cam_R_m2c is not a rotation (det {det:.4g}, max |R^T R - I| "
                          f"{err:.3g})")
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
+    T[:3, :3], T[:3, 3] = (project_rotation(R) if err > 0 else R), t
+    if notes is not None and err > 0:
+        notes.update({"det": round(det, 9), "orthonormality_error": round(err, 9),
+                      "projection_change": round(float(np.abs(T[:3, :3] - R).max()), 9)})
     return T
 
 
@@ -150,8 +224,12 @@ def plan(source: Path) -> list[tuple[Path, int]]:
     return out
 
 
-def load_models(models_dir: Path, ids: set[int]) -> dict[int, SourceModel]:
+def load_models(models_dir: Path, ids: set[int], names: dict | None = None) -> dict[int, SourceModel]:
+    """``models/obj_OBJID.ply`` (mm) of every id; named ``obj_OBJID`` unless ``names`` (an
+    export's record) gives the layout name."""
+    from synth.assets.checks import check_name
     info = _json(models_dir / "models_info.json")
+    names = names or {}
     out = {}
     for i in sorted(ids):
         if str(i) not in info:
@@ -159,11 +237,38 @@ def load_models(models_dir: Path, ids: set[int]) -> dict[int, SourceModel]:
         ply = models_dir / f"obj_{i:06d}.ply"
         if not ply.is_file():
             raise SynthError(f"{ply}: model file not found (obj_id {i})")
-        out[i] = SourceModel(i, f"obj_{i:06d}", ply, scale=0.001)
+        name = names.get(str(i))
+        name = check_name(name, f"{EXPORT_FILE}: objects.{i}", "object name") if name else f"obj_{i:06d}"
+        out[i] = SourceModel(i, name, ply, scale=0.001)
     return out
 
 
-def frames(items: list[tuple[Path, int]], prefix: str):
+def _distortion(cam: dict, where: str) -> list[float]:
+    """``cam_dist_coeffs`` (an extra key ``synth export bop --keep-distortion`` writes: OpenCV order), else []."""
+    d = cam.get("cam_dist_coeffs")
+    if d is None:
+        return []
+    try:
+        out = [float(x) for x in d]
+    except (TypeError, ValueError):
+        raise SynthError(f"{where}: cam_dist_coeffs: must be a list of numbers") from None
+    if len(out) not in (4, 5, 8) or not all(np.isfinite(out)):
+        raise SynthError(f"{where}: cam_dist_coeffs: needs 4, 5 or 8 finite OpenCV coefficients, got {len(out)}")
+    return out
+
+
+def _layout_frame(record: dict | None, sc: Path, im: int) -> tuple[str, int] | None:
+    """(layout scene, frame) the export took BOP image ``im`` of scene ``sc`` from."""
+    if record is None:
+        return None
+    src = record["frames"].get(sc.name, {}).get(str(im))
+    if not isinstance(src, str) or src.count("/") != 2:
+        return None
+    scene, _, stem = src.split("/")
+    return (scene, int(stem)) if stem.isdigit() else None
+
+
+def frames(items: list[tuple[Path, int]], prefix: str, record: dict | None = None):
     cache: dict[Path, tuple[dict, dict]] = {}
     for sc, im in items:
         if sc not in cache:
@@ -174,17 +279,22 @@ def frames(items: list[tuple[Path, int]], prefix: str):
         if cam is None or "cam_K" not in cam:
             raise SynthError(f"{where}: no cam_K")
         K, depth_scale = _camera(cam, where)
+        dist = _distortion(cam, where)
         rgb_path = _image(sc, im)
         depth_path = sc / "depth" / f"{im:06d}.png"
         color = read_color(rgb_path)
         depth = depth_to_mm(read_depth(depth_path), depth_scale)
-        poses, masks, gt_ids, dropped = {}, {}, {}, []
+        poses, masks, gt_ids, dropped, notes = {}, {}, {}, [], {}
         for g, gt in enumerate(gts[str(im)]):
             oid = _obj_id(gt, f"{sc / 'scene_gt.json'}: image {im}, gt {g}")
             if oid in poses:
                 dropped.append({"gt_id": g, "obj_id": oid})
                 continue
-            poses[oid] = pose_from_bop(gt, f"{sc / 'scene_gt.json'}: image {im}, gt {g}")
+            note: dict = {}
+            poses[oid] = pose_from_bop(gt, f"{sc / 'scene_gt.json'}: image {im}, gt {g}", note)
+            if note:
+                note["where"] = f"{sc / 'scene_gt.json'}: image {im}, gt {g}"
+                notes[oid] = {"rotation": note}
             gt_ids[str(oid)] = g
             mp = sc / "mask_visib" / f"{im:06d}_{g:06d}.png"
             if mp.is_file():
@@ -195,13 +305,19 @@ def frames(items: list[tuple[Path, int]], prefix: str):
                if sc.name.isdigit() else sc.name, "im_id": im, "depth_scale": depth_scale, "gt_ids": gt_ids}
         if dropped:
             src["dropped_instances"] = dropped
-        name = f"{prefix}_{int(sc.name):06d}" if sc.name.isdigit() else f"{prefix}_{sc.name}"
-        yield SourceFrame(name, color, depth, K, [], poses, src, masks=masks)
+        back = _layout_frame(record, sc, im)
+        if back is not None:
+            src["exported_from"] = f"{back[0]}/data/{back[1]:05d}"
+            name = back[0]
+        else:
+            name = f"{prefix}_{int(sc.name):06d}" if sc.name.isdigit() else f"{prefix}_{sc.name}"
+        yield SourceFrame(name, color, depth, K, dist, poses, src, masks=masks, notes=notes)
 
 
-def open_source(source: Path, models: Path | None, select):
-    """(frames iterator, models, scene-name prefix, fingerprint) for ``synth import bop``."""
-    source = Path(source)
+def open_source(source: Path, models: Path | None, select, split: str | None = None):
+    """(frames iterator, models, fingerprint) for ``synth import bop``: ``source`` is a scene
+    folder, a split folder, or a BOP dataset root (its split ``split``, by default the only one)."""
+    source = resolve_source(Path(source), split)
     items = select(plan(source))
     ids = set()
     gts: dict[Path, dict] = {}
@@ -211,7 +327,12 @@ def open_source(source: Path, models: Path | None, select):
         gt = gts[sc]
         ids.update(_obj_id(g, f"{sc / 'scene_gt.json'}: image {im}, gt {k}") for k, g in enumerate(gt[str(im)]))
     mdir = find_models(source, models)
-    split = (source if not (source / "scene_gt.json").is_file() else source.parent).name.lower()
-    prefix = "bop_synthetic" if ("pbr" in split or "synt" in split) else "bop"   # DTTD routes by the word
-    return frames(items, prefix), load_models(mdir, ids), {"format": "bop", "source": str(source.resolve()),
-                                                          "models": str(mdir.resolve()), "frames": len(items)}
+    split_dir = source if not (source / "scene_gt.json").is_file() else source.parent
+    record = export_record(split_dir)
+    split_name = split_dir.name.lower()
+    prefix = "bop_synthetic" if ("pbr" in split_name or "synt" in split_name) else "bop"   # DTTD routes by the word
+    names = record.get("objects") if record and isinstance(record.get("objects"), dict) else None
+    return frames(items, prefix, record), load_models(mdir, ids, names), {
+        "format": "bop", "source": str(source.resolve()), "models": str(mdir.resolve()), "frames": len(items),
+        "split": split_dir.name, "dataset": split_dir.parent.name, "from_export": record is not None,
+        **({"sensor": record["sensor"]} if record and isinstance(record.get("sensor"), str) else {})}

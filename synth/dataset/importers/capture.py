@@ -6,7 +6,8 @@ The input folder is described by a manifest, ``capture.yaml`` (see README.md bes
 ```yaml
 version: 1
 scene: kitchen_0001                 # layout scene name (default: the folder's name)
-camera: {name: az_camera1, intrinsic: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], distortion: []}
+camera: {name: az_camera1, intrinsic: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], distortion: [],
+         sensor: azure_kinect}     # optional: the depth sensor (synth check's tolerance)
 frames: {list: frames.csv, color: "color/{frame:05d}.jpg", depth: "depth/{frame:05d}.png",
          depth_unit_mm: 1.0, time_unit: s}          # frames.csv: frame,timestamp
 mocap: {file: mocap.csv, time_unit: s, translation_unit: m, quaternion_order: xyzw}
@@ -108,6 +109,9 @@ class Manifest:
         self.K = _matrix(cam.get("intrinsic"), f"{p}: camera.intrinsic", (3, 3))
         if not (np.isfinite(self.K).all() and self.K[0, 0] > 0 and self.K[1, 1] > 0):
             raise SynthError(f"{p}: camera.intrinsic: fx and fy must be finite and > 0")
+        self.sensor = cam.get("sensor")
+        if self.sensor is not None and not isinstance(self.sensor, str):
+            raise SynthError(f"{p}: camera.sensor: must be a sensor name (kinect_v1, azure_kinect, ...)")
         dist = cam.get("distortion", [])
         self.distortion = [_number(x, f"{p}: camera.distortion") for x in (dist if isinstance(dist, list) else [dist])]
         if len(self.distortion) not in (0, 4, 5, 8):
@@ -294,6 +298,7 @@ def open_source(source: Path, models: Path | None, select, backend: str = "raste
             yield SourceFrame(m.scene, color, depth, m.K, m.distortion, poses, src,
                               extra={"camera_pose": T_wc.tolist()})
 
-    fp = {"format": "capture", "source": str(m.folder.resolve()), "frames": len(table), "time_offset": offset}
+    fp = {"format": "capture", "source": str(m.folder.resolve()), "frames": len(table), "time_offset": offset,
+          **({"sensor": m.sensor} if m.sensor else {})}
     return frames(), mods, fp, {"time_offset": offset, "time_offset_from": how, "mocap_period": traj.period,
                                 "camera_name": m.camera_name}

@@ -17,12 +17,17 @@ def cmd_import(args) -> int:
                          icp_max_translation_m=args.icp_max_mm / 1000.0, icp_max_rotation_deg=args.icp_max_deg,
                          test_fraction=args.test_fraction)
     bar = _Bar(not args.quiet)
+    opts.warn = bar.warn
     try:
         res = run_import(args.format, Path(args.source), Path(args.out), Path(args.models) if args.models else None,
-                         args.frames, opts, progress=bar)
+                         args.frames, opts, progress=bar, split=args.split, sensor=args.sensor)
     finally:
         bar.close()
     line = f"synth: imported {res['frames']} frames ({args.format}) into {args.out}"
+    line += (f"; sensor {res['sensor']} ({res['sensor_from']})" if res["sensor"] else
+             "; sensor unknown (synth check uses its base tolerance; name it with --sensor)")
+    if res["warnings"]:
+        line += f"; {len(res['warnings'])} warning(s)"
     if "time_offset" in res:
         line += f"; time offset {res['time_offset'] * 1000:.2f} ms ({res['time_offset_from']})"
     print(line)
@@ -43,6 +48,11 @@ class _Bar:
             import sys
             from tqdm import tqdm
             self._bar = tqdm(total=total, unit="frame", dynamic_ncols=True, file=sys.stderr)
+
+    def warn(self, line: str) -> None:
+        import sys
+        from tqdm import tqdm
+        tqdm.write(f"synth: warning: {line}", file=sys.stderr)
 
     def __call__(self, _quality) -> None:
         if self._bar is not None:
@@ -66,9 +76,13 @@ def cmd_compare(args) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import", help="real annotated captures (bop, ycbv, capture) into the unified layout")
     p.add_argument("format", choices=["bop", "ycbv", "capture"])
-    p.add_argument("source", help="BOP scene/split folder, YCB-Video video/data folder, or capture folder")
+    p.add_argument("source", help="BOP dataset root, split or scene folder, YCB-Video video/data folder, or capture folder")
     p.add_argument("--out", required=True, help="output dataset folder (resumes if it holds this import)")
     p.add_argument("--models", help="models folder (default: found beside the source)")
+    p.add_argument("--split", help="bop: the split of a BOP dataset root (default: the only one present)")
+    p.add_argument("--sensor", help="the capture's depth sensor (kinect_v1, asus_xtion, primesense_carmine, "
+                                    "kinect_v2, azure_kinect): synth check's tolerance (default: the source's "
+                                    "known sensor)")
     p.add_argument("--frames", help="N (first N), A:B or A:B:STEP of the source's frames")
     p.add_argument("--refine", choices=["icp"], help="refine poses against the measured depth (Open3D ICP)")
     p.add_argument("--visib-delta", type=float, default=15.0,

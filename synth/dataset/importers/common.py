@@ -62,6 +62,7 @@ class SourceFrame:
     label: np.ndarray | None = None    # source label image in layout ids (when the source has one)
     masks: dict[int, np.ndarray] = field(default_factory=dict)   # source visible masks (bool), layout ids
     extra: dict = field(default_factory=dict)
+    notes: dict[int, dict] = field(default_factory=dict)  # per object: what the reader changed (into quality)
 
 
 @dataclass
@@ -74,6 +75,11 @@ class ImportOptions:
     test_fraction: float = 0.0
     camera_name: str = "imported"
     jpeg_quality: int = 95
+    warn: object = None                # callable(str): a line for the user (the CLI prints it on stderr)
+
+#: above this max |R^T R - I| of a source rotation, its projection onto SO(3) is warned about
+ROTATION_WARN = 1e-2
+POINTS_ONLY = "points-only model: no surface to render labels from, nothing to compare"
 
 
 # --- geometry --------------------------------------------------------------------------------
@@ -272,12 +278,12 @@ def _frame_figures(label, model_depth, depth_mm, oid) -> dict:
 
 
 def _points_figures(label, depth_mm, oid, model: SourceModel, T, K, distortion) -> dict:
-    from scipy.spatial import cKDTree
+    from synth.dataset.checks import points_surface_distance
     v, u = np.nonzero((label == oid) & (depth_mm > 0))
     out = {"labelled_pixels": int(np.count_nonzero(label == oid)), "valid_pixels": int(len(u))}
     if len(u):
         X = backproject_pixels(u, v, depth_mm[v, u] / 1000.0, K, distortion)
-        d, _ = cKDTree(model.points()).query((X - T[:3, 3]) @ T[:3, :3])
+        d = points_surface_distance(model.points(), (X - T[:3, 3]) @ T[:3, :3])
         out["residual_median_mm"] = round(float(np.median(d) * 1000), 3)
         out["residual_p90_mm"] = round(float(np.percentile(d, 90) * 1000), 3)
     return out
@@ -333,14 +339,22 @@ def import_frames(frames, models: dict[int, SourceModel], out: Path, opts: Impor
             if sf.label is not None:
                 label = np.where(np.isin(sf.label, list(poses)), sf.label, 0).astype(np.uint16)
             for oid in sorted(poses):
-                if models[oid].mesh_path is None:       # points only: residual to the nearest model point
+                if models[oid].mesh_path is None:       # points only: to the local plane of the points
                     fig = _points_figures(label, sf.depth_mm, oid, models[oid], poses[oid], sf.K, sf.distortion)
                 else:
                     fig = _frame_figures(label, zr, sf.depth_mm, oid)
-                if sf.label is not None:
-                    fig["label_iou"] = round(iou(sf.label == oid, rendered == oid), 5)
-                elif oid in sf.masks:
-                    fig["mask_iou"] = round(iou(sf.masks[oid], rendered == oid), 5)
+                key = "label_iou" if sf.label is not None else "mask_iou" if oid in sf.masks else None
+                if key and models[oid].mesh_path is None:
+                    fig[key], fig[key + "_reason"] = None, POINTS_ONLY
+                elif key:
+                    src_mask = sf.label == oid if sf.label is not None else sf.masks[oid]
+                    fig[key] = round(iou(src_mask, rendered == oid), 5)
+                for k, v in sf.notes.get(oid, {}).items():
+                    fig[k] = {a: b for a, b in v.items() if a != "where"}
+                    if k == "rotation" and v["orthonormality_error"] > ROTATION_WARN and opts.warn:
+                        opts.warn(f"{v.get('where', sf.source.get('file', sf.scene))}: rotation not orthonormal "
+                                  f"(det {v['det']:.4f}, max |R^T R - I| {v['orthonormality_error']:.3g}); "
+                                  f"projected onto SO(3)")
                 if oid in icp:
                     fig["icp"] = icp[oid]
                 m = label == oid
@@ -408,7 +422,7 @@ def summarise(quality: list[FrameQuality], names: dict[int, str], factor: float 
         items = by_obj[oid]
         med = [f["residual_median_mm"] for _, f in items if "residual_median_mm" in f]
         p90 = [f["residual_p90_mm"] for _, f in items if "residual_p90_mm" in f]
-        ious = [f.get("mask_iou", f.get("label_iou")) for _, f in items if ("mask_iou" in f or "label_iou" in f)]
+        ious = [v for _, f in items for v in (f.get("mask_iou", f.get("label_iou")),) if v is not None]
         icps = [f["icp"] for _, f in items if "icp" in f]
         row = {"id": oid, "name": names.get(oid, str(oid)), "frames": len(items),
                "visible_frames": sum(1 for _, f in items if f["labelled_pixels"] > 0),

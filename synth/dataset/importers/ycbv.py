@@ -6,10 +6,13 @@ Conventions followed (YCB-Video / PoseCNN):
   ``poses`` (3x4xN, [R|t] object -> camera, metres), ``cls_indexes`` (N, 1-based indices into the
   class list), ``intrinsic_matrix`` (3x3) and ``factor_depth``.
 - the class list is ``classes.txt`` (one name per line, line 1 = class 1): in the models folder,
-  or ``image_sets/classes.txt`` beside it; the layout keeps the class indices as its ids.
+  or ``image_sets/classes.txt`` beside it; without one, YCB-Video's own 21 classes
+  (:data:`YCBV_CLASSES`, fixed and public: ``002_master_chef_can`` = 1 ... ``061_foam_brick`` = 21).
+  Every ``cls_indexes`` entry must name a class with a model folder. The layout keeps the class
+  indices as its ids.
 - models: ``models/NAME/`` with ``points.xyz`` (metres) and/or a mesh (``textured.obj``,
   ``NAME.obj``, any OBJ/PLY; metres). Without a mesh, labels come from the label image only
-  and the residual is measured to the nearest model point.
+  and the residual is measured to the local plane of the model points (PCA of 8 neighbours).
 SOURCE is one video folder (``data/0048``), a folder of them (``data/``), or the dataset root.
 """
 
@@ -25,6 +28,13 @@ from synth.dataset.importers.common import SourceFrame, SourceModel
 from synth.errors import SynthError
 
 MESH_NAMES = ("textured.obj", "textured_simple.obj")
+
+#: YCB-Video's class list (PoseCNN's ``image_sets/classes.txt``): class index = position + 1.
+YCBV_CLASSES = ("002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
+                "006_mustard_bottle", "007_tuna_fish_can", "008_pudding_box", "009_gelatin_box",
+                "010_potted_meat_can", "011_banana", "019_pitcher_base", "021_bleach_cleanser", "024_bowl",
+                "025_mug", "035_power_drill", "036_wood_block", "037_scissors", "040_large_marker",
+                "051_large_clamp", "052_extra_large_clamp", "061_foam_brick")
 
 
 def videos(source: Path) -> list[Path]:
@@ -54,25 +64,34 @@ def find_models(source: Path, models: Path | None) -> Path:
     raise SynthError(f"{cands[0]}: YCB-Video models folder not found (give --models DIR)")
 
 
-def read_classes(models_dir: Path, source: Path) -> list[str]:
+def read_classes(models_dir: Path, source: Path) -> tuple[list[str], str]:
+    """(class names, where they came from): a ``classes.txt`` where one is given, else
+    YCB-Video's own list (``"builtin"``)."""
     s = Path(source).resolve()
     for c in (models_dir / "classes.txt", models_dir.parent / "image_sets" / "classes.txt",
               s / "image_sets" / "classes.txt", s.parent / "image_sets" / "classes.txt",
               s.parent.parent / "image_sets" / "classes.txt"):
         if c.is_file():
-            return [n.strip() for n in c.read_text().splitlines() if n.strip()]
-    raise SynthError(f"{models_dir / 'classes.txt'}: class list not found (also looked for image_sets/classes.txt)")
+            names = [n.strip() for n in c.read_text().splitlines() if n.strip()]
+            if not names:
+                raise SynthError(f"{c}: the class list is empty")
+            return names, str(c.resolve())
+    return list(YCBV_CLASSES), "builtin"
 
 
-def load_models(models_dir: Path, classes: list[str], ids: set[int]) -> dict[int, SourceModel]:
+def load_models(models_dir: Path, classes: list[str], ids: dict[int, Path], classes_from: str = "builtin"
+                ) -> dict[int, SourceModel]:
+    """The model of every class index in ``ids`` (index -> the first meta.mat naming it)."""
     out = {}
+    which = "YCB-Video's class list (no classes.txt given)" if classes_from == "builtin" else classes_from
     for i in sorted(ids):
         if not 1 <= i <= len(classes):
-            raise SynthError(f"{models_dir}: class index {i} outside the class list (1..{len(classes)})")
+            raise SynthError(f"{ids[i]}: cls_indexes: class {i} is outside {which} (1..{len(classes)})")
         name = classes[i - 1]
         d = models_dir / name
         if not d.is_dir():
-            raise SynthError(f"{d}: model folder not found (class {i})")
+            raise SynthError(f"{ids[i]}: cls_indexes: class {i} ({name}, from {which}) has no model folder "
+                             f"{d}")
         mesh = next((d / n for n in MESH_NAMES + (f"{name}.obj", f"{name}.ply") if (d / n).is_file()), None)
         if mesh is None:
             mesh = next(iter(sorted(p for p in d.iterdir() if p.suffix.lower() in (".obj", ".ply"))), None)
@@ -102,10 +121,12 @@ def read_meta(path: Path) -> dict:
             "factor_depth": float(np.asarray(m["factor_depth"]).ravel()[0])}
 
 
-def ids_in(metas: list[Path]) -> set[int]:
-    out = set()
+def ids_in(metas: list[Path]) -> dict[int, Path]:
+    """Every class index the frames name -> the first meta.mat naming it."""
+    out: dict[int, Path] = {}
     for p in metas:
-        out.update(int(c) for c in read_meta(p)["cls"])
+        for c in read_meta(p)["cls"]:
+            out.setdefault(int(c), p)
     return out
 
 
@@ -137,8 +158,9 @@ def open_source(source: Path, models: Path | None, select):
     source = Path(source)
     metas = select(plan(source))
     mdir = find_models(source, models)
-    classes = read_classes(mdir, source)
+    classes, classes_from = read_classes(mdir, source)
     ids = ids_in(metas)
     prefix = "ycbv_synthetic" if "syn" in Path(source).resolve().name.lower() else "ycbv"
-    return frames(metas, prefix), load_models(mdir, classes, ids), {
-        "format": "ycbv", "source": str(source.resolve()), "models": str(mdir.resolve()), "frames": len(metas)}
+    return frames(metas, prefix), load_models(mdir, classes, ids, classes_from), {
+        "format": "ycbv", "source": str(source.resolve()), "models": str(mdir.resolve()), "frames": len(metas),
+        "classes": classes_from}
