@@ -34,7 +34,9 @@ fi
 want="$(cat pyproject.toml scripts/constraints.txt | sha256sum | cut -c1-16)"
 if [ "$(cat .venv/.synth-installed 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --upgrade "pip==26.3"
-  .venv/bin/python -m pip install -q -c scripts/constraints.txt -e ".[all]"
+  # torch's CPU build (the [torch] extra, pinned 2.13.0+cpu) comes from PyTorch's own index
+  .venv/bin/python -m pip install -q -c scripts/constraints.txt --extra-index-url https://download.pytorch.org/whl/cpu \
+    -e ".[all]"
   echo "$want" > .venv/.synth-installed
 fi
 [ -f assets/environments/license.txt ] || .venv/bin/python scripts/make_assets.py >/dev/null

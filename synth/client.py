@@ -27,6 +27,10 @@ import httpx
 from synth.errors import SynthError
 
 
+class ConnectionLost(SynthError):
+    """The server could not be reached or dropped the connection (it may be restarting)."""
+
+
 class ServiceError(SynthError):
     def __init__(self, status: int, message: str, field: str | None = None):
         super().__init__(f"server: {status}: {message}")
@@ -95,7 +99,8 @@ class Client:
         try:
             r = self.http.request(method, path, **kw)
         except httpx.HTTPError as exc:
-            raise SynthError(f"{self.url}: cannot reach the server ({type(exc).__name__}: {exc})") from None
+            self.close()                 # a fresh connection pool next time (the server may be a new process)
+            raise ConnectionLost(f"{self.url}: cannot reach the server ({type(exc).__name__}: {exc})") from None
         if r.status_code >= 400:
             try:
                 body = r.json()

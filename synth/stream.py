@@ -15,6 +15,13 @@ ends, whatever completed is released in plan order), then shuffled through a buf
 ``shuffle_buffer`` frames by a generator seeded with ``seed``, so the same seed over the same
 set of frames gives the same sequence whatever the render timing.
 
+A stream over a service rides through a restart of the server (killed, restarted, the job
+resumed): a request that cannot reach it, or a 502/503 answer, is retried with exponential
+backoff (0.2 s doubling to 5 s) for up to ``reconnect_s`` seconds without an answer, then the
+frame list is read again from the start and every frame already yielded is skipped, so each
+frame is yielded exactly once and the order stays the job's plan order (and the shuffle the
+seed's) whatever the restarts. ``reconnects`` counts them.
+
 Splitting: ``shard=(k, n)`` yields the frames whose plan index is ``k`` mod ``n``; under a
 PyTorch ``DataLoader`` with workers (when torch is installed, ``FrameStream`` is a
 ``torch.utils.data.IterableDataset``), each worker additionally takes its own share. Shares
@@ -61,8 +68,10 @@ def decode_frame(color: bytes, depth: bytes, label: bytes, meta: bytes, cam_scal
 
 class FrameStream(_Base):
     def __init__(self, source, job_id: str | None = None, shuffle_buffer: int = 0, seed: int = 0,
-                 shard: tuple[int, int] = (0, 1), poll_s: float = 0.2, timeout: float | None = None):
-        """``source``: a :class:`synth.client.Client` (with ``job_id``) or a dataset folder."""
+                 shard: tuple[int, int] = (0, 1), poll_s: float = 0.2, timeout: float | None = None,
+                 reconnect_s: float = 300.0):
+        """``source``: a :class:`synth.client.Client` (with ``job_id``) or a dataset folder.
+        ``reconnect_s``: how long to keep retrying an unreachable server before giving up."""
         k, n = shard
         if n < 1 or not 0 <= k < n:
             raise ValueError(f"shard: {shard!r}: need 0 <= k < n")
@@ -73,6 +82,10 @@ class FrameStream(_Base):
         self.source, self.job_id = source, job_id
         self.shuffle_buffer, self.seed, self.shard = shuffle_buffer, seed, (k, n)
         self.poll_s, self.timeout = poll_s, timeout
+        if not reconnect_s >= 0:
+            raise ValueError("reconnect_s: must be >= 0")
+        self.reconnect_s = reconnect_s
+        self.reconnects = 0
 
     # --- which share this iterator yields ---------------------------------------------------
     def _share(self) -> tuple[int, int]:
@@ -123,15 +136,40 @@ class FrameStream(_Base):
             fr["index"] = i
             yield fr
 
+    def _retrying(self, call, *args):
+        """``call(*args)``, retried with backoff while the server is unreachable or restarting
+        (502/503); True as second value when it had to reconnect."""
+        from synth.client import ConnectionLost, ServiceError
+        delay, first_fail, lost = 0.2, None, False
+        while True:
+            try:
+                return call(*args), lost
+            except (ConnectionLost, ServiceError) as exc:
+                if isinstance(exc, ServiceError) and exc.status not in (502, 503):
+                    raise
+                now = time.monotonic()
+                first_fail = first_fail if first_fail is not None else now
+                if now - first_fail > self.reconnect_s:
+                    raise
+                lost = True
+                time.sleep(delay)
+                delay = min(delay * 2, 5.0)
+
     def _from_job(self, k: int, n: int) -> Iterator[dict]:
         c, job = self.source, self.job_id
         deadline = None if self.timeout is None else time.monotonic() + self.timeout
         after = 0
         pending: list[tuple[int, str, dict]] = []    # heap of (plan index, id, entry) not yet yielded
         next_index = k                               # the next plan index of this share
-        seen: set[str] = set()
+        seen: set[str] = set()                       # listed (pending or yielded): never twice
         while True:
-            page = c.frames(job, after=after)
+            page, lost = self._retrying(c.frames, job, after)
+            if lost:
+                # a restarted server: read its list again from the start; what was seen is skipped
+                self.reconnects += 1
+                if after:
+                    after = 0
+                    continue
             for e in page["frames"]:
                 after = e["seq"]
                 if e["index"] % n != k or e["id"] in seen:
@@ -140,9 +178,12 @@ class FrameStream(_Base):
                 heapq.heappush(pending, (e["index"], e["id"], e))
             ended = page["complete"]
             while pending and (ended or pending[0][0] == next_index):
-                idx, _, e = heapq.heappop(pending)
+                idx, _, e = pending[0]
+                fr, lost = self._retrying(self._fetch, e)
+                self.reconnects += lost
+                heapq.heappop(pending)
                 next_index = idx + n
-                yield self._fetch(e)
+                yield fr
             if ended and not pending:
                 return
             if page["frames"] and len(page["frames"]) >= 1000:

@@ -33,14 +33,15 @@ class Server:
         self.proc: subprocess.Popen | None = None
         self.starts = 0
 
-    def start(self, timeout: float = 60) -> "Server":
-        """Start on a free loopback port (--port 0: the server binds it and prints which)."""
+    def start(self, timeout: float = 60, port: int = 0) -> "Server":
+        """Start on a free loopback port (--port 0: the server binds it and prints which), or on
+        ``port`` (a restart where clients expect it)."""
         import re
         self.starts += 1
         self.log_path = self.root.parent / f"serve-{self.root.name}-{self.starts}.log"
         self.log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [*self.prefix, sys.executable, "-m", "synth.cli", "serve", "--root", str(self.root), "--port", "0",
+            [*self.prefix, sys.executable, "-m", "synth.cli", "serve", "--root", str(self.root), "--port", str(port),
              "--workers", "1", *self.extra], cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
             start_new_session=True, env={**os.environ, **(self.env or {})})
         deadline = time.monotonic() + timeout
