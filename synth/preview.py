@@ -101,6 +101,6 @@ def dataset_tiles(reader, frames: list[tuple[str, int]], n: int, tile_w: int) ->
     tiles = []
     for i in idx:
         sc, f = frames[i]
-        fr = reader.read(sc, f)
+        fr = reader.images(sc, f)           # no scene_meta.yaml needed: a running job's frames too
         tiles.append(_tile(fr["color"], fr["label"], fr["depth"], reader.frame_meta(sc, f), f"{sc} {f}", tile_w))
     return tiles

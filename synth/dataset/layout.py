@@ -602,13 +602,17 @@ class DTTDReader:
         non-object file is one SynthError naming it."""
         return _json_object(self.root / "data" / scene / "data" / frame_file("meta", frame))
 
-    def read(self, scene: str, frame: int) -> dict:
+    def images(self, scene: str, frame: int) -> dict:
+        """A frame's colour (RGB), depth and label images alone: readable as soon as the frame is
+        complete, before its scene's ``scene_meta.yaml`` is written (a running job)."""
         d = self.root / "data" / scene / "data"
         color = cv2.imread(str(d / frame_file("color", frame)), cv2.IMREAD_COLOR)
         depth = cv2.imread(str(d / frame_file("depth", frame)), cv2.IMREAD_UNCHANGED)
         label = cv2.imread(str(d / frame_file("label", frame)), cv2.IMREAD_UNCHANGED)
-        return {"color": color[:, :, ::-1] if color is not None else None, "depth": depth, "label": label,
-                "meta": self.meta(scene, frame), "scene_meta": self.scene_meta(scene)}
+        return {"color": color[:, :, ::-1] if color is not None else None, "depth": depth, "label": label}
+
+    def read(self, scene: str, frame: int) -> dict:
+        return {**self.images(scene, frame), "meta": self.meta(scene, frame), "scene_meta": self.scene_meta(scene)}
 
     def points(self, name: str) -> np.ndarray:
         return np.loadtxt(self.root / "objects" / name / "points.xyz").reshape(-1, 3)

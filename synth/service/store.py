@@ -7,7 +7,8 @@ ROOT/jobs/<id>/
   frames.log        completed frames in the order the server saw them, one "<seq> <scene>/<frame>" a line
   generate.log      the child's stdout and stderr
   dataset/          the `synth generate` output (the unified layout)
-  contact_sheet.png the latest contact sheet (synth.preview), made when the job ends
+  contact_sheet.png the latest contact sheet (synth.preview), from the frames written so far
+                    (every 30 s while the job runs) and when the job ends
 ```
 
 Each running job is a ``synth generate`` child process in its own process group (cancel and
@@ -187,11 +188,16 @@ class Job:
         fps = None
         eta = None
         if r.state == "running" and self.launch_time is not None:
-            new = done - self.frames_at_launch
-            dt = time.time() - self.launch_time
-            if new > 0 and dt > 0:
-                fps = new / dt
-                eta = max(r.total - done, 0) / fps
+            # throughput as observed since this launch's first frame (start-up - kernels, tables,
+            # the first scene - is not throughput): none until frames came after the first ones
+            observed = self.frames[self.frames_at_launch:]
+            if observed:
+                first = observed[0].seen
+                later = sum(1 for e in observed if e.seen > first)
+                dt = time.time() - first
+                if later and dt > 0:
+                    fps = later / dt
+                    eta = max(r.total - done, 0) / fps
         elif r.state in TERMINAL and r.started and r.finished and r.finished > r.started and done:
             fps = done / (r.finished - r.started)
         failures = self.failures()
