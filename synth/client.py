@@ -24,11 +24,7 @@ from typing import Iterator
 
 import httpx
 
-from synth.errors import SynthError
-
-
-class ConnectionLost(SynthError):
-    """The server could not be reached or dropped the connection (it may be restarting)."""
+from synth.errors import ConnectionLost, SynthError
 
 
 class ServiceError(SynthError):

@@ -18,6 +18,11 @@ class SynthError(Exception):
         super().__init__(" ".join(str(message).split()))
 
 
+class ConnectionLost(SynthError):
+    """A server could not be reached or dropped the connection (it may be restarting): what a
+    client raises and a stream retries (synth.client, synth.stream)."""
+
+
 _MESSAGES = {
     "extra_forbidden": "unknown field",
     "missing": "required field missing",

@@ -139,13 +139,13 @@ class FrameStream(_Base):
     def _retrying(self, call, *args):
         """``call(*args)``, retried with backoff while the server is unreachable or restarting
         (502/503); True as second value when it had to reconnect."""
-        from synth.client import ConnectionLost, ServiceError
+        from synth.errors import ConnectionLost, SynthError
         delay, first_fail, lost = 0.2, None, False
         while True:
             try:
                 return call(*args), lost
-            except (ConnectionLost, ServiceError) as exc:
-                if isinstance(exc, ServiceError) and exc.status not in (502, 503):
+            except SynthError as exc:          # the client's ConnectionLost, or its ServiceError (.status)
+                if not isinstance(exc, ConnectionLost) and getattr(exc, "status", None) not in (502, 503):
                     raise
                 now = time.monotonic()
                 first_fail = first_fail if first_fail is not None else now
