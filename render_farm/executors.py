@@ -211,6 +211,11 @@ def _ray_actor_class():
                 os.environ["EGL_DEVICE_ID"] = idx
                 self.device = f"gpu{idx}"
             try:
+                # a new node compiles the kernels and builds the sensor tables before it takes a task
+                # (render_farm/warm.py): its first task then renders at speed, and "ready" means warm
+                from render_farm.warm import missing_kernels, warm
+                if missing_kernels():
+                    warm()
                 from render_farm.worker import BatchRenderer
                 self.worker = BatchRenderer(cfg)
             except Exception as exc:         # reported by info(), as one line

@@ -73,7 +73,7 @@ class RunSummary:
     out: Path | None = None
     executor: str = "local"
     workers: int = 0
-    startup_s: float = 0.0        # until the first worker held a warm renderer (Ray start-up included)
+    startup_s: float = 0.0        # until the first frame was written (Ray start-up, kernels, tables included)
     hosts: list[str] = field(default_factory=list)
     quarantined: list[dict] = field(default_factory=list)   # scene, frames, attempts, error, variant
     worker_s: float = 0.0         # the summed time workers spent on its tasks
@@ -315,6 +315,7 @@ def _undo_start(out: Path, created: Path | None, before: set[str]) -> None:
 def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, batch, max_attempts, backoff_s,
               recycle_frames, memory_limit_mb, progress, job: RunSummary, total: int, on_part_done) -> None:
     t_start = time.perf_counter()
+    t_wall = time.time()               # frames carry the wall time they were written at
     n_quarantined = 0
     early = len(parts) > 1                # a sweep: each variant is finalised as soon as its frames settle
     by_label = {p.label: p for p in parts}
@@ -411,8 +412,6 @@ def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, ba
             events = ex.poll(wait)
             for ev in events:
                 if ev.kind == "ready":
-                    if not job.startup_s:
-                        job.startup_s = time.perf_counter() - t_start
                     up[ev.worker] = ev
                     idle.append(ev.worker)
                     ledger.worker_up(run, ev.worker, ex.name, ev.host, ev.node, ev.pid, ev.device)
@@ -425,6 +424,8 @@ def _dispatch(name, parts: list[Part], ex, ledger: Ledger, run: int, workers, ba
                 p = by_label[task.variant] if task is not None else None
                 if ev.kind == "done":
                     res = ev.result
+                    if not job.startup_s and res.frames:       # "first up": the first frame on disk
+                        job.startup_s = max(min(f.get("written", time.time()) for f in res.frames) - t_wall, 1e-3)
                     job.conflicts += ledger.frames_written(run, task.id, ev.worker, res.host, res.frames, task.variant,
                                                            p.spec.backend)
                     ledger.task_done(task, len(res.frames), ev.worker, res.rss_mb)

@@ -42,10 +42,15 @@ fi
 [ -f assets/environments/license.txt ] || .venv/bin/python scripts/make_assets.py >/dev/null
 echo "setup: ready ($(.venv/bin/python --version), $(.venv/bin/synth --version 2>/dev/null || echo synth))"
 
-# 3. The main job on the bundled demo.
+# 3. Warm caches: compile the numba kernels and build the sensor tables (once per machine, a few
+#    minutes on a small CPU; the first generate would otherwise sit at 0 % meanwhile).
+.venv/bin/synth warm
+
+# 4. The main job on the bundled demo.
 if [ "$DEMO" = 1 ]; then
   .venv/bin/synth validate scene_specs/demo.yaml
   .venv/bin/synth generate scene_specs/demo.yaml --out out/demo
   .venv/bin/synth preview scene_specs/demo.yaml --out out/demo_preview.png
   .venv/bin/synth info out/demo
 fi
+echo "setup: the command line is .venv/bin/synth (or: source .venv/bin/activate, then synth ...)"

@@ -68,10 +68,20 @@ def cmd_generate(args) -> int:
     def announce(label, values):
         print(f"synth: sweep variant {label}: " + ", ".join(f"{k}={val!r}" for k, val in values.items()))
 
+    notice = None
+    if args.executor == "local":                 # a Ray node warms its own caches before it takes tasks
+        from render_farm.warm import compile_notice, missing_kernels
+        notice = compile_notice(missing_kernels())
+        if notice:
+            import sys
+            print(notice, file=sys.stderr, flush=True)
     status = []
     run_spec(spec, Path(args.spec).name, args.out, frames=args.frames, workers=args.workers,
              progress=not args.quiet, on_variant=announce, on_run=lambda run: status.append(_report(run.summary)),
              **farm)
+    if notice and not any(status):
+        from render_farm.warm import note_unused
+        note_unused()                            # what this run left uncompiled is off its path
     return max(status, default=0)
 
 
@@ -107,6 +117,22 @@ def _report(s) -> int:
                        file=sys.stderr)
         return 1
     return status
+
+
+def cmd_warm(args) -> int:
+    """Compile the kernels and build the sensor tables now (scripts/setup.sh runs it)."""
+    from render_farm.warm import compile_notice, missing_kernels, warm
+    missing = missing_kernels()
+    if not missing:
+        print("synth: kernels already compiled on this machine; nothing to do")
+        return 0
+    print(compile_notice(missing, when="") + "; building the sensor tables too", flush=True)
+    res = warm()
+    from render_farm.warm import note_unused
+    note_unused()
+    print(f"synth: compiled {len(res['compiled'])} kernels and built the sensor tables in {res['seconds']:.1f} s"
+          + (f"; not compiled by the warm-up frame: {', '.join(res['still_missing'])}" if res["still_missing"] else ""))
+    return 0
 
 
 def cmd_status(args) -> int:
@@ -205,6 +231,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--memory-limit-mb", type=float, help="restart a worker above this resident memory")
     p.add_argument("--max-attempts", type=int, help="tries per task before it is quarantined (default 3)")
     p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("warm", help="compile the kernels and build the sensor tables now (once per machine; "
+                                    "otherwise the first generate does it)")
+    p.set_defaults(func=cmd_warm)
 
     p = sub.add_parser("status", help="progress, throughput, ETA, workers and failures of a job (while it runs "
                                       "or after)")
