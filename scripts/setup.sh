@@ -34,16 +34,23 @@ fi
 want="$(cat pyproject.toml scripts/constraints.txt | sha256sum | cut -c1-16)"
 if [ "$(cat .venv/.synth-installed 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --upgrade "pip==26.3"
-  .venv/bin/python -m pip install -q -c scripts/constraints.txt -e ".[all]"
+  # torch's CPU build (the [torch] extra, pinned 2.13.0+cpu) comes from PyTorch's own index
+  .venv/bin/python -m pip install -q -c scripts/constraints.txt --extra-index-url https://download.pytorch.org/whl/cpu \
+    -e ".[all]"
   echo "$want" > .venv/.synth-installed
 fi
 [ -f assets/environments/license.txt ] || .venv/bin/python scripts/make_assets.py >/dev/null
 echo "setup: ready ($(.venv/bin/python --version), $(.venv/bin/synth --version 2>/dev/null || echo synth))"
 
-# 3. The main job on the bundled demo.
+# 3. Warm caches: compile the numba kernels and build the sensor tables (once per machine, a few
+#    minutes on a small CPU; the first generate would otherwise sit at 0 % meanwhile).
+.venv/bin/synth warm
+
+# 4. The main job on the bundled demo.
 if [ "$DEMO" = 1 ]; then
   .venv/bin/synth validate scene_specs/demo.yaml
   .venv/bin/synth generate scene_specs/demo.yaml --out out/demo
   .venv/bin/synth preview scene_specs/demo.yaml --out out/demo_preview.png
   .venv/bin/synth info out/demo
 fi
+echo "setup: the command line is .venv/bin/synth (or: source .venv/bin/activate, then synth ...)"

@@ -24,7 +24,7 @@ from typing import Iterator
 
 import httpx
 
-from synth.errors import SynthError
+from synth.errors import ConnectionLost, SynthError
 
 
 class ServiceError(SynthError):
@@ -95,7 +95,8 @@ class Client:
         try:
             r = self.http.request(method, path, **kw)
         except httpx.HTTPError as exc:
-            raise SynthError(f"{self.url}: cannot reach the server ({type(exc).__name__}: {exc})") from None
+            self.close()                 # a fresh connection pool next time (the server may be a new process)
+            raise ConnectionLost(f"{self.url}: cannot reach the server ({type(exc).__name__}: {exc})") from None
         if r.status_code >= 400:
             try:
                 body = r.json()

@@ -68,10 +68,20 @@ def cmd_generate(args) -> int:
     def announce(label, values):
         print(f"synth: sweep variant {label}: " + ", ".join(f"{k}={val!r}" for k, val in values.items()))
 
+    notice = None
+    if args.executor == "local":                 # a Ray node warms its own caches before it takes tasks
+        from render_farm.warm import compile_notice, missing_kernels
+        notice = compile_notice(missing_kernels())
+        if notice:
+            import sys
+            print(notice, file=sys.stderr, flush=True)
     status = []
     run_spec(spec, Path(args.spec).name, args.out, frames=args.frames, workers=args.workers,
              progress=not args.quiet, on_variant=announce, on_run=lambda run: status.append(_report(run.summary)),
              **farm)
+    if notice and not any(status):
+        from render_farm.warm import note_unused
+        note_unused()                            # what this run left uncompiled is off its path
     return max(status, default=0)
 
 
@@ -107,6 +117,22 @@ def _report(s) -> int:
                        file=sys.stderr)
         return 1
     return status
+
+
+def cmd_warm(args) -> int:
+    """Compile the kernels and build the sensor tables now (scripts/setup.sh runs it)."""
+    from render_farm.warm import compile_notice, missing_kernels, warm
+    missing = missing_kernels()
+    if not missing:
+        print("synth: kernels already compiled on this machine; nothing to do")
+        return 0
+    print(compile_notice(missing, when="") + "; building the sensor tables too", flush=True)
+    res = warm()
+    from render_farm.warm import note_unused
+    note_unused()
+    print(f"synth: compiled {len(res['compiled'])} kernels and built the sensor tables in {res['seconds']:.1f} s"
+          + (f"; not compiled by the warm-up frame: {', '.join(res['still_missing'])}" if res["still_missing"] else ""))
+    return 0
 
 
 def cmd_status(args) -> int:
@@ -159,17 +185,27 @@ def cmd_info(args) -> int:
 def cmd_check(args) -> int:
     """Geometry check of a dataset the way a DTTD loader reads it (synthetic or real)."""
     import numpy as np
-    from synth.dataset.checks import check_dataset
+    from synth.dataset.checks import SPACING_NEIGHBOUR, check_dataset
     res = check_dataset(Path(args.dir), frames=args.frames, min_coverage=args.coverage, max_mm=args.max_mm,
-                        min_pixels=args.min_pixels, max_penetration_mm=args.max_penetration_mm)
+                        min_pixels=args.min_pixels, max_penetration_mm=args.max_penetration_mm,
+                        sensor=args.sensor)
     print(f"{args.dir}: {len(res.coverage)} objects in {res.frames_checked} frames: label coverage by projected "
           f"points.xyz min {min(res.coverage):.4f}, median {np.median(res.coverage):.4f}; back-projected depth "
           f"to model surface median {np.median(res.median_mm):.2f} mm, worst object {max(res.median_mm):.2f} mm")
+    sp = [v[0] for v in res.splat.values()]
+    print(f"  coverage: points splatted by their spacing ({SPACING_NEIGHBOUR}th-neighbour distance "
+          f"{min(sp):.1f}-{max(sp):.1f} mm over {len(sp)} models -> radius "
+          f"{min(v[1] for v in res.splat.values())}-{max(v[2] for v in res.splat.values())} px at their depth)")
+    print(f"  tolerance: {res.tolerance.describe()}: {min(res.tolerance_mm):.2f}-{max(res.tolerance_mm):.2f} mm "
+          f"over the checked objects")
     if res.interpenetration_mm:
         print(f"  physics: {len(res.interpenetration_mm)} scenes: models interpenetrate by at most "
               f"{max(res.interpenetration_mm):.2f} mm, sink into the support by at most {max(res.sinking_mm):.2f} mm")
     for line in res.failures[:20]:
         print("  FAIL " + line)
+    n_bad = len(res.failures)
+    print(f"{args.dir}: " + ("PASS" if res.passed else
+                             f"FAIL ({n_bad} failure{'s' if n_bad != 1 else ''}, {len(res.coverage)} objects checked)"))
     return 0 if res.passed else 1
 
 
@@ -202,6 +238,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-attempts", type=int, help="tries per task before it is quarantined (default 3)")
     p.set_defaults(func=cmd_generate)
 
+    p = sub.add_parser("warm", help="compile the kernels and build the sensor tables now (once per machine; "
+                                    "otherwise the first generate does it)")
+    p.set_defaults(func=cmd_warm)
+
     p = sub.add_parser("status", help="progress, throughput, ETA, workers and failures of a job (while it runs "
                                       "or after)")
     p.add_argument("dir")
@@ -222,11 +262,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("dir")
     p.add_argument("--frames", type=int, default=20, help="frames to check, spread over the set")
     p.add_argument("--coverage", type=float, default=0.99, help="min share of label pixels covered by points.xyz")
-    p.add_argument("--max-mm", type=float, default=3.0, help="max median back-projection error per object (mm)")
+    p.add_argument("--max-mm", type=float, default=3.0,
+                   help="max median back-projection error per object (mm), before the sensor's noise at the "
+                        "object's depth is added (see synth/dataset/tolerance.py)")
     p.add_argument("--min-pixels", type=int, default=50, help="skip objects with fewer labelled pixels")
     p.add_argument("--max-penetration-mm", type=float, default=2.0,
                    help="physically placed scenes: max interpenetration of two models, and of a model into its "
                         "support (mm)")
+    p.add_argument("--sensor", help="hold depth to this sensor's noise instead of the one the dataset records "
+                                    "(kinect_v1, asus_xtion, primesense_carmine, kinect_v2, azure_kinect, ideal)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("info", help="counts, objects and sizes of a dataset folder")
