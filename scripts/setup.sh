@@ -34,9 +34,10 @@ fi
 want="$(cat pyproject.toml scripts/constraints.txt | sha256sum | cut -c1-16)"
 if [ "$(cat .venv/.synth-installed 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --upgrade "pip==26.3"
-  # torch's CPU build (the [torch] extra, pinned 2.13.0+cpu) comes from PyTorch's own index
-  .venv/bin/python -m pip install -q -c scripts/constraints.txt --extra-index-url https://download.pytorch.org/whl/cpu \
-    -e ".[all]"
+  # torch (the [torch] extra) is pinned as 2.13.0: a CPU build (2.13.0+cpu) where the machine's wheel
+  # store or PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu offers one, else PyPI's.
+  # No extra index is named here: where it cannot be reached, pip waits ~8 s on it for every package.
+  .venv/bin/python -m pip install -q -c scripts/constraints.txt -e ".[all]"
   echo "$want" > .venv/.synth-installed
 fi
 [ -f assets/environments/license.txt ] || .venv/bin/python scripts/make_assets.py >/dev/null
