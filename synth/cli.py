@@ -21,7 +21,7 @@ from synth.errors import SynthError
 COMMANDS = {
     "validate": "synth.commands", "schema": "synth.commands", "generate": "synth.commands",
     "status": "synth.commands", "preview": "synth.commands", "check": "synth.commands",
-    "info": "synth.commands",
+    "info": "synth.commands", "warm": "synth.commands",
     "repair": "synth.meshfix.cli", "add-object": "synth.meshfix.cli",
     "sensor-report": "synth.calibrate.cli",
     "sensor-fit": "synth.calibrate.fit",
