@@ -91,7 +91,7 @@ def white_level(scene) -> float:
     return scene.environment.ambient + L.intensity * abs(float(n @ np.asarray(L.direction)))
 
 
-def write_capture(folder: Path, frames: int = 8, scene=strips_scene, colour: bool = False):
+def write_capture(folder: Path, frames: int = 8, scene=strips_scene, colour: bool = False, params=None):
     """Depth + IR frames of ``scene`` through the model (TRUE parameters); with ``colour``, also the
     colour frames: the raster render in the calibration's colour camera (distorted), through the
     sensor's colour effects (noise; exposure and white balance fixed)."""
@@ -99,7 +99,7 @@ def write_capture(folder: Path, frames: int = 8, scene=strips_scene, colour: boo
     from synth.camera import Distorter
     from synth.sensors.rgb import apply_rgb
     folder.mkdir(parents=True)
-    s = create_sensor(NAME, **TRUE, **COLOUR_PARAMS)
+    s = create_sensor(NAME, **(TRUE | (params or {})), **COLOUR_PARAMS)
     sc = scene(s)
     r = create_renderer("raster")
     try:
@@ -129,7 +129,7 @@ def fitted(tmp_path_factory):
     W = white_level(patches_scene(create_sensor(NAME)))
     # synth's raster colour is encoded with gamma 2; the light is known, hence the white level
     synth("sensor-fit", d / "captures", "--sensor", NAME, "--out", d / "out", "--colour-gamma", "2",
-          "--white-level", f"{W:.6f}")
+          "--white-level", f"{W:.6f}", "--ir-counts-per-unit", str(IR_COUNTS_PER_UNIT))
     return d
 
 
@@ -253,6 +253,21 @@ def test_real_wfov_frames_end_to_end(tmp_path):
     assert all("misregistered" in why[k] for k in CURVE) and not set(CURVE) & set(rep["fitted"])
     assert set(real["causes"]) == {"shadow", "edge", "low_ir", "saturated", "other"}
     assert (tmp_path / "o" / "edge_profile.png").stat().st_size > 5000
+    # the IR scale comes from this capture (its 50 %-validity IR), not from another mode; the
+    # threshold it is set by is then kept at default, with the reason
+    assert "this capture's 50 %-validity IR" in rep["ir_scale"]["source"]
+    assert rep["ir_scale"]["value"] == pytest.approx(real["threshold_ir"] / 0.58, rel=0.05)
+    par = rep["parameters"]
+    assert par["validity_threshold"]["verdict"] == "kept at default" and "IR scale" in par["validity_threshold"]["reason"]
+    assert "validity_threshold" not in rep["fitted"]
+    # noise at 1 m inside the published band (random error <= 17 mm), with its evidence; the two
+    # frames are averages of several (README), so the temporal figure is well below a raw frame's
+    s = par["sigma_1m_mm"]
+    assert s["verdict"] == "fitted" and 0.05 < s["value"] <= 17.0 and s["pixels"] > 10000 and s["std_error"] < 0.1 * s["value"]
+    # the closure check: the fitted model on the twin gives back every fitted statistic within 25 %
+    c = rep["closure"]
+    assert c["passed"] and {r["statistic"] for r in c["statistics"] if r["gates"]} >= {"noise_std_mm", "validity_spread"}
+    assert all(r["relative_error"] <= 0.25 for r in c["statistics"] if r["gates"])
     params = yaml.safe_load((tmp_path / "o" / "params.yaml").read_text())["params"]
     create_sensor("azure_kinect_wfov_binned", **params)          # usable as is
     bad = synth("sensor-fit", DATA / "wfov_board", "--sensor", NAME, "--out", tmp_path / "x", check=False)
@@ -302,3 +317,92 @@ def test_spec_sets_the_curve(tmp_path):
     sensor = fr["meta"]["sensor"]            # in the depth camera: most pixels dropped for low signal
     cam = sensor["depth_camera"]
     assert sensor["depth_invalid_px"]["low_signal"] > 0.4 * cam["width"] * cam["height"]
+
+
+def cut_holes(folder: Path, n: int = 40, seed: int = 3) -> float:
+    """Cut ``n`` round holes (radius 3-15 px; depth and IR 0, as where the device returns nothing)
+    into every frame of a capture folder, the way real frames hold holes next to valid surface;
+    returns the share of pixels cut."""
+    rng = np.random.default_rng(seed)
+    depths = sorted(folder.glob("*_depth.png"))
+    H, W = cv2.imread(str(depths[0]), cv2.IMREAD_UNCHANGED).shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    hole = np.zeros((H, W), bool)
+    for _ in range(n):
+        cy, cx, r = rng.integers(0, H), rng.integers(0, W), rng.integers(3, 16)
+        hole |= (yy - cy) ** 2 + (xx - cx) ** 2 < r * r
+    for dp in depths:
+        ip = dp.with_name(dp.name.replace("_depth", "_ir"))
+        for p in (dp, ip):
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            img[hole] = 0
+            cv2.imwrite(str(p), img)
+    return float(hole.mean())
+
+
+@pytest.mark.slow
+def test_single_frame_with_holes_keeps_the_noise(tmp_path):
+    """One frame of depth steps at 0.5-2 m with 40 holes cut in (the real single-frame case: holes
+    and edges beside valid surface): the noise comes from the valid pixels about robust local
+    planes, away from holes and edges, corrected through the twin, so the fitted sigma_1m_mm and
+    noise_correlation_px lie within 15 % of the truth; the verdicts carry their evidence, and
+    the closure check compares the same single-frame statistic on real and simulated frames."""
+    write_capture(tmp_path / "cap" / "steps", frames=1, scene=steps_scene)
+    assert 0.02 < cut_holes(tmp_path / "cap" / "steps") < 0.2
+    p = synth("sensor-fit", tmp_path / "cap", "--sensor", NAME, "--out", tmp_path / "o", "--no-plots",
+              "--ir-counts-per-unit", str(IR_COUNTS_PER_UNIT))
+    assert p.returncode == 0
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    for key in ("sigma_1m_mm", "noise_correlation_px"):
+        v = rep["parameters"][key]
+        assert v["verdict"] == "fitted" and v["pixels"] > 10000 and 0 < v["std_error"] < 0.05 * v["value"], v
+        assert v["value"] == pytest.approx(TRUE[key], rel=0.15), (key, v)
+    assert rep["scenes"][0]["real"]["noise_method"].startswith("spatial")
+    assert rep["scenes"][0]["fitted"]["frames"] == 1
+    # the signal lies far above threshold and below saturation here: named, not fitted
+    par = rep["parameters"]
+    assert par["validity_threshold"]["verdict"] == "not identifiable" and "IR bins" in par["validity_threshold"]["reason"]
+    assert par["saturation"]["verdict"] == "kept at default" and "lower bound" in par["saturation"]["reason"]
+    assert not {"validity_threshold", "saturation"} & set(rep["fitted"])
+    c = rep["closure"]
+    assert c["passed"] and {r["statistic"] for r in c["statistics"]} >= {"valid_fraction", "noise_std_mm"}
+
+
+@pytest.mark.slow
+def test_closure_failure_exits_3(tmp_path):
+    """Two scenes whose noise differs 2x (no single sigma_1m_mm reproduces both): the fit writes its
+    files, the closure check fails, and the command exits 3 with one line naming the worst
+    statistic."""
+    write_capture(tmp_path / "cap" / "a", frames=3, scene=steps_scene)
+    write_capture(tmp_path / "cap" / "b", frames=3, scene=steps_scene, params={"sigma_1m_mm": 4 * TRUE["sigma_1m_mm"]})
+    p = synth("sensor-fit", tmp_path / "cap", "--sensor", NAME, "--out", tmp_path / "o", "--no-plots",
+              "--ir-counts-per-unit", str(IR_COUNTS_PER_UNIT), check=False)
+    assert p.returncode == 3, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "closure fails" in lines[0] and "noise_std_mm" in lines[0], lines
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert not rep["closure"]["passed"] and rep["closure"]["worst"]["statistic"] == "noise_std_mm"
+    assert (tmp_path / "o" / "params.yaml").exists()
+
+
+def test_params_file_outside_the_envelope_is_refused(tmp_path):
+    """A params file whose saturation lies below the signal of a 95 % plane at 1 m (no valid depth on
+    the sensor's own calibration target) is refused by validate and generate, naming the file and
+    the field; ``params_file_unchecked: true`` is the explicit override. An in-envelope file passes."""
+    bad = tmp_path / "bad.yaml"
+    G = create_sensor(NAME).tof.gain
+    bad.write_text(yaml.safe_dump({"name": NAME, "params": {"saturation": round(0.7 * G, 2)}}))
+    spec = write_spec(tmp_path / "s.yaml", {"sensor": {"name": NAME, "params_file": str(bad)}})
+    for cmd in (("validate", spec), ("generate", spec, "--out", tmp_path / "out", "--workers", "1", "--quiet")):
+        p = synth(*cmd, check=False)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1, (cmd, p.stderr)
+        assert "sensor.params_file bad.yaml: params.saturation" in lines[0] and "95 % plane at 1 m" in lines[0]
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("*.png"))
+    ok = write_spec(tmp_path / "o.yaml", {"sensor": {"name": NAME, "params_file": str(bad),
+                                                     "params_file_unchecked": True}})
+    assert synth("validate", ok, check=False).returncode == 0
+    good = tmp_path / "good.yaml"
+    good.write_text(yaml.safe_dump({"name": NAME, "params": {"saturation": round(3 * G, 2), "sigma_1m_mm": 1.2}}))
+    assert synth("validate", write_spec(tmp_path / "g.yaml", {"sensor": {"name": NAME, "params_file": str(good)}}),
+                 check=False).returncode == 0

@@ -9,16 +9,29 @@ name), and the device calibration JSON (Azure Kinect SDK / pyk4a export; ``--cal
 one scene give the temporal noise; a single frame gives spatial residuals about a smoothed surface.
 
 The twin of each scene is built from the real data: Z = the per-pixel median of the real
-depth (holes filled from their neighbours), normals from that surface, and the returned signal
-from the IR image (``S = IR / IR_COUNTS_PER_UNIT``). Statistics of the real frames:
+depth (from a single frame: its robust local planes), holes filled with the farther depth around
+them, isolated near returns dropped, normals from that surface (the rim's from the nearest defined
+one), and the returned signal from the IR image (``S = IR / K``). ``K`` (IR counts per model unit)
+belongs to the depth mode: from the capture itself (its 50 %-validity IR = the mode's default
+threshold, which then stays) or ``--ir-counts-per-unit``; never another mode's. Statistics of the
+real frames (:func:`scene_stats`, the same function for the simulated ones):
 
-- validity vs signal: the valid share of non-edge pixels against log IR, fitted by a probit
-  -> ``validity_threshold`` (median, model units) and ``validity_spread`` (log-std);
-- saturation: the lowest IR of the bright invalid pixels (above 20x the threshold) -> ``saturation``;
-  without any, the highest valid IR is a lower bound and the default stays;
-- noise: per-pixel std (temporal, quantisation removed) of pixels well above threshold, divided
-  by the model's shape ``(q / q_ref)^noise_exponent`` -> ``sigma_1m_mm``; the spatial
-  autocorrelation of the residuals at 1..3 px fitted by ``exp(-l^2 / 4 c^2)`` -> ``noise_correlation_px``.
+- validity vs signal: maximum likelihood of a probit with a lapse rate on the valid share of
+  non-edge pixels (holes across depth steps left out) against log IR -> ``validity_threshold``
+  and ``validity_spread``;
+- saturation: the edge between the brightest valid and the dimmest invalid bright returns ->
+  ``saturation``; without any, the highest valid IR is a lower bound and the default stays;
+- noise, from valid pixels away from holes and depth edges: per-pixel temporal std (several
+  frames) or the residual about robust local planes (one frame, :func:`surface_residual`), divided
+  by the model's shape ``(q / q_ref)^noise_exponent`` -> ``sigma_1m_mm``; the autocorrelation at
+  1..3 px fitted by ``exp(-l^2 / 4 c^2)`` -> ``noise_correlation_px``; both calibrated through the
+  scene's twin (:func:`_bias_corrected`).
+
+Every parameter gets a verdict with its evidence (report.json ``parameters``: fitted with pixels
+and standard error / not identifiable / kept at default, with the reason); only fitted values go
+to params.yaml. The closure check (:func:`closure`) runs the fitted model on each twin and
+compares each fitted statistic with the real one; ``synth sensor-fit`` exits 3 when one misses by
+more than 25 %.
 
 Edge band (``edge_gap_m``, ``edge_distance_exponent``) and shadow (``emitter_baseline_m``):
 ``fit_edges.py`` (maximum likelihood of the mixed-pixel drops against gap and distance; unlit row
@@ -32,16 +45,15 @@ one unknown uniform light (``--colour-gamma``; ``ir_ceiling`` only with the anch
 identify is kept at its default and named with the reason in report.json ``not_identifiable``
 (the curve without colour frames: "no colour frames"). Report extras: the edge profile, the
 invalid-pixel causes (real vs fitted vs default) and the reflectivity curve (real points, fitted
-and default curve). ``IR_COUNTS_PER_UNIT`` fixes the scale between IR counts and the model's
-signal unit; it is set from the real WFOV frames of ``shared/data/azure_kinect`` (their 50 %
-validity point, ~120 counts, equals the default threshold 0.58) and is a parameter
-(``--ir-counts-per-unit``) for other devices or IR exports.
+and default curve). ``IR_COUNTS_PER_UNIT`` is the scale synth's own renders write their IR with
+(tests); real captures get theirs from the capture or ``--ir-counts-per-unit``.
 """
 
 from __future__ import annotations
 
 import json
 import re
+import sys
 from pathlib import Path
 
 import cv2
@@ -53,10 +65,14 @@ from synth.calibrate import fit_ir
 from synth.sensors.azure_kinect import point_normals
 from synth.sensors import create_sensor
 from synth.sensors.calibration import load_calibration
-from synth.calibrate.fit_edges import causes, edge_profile, geometry_fit, nearest_fill, scene_edges, unshadow
+from synth.calibrate.fit_edges import (causes, edge_profile, geometry_fit, nearest_fill, scene_edges,
+                                      shadow_observation, unshadow)
 from synth.sensors.tof import simulate_tof
 
 IR_COUNTS_PER_UNIT = 207.0
+SMOOTH_PX = 6.0       # the single-frame noise: Gaussian window of the local planes (px)
+HOLE_MARGIN_PX = 6.0  # ... and the least distance of a pixel read to an invalid pixel (px)
+MIN_NOISE_PX = 200    # fewest pixels a noise estimate is reported from
 FITTED = ("sigma_1m_mm", "noise_correlation_px", "validity_threshold", "validity_spread", "saturation")
 GEOMETRY = ("edge_gap_m", "edge_distance_exponent", "emitter_baseline_m")
 
@@ -154,26 +170,67 @@ def _edge_zone(depth_med: np.ndarray, gap_mm: float = 50.0, r: int = 4) -> np.nd
     return (mx - np.where(mn < 1e6, mn, mx)) > gap_mm
 
 
-def _probit(ir: np.ndarray, valid: np.ndarray) -> tuple[float, float, dict]:
-    from scipy.special import ndtri
-    li = np.log(np.maximum(ir, 1e-3))
-    edges = np.quantile(li, np.linspace(0, 1, 41))
-    x, y, n = [], [], []
-    for a, b in zip(edges[:-1], edges[1:]):
-        m = (li >= a) & (li < b)
-        if m.sum() >= 30:
-            x.append(float(li[m].mean()))
-            y.append(float(valid[m].mean()))
-            n.append(int(m.sum()))
-    x, y = np.array(x), np.array(y)
-    rising = np.arange(len(y)) <= int(np.argmax(y)) if len(y) else np.zeros(0, bool)   # below saturation
-    use = (y > 0.03) & (y < 0.97) & rising
+def _probit(ir: np.ndarray, valid: np.ndarray) -> tuple[float, float, dict, dict]:
+    """Valid share against log IR: 50 % IR (counts), log-spread, the curve and the evidence.
+
+    Maximum likelihood (binomial, scipy BFGS) of ``P(valid) = (1 - lapse) Phi((log IR - log t) / s)``
+    on bins of 0.05 in log IR below saturation (the bins past the peak whose share falls under half
+    the peak's are cut off); ``lapse`` takes up the invalid pixels that signal does not explain
+    (edges, multipath, filters), so they do not widen the spread. Standard errors from the inverse
+    Hessian. Not identifiable unless at least 3 bins of 20+ pixels lie in the rise (5-95 % of the
+    plateau)."""
+    from scipy.optimize import minimize
+    from scipy.special import log_ndtr, ndtr
+    keep = ir > 0
+    li = np.log(ir[keep].astype(np.float64))
+    v = valid[keep]
+    ev = {"pixels": 0, "bins": 0}
+    if len(li) < 100:
+        ev["note"] = f"only {len(li)} pixels with IR"
+        return float("nan"), float("nan"), {"log_ir": [], "valid": []}, ev
+    lo, hi = np.quantile(li, [0.001, 0.999])
+    edges = np.arange(lo, hi + 0.05, 0.05)
+    idx = np.clip(np.searchsorted(edges, li, side="right") - 1, 0, max(len(edges) - 2, 0))
+    n = np.bincount(idx, minlength=len(edges) - 1).astype(float)
+    k = np.bincount(idx, weights=v.astype(float), minlength=len(edges) - 1)
+    x = np.bincount(idx, weights=li, minlength=len(edges) - 1) / np.maximum(n, 1)
+    ok = n >= 20
+    x, n, k = x[ok], n[ok], k[ok]
+    y = k / np.maximum(n, 1)
     curve = {"log_ir": x.round(4).tolist(), "valid": y.round(4).tolist()}
-    if use.sum() < 2:
-        return float("nan"), float("nan"), curve
-    z = ndtri(y[use])
-    slope, icpt = np.polyfit(x[use], z, 1)
-    return float(np.exp(-icpt / slope)), float(1.0 / slope), curve
+    if len(y) < 3:
+        ev["note"] = "too few IR levels"
+        return float("nan"), float("nan"), curve, ev
+    top = float(np.max(y))
+    peak = int(np.argmax(y))
+    after = np.nonzero(y[peak:] < 0.5 * top)[0]
+    end = peak + int(after[0]) if len(after) else len(y)          # saturation beyond
+    x, n, k, yy = x[:end], n[:end], k[:end], y[:end]
+    rise = (yy > 0.05 * top) & (yy < 0.95 * top)
+    ev = {"pixels": int(n[rise].sum()), "bins": int(rise.sum())}
+    if rise.sum() < 3 or top < 0.3:
+        ev["note"] = (f"the valid share rises through 5-95 % of its plateau in {int(rise.sum())} IR bins of 0.05 "
+                      f"(3 needed): the signal does not span the validity threshold")
+        return float("nan"), float("nan"), curve, ev
+    half = x[int(np.argmin(np.abs(yy - 0.5 * top)))]
+
+    def nll(th):
+        mu, ls, lg = th
+        z = (x - mu) / np.exp(ls)
+        lam = 1.0 / (1.0 + np.exp(-lg))
+        lp = np.log1p(-lam) + log_ndtr(z)
+        l1p = np.log(np.clip(1.0 - (1.0 - lam) * ndtr(z), 1e-300, None))
+        return -float(np.sum(k * lp + (n - k) * l1p))
+
+    th0 = [half, np.log(0.3), np.log(max(1.0 - top, 1e-4) / max(top, 1e-4))]
+    res = minimize(nll, th0, method="BFGS")
+    mu, ls, lg = res.x
+    t, spread = float(np.exp(mu)), float(np.exp(ls))
+    cov = np.asarray(res.hess_inv) if res.success or np.isfinite(res.fun) else np.full((3, 3), np.nan)
+    ev["std_error"] = round(float(t * np.sqrt(max(cov[0, 0], 0.0))), 6) if np.isfinite(cov).all() else None
+    ev["std_error_spread"] = round(float(spread * np.sqrt(max(cov[1, 1], 0.0))), 6) if np.isfinite(cov).all() else None
+    ev["lapse"] = round(float(1.0 / (1.0 + np.exp(-lg))), 5)
+    return t, spread, curve, ev
 
 
 def _acf(res: np.ndarray, ok: np.ndarray, lag: int) -> float:
@@ -185,35 +242,152 @@ def _acf(res: np.ndarray, ok: np.ndarray, lag: int) -> float:
     return float((a * b).mean() / np.sqrt((a * a).mean() * (b * b).mean()))
 
 
+def local_plane_residual(z: np.ndarray, w: np.ndarray, sigma_px: float = SMOOTH_PX,
+                         iterations: int = 2, clip: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """Residual of each pixel about a robust local plane of its valid neighbours (mm).
+
+    Masked, normalised filtering of order 1: per pixel, the weighted least-squares plane
+    ``z = a + b dx + c dy`` over a Gaussian window (``sigma_px``) of the pixels with weight
+    ``w`` (0 = invalid: holes and their zeros never enter), solved from the filtered moments
+    (scipy.ndimage.gaussian_filter, zero outside the image). A plane reproduces a slanted
+    surface exactly, also where the window is cut by a hole or the border. Then ``iterations``
+    reweighted passes drop the pixels more than ``clip`` robust sigmas (1.4826 MAD) from their
+    plane (the far surface across a depth step, flying pixels) from the fit. Returns the
+    residual (NaN where no plane is defined) and the final inlier weight."""
+    from scipy.ndimage import gaussian_filter
+    H, W = z.shape
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    x, y = (x - W / 2) / sigma_px, (y - H / 2) / sigma_px
+    z = z.astype(np.float64)
+    wk = w.astype(np.float64)
+    res = np.full(z.shape, np.nan)
+    for it in range(iterations + 1):
+        f = lambda a: gaussian_filter(a, sigma_px, mode="constant", truncate=3.0)
+        m = {k: f(wk * v) for k, v in (("1", 1.0), ("x", x), ("y", y), ("xx", x * x), ("xy", x * y),
+                                       ("yy", y * y), ("z", z), ("xz", x * z), ("yz", y * z))}
+        # moments about each pixel (dx = x' - x): S_pq = sum w dx^p dy^q
+        s00 = m["1"]
+        s10, s01 = m["x"] - x * s00, m["y"] - y * s00
+        s20 = m["xx"] - 2 * x * m["x"] + x * x * s00
+        s02 = m["yy"] - 2 * y * m["y"] + y * y * s00
+        s11 = m["xy"] - x * m["y"] - y * m["x"] + x * y * s00
+        t0, t1, t2 = m["z"], m["xz"] - x * m["z"], m["yz"] - y * m["z"]
+        A = np.stack([np.stack([s00, s10, s01], -1), np.stack([s10, s20, s11], -1),
+                      np.stack([s01, s11, s02], -1)], -2)
+        ok = s00 > 0.05 * s00.max() if s00.max() > 0 else np.zeros(z.shape, bool)
+        det = np.linalg.det(A)
+        ok &= np.abs(det) > 1e-9 * np.maximum(s00, 1e-12) ** 3
+        a = np.full(z.shape, np.nan)
+        sol = np.linalg.solve(A[ok], np.stack([t0, t1, t2], -1)[ok][..., None])[..., 0]
+        a[ok] = sol[:, 0]
+        res = np.where(w > 0, z - a, np.nan)
+        if it == iterations:
+            break
+        r = res[(wk > 0) & np.isfinite(res)]
+        if len(r) < 10:
+            break
+        scale = 1.4826 * np.median(np.abs(r - np.median(r)))
+        wk = np.where((w > 0) & np.isfinite(res) & (np.abs(res) <= clip * max(scale, 0.5)), 1.0, 0.0)
+    return res, wk > 0
+
+
+def surface_residual(z: np.ndarray, valid: np.ndarray, sigma_px: float = SMOOTH_PX,
+                     jump_mm: float = 20.0, jump_rel: float = 0.02, min_px: int = 200):
+    """:func:`local_plane_residual` per smooth surface: the valid pixels are cut at depth jumps
+    (4-neighbours differing by more than ``max(jump_mm, jump_rel z)``; both sides dropped) into
+    connected surfaces (cv2.connectedComponents), and each surface of at least ``min_px`` pixels
+    gets its own planes, so no window mixes two surfaces across a step or a hole."""
+    z = z.astype(np.float64)
+    thr = np.maximum(jump_mm, jump_rel * z)
+    jump = np.zeros(z.shape, bool)
+    for ax in (0, 1):
+        d = np.abs(np.diff(z, axis=ax))
+        both = (np.take(valid, range(1, z.shape[ax]), axis=ax) & np.take(valid, range(0, z.shape[ax] - 1), axis=ax))
+        j = both & (d > np.take(thr, range(1, z.shape[ax]), axis=ax))
+        if ax == 0:
+            jump[1:] |= j
+            jump[:-1] |= j
+        else:
+            jump[:, 1:] |= j
+            jump[:, :-1] |= j
+    keep = valid & ~jump
+    n, lab, st, _ = cv2.connectedComponentsWithStats(keep.astype(np.uint8), connectivity=4)
+    res = np.full(z.shape, np.nan)
+    inl = np.zeros(z.shape, bool)
+    for k in range(1, n):
+        x0, y0, w, h, area = st[k]
+        if area < min_px:
+            continue
+        sl = (slice(y0, y0 + h), slice(x0, x0 + w))
+        m = lab[sl] == k
+        r, i = local_plane_residual(z[sl], m, sigma_px)
+        res[sl][m] = r[m]
+        inl[sl] |= i & m
+    return res, inl
+
+
+def hole_distance(valid: np.ndarray) -> np.ndarray:
+    """Distance (px) of each pixel to the nearest invalid pixel (cv2.distanceTransform)."""
+    return cv2.distanceTransform(valid.astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def _validity(depth: np.ndarray, ir: np.ndarray, sensor) -> tuple[float, float, dict, np.ndarray, dict]:
+    """The validity curve of a scene's frames: 50 % IR (counts), log-spread, the curve, the pixels it
+    was read on (illuminated, away from depth edges, IR > 0) and its evidence."""
+    med = np.median(np.where(depth > 0, depth, np.nan), axis=0) if len(depth) > 1 else depth[0].astype(float)
+    med = np.nan_to_num(med, nan=0.0)
+    sel = sensor.geometry.mask & ~_edge_zone(med) & (ir.mean(axis=0) > 0)
+    _, _, step_hole, _ = shadow_observation(sensor, depth, ir, 0.0)
+    sel &= ~step_hole           # holes across a depth step: shadow or edge, not signal alone
+    t_ir, spread, curve, ev = _probit(ir[:, sel].ravel(), (depth > 0)[:, sel].ravel())
+    return t_ir, spread, curve, sel, ev
+
+
 def scene_stats(depth: np.ndarray, ir: np.ndarray, sensor, counts: float) -> dict:
-    """Statistics of a stack of depth frames (mm, 0 = invalid) and IR images of one static scene."""
+    """Statistics of a stack of depth frames (mm, 0 = invalid) and IR images of one static scene.
+
+    Noise is read on valid pixels only, away from holes and depth edges: with several frames the
+    per-pixel temporal std (pixels valid in every frame); with one frame the residual about a
+    robust local plane of the valid neighbours (:func:`local_plane_residual`), its scale from the
+    median absolute residual. Real and simulated frames go through this same function. Each
+    statistic's evidence (pixels, standard error) is under ``evidence``."""
     p = sensor.params
     med = np.median(np.where(depth > 0, depth, np.nan), axis=0) if len(depth) > 1 else depth[0].astype(float)
     med = np.nan_to_num(med, nan=0.0)
     ir_m = ir.mean(axis=0)
     mask = sensor.geometry.mask
     edge = _edge_zone(med)
-    sel = mask & ~edge & (ir_m > 0)
     valid = (depth > 0).mean(axis=0) > 0.5
     frames_valid = depth > 0                        # per frame: each frame draws its own thresholds
-    t_ir, spread, curve = _probit(ir[:, sel].ravel(), frames_valid[:, sel].ravel())
+    t_ir, spread, curve, sel, ev_v = _validity(depth, ir, sensor)
     out = {"frames": int(len(depth)), "valid_fraction": round(float(valid[mask].mean()), 5),
            "validity_curve": curve, "threshold_ir": round(t_ir, 3), "validity_threshold": round(t_ir / counts, 5),
            "validity_spread": round(spread, 5)}
+    evidence = {"validity_threshold": {k: v for k, v in ev_v.items() if k != "std_error_spread"}}
+    evidence["validity_spread"] = {"pixels": ev_v["pixels"], "bins": ev_v["bins"],
+                                   "std_error": ev_v.get("std_error_spread"), "note": ev_v.get("note")}
     bright = (ir > 20 * t_ir) & sel if np.isfinite(t_ir) else np.zeros(ir.shape, bool)
     bad_b, ok_b = bright & ~frames_valid, bright & frames_valid
     if bad_b.sum() >= 20 and ok_b.sum() >= 20:
         lo_bad = float(np.percentile(ir[bad_b], 0.5))       # the edge between the brightest valid and
-        hi_ok = float(np.percentile(ir[ok_b & (ir < lo_bad * 1.5)], 99.5)) if (ok_b & (ir < lo_bad * 1.5)).any() \
-            else lo_bad                                      # the dimmest saturated returns
+        near = ok_b & (ir < lo_bad * 1.5)
+        hi_ok = float(np.percentile(ir[near], 99.5)) if near.any() else lo_bad   # the dimmest saturated returns
         out["saturation"] = round(0.5 * (lo_bad + hi_ok) / counts, 3)
+        evidence["saturation"] = {"pixels": int(bad_b.sum()), "std_error": round(abs(lo_bad - hi_ok) / 2 / counts, 4)}
     else:
         out["saturation_lower_bound"] = round(float(ir_m[sel & valid].max()) / counts, 3) if (sel & valid).any() else None
-    # noise
+        evidence["saturation"] = {"pixels": int(bad_b.sum()), "std_error": None,
+                                  "note": f"{int(bad_b.sum())} bright invalid pixels (20 needed)"}
+    # noise: valid pixels only, away from holes and depth edges
     S = ir_m / counts
-    strong = sel & (S > 4 * max(out["validity_threshold"], 1e-6)) & (depth > 0).all(axis=0)
+    all_valid = (depth > 0).all(axis=0)
+    thr = out["validity_threshold"] if np.isfinite(out["validity_threshold"]) else sensor.tof.validity_threshold
+    strong = sel & (S > 4 * max(thr, 1e-6)) & all_valid
+    strong &= hole_distance(all_valid & mask) > HOLE_MARGIN_PX
     if out.get("saturation"):
         strong &= S < 0.8 * out["saturation"]
+    q = np.sqrt(S + p.ambient_ir) / np.maximum(S, 1e-6)
+    shape = (q / p.k_ref) ** p.noise_exponent
     if len(depth) > 1:
         res = depth.astype(np.float32) - depth.astype(np.float32).mean(axis=0)
         var = res.var(axis=0, ddof=1)
@@ -221,18 +395,32 @@ def scene_stats(depth: np.ndarray, ir: np.ndarray, sensor, counts: float) -> dic
         std_px = np.sqrt(var_n)
         ok = np.broadcast_to(strong, res.shape)
         q_ratio = np.mean(var_n[strong]) / np.mean(var[strong]) if strong.any() else 1.0
+        n = int(strong.sum())
+        if n:
+            out["noise_std_mm"] = round(float(np.sqrt(np.mean(std_px[strong] ** 2))), 4)
+        if n >= MIN_NOISE_PX:
+            out["sigma_1m_mm"] = round(float(np.sqrt(np.mean((std_px[strong] / shape[strong]) ** 2))), 4)
+        dof = n * (len(depth) - 1)
+        se_rel = 1.0 / np.sqrt(2 * max(dof, 1))
+        out["noise_method"] = "temporal"
     else:
-        z = med.astype(np.float32)
-        smooth = cv2.GaussianBlur(z, (0, 0), 6.0)
-        res = (z - smooth)[None]
-        std_px = np.abs(res[0]) * np.sqrt(np.pi / 2)
-        ok = strong[None] & (np.abs(res) < 20)
+        r, inl = surface_residual(med, (med > 0) & mask & ~edge)
+        strong &= inl & np.isfinite(r)
+        res = np.nan_to_num(r)[None].astype(np.float32)
+        ok = strong[None]
+        n = int(strong.sum())
         q_ratio = 1.0
-    q = np.sqrt(S + p.ambient_ir) / np.maximum(S, 1e-6)
-    shape = (q / p.k_ref) ** p.noise_exponent
-    out["noise_std_mm"] = round(float(np.sqrt(np.mean(std_px[strong] ** 2))), 4) if strong.any() else None
-    out["sigma_1m_mm"] = round(float(np.sqrt(np.mean((std_px[strong] / shape[strong]) ** 2))), 4) \
-        if strong.sum() >= 50 else None
+        std_px = np.abs(np.nan_to_num(r))
+        if n:
+            s_mm = 1.4826 * float(np.median(np.abs(r[strong])))
+            out["noise_std_mm"] = round(float(np.sqrt(max(s_mm ** 2 - 1.0 / 12.0, 1e-6))), 4)
+        if n >= MIN_NOISE_PX:
+            rs = r[strong] / shape[strong]
+            s1 = 1.4826 * float(np.median(np.abs(rs)))
+            quant = float(np.mean(1.0 / 12.0 / shape[strong] ** 2))
+            out["sigma_1m_mm"] = round(float(np.sqrt(max(s1 ** 2 - quant, 1e-6))), 4)
+        se_rel = 1.166 / np.sqrt(2 * max(n, 1))           # the MAD's efficiency (37 %)
+        out["noise_method"] = "spatial (robust local planes)"
     rho = {lag: _acf(res, ok, lag) / q_ratio for lag in (1, 2, 3)}
     out["autocorrelation"] = {str(k): round(v, 4) for k, v in rho.items()}
     lags = np.array([k for k, v in rho.items() if 0.02 < v < 0.98])
@@ -242,6 +430,15 @@ def scene_stats(depth: np.ndarray, ir: np.ndarray, sensor, counts: float) -> dic
         out["noise_correlation_px"] = round(float(np.sqrt(1.0 / (4 * inv))), 4)
     elif rho[1] <= 0.02:
         out["noise_correlation_px"] = 0.0
+    # correlated noise: neighbouring pixels are not independent draws (area of the correlation)
+    c = out.get("noise_correlation_px") or 0.0
+    n_eff = n / max(1.0, 4 * np.pi * c * c)
+    se = 1.166 / np.sqrt(2 * max(n_eff, 1)) if out["noise_method"] != "temporal" else se_rel * np.sqrt(n / max(n_eff, 1))
+    evidence["sigma_1m_mm"] = {"pixels": n, "independent_pixels": int(n_eff), "method": out["noise_method"],
+                               "std_error": round(float(se * out["sigma_1m_mm"]), 4) if out.get("sigma_1m_mm") else None}
+    evidence["noise_correlation_px"] = {"pixels": n, "lags_used": [int(k) for k in lags],
+                                        "std_error": round(float(c / np.sqrt(max(n_eff, 1)) * 3), 4) if c else None}
+    out["evidence"] = evidence
     out["noise_vs_distance"] = _binned(med[strong] / 1000.0, std_px[strong])
     return out
 
@@ -262,15 +459,79 @@ def _binned(d, s, n=8):
 # --- the twin ----------------------------------------------------------------------------------------
 def twin(sensor, depth: np.ndarray, ir: np.ndarray, counts: float):
     """Clean Z (m), normals and reflectivity of the scene from the real frames (unlit pixels: the
-    background's depth and the signal of the lit surface beyond them, fit_edges.unshadow)."""
+    background's depth and the signal of the lit surface beyond them, fit_edges.unshadow). From a
+    single frame the surface is its robust local planes (:func:`surface_residual`), not the noisy
+    depth itself, so the model's noise is not added to the real noise."""
     g = sensor.geometry
     Z = nearest_fill(sensor, depth, every_frame=True)       # median real depth, holes filled (fit_edges.py)
+    if len(depth) == 1:
+        d = depth[0].astype(np.float64)
+        r, _ = surface_residual(d, (d > 0) & g.mask & ~_edge_zone(d))
+        Z = np.where(np.isfinite(r), (d - np.nan_to_num(r)) / 1000.0, Z).astype(np.float32)
+    Z = _far_fill(sensor, _despeckle(sensor, Z), (depth > 0).all(axis=0))
     S = ir.mean(axis=0) / counts
     Z, S = unshadow(sensor, depth, ir, Z, S, sensor.tof.validity_threshold * counts, counts)
-    n = point_normals(g.rays * Z[..., None])
+    n = _nearest_good(point_normals(g.rays * Z[..., None]), Z > 0)
     n[Z <= 0] = 0
     n[~np.isfinite(n)] = 0
     return Z, n.astype(np.float32), fit_ir.reflectivity_from_signal(sensor, Z, n, S)
+
+
+def _far_fill(sensor, Z: np.ndarray, have: np.ndarray) -> np.ndarray:
+    """Holes (no valid depth in some frame) filled with the farthest depth of the valid pixels
+    around them (repeated 3x3 grey dilation, cv2.dilate, grows the valid rims inwards), so a
+    filled hole is never nearer than the valid surface beside it: it casts no emitter shadow and
+    makes no edge on the real returns (a nearest-pixel fill of a large hole would: streaks of
+    shadow and edge drops across valid surfaces)."""
+    mask = sensor.geometry.mask
+    have = have & (Z > 0) & mask
+    if have.all() or not have.any():
+        return Z
+    Zf = np.where(have, Z, 0).astype(np.float32)
+    todo = mask & ~have
+    k = np.ones((3, 3), np.uint8)
+    for _ in range(max(Z.shape)):
+        grown = cv2.dilate(Zf, k)
+        new = todo & (Zf == 0) & (grown > 0)
+        if not new.any():
+            break
+        Zf[new] = grown[new]
+    return np.where(have, Z, np.where(Zf > 0, Zf, Z)).astype(np.float32)
+
+
+def _despeckle(sensor, Z: np.ndarray, size: int = 5, ratio: float = 0.85) -> np.ndarray:
+    """Isolated near returns (real flying or stray pixels far in front of their 5x5 median, scipy's
+    median filter) are dropped and filled from their neighbours: in the twin they would be
+    occluders, each casting an emitter shadow and an edge band that the real frame does not have."""
+    from scipy.ndimage import median_filter
+    med = median_filter(Z, size=size, mode="nearest")
+    speck = (Z > 0) & (Z < ratio * med)
+    if not speck.any():
+        return Z
+    have = (Z > 0) & ~speck
+    _, lab = cv2.distanceTransformWithLabels((~have).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    idx = np.zeros(lab.max() + 1, np.int64)
+    ys, xs = np.nonzero(have)
+    idx[lab[ys, xs]] = ys * Z.shape[1] + xs
+    filled = Z.ravel()[idx[lab]].reshape(Z.shape)
+    return np.where(speck, filled, Z).astype(np.float32)
+
+
+def _nearest_good(n: np.ndarray, have: np.ndarray) -> np.ndarray:
+    """Normals where central differences are defined (the pixel and its 4 neighbours have depth,
+    not on the image border); the others (border rows and columns, the illumination mask's rim,
+    beside holes) take the nearest defined normal, so the twin's rim returns its real signal."""
+    good = have.copy()
+    good[0, :] = good[-1, :] = good[:, 0] = good[:, -1] = False
+    good[1:-1, 1:-1] &= have[:-2, 1:-1] & have[2:, 1:-1] & have[1:-1, :-2] & have[1:-1, 2:]
+    good &= np.isfinite(n).all(-1)
+    if not good.any() or good.all():
+        return n
+    _, lab = cv2.distanceTransformWithLabels((~good).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    idx = np.zeros(lab.max() + 1, np.int64)
+    ys, xs = np.nonzero(good)
+    idx[lab[ys, xs]] = ys * n.shape[1] + xs
+    return n.reshape(-1, 3)[idx[lab]].reshape(n.shape)
 
 
 def model_frames(sensor, Z, N, refl, frames: int, seed: int, counts: float):
@@ -283,8 +544,133 @@ def model_frames(sensor, Z, N, refl, frames: int, seed: int, counts: float):
     return np.stack(D), np.stack(I)
 
 
+# --- verdicts and closure ------------------------------------------------------------------------------
+CLOSURE_TOLERANCE = 0.25
+# the statistic each fitted parameter is checked by in the closure (valid_fraction always)
+CLOSES = {"sigma_1m_mm": "noise_std_mm", "noise_correlation_px": "noise_correlation_px",
+          "validity_threshold": "threshold_ir", "validity_spread": "validity_spread", "saturation": "saturation"}
+
+
+def ir_scale(scenes, sensor, counts: float | None) -> dict:
+    """IR counts per model signal unit for this capture's depth mode. Given (``--ir-counts-per-unit``),
+    it is used as is; else it comes from the capture itself: the frames' 50 %-validity IR equals the
+    mode's default threshold (which then is not fitted). Never borrowed from another mode."""
+    if counts is not None:
+        return {"value": float(counts), "source": "--ir-counts-per-unit", "threshold_fitted": True}
+    t = []
+    for sc in scenes:
+        t_ir, _, _, _, ev = _validity(sc["depth"], sc["ir"], sensor)
+        if np.isfinite(t_ir):
+            t.append((t_ir, ev["pixels"]))
+    if not t:
+        raise SynthError("sensor-fit: no scene's frames cross the validity threshold (no IR level at which about "
+                         "half the pixels are valid), so the IR scale of this depth mode is unknown: pass "
+                         "--ir-counts-per-unit")
+    t_ir = float(np.average([v for v, _ in t], weights=[w for _, w in t]))
+    v = t_ir / sensor.tof.validity_threshold
+    return {"value": round(v, 4), "threshold_fitted": False,
+            "source": f"this capture's 50 %-validity IR ({t_ir:.1f} counts) = the {sensor.name} default "
+                      f"validity_threshold {sensor.tof.validity_threshold:g}"}
+
+
+def verdicts(real: list[dict], fitted: dict, base, geo: dict, curve: dict, scale: dict) -> dict:
+    """Per parameter: verdict (fitted / not identifiable / kept at default), value, default and the
+    evidence (pixels, standard error, scenes) or the reason."""
+    out = {}
+    bp = base.params
+    for key in FITTED:
+        ev = [r["evidence"].get(key, {}) for r in real]
+        px = int(sum(e.get("pixels") or 0 for e in ev))
+        ses = [e.get("std_error") for e in ev if e.get("std_error") is not None]
+        se = float(np.sqrt(1.0 / np.sum([1.0 / max(x, 1e-12) ** 2 for x in ses]))) if ses else None
+        entry = {"default": getattr(bp, key), "pixels": px, "std_error": None if se is None else round(se, 5),
+                 "scenes": sum(1 for r in real if r.get(key) is not None and np.isfinite(r.get(key)))}
+        if key in fitted:
+            entry |= {"verdict": "fitted", "value": round(fitted[key], 5)}
+        else:
+            notes = [e.get("note") for e in ev if e.get("note")]
+            if key == "validity_threshold" and not scale["threshold_fitted"]:
+                entry |= {"verdict": "kept at default",
+                          "reason": "it sets the IR scale of this depth mode (ir_counts_per_unit from the capture's "
+                                    "50 %-validity IR); pass --ir-counts-per-unit to fit it"}
+            elif key == "saturation":
+                lb = [r.get("saturation_lower_bound") for r in real if r.get("saturation_lower_bound")]
+                entry |= {"verdict": "kept at default",
+                          "reason": "no saturated pixels" + (f" (brightest valid return {max(lb):g}: a lower bound)"
+                                                             if lb else "")}
+            else:
+                entry |= {"verdict": "not identifiable", "reason": notes[0] if notes else "no scene gives it"}
+        out[key] = entry
+    for key in GEOMETRY:
+        entry = {"default": getattr(bp, key)}
+        if key in fitted:
+            entry |= {"verdict": "fitted", "value": round(fitted[key], 6)}
+            if key == "emitter_baseline_m":
+                sh = [x for x in geo.get("shadow", []) if "emitter_baseline_m" in x]
+                entry |= {"pixels": int(sum(x["unlit_pixels"] for x in sh)),
+                          "shadow_iou": [x["shadow_iou"] for x in sh],
+                          "std_error": round(float(np.std([x["emitter_baseline_m"] for x in sh])), 6)
+                          if len(sh) > 1 else None}
+            else:
+                entry |= {"pixels": geo.get("edge_pixels"), "std_error": None}
+        else:
+            entry |= {"verdict": "not identifiable", "reason": _why_not(geo, fitted)[key]}
+        out[key] = entry
+    for key in fit_ir.CURVE:
+        entry = {"default": getattr(bp, key), "pixels": curve.get("pixels")}
+        if key in curve["fitted"]:
+            entry |= {"verdict": "fitted", "value": curve["fitted"][key]}
+        else:
+            entry |= {"verdict": "not identifiable", "reason": curve["not_identifiable"].get(key, "")}
+        out[key] = entry
+    return out
+
+
+def closure(report: dict, fitted: dict, tol: float = CLOSURE_TOLERANCE) -> dict:
+    """Real / fitted / default of the statistic each fitted parameter sets (CLOSES), per scene, and
+    valid_fraction for information (it also holds edges, shadows and multipath, which no single
+    fitted value sets); a fitted statistic closes when the fitted model's value lies within
+    ``tol`` of the real one. ``passed``: every fitted statistic closes."""
+    keys = [CLOSES[k] for k in FITTED if k in fitted] + ["valid_fraction"]
+    rows, worst = [], None
+    for sc in report["scenes"]:
+        for k in keys:
+            real, fit_, dflt = (sc[lab].get(k) for lab in ("real", "fitted", "default"))
+            if real is None or fit_ is None or not np.isfinite(real) or not np.isfinite(fit_):
+                continue
+            err = abs(fit_ - real) / max(abs(real), 1e-9)
+            gates = k != "valid_fraction"
+            row = {"scene": sc["name"], "statistic": k, "real": real, "fitted": fit_, "default": dflt,
+                   "relative_error": round(float(err), 4), "closes": bool(err <= tol), "gates": gates}
+            rows.append(row)
+            if gates and (worst is None or err > worst["relative_error"]):
+                worst = row
+    return {"tolerance": tol, "statistics": rows, "worst": worst,
+            "passed": all(r["closes"] for r in rows if r["gates"])}
+
+
+def _bias_corrected(scenes, real, params: dict, sensor_name: str, counts: float, seed: int) -> dict:
+    """Noise statistics calibrated through each scene's twin: the estimators are biased in known
+    ways (single frames: the local planes keep part of the correlated noise; lags 1-3 fit a
+    correlation length of several px poorly), so the model with the estimated values is run on
+    the twin with the capture's number of frames, estimated the same way, and the real estimate
+    scaled by set / estimated (two rounds). Returns the corrected sigma_1m_mm /
+    noise_correlation_px per scene index."""
+    use = [i for i, r in enumerate(real) if r.get("sigma_1m_mm")]
+    cur = {i: {k: real[i][k] for k in ("sigma_1m_mm", "noise_correlation_px") if real[i].get(k)} for i in use}
+    for _ in range(2):
+        for i in use:
+            model = _make(sensor_name, dict(params) | cur[i])
+            sc = scenes[i]
+            Z, N, refl = twin(model, sc["depth"], sc["ir"], counts)
+            D, I = model_frames(model, Z, N, refl, len(sc["depth"]), seed, counts)
+            st = scene_stats(D, I, model, counts)
+            cur[i] |= {k: real[i][k] * getattr(model.params, k) / st[k] for k in cur[i] if st.get(k)}
+    return cur
+
+
 # --- the command -------------------------------------------------------------------------------------
-def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, counts: float = IR_COUNTS_PER_UNIT,
+def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, counts: float | None = None,
         plots: bool = True, seed: int = 0, colour_gamma: float = fit_ir.COLOUR_GAMMA,
         white_level: float | None = None) -> dict:
     scenes = read_captures(captures, calibration)
@@ -297,23 +683,28 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
         if sc["depth"].shape[1:] != shape:
             raise SynthError(f"sensor-fit: {sc['name']}: images are {sc['depth'].shape[2]}x{sc['depth'].shape[1]}, "
                              f"{sensor_name} is {shape[1]}x{shape[0]} (choose the sensor of that depth mode)")
+    scale = ir_scale(scenes, base, counts)
+    counts = scale["value"]
     real = [scene_stats(sc["depth"], sc["ir"], base, counts) for sc in scenes]
     fitted = {}
-    for key in FITTED:
+    keys = FITTED if scale["threshold_fitted"] else tuple(k for k in FITTED if k != "validity_threshold")
+    for key in keys:
         vals = [r.get(key) for r in real if r.get(key) is not None and np.isfinite(r.get(key))]
         w = [r["frames"] for r in real if r.get(key) is not None and np.isfinite(r.get(key))]
         if vals:
             fitted[key] = float(np.average(vals, weights=w))
-    # temporal noise needs several frames: from single frames the spatial residual also holds the
-    # surface's own detail, so a temporal estimate wins when there is one
-    temporal = [r for r in real if r["frames"] > 1 and r.get("sigma_1m_mm")]
-    if temporal:
-        for key in ("sigma_1m_mm", "noise_correlation_px"):
-            vals = [r[key] for r in temporal if r.get(key) is not None]
-            if vals:
-                fitted[key] = float(np.median(vals))
     params = {k: round(v, 5) for k, v in fitted.items()}
     params["calibration_file"] = str(Path(scenes[0]["calibration"]).resolve())
+    # noise: temporal estimates where a scene has several frames, else single frames' spatial ones,
+    # each calibrated through its twin
+    temporal = [i for i, r in enumerate(real) if r["frames"] > 1 and r.get("sigma_1m_mm")]
+    corrected = _bias_corrected(scenes, real, params, sensor_name, counts, seed)
+    pick = temporal or list(corrected)
+    for key in ("sigma_1m_mm", "noise_correlation_px"):
+        vals = [corrected[i][key] for i in pick if i in corrected and corrected[i].get(key) is not None]
+        if vals:
+            fitted[key] = float(np.median(vals))
+            params[key] = round(fitted[key], 5)
     model = _make(sensor_name, params)
     # edge band and shadow (fit_edges.py), read off the real frames directly
     tp = model.tof
@@ -332,10 +723,13 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
         params[k] = v
     model = _make(sensor_name, params)
     # sim vs real: the same statistics of the fitted and the default model applied to each twin
-    report = {"sensor": sensor_name, "captures": str(captures), "ir_counts_per_unit": counts,
-              "fitted": params, "not_fitted": sorted(set(FITTED + GEOMETRY + fit_ir.CURVE) - set(fitted)),
-              "not_identifiable": _why_not(geo, fitted) | curve["not_identifiable"], "edge_and_shadow": _json(geo),
-              "reflectivity_curve": curve, "scenes": []}
+    ver = verdicts(real, fitted, base, geo, curve, scale)
+    report = {"sensor": sensor_name, "captures": str(captures), "ir_counts_per_unit": counts, "ir_scale": scale,
+              "fitted": params, "parameters": ver,
+              "not_fitted": sorted(set(FITTED + GEOMETRY + fit_ir.CURVE) - set(fitted)),
+              "not_identifiable": {k: v["reason"] for k, v in ver.items() if v["verdict"] == "not identifiable"},
+              "kept_at_default": {k: v["reason"] for k, v in ver.items() if v["verdict"] == "kept at default"},
+              "edge_and_shadow": _json(geo), "reflectivity_curve": curve, "scenes": []}
     sims = {}
     for sc, r in zip(scenes, real):
         entry = {"name": sc["name"], "real": r}
@@ -346,12 +740,14 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
         r["causes"] = causes(base, sc["depth"], sc["ir"], Zr, thr_ir, sat_ir)
         for label, s in (("fitted", model), ("default", base)):
             Z, N, refl = twin(s, sc["depth"], sc["ir"], counts)
-            D, I = model_frames(s, Z, N, refl, max(len(sc["depth"]), 2), seed, counts)
+            # the same number of frames as the capture: the same estimator on real and simulated frames
+            D, I = model_frames(s, Z, N, refl, len(sc["depth"]), seed, counts)
             entry[label] = scene_stats(D, I, s, counts)
             entry[label]["edge_profile"] = edge_profile(em, D, mask)
             entry[label]["causes"] = causes(s, D, I, Zr, thr_ir, sat_ir)
             sims[sc["name"], label] = D
         report["scenes"].append(entry)
+    report["closure"] = closure(report, fitted)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "params.yaml.tmp"
     tmp.write_text(yaml.safe_dump({"name": sensor_name, "params": params}, sort_keys=False))
@@ -498,15 +894,19 @@ def register(subparsers) -> None:
                     "(edge_gap_m, edge_distance_exponent), the emitter baseline and, from scenes with colour frames, "
                     "the visible-albedo -> 850 nm curve (ir_floor, ir_ceiling, ir_gamma) to real depth + IR frames; "
                     "write "
-                    "DIR/params.yaml (sensor: {name, params_file}), report.json (with the parameters the frames "
-                    "cannot identify and why) and PNGs.")
+                    "DIR/params.yaml ({name, params}: use it in a spec as sensor: {name, params_file: DIR/params.yaml}), "
+                    "report.json (every parameter's verdict - fitted / not identifiable / kept at default - with its evidence, "
+                    "and the closure check: real / fitted / default of each statistic; exit 3 when a fitted statistic "
+                    "misses its real value by more than 25 %%) and PNGs.")
     p.add_argument("captures", help="folder of scenes: *depth*.png (uint16 mm), *ir*.png, optional *color*.png, "
                                     "calibration JSON")
     p.add_argument("--sensor", required=True, help="sensor model (the depth mode of the captures)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--calibration", default=None, help="device calibration JSON (default: found beside the frames)")
-    p.add_argument("--ir-counts-per-unit", type=float, default=IR_COUNTS_PER_UNIT,
-                   help=f"IR counts per model signal unit (default {IR_COUNTS_PER_UNIT:g}, from the real WFOV frames)")
+    p.add_argument("--ir-counts-per-unit", type=float, default=None,
+                   help="IR counts per model signal unit of this depth mode (default: from the capture itself, its "
+                        "50 %%-validity IR = the mode's default validity_threshold, which is then not fitted; "
+                        f"synth's own renders: {IR_COUNTS_PER_UNIT:g})")
     p.add_argument("--colour-gamma", type=float, default=fit_ir.COLOUR_GAMMA,
                    help=f"decoding exponent of the colour images (default {fit_ir.COLOUR_GAMMA:g}, sRGB-like; synth's "
                         f"own renders: 2)")
@@ -518,7 +918,7 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    if not args.ir_counts_per_unit > 0:
+    if args.ir_counts_per_unit is not None and not args.ir_counts_per_unit > 0:
         raise SynthError("--ir-counts-per-unit: must be > 0")
     if not 0.1 <= args.colour_gamma <= 10:
         raise SynthError("--colour-gamma: must be between 0.1 and 10")
@@ -527,4 +927,11 @@ def _run(args) -> int:
     rep = fit(args.captures, args.sensor, args.out, calibration=args.calibration, counts=args.ir_counts_per_unit,
               plots=not args.no_plots, colour_gamma=args.colour_gamma, white_level=args.white_level)
     print(f"wrote {args.out}/params.yaml ({', '.join(f'{k} {v}' for k, v in rep['fitted'].items() if k != 'calibration_file')})")
+    c = rep["closure"]
+    if not c["passed"]:
+        w = c["worst"]
+        print(f"sensor-fit: closure fails: {w['scene']}: {w['statistic']} real {w['real']:g}, fitted model "
+              f"{w['fitted']:g} ({w['relative_error']:.0%} off, tolerance {c['tolerance']:.0%}; see report.json "
+              f"closure)", file=sys.stderr)
+        return 3
     return 0

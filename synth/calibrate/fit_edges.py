@@ -38,6 +38,12 @@ _K2H = np.array([[1.0, -2.0, 1.0]], np.float32)
 _NB = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1))
 
 
+MIN_SHADOW_IOU = 0.3   # least overlap of a fitted baseline's shadow with the unlit pixels
+UNLIT_RATIO = 0.5      # a hole beside a step is unlit when its IR is below this share of the lit surface's
+# (a real shadow band keeps some IR from ambient and stray light: ~0.25 of the surface beyond it, so a
+# cut at 0.25 would miss about half of it)
+
+
 def _median_depth(depth: np.ndarray, every_frame: bool = False) -> np.ndarray:
     """Per-pixel median of the valid depths (mm; NaN where none is valid, or, with every_frame,
     where any frame is invalid)."""
@@ -175,7 +181,7 @@ def shadow_observation(sensor, depth, ir, thr_ir: float):
     with np.errstate(invalid="ignore"):
         step = np.abs(zl - zr) > 0.02                   # a depth step across the hole, surfaces on both sides
     eligible = hole & step & (np.nan_to_num(ib) > 4 * thr_ir)
-    unlit = eligible & (irm < 0.25 * np.nan_to_num(ib))
+    unlit = eligible & (irm < UNLIT_RATIO * np.nan_to_num(ib))
     return Zb, unlit, eligible, np.nan_to_num(ib)
 
 
@@ -275,6 +281,11 @@ def geometry_fit(sensor, stacks, thr_ir: float, spread: float, sat_ir: float | N
         sh.append(fit_shadow(sensor, depth, ir, thr_ir))
     out = fit_edge(np.concatenate(Gs), np.concatenate(Ds), np.concatenate(Ks), np.concatenate(Fs),
                    p.edge_gap_power, p.edge_gap_m, p.edge_distance_exponent)
+    for s in sh:       # a baseline whose shadow does not lie on the unlit pixels is no evidence
+        if "emitter_baseline_m" in s and s["shadow_iou"] < MIN_SHADOW_IOU:
+            s["rejected_baseline_m"] = s.pop("emitter_baseline_m")
+            s["shadow_note"] = (f"the best baseline's shadow overlaps the {s['unlit_pixels']} unlit pixels by "
+                                f"{s['shadow_iou']:.2f} (< {MIN_SHADOW_IOU}): emitter_baseline_m not identifiable")
     b = [(s["emitter_baseline_m"], s["unlit_pixels"]) for s in sh if "emitter_baseline_m" in s]
     if b:
         out["emitter_baseline_m"] = float(np.average([v for v, _ in b], weights=[w for _, w in b]))

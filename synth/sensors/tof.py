@@ -227,7 +227,9 @@ class ToFParams(SensorParams):
     """the concavity must also hold over this many times the window (strong inter-reflection needs two large faces;
     1: off)"""
     emitter_baseline_m: float = Field(0.01, ge=-0.2, le=0.2)
-    """IR emitter's offset along the depth camera's x axis (m); sets the illuminator shadow beside foreground edges"""
+    """IR emitter's offset from the depth camera (m); sets the illuminator shadow beside foreground edges. Unset, the
+    Azure Kinect takes this magnitude on the side away from the colour camera (azure_kinect.emitter_side: -x for
+    both shared calibrations); set, it is the signed x offset"""
     shadow: bool = True
     """illuminator shadow on"""
     temporal_noise: bool = True
@@ -271,6 +273,34 @@ _POOL_SEED = 0x5EED
 _POOL_BLOCK = 1 << 20
 _POOL_RECIPE = 1        # version of _pool_values in the cache key: change it with the recipe
 _POOL: np.ndarray | None = None
+
+
+ENVELOPE_RANDOM_MM = 17.0   # published random error (temporal std) inside the operating range
+
+
+def envelope_problems(p: ToFParams) -> list[tuple[str, str]]:
+    """The sensor's own calibration targets under ``p``, head-on on the axis, against the published
+    envelope (``shared/reference/azure-kinect.md``): a 95 % plane at 1 m must not saturate, a 15 %
+    plane at the range end ``range_max_m`` must be at least half valid and its noise within 17 mm.
+    Returns (field, reason) for each target that loses the envelope."""
+    from scipy.special import ndtr
+    out = []
+    s_white = p.gain * 0.95
+    if s_white >= p.saturation:
+        out.append(("saturation", f"a 95 % plane at 1 m returns {s_white:.1f} >= saturation {p.saturation:g}: "
+                                  f"no valid depth on it"))
+    s_far = p.gain * REFERENCE_REFLECTIVITY / p.range_max_m ** 2
+    valid = float(ndtr(np.log(s_far / p.validity_threshold) / p.validity_spread)) if p.validity_spread > 0 \
+        else float(s_far >= p.validity_threshold)
+    if valid < 0.5:
+        out.append(("validity_threshold", f"a 15 % plane at the range end {p.range_max_m:g} m is {valid:.0%} valid "
+                                          f"(signal {s_far:.2f}, threshold {p.validity_threshold:g})"))
+    q = np.sqrt(s_far + p.ambient_ir) / s_far
+    sigma = p.sigma_1m_mm * (q / p.k_ref) ** p.noise_exponent
+    if sigma > ENVELOPE_RANDOM_MM:
+        out.append(("sigma_1m_mm", f"noise {sigma:.1f} mm on a 15 % plane at the range end {p.range_max_m:g} m "
+                                   f"(published <= {ENVELOPE_RANDOM_MM:g} mm)"))
+    return out
 
 
 def _normal_pool() -> np.ndarray:

@@ -189,8 +189,35 @@ def inline_params_file(data, spec_path: Path):
     own = sensor.get("params") or {}
     if not isinstance(own, dict):
         return data                 # the schema reports the bad params
-    merged = {k: v for k, v in sensor.items() if k != "params_file"} | {"params": loaded | own}
+    unchecked = sensor.get("params_file_unchecked", False)
+    if not isinstance(unchecked, bool):
+        raise SynthError(f"{name}: sensor.params_file_unchecked: expected true or false, got {unchecked!r}")
+    merged = {k: v for k, v in sensor.items() if k not in ("params_file", "params_file_unchecked")} | \
+        {"params": loaded | own}
+    if not unchecked:
+        _check_envelope(merged, f"{name}: sensor.params_file {f.name}")
     return data | {"sensor": merged}
+
+
+def _check_envelope(sensor: dict, where: str) -> None:
+    """A params file under which the sensor's own calibration targets lose the published envelope
+    (synth.sensors.tof.envelope_problems) is refused, naming the field, unless the spec says
+    ``params_file_unchecked: true``. Parameters the schema rejects are left to the schema's error."""
+    from synth.sensors import SENSORS
+    from synth.sensors.tof import ToFParams, envelope_problems
+    cls = SENSORS.get(sensor.get("name"))
+    model = getattr(cls, "Params", None)
+    if model is None or not issubclass(model, ToFParams):
+        return
+    try:
+        p = model.model_validate(sensor.get("params") or {})
+    except ValidationError:
+        return
+    bad = envelope_problems(p)
+    if bad:
+        field, why = bad[0]
+        raise SynthError(f"{where}: params.{field}: outside the published envelope: {why} "
+                         f"(set sensor.params_file_unchecked: true to use it anyway)")
 
 
 def with_overrides(spec: Spec, name: str, **fields) -> Spec:
