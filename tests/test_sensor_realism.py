@@ -9,6 +9,8 @@ shadow, correlated noise, the soft validity threshold, edge invalidation against
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -124,6 +126,24 @@ def test_illuminator_shadow_follows_the_parallax(renderer):
     # no baseline: symmetric narrow bands (the previous model)
     w = _bands(create_sensor(NAME, emitter_baseline_m=0.0), renderer, 1.0, 3.0)
     assert abs(w["left"] - w["right"]) <= 0.5 and w["left"] <= 1.5, w
+
+
+def test_emitter_side_from_the_device_geometry(renderer):
+    """Unset, the emitter sits on the far side of the depth camera from the colour camera (both
+    shared calibrations: colour at +32 mm x, emitter at -x), so the default model's shadow band of
+    a near plate before a wall lies on the plate's +u side, as in real NFOV frames; a calibration
+    with the colour camera on the other side moves it; a set baseline is used as given."""
+    DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "azure_kinect"
+    DATA = DATA if DATA.is_dir() else Path("/work/shared/data/azure_kinect")
+    for dev in ("device_a", "device_b"):
+        s = create_sensor(NAME, calibration_file=str(DATA / f"{dev}_calibration.json"))
+        assert (-(s.R.T @ s.t))[0] > 0.02 and s.tof.emitter_baseline_m == -0.01, dev
+    s = create_sensor(NAME)
+    assert create_sensor(NAME, t_colour_depth=list(-s.t)).tof.emitter_baseline_m == 0.01
+    assert create_sensor(NAME, emitter_baseline_m=0.02).tof.emitter_baseline_m == 0.02
+    w = _bands(s, renderer, 0.8, 2.0)
+    assert w["right"] == pytest.approx(w["px_per_tan"] * 0.01 * (1 / 0.8 - 1 / 2.0), abs=1.6), w
+    assert w["right"] > 2 * max(w["left"], 1.0), w
 
 
 def test_shadow_is_counted_and_a_plane_casts_none(renderer):

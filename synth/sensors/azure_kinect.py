@@ -156,6 +156,9 @@ class AzureKinect:
         self.t = np.array(p.t_colour_depth, float) if p.t_colour_depth else cal.t_colour_depth
         self.T_colour_depth = np.eye(4)
         self.T_colour_depth[:3, :3], self.T_colour_depth[:3, 3] = self.R, self.t
+        if "emitter_baseline_m" not in p.model_fields_set:
+            p = self.params = p.model_copy(update={"emitter_baseline_m": emitter_side(self.R, self.t) *
+                                                   abs(p.emitter_baseline_m)})
         self.gain = p.gain
         self.tof: ToFParams = p
         self.rgb: RGBParams = p
@@ -311,6 +314,17 @@ def normals_from_rays(Z: np.ndarray, rays: np.ndarray) -> np.ndarray:
     n = point_normals((rays * Z[..., None]).astype(np.float32))
     n[Z <= 0] = 0
     return n.astype(np.float32)
+
+
+def emitter_side(R: np.ndarray, t: np.ndarray) -> float:
+    """Sign of the IR emitter's x in the depth camera frame, from the device geometry: the emitter
+    sits on the far side of the depth camera from the colour camera (the side that real frames'
+    shadow bands show: colour camera, depth camera and emitter in a row), so its sign is opposite
+    to the colour camera's centre ``-R^T t``, which the calibration gives per device. Both shared calibrations put the colour camera at +32 mm x, so the emitter is at
+    -x and a near object's shadow band lies on its +u side (the real NFOV frame of issue 27: 16 px
+    on +u, 4 px on -u)."""
+    cx = float(-(np.asarray(R, float).T @ np.asarray(t, float))[0])
+    return -1.0 if cx >= 0 else 1.0
 
 
 def point_normals(P: np.ndarray) -> np.ndarray:
