@@ -406,3 +406,23 @@ def test_params_file_outside_the_envelope_is_refused(tmp_path):
     good.write_text(yaml.safe_dump({"name": NAME, "params": {"saturation": round(3 * G, 2), "sigma_1m_mm": 1.2}}))
     assert synth("validate", write_spec(tmp_path / "g.yaml", {"sensor": {"name": NAME, "params_file": str(good)}}),
                  check=False).returncode == 0
+
+
+@pytest.mark.slow
+def test_colour_unlike_the_ir_is_not_used(tmp_path):
+    """The patches capture with its colour frames mirrored left-right: the colour no longer follows
+    the IR reflectivity (the albedo order runs against it), the registration check names it and
+    the curve keeps its defaults, each named with the reason."""
+    cap = tmp_path / "cap" / "patches"
+    write_capture(cap, frames=2, scene=patches_scene, colour=True)
+    for f in cap.glob("*_color.png"):
+        cv2.imwrite(str(f), cv2.imread(str(f))[:, ::-1].copy())
+    synth("sensor-fit", tmp_path / "cap", "--sensor", NAME, "--out", tmp_path / "o", "--no-plots",
+          "--colour-gamma", "2", "--ir-counts-per-unit", str(IR_COUNTS_PER_UNIT), check=False)
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    reg = rep["reflectivity_curve"]["scenes"][0]["registration"]
+    assert reg["correlation"] < 0.5, reg
+    for k in CURVE:
+        v = rep["parameters"][k]
+        assert v["verdict"] == "not identifiable" and ("correlate only" in v["reason"] or "misregistered" in v["reason"])
+    assert not set(CURVE) & set(rep["fitted"])

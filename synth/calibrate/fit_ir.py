@@ -60,6 +60,7 @@ MIN_BIN_PX = 20
 SE_FLOOR = 0.02              # standard-error limits of identifiability
 SE_REL = 0.10
 NO_COLOUR = "no colour frames"
+MIN_REGISTERED_CORRELATION = 0.5   # below it (log colour vs log IR reflectivity) a scene's colour is not used
 MISREGISTERED_PX = 2         # a best colour/IR match this far (px) from the registration rejects the scene
 
 
@@ -201,6 +202,12 @@ def curve_points(sensor, calibration: str, depth: np.ndarray, ir: np.ndarray, co
         info["note"] = (f"colour and IR misregistered: they match best shifted by {reg['best_shift_px']} px "
                         f"(correlation {reg['best_correlation']:.2f} against {reg['correlation']:.2f} as registered), "
                         f"so the calibration does not line up these frames' cameras; the scene's colour is not used")
+        use[:] = False
+    elif reg["correlation"] is not None and reg["correlation"] < MIN_REGISTERED_CORRELATION:
+        info["note"] = (f"colour and IR correlate only {reg['correlation']:.2f} as registered (< "
+                        f"{MIN_REGISTERED_CORRELATION}): the colour does not follow the IR reflectivity here "
+                        f"(misregistered cameras, uneven light, or materials unlike at 850 nm); the scene's colour "
+                        f"is not used")
         use[:] = False
     return info | {"albedo": grey[use].astype(np.float64), "reflectivity": refl[use].astype(np.float64)}
 
