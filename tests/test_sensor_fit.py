@@ -26,7 +26,7 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "azure_kinect"
 if not DATA.is_dir():
     DATA = Path("/work/shared/data/azure_kinect")
 NAME = "azure_kinect_nfov_unbinned"
-TRUE = {"sigma_1m_mm": 1.6, "noise_correlation_px": 1.8, "validity_threshold": 0.9, "validity_spread": 0.5,
+TRUE = {"noise_exponent": 0.8, "sigma_1m_mm": 1.6, "noise_correlation_px": 1.8, "validity_threshold": 0.9, "validity_spread": 0.5,
         "saturation": 150.0, "edge_gap_m": 0.3, "edge_distance_exponent": 1.0, "emitter_baseline_m": 0.02,
         "ir_floor": 0.1, "ir_ceiling": 0.7, "ir_gamma": 0.8}
 CURVE = ("ir_floor", "ir_ceiling", "ir_gamma")
@@ -154,7 +154,9 @@ def test_model_frames_fit_back_within_15_percent(fitted):
     assert rep["edge_and_shadow"]["shadow"][names.index(st["name"])]["shadow_iou"] > 0.6
     real, fit, dflt = (st[k]["edge_profile"]["invalid"][:2] for k in ("real", "fitted", "default"))
     err = lambda a: sum(abs(x - y) for x, y in zip(a, real))
-    assert err(fit) < 0.06 and err(dflt) > 2 * err(fit), (real, fit, dflt)
+    # (by 1.5x: with the default emitter on -x since issue 27 the default's profile is nearer the
+    # truth than before, measured 0.051 fitted vs 0.091 default)
+    assert err(fit) < 0.06 and err(dflt) > 1.5 * err(fit), (real, fit, dflt)
     assert st["real"]["causes"]["shadow"] > 0.01 and st["real"]["causes"]["edge"] > 0.005
     for png in ("scene0_depth_and_masks.png", "validity_and_noise.png", "edge_profile.png", "invalid_causes.png",
                 "reflectivity_curve.png"):
@@ -347,7 +349,10 @@ def test_single_frame_with_holes_keeps_the_noise(tmp_path):
     planes, away from holes and edges, corrected through the twin, so the fitted sigma_1m_mm and
     noise_correlation_px lie within 15 % of the truth; the verdicts carry their evidence, and
     the closure check compares the same single-frame statistic on real and simulated frames."""
-    write_capture(tmp_path / "cap" / "steps", frames=1, scene=steps_scene)
+    # the panels' signal is alike, so the noise's signal dependence cannot be read here: rendered with
+    # the default noise_exponent, which the fit then keeps
+    write_capture(tmp_path / "cap" / "steps", frames=1, scene=steps_scene,
+                  params={"noise_exponent": create_sensor(NAME).tof.noise_exponent})
     assert 0.02 < cut_holes(tmp_path / "cap" / "steps") < 0.2
     p = synth("sensor-fit", tmp_path / "cap", "--sensor", NAME, "--out", tmp_path / "o", "--no-plots",
               "--ir-counts-per-unit", str(IR_COUNTS_PER_UNIT))
@@ -364,6 +369,9 @@ def test_single_frame_with_holes_keeps_the_noise(tmp_path):
     assert par["validity_threshold"]["verdict"] == "not identifiable" and "IR bins" in par["validity_threshold"]["reason"]
     assert par["saturation"]["verdict"] == "kept at default" and "lower bound" in par["saturation"]["reason"]
     assert not {"validity_threshold", "saturation"} & set(rep["fitted"])
+    # the panels' signal is alike by design (reflectivity ~ z^2): the noise's signal dependence is named
+    ne = par["noise_exponent"]
+    assert ne["verdict"] == "not identifiable" and "in q" in ne["reason"] and "noise_exponent" not in rep["fitted"]
     c = rep["closure"]
     assert c["passed"] and {r["statistic"] for r in c["statistics"]} >= {"valid_fraction", "noise_std_mm"}
 

@@ -73,7 +73,7 @@ IR_COUNTS_PER_UNIT = 207.0
 SMOOTH_PX = 6.0       # the single-frame noise: Gaussian window of the local planes (px)
 HOLE_MARGIN_PX = 6.0  # ... and the least distance of a pixel read to an invalid pixel (px)
 MIN_NOISE_PX = 200    # fewest pixels a noise estimate is reported from
-FITTED = ("sigma_1m_mm", "noise_correlation_px", "validity_threshold", "validity_spread", "saturation")
+FITTED = ("noise_exponent", "sigma_1m_mm", "noise_correlation_px", "validity_threshold", "validity_spread", "saturation")
 GEOMETRY = ("edge_gap_m", "edge_distance_exponent", "emitter_baseline_m")
 
 
@@ -421,6 +421,8 @@ def scene_stats(depth: np.ndarray, ir: np.ndarray, sensor, counts: float) -> dic
             out["sigma_1m_mm"] = round(float(np.sqrt(max(s1 ** 2 - quant, 1e-6))), 4)
         se_rel = 1.166 / np.sqrt(2 * max(n, 1))           # the MAD's efficiency (37 %)
         out["noise_method"] = "spatial (robust local planes)"
+    _noise_exponent(out, evidence, np.log(q[strong]), (var_n[strong] if len(depth) > 1 else None),
+                    (None if len(depth) > 1 else np.abs(r[strong])))
     rho = {lag: _acf(res, ok, lag) / q_ratio for lag in (1, 2, 3)}
     out["autocorrelation"] = {str(k): round(v, 4) for k, v in rho.items()}
     lags = np.array([k for k, v in rho.items() if 0.02 < v < 0.98])
@@ -441,6 +443,47 @@ def scene_stats(depth: np.ndarray, ir: np.ndarray, sensor, counts: float) -> dic
     out["evidence"] = evidence
     out["noise_vs_distance"] = _binned(med[strong] / 1000.0, std_px[strong])
     return out
+
+
+def _noise_exponent(out: dict, evidence: dict, lq: np.ndarray, var: np.ndarray | None, absr: np.ndarray | None,
+                    bins: int = 12, min_std_mm: float = 0.6) -> None:
+    """Noise against signal: the slope of log std over log q (q = sqrt(S + B) / S) -> the model's
+    ``noise_exponent`` (sigma ~ q^exponent). Per quantile bin of log q (>= 50 pixels) the std is the
+    RMS of the temporal stds or 1.4826 x the median absolute residual (one frame), quantisation
+    removed; bins under ``min_std_mm`` (quantisation-dominated) are left out; weighted least squares
+    (np.polyfit, weights sqrt(n)). Identifiable when 4 bins span at least 2x in q."""
+    n_px = int(len(lq))
+    ev = {"pixels": n_px, "std_error": None}
+    evidence["noise_exponent"] = ev
+    if n_px < 4 * 50:
+        ev["note"] = f"{n_px} noise pixels (200 needed)"
+        return
+    edges = np.quantile(lq, np.linspace(0, 1, bins + 1))
+    x, y, w = [], [], []
+    for a, b in zip(edges[:-1], edges[1:]):
+        m = (lq >= a) & (lq <= b)
+        if m.sum() < 50:
+            continue
+        s2 = float(np.mean(var[m])) if var is not None else (1.4826 * float(np.median(absr[m]))) ** 2 - 1.0 / 12.0
+        if s2 <= min_std_mm ** 2:
+            continue
+        x.append(float(np.mean(lq[m])))
+        y.append(0.5 * np.log(s2))
+        w.append(np.sqrt(m.sum()))
+    span = float(np.exp(max(x) - min(x))) if x else 1.0
+    ev["q_span"] = round(span, 3)
+    if not x:
+        ev["note"] = (f"the noise is under {min_std_mm:g} mm in every signal bin (quantisation dominates): "
+                      f"noise_exponent not identifiable")
+        return
+    if len(x) < 4 or span < 2.0:
+        ev["note"] = (f"the signal spans {span:.2f}x in q over {len(x)} usable bins (4 bins over 2x needed): "
+                      f"noise_exponent not identifiable")
+        return
+    (e, _), cov = np.polyfit(x, y, 1, w=w, cov=True)
+    out["noise_exponent"] = round(float(e), 5)
+    ev["std_error"] = round(float(np.sqrt(max(cov[0, 0], 0.0))), 5)
+    ev["bins"] = len(x)
 
 
 def _binned(d, s, n=8):
@@ -547,7 +590,8 @@ def model_frames(sensor, Z, N, refl, frames: int, seed: int, counts: float):
 # --- verdicts and closure ------------------------------------------------------------------------------
 CLOSURE_TOLERANCE = 0.25
 # the statistic each fitted parameter is checked by in the closure (valid_fraction always)
-CLOSES = {"sigma_1m_mm": "noise_std_mm", "noise_correlation_px": "noise_correlation_px",
+CLOSES = {"noise_exponent": "noise_exponent", "sigma_1m_mm": "noise_std_mm",
+          "noise_correlation_px": "noise_correlation_px",
           "validity_threshold": "threshold_ir", "validity_spread": "validity_spread", "saturation": "saturation"}
 
 
@@ -686,6 +730,11 @@ def fit(captures, sensor_name: str, out_dir, *, calibration: str | None = None, 
     scale = ir_scale(scenes, base, counts)
     counts = scale["value"]
     real = [scene_stats(sc["depth"], sc["ir"], base, counts) for sc in scenes]
+    ex = [(r["noise_exponent"], r["frames"]) for r in real if r.get("noise_exponent") is not None]
+    if ex:          # the signal dependence first: sigma_1m_mm is read through it
+        e = float(np.average([v for v, _ in ex], weights=[f for _, f in ex]))
+        shaped = create_sensor(sensor_name, calibration_file=scenes[0]["calibration"], noise_exponent=round(e, 5))
+        real = [scene_stats(sc["depth"], sc["ir"], shaped, counts) for sc in scenes]   # (same exponent estimate)
     fitted = {}
     keys = FITTED if scale["threshold_fitted"] else tuple(k for k in FITTED if k != "validity_threshold")
     for key in keys:
@@ -890,14 +939,14 @@ def _plots(out: Path, scenes, report, sims) -> None:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "sensor-fit", help="fit a ToF sensor model's parameters to real frames of static scenes",
-        description="Fit noise scale and correlation, validity threshold and spread, saturation, the edge band "
+        description="Fit the noise scale, its signal dependence (noise_exponent) and correlation, validity threshold and spread, saturation, the edge band "
                     "(edge_gap_m, edge_distance_exponent), the emitter baseline and, from scenes with colour frames, "
                     "the visible-albedo -> 850 nm curve (ir_floor, ir_ceiling, ir_gamma) to real depth + IR frames; "
                     "write "
                     "DIR/params.yaml ({name, params}: use it in a spec as sensor: {name, params_file: DIR/params.yaml}), "
                     "report.json (every parameter's verdict - fitted / not identifiable / kept at default - with its evidence, "
                     "and the closure check: real / fitted / default of each statistic; exit 3 when a fitted statistic "
-                    "misses its real value by more than 25 %%) and PNGs.")
+                    "misses its real value by more than 25 %) and PNGs.")
     p.add_argument("captures", help="folder of scenes: *depth*.png (uint16 mm), *ir*.png, optional *color*.png, "
                                     "calibration JSON")
     p.add_argument("--sensor", required=True, help="sensor model (the depth mode of the captures)")
