@@ -235,7 +235,8 @@ def test_edge_invalidation_is_rebalanced_with_distance(renderer):
     # near, large gaps: the invalid band is wider than before (the illuminator's shadow adds to it)
     wide = _bands(create_sensor(NAME), renderer, 0.6, 2.0)
     narrow = _bands(create_sensor(NAME, **OLD), renderer, 0.6, 2.0)
-    assert wide["left"] >= narrow["left"] + 2, (wide, narrow)
+    # (on the plate's +u side: the default emitter sits at -x, away from the colour camera)
+    assert wide["right"] >= narrow["right"] + 2, (wide, narrow)
 
 
 # 7 ---------------------------------------------------------------------------------------------
