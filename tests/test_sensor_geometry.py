@@ -235,7 +235,9 @@ def test_occlusion_shadow_grows_with_gap_and_baseline(renderer):
     widths = {}
     base = create_sensor("azure_kinect_nfov_unbinned").t
     for key, wall, scale in (("near_wall", 1.0, 1), ("far_wall", 1.5, 1), ("far_wall_2x_baseline", 1.5, 2)):
-        s = create_sensor("azure_kinect_nfov_unbinned", t_colour_depth=list(base * scale))
+        # the transform's occlusion band alone: the emitter's own shadow (on the same +u side since the
+        # emitter sits at -x, away from the colour camera) is off here
+        s = create_sensor("azure_kinect_nfov_unbinned", t_colour_depth=list(base * scale), emitter_baseline_m=0.0)
         sc = wall_scene(cam, wall, plate=(0.6, 0.2))
         out, clean = simulate(s, sc, renderer)
         rows = range(340, 400, 10)
