@@ -3,7 +3,9 @@
 - The digest spec rendered with the numba kernels compiled for generic x86-64 (SSE2, no FMA) and
   for Haswell (AVX2 + FMA; glibc told the CPU has no AVX-512), each with its own empty kernel
   cache, gives the checked-in digest's bytes - the ones this machine's own CPU target gives in
-  tests/test_digest.py - for raster and pyrender.
+  tests/test_digest.py - for raster and pyrender. Being a new machine's first run (empty kernel
+  cache), the raster run also shows that generate announces the compiling before it waits, and
+  the pyrender run after it that the warm cache is not announced.
 - Cycles' SSE4.2 kernels (an older CPU's) give the same ids, masks and metadata as its AVX2
   kernels, and colour and depth within the stated tolerances.
 - The numeric pins are in force in a synth process; the ledger reports a frame written twice with
@@ -18,6 +20,8 @@ import os
 import re
 import subprocess
 import sys
+import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -39,12 +43,31 @@ TARGETS = {
 }
 
 
-def generate_with(backend: str, out, extra_env: dict) -> None:
+def generate_with(backend: str, out, extra_env: dict) -> tuple[str, list[tuple[str, bool]]]:
+    """Run generate on the digest spec; (stdout, [(stderr line, whether a frame was on disk when it came)])."""
     env = dict(os.environ, PYTHONPATH=str(REPO), **extra_env)
-    proc = subprocess.run([sys.executable, "-m", "synth.cli", "generate", SPEC.name, "--out", str(out),
-                           "--backend", backend, "--workers", "1", "--quiet"], cwd=DATA, capture_output=True,
-                          text=True, timeout=900, env=env)
-    assert proc.returncode == 0, f"generate --backend {backend} with {extra_env} failed:\n{proc.stderr[-3000:]}"
+    proc = subprocess.Popen([sys.executable, "-m", "synth.cli", "generate", SPEC.name, "--out", str(out),
+                             "--backend", backend, "--workers", "1", "--quiet"], cwd=DATA, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    lines: list[tuple[str, bool]] = []
+
+    def read():
+        for line in proc.stderr:
+            lines.append((line.rstrip("\n"), any(Path(out).glob("data/*/data/*_meta.json"))))
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        stdout = proc.communicate(timeout=900)[0]
+    finally:
+        proc.kill()
+    reader.join(10)
+    assert proc.returncode == 0, f"generate --backend {backend} with {extra_env} failed:\n" + \
+        "\n".join(ln for ln, _ in lines)[-3000:]
+    return stdout, lines
+
+
+def compiling_notes(lines: list[tuple[str, bool]]) -> list[tuple[str, bool]]:
+    return [(ln, written) for ln, written in lines if "compiling kernels, once per machine" in ln]
 
 
 @pytest.mark.slow
@@ -52,10 +75,22 @@ def generate_with(backend: str, out, extra_env: dict) -> None:
 def test_kernels_compiled_for_other_cpus_give_the_same_bytes(tmp_path, target):
     if target == "haswell" and not {"avx2", "fma"} <= HOST_FLAGS:
         pytest.skip("this CPU cannot run Haswell code")
-    env = dict(TARGETS[target], NUMBA_CACHE_DIR=str(tmp_path / "numba_cache"))   # compiled afresh
+    env = dict(TARGETS[target], NUMBA_CACHE_DIR=str(tmp_path / "numba_cache"),    # compiled afresh,
+               SYNTH_CACHE_DIR=str(tmp_path / "cache"))     # and no record of another run's unused kernels
     for backend in ("raster", "pyrender"):
-        generate_with(backend, tmp_path / backend, env)
+        stdout, lines = generate_with(backend, tmp_path / backend, env)
         check_against_digest(backend, tmp_path / backend)
+        notes = compiling_notes(lines)
+        if backend == "raster":
+            # a first run on a new machine (empty kernel cache) says what the wait is, before it waits
+            # (issue 29: it sat at 0 % for minutes), and "first up" is the first frame written
+            assert len(notes) == 1 and not notes[0][1], lines
+            assert re.search(r"\((\d+) not cached yet\): about (\d+) s on a quiet machine \(longer while other "
+                             r"work runs\) before the first frame", notes[0][0]), notes
+            m = re.search(r"in ([\d.]+) s = .* first up after ([\d.]+) s", stdout)
+            assert m and 0 < float(m.group(2)) <= float(m.group(1)), stdout
+        else:
+            assert notes == [], lines                    # the same machine, its caches warm now: no line
     assert any((tmp_path / "numba_cache").rglob("*.nbi")), "the kernels were not compiled into the fresh cache"
 
 
