@@ -21,7 +21,12 @@ class MeshData:
     uv: np.ndarray           # (N, 2) float32 (zeros when untextured)
     faces: np.ndarray        # (M, 3) uint32
     texture: np.ndarray | None  # (H, W, 3) uint8, row 0 = top of the image (v = 1)
-    colour: tuple[float, float, float] = (0.7, 0.7, 0.7)  # when no texture
+    colour: tuple[float, float, float] = (0.7, 0.7, 0.7)  # when neither texture nor vertex colours
+    # (N, 3) uint8 sRGB per-vertex colours, or None. Every backend interpolates them linearly
+    # across each face in the sRGB encoding, as it filters a texture's sRGB texels, then decodes
+    # to linear light the way it decodes a texel: a vertex colour c renders as a texel c would.
+    # A model with a texture has no vertex colours here (the texture wins, load_mesh).
+    vertex_colours: np.ndarray | None = None
 
 
 def read_model(path: str | Path):
@@ -82,18 +87,51 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> MeshData:
                 c = getattr(vis.material, "baseColorFactor", None)
             if c is not None:
                 colour = tuple(float(x) / 255.0 for x in np.asarray(c)[:3])
-    elif hasattr(vis, "vertex_colors") and vis.kind == "vertex":
-        # per-vertex colours: bake into a 1-pixel-per-vertex strip texture
-        vc = np.asarray(vis.vertex_colors)[:, :3]
-        n = len(vc)
-        side = int(np.ceil(np.sqrt(n)))
-        tex = np.zeros((side, side, 3), np.uint8)
-        tex.reshape(-1, 3)[:n] = vc
-        idx = np.arange(n)
-        uv = np.stack([(idx % side + 0.5) / side, 1 - (idx // side + 0.5) / side], -1).astype(np.float32)
-        texture = tex
+    vertex_colours = None
+    if texture is None and hasattr(vis, "vertex_colors") and vis.kind == "vertex":
+        # per-vertex colours (a BOP/Linemod PLY's red green blue): kept per vertex, interpolated
+        # across the faces by the renderers (a texture, when the model has one, wins)
+        vertex_colours = np.ascontiguousarray(np.asarray(vis.vertex_colors)[:, :3], np.uint8)
     normals = np.asarray(mesh.vertex_normals, np.float32)
-    return MeshData(V.astype(np.float32), normals, uv, F, texture, colour)
+    return MeshData(V.astype(np.float32), normals, uv, F, texture, colour, vertex_colours)
+
+
+def vertex_colours_to_texture(mesh: MeshData, cell: int = 16, margin: int = 6) -> MeshData:
+    """``mesh`` with its vertex colours baked into a texture: each face a right triangle in its own
+    ``cell`` x ``cell`` texel square, its corners on the centres of texels ``margin`` texels in from
+    the square's sides, and every texel of the square the face's linear colour function there
+    (extrapolated past the triangle, so filtering near its edges reads the same plane). The vertices
+    are split per face. Exact up to the uint8 rounding of the texels under bilinear filtering at mip
+    levels L with 1.5 * 2**L <= ``margin`` (beyond, the neighbouring squares bleed in). The
+    reference the renderers' vertex colours are measured against (tests/test_vertex_colours.py)
+    and what the per-ray renderer (synth.render.raycast, which reads textures only) shades."""
+    if mesh.vertex_colours is None:
+        raise ValueError("mesh has no vertex colours")
+    if cell - 2 * margin < 2:
+        raise ValueError("cell too small for its margin")
+    F = mesh.faces.astype(np.int64)
+    M = len(F)
+    side = int(np.ceil(np.sqrt(M)))
+    size = side * cell
+    C = mesh.vertex_colours.astype(np.float64)[F]            # (M, 3 corners, 3)
+    # texel (i, j) of a square, centre (i + 0.5, j + 0.5): corner 0 at texel (margin, margin), 1 at
+    # (cell-1-margin, margin), 2 at (margin, cell-1-margin); colour C0 + a (C1 - C0) + b (C2 - C0)
+    k = (np.arange(cell) - margin) / (cell - 1 - 2 * margin)
+    a, b = k[None, :], k[:, None]                              # (row b, column a)
+    cells = (C[:, 0, None, None] + a[None, ..., None] * (C[:, 1] - C[:, 0])[:, None, None]
+             + b[None, ..., None] * (C[:, 2] - C[:, 0])[:, None, None])
+    cells = np.clip(np.rint(cells), 0, 255).astype(np.uint8)   # (M, cell, cell, 3)
+    tex = np.zeros((side * side, cell, cell, 3), np.uint8)
+    tex[:M] = cells
+    tex = tex.reshape(side, side, cell, cell, 3).transpose(0, 2, 1, 3, 4).reshape(size, size, 3)
+    f = np.arange(M)
+    x0, y0 = (f % side) * cell, (f // side) * cell              # the cell's top-left texel
+    lo, hi = margin + 0.5, cell - margin - 0.5
+    px = np.stack([x0 + lo, x0 + hi, x0 + lo], 1)               # (M, 3) texel-space x of the corners
+    py = np.stack([y0 + lo, y0 + lo, y0 + hi], 1)
+    uv = np.stack([px / size, 1.0 - py / size], -1).reshape(-1, 2).astype(np.float32)  # row 0 at v = 1
+    return MeshData(mesh.vertices[F].reshape(-1, 3), mesh.normals[F].reshape(-1, 3), uv,
+                    np.arange(3 * M, dtype=np.uint32).reshape(M, 3), tex, mesh.colour, None)
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,

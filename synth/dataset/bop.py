@@ -118,6 +118,8 @@ def export_models(src: Path, out_models: Path, table: dict[int, str]) -> dict[st
             ok, buf = cv2.imencode(".png", cv2.cvtColor(mesh.texture, cv2.COLOR_RGB2BGR))
             atomic_write_bytes(out_models / tex, buf.tobytes())
             write_ply(out_models / f"{stem}.ply", v_mm, mesh.normals, mesh.faces, uv=mesh.uv, texture_file=tex)
+        elif mesh.vertex_colours is not None:         # a vertex-coloured model keeps its colours
+            write_ply(out_models / f"{stem}.ply", v_mm, mesh.normals, mesh.faces, colours=mesh.vertex_colours)
         else:
             col = np.tile(np.clip(np.round(np.asarray(mesh.colour) * 255), 0, 255).astype(np.uint8), (len(v_mm), 1))
             write_ply(out_models / f"{stem}.ply", v_mm, mesh.normals, mesh.faces, colours=col)

@@ -186,9 +186,11 @@ class BlenderScene:
         im.pack()
         return im
 
-    def _material(self, name: str, image, colour, uv_transform: bool):
+    def _material(self, name: str, image, colour, uv_transform: bool, vertex_colours: bool = False):
         """Principled BSDF whose base colour is the raster backend's: hue rotation and value scale
-        applied to the sRGB-encoded texture, clamped, then decoded to linear."""
+        applied to the sRGB-encoded texture (or vertex colours: the mesh's "Col" attribute, sRGB
+        values stored as floats so Cycles interpolates them untouched, as the Non-Color texture's
+        texels), clamped, then decoded to linear."""
         bpy = self.bpy
         mat = bpy.data.materials.new(name)
         mat.use_nodes = True
@@ -207,6 +209,10 @@ class BlenderScene:
                 nt.links.new(tc.outputs["UV"], mp.inputs["Vector"])
                 nt.links.new(mp.outputs["Vector"], tex.inputs["Vector"])
             src = tex.outputs["Color"]
+        elif vertex_colours:
+            va = N("ShaderNodeVertexColor")
+            va.layer_name = "Col"
+            src = va.outputs["Color"]
         else:
             rgb = N("ShaderNodeRGB")
             rgb.outputs[0].default_value = (*colour, 1.0)
@@ -309,11 +315,17 @@ class BlenderScene:
         me.polygons.foreach_set("loop_start", np.arange(0, 3 * nf, 3, dtype=np.int32))
         uvl = me.uv_layers.new(name="UVMap")
         uvl.data.foreach_set("uv", m.uv[m.faces.ravel()].astype(np.float32).ravel())
+        vcol = m.texture is None and m.vertex_colours is not None
+        if vcol:
+            ca = me.color_attributes.new(name="Col", type="FLOAT_COLOR", domain="POINT")
+            rgba = np.ones((nv, 4), np.float32)
+            rgba[:, :3] = m.vertex_colours / 255.0
+            ca.data.foreach_set("color", rgba.ravel())
         me.update(calc_edges=True)
         me.shade_smooth()
         me.normals_split_custom_set_from_vertices(m.normals.astype(np.float32))
         image = self._image_from_array(f"tex_{name}", m.texture) if m.texture is not None else None
-        mat = self._material(f"mat_{name}", image, m.colour, uv_transform=False)
+        mat = self._material(f"mat_{name}", image, m.colour, uv_transform=False, vertex_colours=vcol)
         me.materials.append(mat)
         ob = bpy.data.objects.new(name, me)
         ob.visible_shadow = True

@@ -5,7 +5,10 @@ ground-truth conventions as the fast :mod:`synth.render.raster` path, with pyren
 metallic-roughness shading for colour. Exact ids need one change to pyrender: its EGL path
 always renders into a 4x multisampled framebuffer, whose resolve blends segmentation colours
 and depths along edges; this backend makes that framebuffer single-sampled, so every pixel's
-id and depth come from exactly one surface.
+id and depth come from exactly one surface. Per-vertex colours go in as COLOR_0, with one
+change to pyrender's fragment shader (:func:`_vertex_colour_shaders`): the interpolated colour,
+sRGB-encoded, is decoded like a texel and multiplies the base colour (stock pyrender multiplies
+the lit colour, highlight included, by it), so a vertex colour c renders as a texel c.
 """
 
 from __future__ import annotations
@@ -58,6 +61,8 @@ class PyrenderRenderer:
             if self._r is not None:
                 self._r.delete()
             self._r = self.pyrender.OffscreenRenderer(w, h)
+            self._r._renderer._program_cache = self.pyrender.shader_program.ShaderProgramCache(
+                shader_dir=_vertex_colour_shaders())
             self._size = (w, h)
         return self._r
 
@@ -68,9 +73,16 @@ class PyrenderRenderer:
         if key in self._meshes:
             return self._meshes[key]
         pr = self.pyrender
+        vcol = None
         if surface is None:
             m = load_mesh(path)
             V, F, uv, N, tex, colour = m.vertices, m.faces, m.uv, m.normals, m.texture, m.colour
+            if tex is None and m.vertex_colours is not None:
+                # sRGB-encoded, hue and value as a texture's texels get them; the patched shader
+                # (_vertex_colour_shaders) decodes the interpolated value as it decodes a texel
+                vcol = np.clip(m.vertex_colours.astype(np.float32) @ hue_matrix(material.hue_shift).T
+                               * material.value_scale, 0, 255) / 255.0
+                vcol = np.hstack([vcol, np.ones((len(vcol), 1))]).astype(np.float32)
         else:
             sx, sy, tile = surface
             V = np.array([[-sx / 2, -sy / 2, 0], [sx / 2, -sy / 2, 0], [sx / 2, sy / 2, 0], [-sx / 2, sy / 2, 0]],
@@ -84,12 +96,14 @@ class PyrenderRenderer:
             img = np.clip(tex.astype(np.float32) @ hue_matrix(material.hue_shift).T * material.value_scale, 0, 255)
             texture = pr.Texture(source=Image.fromarray(img.astype(np.uint8)), source_channels="RGB")
             base = [1.0, 1.0, 1.0, 1.0]
+        elif vcol is not None:
+            texture, base = None, [1.0, 1.0, 1.0, 1.0]
         else:
             texture = None
             base = list(np.clip(np.asarray(colour) @ hue_matrix(material.hue_shift).T * material.value_scale, 0, 1)) + [1.0]
         mat = pr.MetallicRoughnessMaterial(baseColorFactor=base, baseColorTexture=texture, metallicFactor=0.0,
                                            roughnessFactor=float(material.roughness), doubleSided=True)
-        prim = pr.Primitive(positions=V, normals=N, texcoord_0=uv, indices=F, material=mat)
+        prim = pr.Primitive(positions=V, normals=N, texcoord_0=uv, color_0=vcol, indices=F, material=mat)
         mesh = pr.Mesh([prim])
         self._meshes[key] = mesh
         return mesh
@@ -164,6 +178,38 @@ class PyrenderRenderer:
 
 def _id_colour(i: int) -> tuple[int, int, int]:
     return (i & 255, (i >> 8) & 255, 0)
+
+
+_SHADER_DIR = None
+
+
+def _vertex_colour_shaders() -> str:
+    """pyrender's shaders with COLOR_0 made the base colour's: stock pyrender multiplies the whole
+    lit colour (specular highlight included) by the linear vertex colour; here the interpolated
+    vertex colour, sRGB-encoded, is decoded with the texture's srgb_to_linear and multiplies the
+    base colour, so a vertex colour c shades exactly as a texel c. A copy in a temporary
+    directory, made once per process (pyrender reads its shaders from files); the other shaders
+    are pyrender's own, unchanged."""
+    global _SHADER_DIR
+    if _SHADER_DIR is None:
+        import shutil
+        import tempfile
+        import pyrender
+        src = Path(pyrender.__file__).parent / "shaders"
+        dst = Path(tempfile.mkdtemp(prefix="synth_pyrender_shaders_"))
+        for f in src.iterdir():
+            shutil.copy(f, dst / f.name)
+        frag = (src / "mesh.frag").read_text()
+        tex = ("    base_color = base_color * srgb_to_linear(texture(material.base_color_texture, uv_0));\n"
+               "#endif\n")
+        lit = "#ifdef COLOR_0_LOC\n    color *= color_multiplier;\n#endif\n"
+        if frag.count(tex) != 1 or frag.count(lit) != 1:
+            raise RuntimeError("pyrender's mesh.frag is not the one synth patches for vertex colours")
+        frag = frag.replace(tex, tex + "#ifdef COLOR_0_LOC\n    base_color = base_color * "
+                            "srgb_to_linear(color_multiplier);\n#endif\n").replace(lit, "")
+        (dst / "mesh.frag").write_text(frag)
+        _SHADER_DIR = str(dst)
+    return _SHADER_DIR
 
 
 def _single_sample(prr) -> None:

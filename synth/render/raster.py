@@ -21,6 +21,12 @@ the environment map's irradiance in the direction of its world normal, from 9 sp
 terms of the map (:func:`environment_sh`, once per map; rotated per scene), normalised as Cycles
 lights with the same map (a uniform map gives the old flat ambient). Against Cycles:
 scripts/bench_photoreal.py, BENCHMARKS.md "Photorealism".
+
+Per-vertex colours (:attr:`MeshData.vertex_colours`, a model without a texture): a vertex
+attribute, sRGB-encoded, interpolated across the face like a texel's value and decoded the same
+way (squared), so a vertex colour c shades exactly as a texel c; the per-ray depth views
+(:mod:`synth.render.raycast`) read them baked into a texture
+(:func:`synth.assets.mesh.vertex_colours_to_texture`).
 """
 
 from __future__ import annotations
@@ -45,12 +51,13 @@ VERT = """
 uniform mat4 M;          // object -> camera (OpenCV)
 uniform mat4 P;
 uniform vec2 uv_scale;
-in vec3 in_pos; in vec3 in_nrm; in vec2 in_uv;
-out vec3 v_pos; out vec3 v_nrm; out vec2 v_uv;
+in vec3 in_pos; in vec3 in_nrm; in vec2 in_uv; in vec3 in_col;
+out vec3 v_pos; out vec3 v_nrm; out vec2 v_uv; out vec3 v_col;
 void main() {
     vec4 pc = M * vec4(in_pos, 1.0);
     v_pos = pc.xyz;
     v_nrm = mat3(M) * in_nrm;
+    v_col = in_col;                 // sRGB-encoded vertex colour: interpolated like a texel's value
     v_uv = vec2(in_uv.x * uv_scale.x, 1.0 - in_uv.y * uv_scale.y);   // image row 0 = top (v = 1)
     gl_Position = P * pc;
 }
@@ -64,13 +71,14 @@ SURFACE = """
 uniform float ir_floor, ir_ceiling, ir_gamma;   // the view's visible-albedo -> 850 nm curve (synth.scene.IRCurve)
 uniform sampler2D tex;
 uniform bool use_tex;
+uniform bool use_vcol;          // per-vertex colours (MeshData.vertex_colours), when no texture
 uniform vec3 base_colour;
 uniform uint obj_id;
 uniform float value_scale;
 uniform mat3 hue;
 uniform float ir_reflectivity;
-in vec3 v_pos; in vec3 v_nrm; in vec2 v_uv;
-vec3 surface_rgb() { return use_tex ? texture(tex, v_uv).rgb : base_colour; }
+in vec3 v_pos; in vec3 v_nrm; in vec2 v_uv; in vec3 v_col;
+vec3 surface_rgb() { return use_tex ? texture(tex, v_uv).rgb : (use_vcol ? v_col : base_colour); }
 vec3 facing_normal() {
     vec3 n = normalize(v_nrm);
     if (dot(n, normalize(-v_pos)) < 0.0) n = -n;
@@ -422,18 +430,20 @@ class RasterRenderer:
     # --- resources -----------------------------------------------------------------------
     def _upload(self, m: MeshData):
         ctx = self.ctx
-        data = np.hstack([m.vertices, m.normals, m.uv]).astype(np.float32)
+        vcol = m.vertex_colours is not None and m.texture is None
+        col = m.vertex_colours / 255.0 if vcol else np.zeros((len(m.vertices), 3))
+        data = np.hstack([m.vertices, m.normals, m.uv, col]).astype(np.float32)
         vbo = ctx.buffer(data.tobytes())
         ibo = ctx.buffer(m.faces.astype(np.uint32).tobytes())
-        fmt = [(vbo, "3f 3f 2f", "in_pos", "in_nrm", "in_uv")]
+        fmt = [(vbo, "3f 3f 2f 3f", "in_pos", "in_nrm", "in_uv", "in_col")]
         vao = ctx.vertex_array(self.prog, fmt, index_buffer=ibo, index_element_size=4)
-        mvao = ctx.vertex_array(self.mask_prog, [(vbo, "3f 20x", "in_pos")], index_buffer=ibo,
+        mvao = ctx.vertex_array(self.mask_prog, [(vbo, "3f 32x", "in_pos")], index_buffer=ibo,
                                 index_element_size=4)
         dvao = ctx.vertex_array(self.depth_prog, fmt, index_buffer=ibo, index_element_size=4)
         tex = self._texture_from(m.texture) if m.texture is not None else None
         lo, hi = m.vertices.min(0), m.vertices.max(0)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        return vao, mvao, tex, m.colour, corners, dvao
+        return vao, mvao, tex, m.colour, corners, dvao, vcol
 
     def _texture_from(self, img: np.ndarray, repeat: bool = False):
         import moderngl
@@ -696,7 +706,7 @@ class RasterRenderer:
         maps, cmps, fbos = self._shadow
         items, pts = [], []
         for o in scene.objects:
-            _, mvao, _, _, corners, _ = self._mesh(o.mesh_path)
+            _, mvao, _, _, corners, _, _ = self._mesh(o.mesh_path)
             M = o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
             items.append((mvao, M))
             pts.append(corners @ M[:3, :3].T + M[:3, 3])
@@ -802,9 +812,9 @@ class RasterRenderer:
         ctx.depth_func = "<"
         lean = prog is not None
         for o in scene.objects:
-            vao, _, tex, colour, _, dvao = self._mesh(o.mesh_path)
+            vao, _, tex, colour, _, dvao, vcol = self._mesh(o.mesh_path)
             self._draw(dvao if lean else vao, T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0]),
-                       tex, colour, o.instance_id, o.material, prog=prog)
+                       tex, colour, o.instance_id, o.material, prog=prog, vcol=vcol)
         quad = self._quad[5 if lean else 0]
         for s in scene.surfaces:
             S = np.diag([s.size[0], s.size[1], 1.0, 1.0])
@@ -812,11 +822,12 @@ class RasterRenderer:
                        (0.6, 0.6, 0.6), 0, s.material, uv_scale=(s.size[0] / s.tile_m, s.size[1] / s.tile_m),
                        prog=prog)
 
-    def _draw(self, vao, M, tex, colour, obj_id, material, uv_scale=(1.0, 1.0), prog=None):
+    def _draw(self, vao, M, tex, colour, obj_id, material, uv_scale=(1.0, 1.0), prog=None, vcol=False):
         p = self.prog if prog is None else prog
         p["M"].write(M.T.astype("f4").tobytes())
         p["uv_scale"].value = uv_scale
         p["use_tex"].value = tex is not None
+        p["use_vcol"].value = bool(vcol)
         if tex is not None:
             tex.use(0)
             p["tex"].value = 0
@@ -843,7 +854,7 @@ class RasterRenderer:
         out: dict[int, np.ndarray] = {}
         items = []
         for o in scene.objects:
-            _, mvao, _, _, corners, _ = self._mesh(o.mesh_path)
+            _, mvao, _, _, corners, _, _ = self._mesh(o.mesh_path)
             M = T_cw @ o.T_world_obj @ np.diag([o.scale, o.scale, o.scale, 1.0])
             box = object_bbox_pixels(corners @ M[:3, :3].T + M[:3, 3], camera)
             if box is None:

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from synth.assets.mesh import vertex_colours_to_texture
 from synth.render.base import hue_matrix
 from synth.camera import row_blocks
 
@@ -624,6 +625,11 @@ class RayCaster:
         texture coordinates (T, 3, k), its texture index and colour."""
         if path not in self._meshes:
             m = self._load_mesh(path)
+            if m.vertex_colours is not None and m.texture is None:
+                # vertex colours: this renderer's shading reads textures, so it reads them baked
+                # into one (each face its own 8x8 texel square; its nearest texel, at mip levels
+                # 0 and 1: within a third of a face's colour range, where OpenGL filters)
+                m = vertex_colours_to_texture(m, cell=8, margin=2)
             tex = self._texture(("mesh", path), m.texture) if m.texture is not None else -1
             F = np.asarray(m.faces, np.int64)
             uv = np.asarray(m.uv, np.float64)
