@@ -101,3 +101,20 @@ def test_vertex_colours_render_as_their_texture(backend, tmp_path):
             d = np.abs(out["vc_" + k] - out["tex_" + k])[inside]
             print(f"raster IR {k}: max {d.max():.4f}")
             assert d.max() < 0.01
+
+
+def test_bop_export_keeps_vertex_colours(tmp_path):
+    """``export bop`` writes a vertex-coloured model's own colours as red green blue (it used to
+    write the strip texture's coordinates)."""
+    import shutil
+
+    from synth.dataset.bop import export_models
+    smooth, _, _ = write_models(tmp_path)
+    d = tmp_path / "layout" / "objects" / "sphere"
+    d.mkdir(parents=True)
+    m = load_mesh(smooth, 0.001)
+    shutil.copy(smooth, d / "sphere.ply")
+    export_models(tmp_path / "layout", tmp_path / "models", {1: "sphere"})
+    back = load_mesh(tmp_path / "models" / "obj_000001.ply")
+    assert back.texture is None and np.array_equal(back.vertex_colours, m.vertex_colours)
+    assert b"red" in (tmp_path / "models" / "obj_000001.ply").read_bytes()[:600]
