@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from synth.assets.mesh import load_mesh, vertex_colours_to_texture
-from vertex_colour_scene import RADIUS_MM, position_colours, write_bop_ply, write_models
+from vertex_colour_scene import RADIUS_MM, position_colours, write_models
 
 HERE = Path(__file__).resolve().parent
 
