@@ -50,17 +50,23 @@ def generate_with(backend: str, out, extra_env: dict) -> tuple[str, list[tuple[s
                              "--backend", backend, "--workers", "1", "--quiet"], cwd=DATA, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)
     lines: list[tuple[str, bool]] = []
+    stdout: list[str] = []
 
-    def read():
+    def read_stderr():
         for line in proc.stderr:
             lines.append((line.rstrip("\n"), any(Path(out).glob("data/*/data/*_meta.json"))))
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
+    # each pipe has one reader (communicate() would race the stderr thread for the lines)
+    readers = [threading.Thread(target=read_stderr, daemon=True),
+               threading.Thread(target=lambda: stdout.append(proc.stdout.read()), daemon=True)]
+    for r in readers:
+        r.start()
     try:
-        stdout = proc.communicate(timeout=900)[0]
+        proc.wait(timeout=900)
     finally:
         proc.kill()
-    reader.join(10)
+    for r in readers:
+        r.join(10)
+    stdout = "".join(stdout)
     assert proc.returncode == 0, f"generate --backend {backend} with {extra_env} failed:\n" + \
         "\n".join(ln for ln, _ in lines)[-3000:]
     return stdout, lines

@@ -84,12 +84,15 @@ def _override(field: str, value: str) -> dict:
         "background.environment": {"background": {"environment": [value]}},
         "sensor.params.calibration_file": {"sensor": {"name": KINECT, "params": {"calibration_file": value}}},
         "sensor.params_file": {"sensor": {"name": KINECT, "params_file": value}},
+        "placement.container.texture": {"placement": {"mode": "physics", "support": "container",
+                                                      "container": {"texture": value}}},
     }[field]
 
 
 REPORTED = {"asset_library": "asset_library", "asset_folders": "asset_folders[0]",
             "background.textures": "background.textures[0]", "background.environment": "background.environment[0]",
-            "sensor.params.calibration_file": "sensor.params.calibration_file", "sensor.params_file": "sensor.params_file"}
+            "sensor.params.calibration_file": "sensor.params.calibration_file", "sensor.params_file": "sensor.params_file",
+            "placement.container.texture": "placement.container.texture"}
 FIELDS = sorted({k for k, p in schema_string_fields() if p} | {"sensor.params_file"})
 
 
