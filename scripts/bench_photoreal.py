@@ -153,7 +153,10 @@ def main():
     print(f"{'scene':<12} {'PSNR':>6} {'SSIM':>6} {'ringPSNR':>8} {'ringSSIM':>8} {'cd raster':>9} {'cd Cycles':>9} "
           f"{'|diff|':>7}")
     for name in args.scenes:
-        data = apply_sets(yaml.safe_load(yaml.safe_dump(specs[name])), args.set)
+        data = yaml.safe_load(yaml.safe_dump(specs[name]))
+        # every effect on unless --set says otherwise (the spec's defaults keep only the cheap AO)
+        data.setdefault("render", {}).update(shadows=True, ambient_occlusion=True, ibl=True)
+        data = apply_sets(data, args.set)
         data["camera"]["resolution"] = [W, H]
         data.setdefault("render", {}).setdefault("blender", {})["samples"] = args.samples
         spec = parse_spec(data, f"{name}.yaml")

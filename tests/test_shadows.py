@@ -119,10 +119,11 @@ def test_ambient_occlusion_darkens_contacts_only(tmp_path):
     assert ((la[near] / lb[near]) ** 2).mean() < 0.975
 
 
-@pytest.mark.parametrize("flag", ["shadows", "ambient_occlusion", "ibl"])
-def test_switches_default_on(flag):
+@pytest.mark.parametrize("flag, default", [("shadows", False), ("ambient_occlusion", True), ("ibl", False)])
+def test_switch_defaults(flag, default):
+    """On by default only what keeps the raster throughput (BENCHMARKS.md, "Photorealism")."""
     spec = parse_spec(PLAIN, "p.yaml")
-    assert getattr(spec.render, flag) is True
+    assert getattr(spec.render, flag) is default
 
 
 def test_effects_leave_no_state_behind():
@@ -131,7 +132,8 @@ def test_effects_leave_no_state_behind():
     every frame after the first)."""
     from conftest import SMALL
     from synth.scene import Pass
-    spec = parse_spec(merge(SMALL, {"camera": {"distortion": []}}), "t.yaml")
+    spec = parse_spec(merge(SMALL, {"camera": {"distortion": []},
+                                    "render": {"shadows": True, "ambient_occlusion": True, "ibl": True}}), "t.yaml")
     sampler = FrameSampler(spec, AssetLibrary.load(), "t.yaml")
     r = create_renderer("raster", settings=spec.render)
     passes = frozenset({Pass.RGB, Pass.AMODAL})

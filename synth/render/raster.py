@@ -8,15 +8,15 @@ Amodal masks, when asked for, are one coverage-only draw per object, scissored t
 projected box. On a machine without a GPU this runs on Mesa's llvmpipe; with an NVIDIA GPU
 and its EGL driver the same code runs on the GPU.
 
-Light that the objects block (``render.shadows``, on by default): before the colour pass, one
+Light that the objects block (``render.shadows``, off by default: it costs): before the colour pass, one
 orthographic depth map per light (up to MAX_LIGHTS) of the objects, looked up with
 percentage-closer soft shadows whose penumbra grows with the light's angular size (Cycles' sun
 angle, ``render.blender.sun_angle_deg``) and the blocker's distance; the table, floor and walls
-receive shadows but cast none. Contact darkening (``render.ambient_occlusion``, on by default):
+receive shadows but cast none. Contact darkening (``render.ambient_occlusion``, on by default: cheap):
 screen-space ambient occlusion from the Z target after the colour pass, applied to each pixel's
 ambient share only (the colour pass writes that share into the colour target's alpha). Both are
 colour-only: depth, ids, normals, IR and every depth-camera view are the same bytes with them on
-or off. Image-based light (``render.ibl``, on by default): the ambient term of every surface is
+or off. Image-based light (``render.ibl``, off by default): the ambient term of every surface is
 the environment map's irradiance in the direction of its world normal, from 9 spherical-harmonic
 terms of the map (:func:`environment_sh`, once per map; rotated per scene), normalised as Cycles
 lights with the same map (a uniform map gives the old flat ambient). Against Cycles:
@@ -96,20 +96,29 @@ float reflectivity_850(vec3 tex_rgb) {
 }
 """
 
-FRAG = """
+# The colour program is compiled per renderer with only the effects its spec switches on
+# (render.shadows -> SHADOWS, render.ibl -> IBL): llvmpipe runs both sides of a branch under a
+# mask, so an effect switched off by a uniform alone still cost its full shading (the DTTD spec's
+# render stage 41 -> 101 ms a frame with every effect off).
+FRAG_TEMPLATE = """
 #version 400
+#define SHADOWS %%d
+#define IBL %%d
 %s
 uniform int n_lights;
 uniform vec3 light_dir[%d];     // camera frame, from light towards the scene
 uniform vec3 light_col[%d];     // colour x intensity
 uniform vec3 ambient;
+#if IBL
 uniform bool use_sh;             // image-based diffuse light (render.ibl): irradiance from 9 SH terms
 uniform vec3 sh[9];              // world-frame SH coefficients, pre-multiplied by the cosine lobe's A_l / pi
 uniform mat3 R_wc;               // camera -> world rotation (the SH lookup's normal)
+#endif
 uniform float spec_strength;
 uniform float shininess;
 uniform float exposure;
 uniform bool want_aux;
+#if SHADOWS
 // shadow maps (synth.render.raster: _shadow_maps): one orthographic depth map per light over the
 // objects' bounding sphere; n_shadow = 0: none
 uniform int n_shadow;
@@ -160,6 +169,7 @@ float shadow_vis(int i, vec3 p, vec3 n, float ndl) {
     for (int k = 0; k < 16; k += 2) lit += texture(shadow_cmp[i], vec3(s.xy + DISK[k] * r, zr));
     return lit / 8.0;
 }
+#endif
 layout(location = 0) out vec4 f_col;
 layout(location = 1) out float f_depth;
 layout(location = 2) out uint f_id;
@@ -171,12 +181,14 @@ void main() {
     vec3 n = facing_normal();
     vec3 v = normalize(-v_pos);
     vec3 amb = ambient * albedo;
+#if IBL
     if (use_sh) {
         vec3 w = R_wc * n;
         vec3 e = sh[0] + sh[1] * w.y + sh[2] * w.z + sh[3] * w.x + sh[4] * (w.x * w.y) + sh[5] * (w.y * w.z)
                + sh[6] * (3.0 * w.z * w.z - 1.0) + sh[7] * (w.x * w.z) + sh[8] * (w.x * w.x - w.y * w.y);
         amb = max(e, vec3(0.0)) * albedo;
     }
+#endif
     vec3 c = amb;
     for (int i = 0; i < n_lights; ++i) {
         vec3 l = -light_dir[i];
@@ -185,7 +197,11 @@ void main() {
         vec3 h = normalize(l + v);
         // energy-normalised Blinn-Phong; F0 = 0.08 x specular (Blender's convention: 0.5 -> 0.04)
         float spec = 0.08 * spec_strength * (shininess + 8.0) / 8.0 * pow(max(dot(n, h), 0.0), shininess);
+#if SHADOWS
         float vis = i < n_shadow ? shadow_vis(i, v_pos, n, ndl) : 1.0;
+#else
+        float vis = 1.0;
+#endif
         c += light_col[i] * (ndl * vis) * (albedo + spec);
     }
     // alpha: the ambient share of the pixel's light, for the ambient-occlusion pass
@@ -198,6 +214,14 @@ void main() {
     f_aux = vec4(n, want_aux ? reflectivity_850(tex_rgb) : ir_reflectivity);
 }
 """ % (SURFACE, MAX_LIGHTS, MAX_LIGHTS, MAX_LIGHTS, MAX_LIGHTS, MAX_LIGHTS)
+
+
+def colour_shader(shadows: bool, ibl: bool) -> str:
+    """The colour program's fragment shader with the effects compiled in or out."""
+    return FRAG_TEMPLATE % (int(shadows), int(ibl))
+
+
+FRAG = colour_shader(True, True)
 
 DEPTH_FRAG = """
 #version 400
@@ -397,7 +421,9 @@ class RasterRenderer:
         self.device = self.ctx.info.get("GL_RENDERER", "unknown")
         self.znear, self.zfar = znear, zfar
         ctx = self.ctx
-        self.prog = ctx.program(vertex_shader=VERT, fragment_shader=FRAG)
+        self.shadows = settings is None or settings.shadows
+        self.ibl = settings is None or settings.ibl
+        self.prog = ctx.program(vertex_shader=VERT, fragment_shader=colour_shader(self.shadows, self.ibl))
         self.env_prog = ctx.program(vertex_shader=ENV_VERT, fragment_shader=ENV_FRAG)
         self.mask_prog = ctx.program(vertex_shader=VERT, fragment_shader=MASK_FRAG)
         self.depth_prog = ctx.program(vertex_shader=VERT, fragment_shader=DEPTH_FRAG)
@@ -406,8 +432,9 @@ class RasterRenderer:
         self.settings = settings
         self._shadow = None      # the lights' shadow maps, made on the first frame with shadows
         # texture units: 0 surface, 1 environment, 2.. shadow maps (compared), then raw; AO 12..14
-        self.prog["shadow_cmp"].value = tuple(range(2, 2 + MAX_LIGHTS))
-        self.prog["shadow_raw"].value = tuple(range(2 + MAX_LIGHTS, 2 + 2 * MAX_LIGHTS))
+        if self.shadows:
+            self.prog["shadow_cmp"].value = tuple(range(2, 2 + MAX_LIGHTS))
+            self.prog["shadow_raw"].value = tuple(range(2 + MAX_LIGHTS, 2 + 2 * MAX_LIGHTS))
         tri = np.array([-1, -1, 3, -1, -1, 3], np.float32)
         tri_buf = ctx.buffer(tri.tobytes())
         self.env_vao = ctx.vertex_array(self.env_prog, [(tri_buf, "2f", "in_xy")])
@@ -533,8 +560,9 @@ class RasterRenderer:
         shade = Pass.RGB in passes              # a depth-camera view needs no lighting
         prog = self.prog
         opts = self.settings
-        n_shadow = self._shadow_maps(scene, T_wc) if shade and (opts is None or opts.shadows) else 0
-        prog["n_shadow"].value = n_shadow
+        n_shadow = self._shadow_maps(scene, T_wc) if shade and self.shadows else 0
+        if self.shadows:
+            prog["n_shadow"].value = n_shadow
         P = opengl_projection(camera, self.znear, self.zfar)
         prog["P"].write(P.T.astype("f4").tobytes())
         self.mask_prog["P"].write(P.T.astype("f4").tobytes())
@@ -550,8 +578,9 @@ class RasterRenderer:
         prog["light_dir"].write(dirs.tobytes())
         prog["light_col"].write(cols.tobytes())
         prog["ambient"].value = tuple((env_mean * scene.environment.ambient).tolist())
-        ibl = shade and scene.environment.image is not None and (opts is None or opts.ibl)
-        prog["use_sh"].value = ibl
+        ibl = shade and scene.environment.image is not None and self.ibl
+        if self.ibl:
+            prog["use_sh"].value = ibl
         if ibl:
             env_sh = _cached(self.__dict__.setdefault("_env_sh", {}), scene.environment.image, environment_sh)
             prog["sh"].write(sh_irradiance(env_sh, scene.environment.rotation, scene.environment.ambient)

@@ -391,12 +391,14 @@ class BlenderOptions(Strict):
 
 class RenderSettings(Strict):
     device: Literal["auto", "cpu", "gpu"] = Field("auto", description="auto: a GPU when one is present")
-    shadows: bool = Field(True, description="raster: shadow maps of the lights (PCF, penumbra from "
-                          "render.blender.sun_angle_deg); Cycles always traces them")
+    shadows: bool = Field(False, description="raster: shadow maps of the lights (PCF, penumbra from "
+                          "render.blender.sun_angle_deg; about 2.8x the render stage on llvmpipe, "
+                          "BENCHMARKS.md); Cycles always traces them")
     ambient_occlusion: bool = Field(True, description="raster: screen-space ambient occlusion of the "
                                     "ambient light (contact darkening); Cycles always traces it")
-    ibl: bool = Field(True, description="raster: diffuse ambient light from the environment map's "
-                      "irradiance (9 spherical-harmonic terms) instead of its mean colour")
+    ibl: bool = Field(False, description="raster: diffuse ambient light from the environment map's "
+                      "irradiance (9 spherical-harmonic terms) instead of its mean colour (+1/3 "
+                      "of the render stage on llvmpipe)")
     blender: BlenderOptions = BlenderOptions()
 
 
