@@ -64,6 +64,7 @@ class Client:
         self.token = read_token(token, token_file)
         self.timeout = timeout
         self._http: httpx.Client | None = None
+        self._pid = os.getpid()              # the process that owns self._http
 
     # pickled into DataLoader workers: the connection pool is made again on the other side
     def __getstate__(self):
@@ -75,9 +76,16 @@ class Client:
 
     @property
     def http(self) -> httpx.Client:
+        # a process forked from the one that made the pool (a DataLoader worker under the default
+        # 'fork' start) must not share its sockets: two processes reading one connection get each
+        # other's responses (a frame's PNG where a JSON page was expected). A pool of its own; the
+        # inherited one is dropped, not closed (its sockets are the parent's too).
+        if self._http is not None and self._pid != os.getpid():
+            self._http = None
         if self._http is None:
             self._http = httpx.Client(base_url=self.url, timeout=self.timeout,
                                       headers={"Authorization": f"Bearer {self.token}"})
+            self._pid = os.getpid()
         return self._http
 
     def close(self) -> None:

@@ -109,3 +109,27 @@ def test_example_training_script_on_a_running_job(server, tmp_path):
     m = re.search(r"trained on (\d+) frames: first mse ([\d.]+), last mse ([\d.]+)", p.stdout)
     assert m and int(m.group(1)) == 12, p.stdout
     assert float(m.group(3)) < float(m.group(2))          # the regressor learns from the streamed frames
+
+
+def _in_forked_child(c, q):
+    inherited = c._http
+    fresh = c.http
+    q.put((inherited is not None, fresh is not inherited, len(c.schema()) > 0))
+
+
+def test_a_forked_worker_gets_its_own_connection_pool(server):
+    """A DataLoader worker forked after the parent used its Client must not read the parent's
+    sockets (two processes on one connection got each other's responses: a frame's PNG where a
+    JSON page was expected, 1 run in 2 of test_torch_dataloader_workers_split under load)."""
+    import multiprocessing
+    c = server.client()
+    parent_pool = c.http
+    assert c.jobs() is not None                 # the parent's pool holds a live connection now
+    ctx = multiprocessing.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_in_forked_child, args=(c, q))
+    p.start()
+    got = q.get(timeout=120)
+    p.join(120)
+    assert got == (True, True, True) and p.exitcode == 0
+    assert c.http is parent_pool and c.jobs() is not None   # the parent keeps its own, still working
