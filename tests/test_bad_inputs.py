@@ -24,6 +24,8 @@ import yaml
 
 from conftest import REPO, merge
 
+pytestmark = pytest.mark.slow      # the bad-input corpus: one CLI process per case: not in the everyday `-m "not slow"` set
+
 TINY = {
     "version": 1,
     "dataset": {"name": "c", "scenes": 1, "frames_per_scene": 1, "seed": 1},

@@ -24,6 +24,8 @@ from synth.scene import Environment, FrameScene, Light, Pass, Surface  # noqa: E
 from synth.camera import CameraModel  # noqa: E402
 from synth.spec.schema import Spec  # noqa: E402
 
+pytestmark = pytest.mark.slow      # Cycles renders: not in the everyday `-m "not slow"` set
+
 REPO = Path(__file__).resolve().parents[1]
 SPEC = {
     "dataset": {"name": "bltest", "scenes": 2, "frames_per_scene": 2, "seed": 11},

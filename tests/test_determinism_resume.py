@@ -11,10 +11,14 @@ import time
 from pathlib import Path
 
 
+import pytest
+
 from conftest import REPO, synth, write_spec
 from synth.assets import AssetLibrary
 from synth.pipeline import FrameProducer
 from synth.spec import load_spec
+
+pytestmark = pytest.mark.slow      # whole jobs run twice, killed and resumed: not in the everyday `-m "not slow"` set
 
 FRAME_FILES = ("_color.jpg", "_depth.png", "_label.png", "_meta.json")
 

@@ -25,6 +25,8 @@ from service_helpers import Server, spec_yaml
 from synth.client import ServiceError
 from synth.confinement import field_marker
 
+pytestmark = pytest.mark.slow      # a real server under the hostile corpus: not in the everyday `-m "not slow"` set
+
 KINECT = "azure_kinect_nfov_unbinned"
 
 

@@ -19,6 +19,8 @@ from scipy.spatial.transform import Rotation
 from conftest import synth, write_spec
 from dttd_rules import cloud_to_model_mm, read_dataset
 
+pytestmark = pytest.mark.slow      # generated datasets imported back, ICP included: not in the everyday `-m "not slow"` set
+
 PINHOLE = {"preset": "custom", "resolution": [320, 180], "fx": 300.0, "fy": 300.0, "cx": 159.5, "cy": 89.5,
            "distortion": []}
 ASYMMETRIC = ["cereal_box", "cheez-it_box", "pop-tarts_box", "mustard"]

@@ -24,6 +24,8 @@ from synth.meshfix.mesh import (
 )
 from synth.meshfix.synthetic import Defects, box_mesh, can_mesh, make_box_scan, make_can_scan
 
+pytestmark = pytest.mark.slow      # mesh repair of real and generated scans in child processes: not in the everyday `-m "not slow"` set
+
 ROOT = Path(__file__).resolve().parents[1]
 PY = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
 

@@ -20,6 +20,8 @@ from synth.meshfix.io import load_scan
 from synth.meshfix.mesh import weld
 from synth.meshfix.scan_corpus import CorpusParams, make_fragmented_scan, scan_statistics
 
+pytestmark = pytest.mark.slow      # the fragmented-scan corpus, rebuilt by Poisson reconstruction: not in the everyday `-m "not slow"` set
+
 ROOT = Path(__file__).resolve().parents[1]
 PY = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
 

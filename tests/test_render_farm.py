@@ -22,6 +22,8 @@ import pytest
 from conftest import REPO, synth, write_spec
 from render_farm.ledger import SCHEMA_VERSION
 
+pytestmark = pytest.mark.slow      # real Ray clusters and killed coordinators: not in the everyday `-m "not slow"` set
+
 FARM = {"dataset": {"scenes": 3, "frames_per_scene": 8}, "camera": {"resolution": [160, 90]}}
 N = 24
 

@@ -19,6 +19,8 @@ from service_helpers import Server, group_alive, spec_yaml, wait_for
 from synth.client import ServiceError
 from synth.dataset import DTTDReader
 
+pytestmark = pytest.mark.slow      # a real server, killed and restarted: not in the everyday `-m "not slow"` set
+
 
 @pytest.fixture(scope="module")
 def assets_root(tmp_path_factory) -> Path:

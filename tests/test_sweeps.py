@@ -6,9 +6,12 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from conftest import synth, write_spec
 from synth.dataset import DTTDReader
+
+pytestmark = pytest.mark.slow      # sweeps rendered as farm jobs, Ray included: not in the everyday `-m "not slow"` set
 
 
 def overview_rows(img) -> int:
