@@ -67,3 +67,22 @@ def synth(*args, check: bool = True, timeout: float = 600, env: dict | None = No
 @pytest.fixture
 def small_spec(tmp_path) -> Path:
     return write_spec(tmp_path / "small.yaml")
+
+
+#: a small undistorted camera and the asymmetric bundled objects (importer fixtures)
+PINHOLE = {"preset": "custom", "resolution": [320, 180], "fx": 300.0, "fy": 300.0, "cx": 159.5, "cy": 89.5,
+           "distortion": []}
+ASYMMETRIC = ["cereal_box", "cheez-it_box", "pop-tarts_box", "mustard"]
+
+
+@pytest.fixture(scope="module")
+def gen(tmp_path_factory):
+    """Two clean pinhole frames of asymmetric objects at 0.55-0.7 m (YCB-Video's working range): the
+    ground truth the importer tests write their BOP / YCB-V fixtures from (test_import,
+    test_real_captures; generated once per module)."""
+    d = tmp_path_factory.mktemp("imp")
+    spec = write_spec(d / "g.yaml", {"dataset": {"name": "g", "scenes": 1, "frames_per_scene": 2},
+                                     "camera": PINHOLE, "objects": [{"assets": ASYMMETRIC, "count": [3, 4]}],
+                                     "camera_motion": {"distance": [0.55, 0.7]}})
+    synth("generate", spec, "--out", d / "gen", "--quiet", "--workers", "1")
+    return d / "gen"

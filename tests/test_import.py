@@ -16,25 +16,10 @@ import yaml
 from scipy.io import savemat
 from scipy.spatial.transform import Rotation
 
-from conftest import synth, write_spec
+from conftest import ASYMMETRIC, PINHOLE, synth, write_spec
 from dttd_rules import cloud_to_model_mm, read_dataset
 
 pytestmark = pytest.mark.slow      # generated datasets imported back, ICP included: not in the everyday `-m "not slow"` set
-
-PINHOLE = {"preset": "custom", "resolution": [320, 180], "fx": 300.0, "fy": 300.0, "cx": 159.5, "cy": 89.5,
-           "distortion": []}
-ASYMMETRIC = ["cereal_box", "cheez-it_box", "pop-tarts_box", "mustard"]
-
-
-@pytest.fixture(scope="module")
-def gen(tmp_path_factory):
-    """Two clean pinhole frames of asymmetric objects (ground truth for every fixture below)."""
-    d = tmp_path_factory.mktemp("imp")
-    spec = write_spec(d / "g.yaml", {"dataset": {"name": "g", "scenes": 1, "frames_per_scene": 2},
-                                     "camera": PINHOLE, "objects": [{"assets": ASYMMETRIC, "count": [3, 4]}],
-                                     "camera_motion": {"distance": [0.55, 0.7]}})
-    synth("generate", spec, "--out", d / "gen", "--quiet", "--workers", "1")
-    return d / "gen"
 
 
 @pytest.fixture(scope="module")

@@ -16,25 +16,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import synth, write_spec
+from conftest import ASYMMETRIC, synth, write_spec
 from dttd_rules import read_dataset
-from test_import import ASYMMETRIC, PINHOLE, gen_frames, make_bop, make_ycbv, names_of
+from test_import import gen_frames, make_bop, make_ycbv, names_of
 
 from synth.dataset.importers.ycbv import YCBV_CLASSES
 
 #: points per object in YCB-Video's models/NAME/points.xyz
 YCBV_POINTS = 2621
-
-
-@pytest.fixture(scope="module")
-def gen(tmp_path_factory):
-    """Two clean pinhole frames of asymmetric objects at 0.55-0.7 m (YCB-Video's working range)."""
-    d = tmp_path_factory.mktemp("real")
-    spec = write_spec(d / "g.yaml", {"dataset": {"name": "g", "scenes": 1, "frames_per_scene": 2},
-                                     "camera": PINHOLE, "objects": [{"assets": ASYMMETRIC, "count": [3, 4]}],
-                                     "camera_motion": {"distance": [0.55, 0.7]}})
-    synth("generate", spec, "--out", d / "gen", "--quiet", "--workers", "1")
-    return d / "gen"
 
 
 def ycbv_without_class_list(gen: Path, root: Path, points_only: bool = False, n_points: int | None = None) -> Path:
