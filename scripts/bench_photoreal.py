@@ -25,7 +25,7 @@ raster | Cycles | difference strip.
 full resolution: N frames rendered in one process with every effect off, shadows only,
 shadows + AO, and all three (+ IBL), alternating frame by frame (a loaded machine's drift hits all three
 alike); the median milliseconds of each and their ratios. The whole job's frames/s (encoding,
-writing, sensor) is ``bench_generate.py --baseline``'s business.
+writing, sensor) is ``bench_generate.py --against REV``'s business.
 """
 
 from __future__ import annotations

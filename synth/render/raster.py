@@ -423,6 +423,7 @@ class RasterRenderer:
         ctx = self.ctx
         self.shadows = settings is None or settings.shadows
         self.ibl = settings is None or settings.ibl
+        self.ambient_occlusion = settings is None or settings.ambient_occlusion
         self.prog = ctx.program(vertex_shader=VERT, fragment_shader=colour_shader(self.shadows, self.ibl))
         self.env_prog = ctx.program(vertex_shader=ENV_VERT, fragment_shader=ENV_FRAG)
         self.mask_prog = ctx.program(vertex_shader=VERT, fragment_shader=MASK_FRAG)
@@ -559,7 +560,6 @@ class RasterRenderer:
         T_cw = invert(T_wc)
         shade = Pass.RGB in passes              # a depth-camera view needs no lighting
         prog = self.prog
-        opts = self.settings
         n_shadow = self._shadow_maps(scene, T_wc) if shade and self.shadows else 0
         if self.shadows:
             prog["n_shadow"].value = n_shadow
@@ -596,7 +596,7 @@ class RasterRenderer:
             ctx.clear_samplers(2, 2 + MAX_LIGHTS)
 
         # environment behind everything: only where the depth buffer is still empty
-        occlusion = shade and (opts is None or opts.ambient_occlusion)
+        occlusion = shade and self.ambient_occlusion
         if shade:
             self._environment(camera, T_wc, scene, env_tex)
             if occlusion:
